@@ -1,0 +1,5 @@
+import sys
+
+from gtkit.cli import main
+
+sys.exit(main())
