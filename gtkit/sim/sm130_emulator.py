@@ -1,0 +1,244 @@
+"""A protocol-faithful Micron Optics sm130 emulator that streams a recorded or simulated run.
+
+It listens on TCP (loopback by default; port 1852 like the instrument, or 0 for a free port),
+answers ``#IDN?``, ``#GET_DATA`` (buffered: successive calls return successive samples, the
+way the sm130's acquisition buffer works) and ``#GET_UNBUFFERED_DATA`` (the latest sample), and
+acquires a sample every ``1 / rate_hz`` s of wall-clock time. Sample ``i`` is acquired at
+``t0 + i / rate_hz`` and stamped with that wall-clock time, so a client on the same machine can
+measure true end-to-end latency. If the client falls behind by more than ``buffer_size``
+samples the oldest are lost and counted, as on the instrument.
+
+Faults for testing clients: ``disconnect_at`` (sample indices before which the server drops the
+connection: the buffer survives, so a client that reconnects loses nothing) and ``corrupt_at``
+(sample indices before which one malformed reply is sent in place of a good one; the sample is
+not consumed, so a client that skips the malformed reply and asks again loses nothing).
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..sm130 import DEFAULT_GRANULARITY, encode_reply, frame
+
+
+@dataclass
+class EmulatorStats:
+    """What the emulator did: samples served to clients, lost to buffer overflow, faults sent."""
+
+    served: int = 0
+    overflowed: int = 0
+    disconnects: int = 0
+    corrupt_replies: int = 0
+    connections: int = 0
+
+
+@dataclass
+class Sm130Emulator:
+    """Stream ``peaks`` ``(M, F, G)`` nm (channel c = fibre c) over the sm130 protocol.
+
+    Use as a context manager: ``with Sm130Emulator(peaks) as emu: connect to emu.port``.
+    """
+
+    peaks: np.ndarray
+    rate_hz: float = 100.0
+    host: str = "127.0.0.1"
+    port: int = 0
+    granularity: int = DEFAULT_GRANULARITY
+    buffer_size: int = 2000
+    disconnect_at: tuple[int, ...] = ()
+    corrupt_at: tuple[int, ...] = ()
+    stats: EmulatorStats = field(default_factory=EmulatorStats)
+
+    def __post_init__(self) -> None:
+        p = np.asarray(self.peaks, dtype=np.float64)
+        if p.ndim != 3 or p.shape[1] > 4:
+            raise ValueError(f"peaks must be (M, F<=4, G), got {p.shape}")
+        self.peaks = p
+        self._next = 0
+        self._pending_disconnect = sorted(set(self.disconnect_at))
+        self._pending_corrupt = sorted(set(self.corrupt_at))
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._t0: float | None = None
+        self._sock: socket.socket | None = None
+        self._thread: threading.Thread | None = None
+
+    @classmethod
+    def from_fbg_csv(cls, path: str | Path, fibres: int = 2, gratings: int = 4, **kwargs) -> Sm130Emulator:
+        """Build from an ``fbg.csv`` (``t, ch1_p1..chF_pG``, nm)."""
+        data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
+        peaks = data[:, 1:1 + fibres * gratings].reshape(-1, fibres, gratings)
+        return cls(peaks=peaks, **kwargs)
+
+    # -- lifecycle ----------------------------------------------------------------------------
+    def start(self) -> Sm130Emulator:
+        self._sock = socket.create_server((self.host, self.port))
+        self._sock.settimeout(0.2)
+        self.port = self._sock.getsockname()[1]
+        self._thread = threading.Thread(target=self._serve, name="sm130-emulator", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5)
+        if self._sock is not None:
+            self._sock.close()
+
+    def __enter__(self) -> Sm130Emulator:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    @property
+    def finished(self) -> bool:
+        """True once every sample has been served or lost."""
+        return self._next >= len(self.peaks)
+
+    # -- acquisition clock ----------------------------------------------------------------------
+    def _acquired(self, now: float) -> int:
+        """Number of samples acquired by wall-clock time ``now``."""
+        if self._t0 is None:
+            self._t0 = now
+        return min(len(self.peaks), int(np.floor((now - self._t0) * self.rate_hz)) + 1)
+
+    def _stamp(self, i: int) -> float:
+        assert self._t0 is not None
+        return self._t0 + i / self.rate_hz
+
+    def _reply_for(self, i: int) -> bytes:
+        chans = [self.peaks[i, c] for c in range(self.peaks.shape[1])]
+        return frame(encode_reply(chans, self._stamp(i), granularity=self.granularity,
+                                  buffer_fill=min(255, self._acquired(time.time()) - i)))
+
+    def _next_buffered(self) -> bytes | None:
+        """Wait for and return the next buffered sample's reply; None when the run is over."""
+        while not self._stop.is_set():
+            now = time.time()
+            with self._lock:
+                n = self._acquired(now)
+                if n - self._next > self.buffer_size:
+                    lost = n - self._next - self.buffer_size
+                    self.stats.overflowed += lost
+                    self._next += lost
+                if self._next >= len(self.peaks):
+                    return None
+                if self._next < n:
+                    i = self._next
+                    self._next += 1
+                    self.stats.served += 1
+                    return self._reply_for(i)
+                wait = self._stamp(self._next) - now
+            time.sleep(max(0.0, min(wait, 0.05)))
+        return None
+
+    # -- server ---------------------------------------------------------------------------------
+    def _serve(self) -> None:
+        assert self._sock is not None
+        while not self._stop.is_set():
+            try:
+                conn, _ = self._sock.accept()
+            except (TimeoutError, socket.timeout):
+                continue
+            except OSError:
+                return
+            self.stats.connections += 1
+            with conn:
+                conn.setsockopt(socket.IPPROTO_TCP, socket.TCP_NODELAY, 1)
+                self._handle(conn)
+            if self.finished:
+                # The run is over: stop listening, so clients see a refused connection, as with
+                # an instrument that was switched off, instead of reconnecting forever.
+                self._sock.close()
+                return
+
+    def _handle(self, conn: socket.socket) -> None:
+        conn.settimeout(0.5)
+        buf = b""
+        while not self._stop.is_set():
+            try:
+                chunk = conn.recv(4096)
+            except (TimeoutError, socket.timeout):
+                continue
+            except OSError:
+                return
+            if not chunk:
+                return
+            buf += chunk
+            while b"\n" in buf:
+                line, buf = buf.split(b"\n", 1)
+                cmd = line.decode("ascii", errors="replace").strip().upper()
+                try:
+                    if not self._answer(conn, cmd):
+                        return
+                except OSError:
+                    return
+
+    def _answer(self, conn: socket.socket, cmd: str) -> bool:
+        """Answer one command; False means the connection is to be dropped."""
+        if cmd == "#IDN?":
+            conn.sendall(frame(b"Micron Optics sm130 (gtkit emulator)"))
+            return True
+        if cmd in ("#GET_DATA", "#GET_UNBUFFERED_DATA"):
+            with self._lock:
+                nxt = self._next
+                if self._pending_disconnect and nxt >= self._pending_disconnect[0]:
+                    self._pending_disconnect.pop(0)
+                    self.stats.disconnects += 1
+                    return False
+                if self._pending_corrupt and nxt >= self._pending_corrupt[0]:
+                    self._pending_corrupt.pop(0)
+                    self.stats.corrupt_replies += 1
+                    # A reply whose header announces more peaks than it carries.
+                    bad = bytearray(encode_reply([self.peaks[nxt, c] for c in range(self.peaks.shape[1])], 0.0))
+                    bad[16] = 200
+                    conn.sendall(frame(bytes(bad)))
+                    return True
+            if cmd == "#GET_UNBUFFERED_DATA":
+                with self._lock:
+                    i = max(0, self._acquired(time.time()) - 1)
+                conn.sendall(self._reply_for(i))
+                return True
+            reply = self._next_buffered()
+            if reply is None:
+                return False  # run over: hang up, as a powered-down instrument would
+            conn.sendall(reply)
+            return True
+        conn.sendall(frame(b"!Invalid command or argument"))
+        return True
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m gtkit.sim.sm130_emulator fbg.csv [--port 1852] [--rate 100]``."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m gtkit.sim.sm130_emulator", description=__doc__.splitlines()[0])
+    ap.add_argument("fbg_csv", type=Path)
+    ap.add_argument("--port", type=int, default=1852)
+    ap.add_argument("--host", default="127.0.0.1")
+    ap.add_argument("--rate", type=float, default=100.0, help="samples per second (Hz)")
+    ap.add_argument("--fibres", type=int, default=2)
+    ap.add_argument("--gratings", type=int, default=4)
+    args = ap.parse_args(argv)
+    emu = Sm130Emulator.from_fbg_csv(args.fbg_csv, args.fibres, args.gratings, host=args.host,
+                                     port=args.port, rate_hz=args.rate)
+    with emu:
+        print(f"sm130 emulator on {args.host}:{emu.port}, {len(emu.peaks)} samples at {args.rate:g} Hz", flush=True)
+        try:
+            while not emu.finished:
+                time.sleep(0.2)
+        except KeyboardInterrupt:
+            pass
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
