@@ -1,4 +1,4 @@
-"""`gtkit run` (argument definitions only; the work is in the Python API)."""
+"""`gtkit run` (argument definitions only; the work is in gtkit.run)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,30 @@ import argparse
 
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser("run", help="(not yet available)")
+    p = sub.add_parser(
+        "run",
+        help="the main job: calibrate, extract, pair, train, evaluate, report",
+        description="Run every stage on a recording folder, skipping stages whose inputs and "
+        "parameters are unchanged since the last run.",
+    )
+    p.add_argument("recording", nargs="?", default="sample_data", help="recording folder (default: sample_data)")
+    p.add_argument("--out", default="results", help="results folder (default: results)")
+    p.add_argument("--config", default=None, help="TOML with all stage parameters (default: RECORDING/gtkit.toml)")
+    p.add_argument("--force", action="append", default=[], metavar="STAGE",
+                   help="rerun STAGE even if up to date (repeatable: calibrate, extract, pair, train, evaluate)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    from gtkit.errors import GtkitError
+    from gtkit.run import run as run_pipeline
 
-    raise GtkitError("this command is not built yet")
+    res = run_pipeline(args.recording, args.out, config=args.config, force=tuple(args.force), progress=not args.no_progress)
+    ran = [s.name for s in res.stages if s.status == "ran"]
+    print(f"\ngtkit run: {len(ran)} of {len(res.stages)} stages ran ({', '.join(ran) or 'none: all up to date'}) "
+          f"in {res.seconds:.1f} s")
+    for row in res.table_rows:
+        print(row)
+    if res.report is not None:
+        print(f"report: {res.report}")
+    return 0
