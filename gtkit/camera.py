@@ -159,7 +159,9 @@ def load_stereo(path: str | os.PathLike[str]) -> StereoCalib:
 def _read_node(node: Any) -> Any:
     if node.isNone():
         return None
-    if node.isMap() and node.mat() is not None:
+    # Only an !!opencv-(nd-)matrix map may go through mat(): OpenCV 5 asserts on other maps.
+    is_matrix = node.isMap() and {"dt", "data"} <= set(node.keys())
+    if is_matrix and node.mat() is not None:
         return np.asarray(node.mat(), dtype=np.float64)
     if node.isString():
         return node.string()
@@ -170,9 +172,6 @@ def _read_node(node: Any) -> Any:
     if node.isSeq():
         return [_read_node(node.at(i)) for i in range(node.size())]
     if node.isMap():
-        mat = node.mat()
-        if mat is not None:
-            return np.asarray(mat, dtype=np.float64)
         return {k: _read_node(node.getNode(k)) for k in node.keys()}
     return None
 

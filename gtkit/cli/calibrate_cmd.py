@@ -1,4 +1,4 @@
-"""`gtkit calibrate` (argument definitions only; the work is in the Python API)."""
+"""`gtkit calibrate` (argument definitions only; the work is in :mod:`gtkit.calibrate`)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,110 @@ import argparse
 
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser("calibrate", help="(not yet available)")
+    p = sub.add_parser(
+        "calibrate",
+        help="stereo calibration from chessboard (or ChArUco) image pairs",
+        description=(
+            "Calibrate a stereo pair from DIR/left and DIR/right board images (pairs match by "
+            "identical file name, else by the number in the name). Writes OpenCV FileStorage "
+            "YAML plus a report (table and PNGs) next to it."
+        ),
+    )
+    p.add_argument("dir", metavar="DIR", help="folder with left/ and right/ images")
+    p.add_argument(
+        "--board",
+        metavar="COLSxROWS",
+        help="chessboard inner corners, e.g. 9x6 (with --charuco: squares, e.g. 7x5); "
+        "default: DIR/board.json",
+    )
+    p.add_argument("--square", type=float, metavar="MM", help="square side, mm")
+    p.add_argument(
+        "--charuco",
+        metavar="DICT",
+        help="the board is ChArUco with this cv2.aruco dictionary (e.g. DICT_4X4_50); needs --marker",
+    )
+    p.add_argument("--marker", type=float, metavar="MM", help="ChArUco marker side, mm")
+    p.add_argument(
+        "--out", default="stereo.yaml", metavar="YAML", help="output file (default: %(default)s)"
+    )
+    p.add_argument(
+        "--dist",
+        choices=("k1", "k1k2", "k1k2k3", "rational"),
+        help="radial distortion model (default: k1k2)",
+    )
+    p.add_argument("--no-tangential", action="store_true", help="fix tangential distortion at 0")
+    p.add_argument(
+        "--refine", action="store_true", help="joint refinement of all parameters at the end"
+    )
+    p.add_argument("--min-pairs", type=int, metavar="N", help="fewest usable pairs (default: 6)")
+    p.add_argument(
+        "--threads", type=int, metavar="N", help="detection threads (default: all cores)"
+    )
+    p.add_argument(
+        "--reject-k", type=float, metavar="K", help="outlier rule: median + K*MAD (default: 3)"
+    )
+    p.add_argument("--no-report", action="store_true", help="write only the YAML")
+    p.add_argument("--config", metavar="TOML", help="options file (top level or [calibrate] table)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
-def run(args: argparse.Namespace) -> int:
-    from gtkit.errors import GtkitError
+def _parse_board(args: argparse.Namespace):  # -> BoardLike
+    from gtkit.calibrate import CharucoSpec, ChessboardSpec
+    from gtkit.errors import ConfigError
 
-    raise GtkitError("this command is not built yet")
+    if args.board is None and args.square is None and args.charuco is None:
+        return None  # calibrate() reads DIR/board.json
+    if args.board is None or args.square is None:
+        raise ConfigError("--board COLSxROWS and --square MM go together")
+    try:
+        a, b = (int(x) for x in args.board.lower().split("x"))
+    except ValueError:
+        raise ConfigError(f"--board must look like 9x6, got {args.board!r}") from None
+    if args.charuco is not None:
+        if args.marker is None:
+            raise ConfigError("--charuco needs --marker MM (the ArUco marker side)")
+        return CharucoSpec(a, b, args.square, args.marker, args.charuco)
+    return ChessboardSpec(a, b, args.square)
+
+
+def run(args: argparse.Namespace) -> int:
+    import sys
+    from dataclasses import replace
+
+    from gtkit.calibrate import CalibrateOptions, calibrate
+
+    opts = CalibrateOptions.from_file(args.config) if args.config else CalibrateOptions()
+    overrides = {
+        "dist": args.dist,
+        "min_pairs": args.min_pairs,
+        "threads": args.threads,
+        "reject_k": args.reject_k,
+    }
+    overrides = {k: v for k, v in overrides.items() if v is not None}
+    if args.no_tangential:
+        overrides["tangential"] = False
+    if args.refine:
+        overrides["refine"] = True
+    if args.no_report:
+        overrides["report"] = False
+    if args.quiet:
+        overrides["progress"] = False
+    opts = replace(opts, **overrides)
+    result = calibrate(args.dir, board=_parse_board(args), out=args.out, options=opts)
+    c = result.calib
+    print(
+        f"{len(result.used)} pairs used, {len(result.rejected)} rejected, {len(result.skipped)} skipped; "
+        f"RMS left {result.rms_left:.3f} px, right {result.rms_right:.3f} px, "
+        f"stereo {result.rms_stereo:.3f} px; baseline {c.baseline_mm:.2f} mm"
+    )
+    for v in result.rejected:
+        print(f"  rejected {v.name}: {v.reason}")
+    for s in result.skipped:
+        print(f"  skipped {s.name}: {s.reason} ({', '.join(s.files)})")
+    print(
+        f"wrote {args.out}"
+        + (f" and {len(result.report_files)} report files" if result.report_files else "")
+    )
+    sys.stdout.flush()
+    return 0

@@ -1,16 +1,113 @@
-"""`gtkit inspect` (argument definitions only; the work is in the Python API)."""
+"""`gtkit inspect`: look at extracted ground truth (argument definitions; the work is in
+:mod:`gtkit.inspect`)."""
 
 from __future__ import annotations
 
 import argparse
+import sys
+from pathlib import Path
 
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser("inspect", help="(not yet available)")
+    p = sub.add_parser(
+        "inspect",
+        help="look at extracted markers in 3-D, or overlay one frame pair",
+        description=(
+            "Without --frame: draw the triangulated centrelines of the chosen frames in 3-D "
+            "(cameras as frusta, substituted markers and rejected frames marked, the fitted "
+            "bending plane) and write points.ply, lines.ply, plane.ply, view.png and "
+            "summary.json; an open3d window opens where a display exists. With --frame: "
+            "draw one stereo pair with detected blobs, order numbers, epipolar curves and "
+            "reprojected 3-D points (overlay_<frame>.png)."
+        ),
+    )
+    p.add_argument("markers", type=Path, help="markers.parquet written by gtkit extract")
+    p.add_argument(
+        "--frames",
+        metavar="SEL",
+        help="frames to draw: START:STOP[:STEP] (frame numbers, stop excluded) or NAME,NAME,...",
+    )
+    p.add_argument("--calib", type=Path, metavar="YAML", help="stereo.yaml (draws the cameras)")
+    p.add_argument(
+        "--out", type=Path, metavar="DIR", help="output folder (default: inspect/ beside MARKERS)"
+    )
+    p.add_argument("--frame", metavar="ID", help="overlay this frame pair instead (needs --calib)")
+    p.add_argument(
+        "--frames-dir",
+        type=Path,
+        metavar="DIR",
+        help="folder with left/ and right/ images (default: frames/ beside MARKERS)",
+    )
+    p.add_argument("--config", type=Path, metavar="TOML", help="inspect parameters (TOML)")
+    p.add_argument(
+        "--extract-params", type=Path, metavar="FILE", help="extraction parameters for --frame"
+    )
+    p.add_argument(
+        "--renderer",
+        choices=("matplotlib", "open3d"),
+        help="how view.png is rendered without a display (default: matplotlib)",
+    )
+    p.add_argument(
+        "--show",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="open an interactive open3d window (default: when $DISPLAY/$WAYLAND_DISPLAY is set)",
+    )
     return p
 
 
 def run(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from gtkit import inspect as gi
     from gtkit.errors import GtkitError
 
-    raise GtkitError("this command is not built yet")
+    params = gi.InspectParams.from_file(args.config) if args.config else gi.InspectParams()
+    if args.renderer:
+        params = dataclasses.replace(params, png_renderer=args.renderer)
+    out = args.out if args.out is not None else args.markers.parent / "inspect"
+
+    if args.frame is not None:
+        if args.calib is None:
+            raise GtkitError("--frame needs --calib stereo.yaml")
+        frames_dir = (
+            args.frames_dir if args.frames_dir is not None else args.markers.parent / "frames"
+        )
+        extract_params = None
+        if args.extract_params is not None:
+            from gtkit.extract import ExtractParams
+
+            extract_params = ExtractParams.from_file(args.extract_params)
+        png = gi.overlay_frame(
+            frames_dir,
+            args.frame,
+            calib=args.calib,
+            markers_path=args.markers if args.markers.is_file() else None,
+            out_png=out / f"overlay_{args.frame}.png",
+            params=extract_params,
+            inspect_params=params,
+        )
+        print(png)
+        return 0
+
+    frames = gi.parse_frame_selection(args.frames) if args.frames else None
+    result = gi.inspect_markers(
+        args.markers, frames=frames, calib=args.calib, out_dir=out, show=args.show, params=params
+    )
+    for path in (result.png, result.points_ply, result.lines_ply, result.plane_ply, result.summary):
+        if path is not None:
+            print(path)
+    if result.plane is not None:
+        print(
+            f"bending plane: out-of-plane RMS {result.plane.rms_mm:.3f} mm, "
+            f"max {result.plane.max_mm:.3f} mm",
+            file=sys.stderr,
+        )
+    ft = gi.frames_table_path(args.markers)
+    if ft.is_file():
+        worth = gi.worth_inspecting(ft)
+        for key, names in worth.items():
+            if names:
+                shown = ", ".join(names[:8]) + (f" (+{len(names) - 8})" if len(names) > 8 else "")
+                print(f"worth a look ({key}): {shown}", file=sys.stderr)
+    return 0
