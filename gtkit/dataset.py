@@ -1,0 +1,963 @@
+"""The training table: one row per paired camera frame, FBG features and the marker shape.
+
+:func:`build_dataset` walks a recording folder (``REC/<run>/run.json`` + ``fbg.csv`` + a
+``markers.parquet`` from extraction or the recording's own simulated one), and for each run:
+
+1. reads and validates the FBG log (:mod:`gtkit.fbg`), takes the run's reference state at its
+   quiet start and computes the mode-corrected features with one :class:`~gtkit.fbg.FbgProcessor`;
+2. reads the markers; frames rejected by extraction are absent, frames missing a marker are
+   dropped and counted, substituted markers are kept and flagged;
+3. expresses the shape as (x, y) of each marker relative to marker 1 in the left camera frame
+   (the paper's frame), or in the run's fitted bending plane;
+4. optionally estimates the camera/FBG clock offset from the tip angle (:mod:`gtkit.pairing`);
+5. pairs each frame with the FBG log (nearest within tolerance, or interpolated).
+
+The table's schema is documented in ``docs/formats.md`` ("Training table"); its key/value
+metadata holds the processor (``gtkit.fbg_processor``), the config (``gtkit.dataset_config``), the
+per-run references (``gtkit.fbg_references``) and the summary (``gtkit.dataset_summary``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, InputError
+from .fbg import (
+    FbgCheckParams,
+    FbgFlag,
+    FbgLayout,
+    FbgOptions,
+    FbgProcessor,
+    ReferenceParams,
+    _asdict,
+    dataclass_from_mapping,
+    detect_quiet_start,
+    load_toml,
+    read_fbg_csv,
+    reference_state,
+)
+from .io import write_json_atomic, write_parquet_atomic
+from .pairing import OffsetParams, PairingParams, estimate_clock_offset, pair_times, pool_offsets
+
+__all__ = [
+    "SplitConfig",
+    "DatasetConfig",
+    "BendingPlane",
+    "fit_bending_plane",
+    "tip_angle_deg",
+    "MarkerFrames",
+    "read_markers",
+    "RunSummary",
+    "DatasetSummary",
+    "DatasetResult",
+    "build_dataset",
+    "feature_columns",
+    "target_columns",
+    "read_dataset",
+    "dataset_metadata",
+    "processor_from_table",
+]
+
+SPLITS = ("train", "test", "ood")
+META_PROCESSOR = "gtkit.fbg_processor"
+META_CONFIG = "gtkit.dataset_config"
+META_REFERENCES = "gtkit.fbg_references"
+META_SUMMARY = "gtkit.dataset_summary"
+
+
+# ---------------------------------------------------------------------------------------------
+# config
+
+
+@dataclass(frozen=True)
+class SplitConfig:
+    """Which runs go to train / test / ood.
+
+    Default, the paper's design: each run keeps the ``split`` of its ``run.json``, except the runs
+    of the out-of-distribution experiments (``ood_experiments``): their train runs are excluded
+    (never seen in training) and their test runs get split ``ood``.
+
+    Attributes:
+        ood_experiments: experiment labels held out of training (the paper names them
+            inconsistently: base+centre left or centre+tip left).
+        ood_train_runs: what happens to train runs of OOD experiments: ``exclude`` or ``ood``.
+        run_splits: per-run override, run -> ``train`` | ``test`` | ``ood`` (wins over the rest).
+        exclude_runs: runs left out entirely.
+        exclude_experiments: experiments left out entirely.
+    """
+
+    ood_experiments: tuple[str, ...] = ("base_left", "centre_left")
+    ood_train_runs: str = "exclude"
+    run_splits: Mapping[str, str] = field(default_factory=dict)
+    exclude_runs: tuple[str, ...] = ()
+    exclude_experiments: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.ood_train_runs not in ("exclude", "ood"):
+            raise ConfigError(
+                f"splits.ood_train_runs must be 'exclude' or 'ood', got {self.ood_train_runs!r}"
+            )
+        bad = {r: s for r, s in dict(self.run_splits).items() if s not in SPLITS}
+        if bad:
+            raise ConfigError(
+                f"splits.run_splits: unknown split(s) {bad} (use {', '.join(SPLITS)})"
+            )
+
+    def assign(self, run: str, experiment: str, proposed: str) -> tuple[str | None, str]:
+        """``(split, why)`` for a run; split None = excluded, with the reason in ``why``."""
+        if run in self.exclude_runs:
+            return None, "run excluded by config"
+        if experiment in self.exclude_experiments:
+            return None, f"experiment {experiment} excluded by config"
+        if run in self.run_splits:
+            return str(self.run_splits[run]), "run_splits"
+        if experiment in self.ood_experiments:
+            if proposed == "train":
+                if self.ood_train_runs == "exclude":
+                    return None, f"train run of OOD experiment {experiment}"
+                return "ood", "ood experiment"
+            return "ood", "ood experiment"
+        return proposed, "run.json"
+
+
+@dataclass(frozen=True)
+class DatasetConfig:
+    """Every parameter of :func:`build_dataset`, overridable from TOML (one table per field).
+
+    Example ``splits.toml``::
+
+        plane = false
+        [pairing]
+        method = "interpolate"
+        [splits]
+        ood_experiments = ["centre_left", "tip_left"]
+        [splits.run_splits]
+        freespace_03 = "test"
+
+    Attributes:
+        layout: :class:`~gtkit.fbg.FbgLayout` (fibres, gratings, column names).
+        checks: :class:`~gtkit.fbg.FbgCheckParams` (log validation).
+        reference: :class:`~gtkit.fbg.ReferenceParams` (reference state per run).
+        features: :class:`~gtkit.fbg.FbgOptions` (mode correction, normalisation, strain).
+        pairing: :class:`~gtkit.pairing.PairingParams`.
+        offset: :class:`~gtkit.pairing.OffsetParams` (clock-offset estimation).
+        splits: :class:`SplitConfig`.
+        plane: shapes in the run's fitted bending plane instead of the left camera's (x, y).
+        tip_fit_markers: markers in the line fits of base and tip direction for the plotted tip
+            angle (the estimator has its own, ``offset.fit_markers``).
+    """
+
+    layout: FbgLayout = FbgLayout()
+    checks: FbgCheckParams = FbgCheckParams()
+    reference: ReferenceParams = ReferenceParams()
+    features: FbgOptions = FbgOptions()
+    pairing: PairingParams = PairingParams()
+    offset: OffsetParams = OffsetParams()
+    splits: SplitConfig = SplitConfig()
+    plane: bool = False
+    tip_fit_markers: int = 3
+
+    def __post_init__(self) -> None:
+        if int(self.tip_fit_markers) < 2:
+            raise ConfigError(f"tip_fit_markers must be >= 2, got {self.tip_fit_markers}")
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any], where: str = "dataset config") -> DatasetConfig:
+        """Build from a dict; unknown keys raise :class:`ConfigError` naming ``where``."""
+        return dataclass_from_mapping(cls, data, where)
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str]) -> DatasetConfig:
+        """Read a TOML config (see the class docstring)."""
+        return cls.from_dict(load_toml(path), str(path))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON/TOML-friendly dict (round-trips through :meth:`from_dict`)."""
+        d = _asdict(self)
+        d["splits"]["run_splits"] = dict(sorted(dict(self.splits.run_splits).items()))
+        return d
+
+
+# ---------------------------------------------------------------------------------------------
+# shapes
+
+
+@dataclass(frozen=True, eq=False)
+class BendingPlane:
+    """A plane fitted to 3-D points (mm, left camera frame).
+
+    Attributes:
+        origin: ``(3,)`` centroid of the points.
+        normal: ``(3,)`` unit normal, oriented along +z of the camera (away from it).
+        axes: ``(2, 3)`` in-plane unit axes (u, v): u = the camera's x projected into the plane,
+            v = normal × u, so for a plane facing the camera (u, v) ≈ (x, y).
+        rms_mm, max_mm: RMS and max out-of-plane distance of the fitted points (mm).
+    """
+
+    origin: np.ndarray
+    normal: np.ndarray
+    axes: np.ndarray
+    rms_mm: float
+    max_mm: float
+
+    def coords(self, points: np.ndarray) -> np.ndarray:
+        """In-plane coordinates ``(..., 2)`` mm of ``(..., 3)`` points (relative to ``origin``)."""
+        return (np.asarray(points, dtype=np.float64) - self.origin) @ self.axes.T
+
+
+def fit_bending_plane(points: np.ndarray) -> BendingPlane:
+    """Least-squares plane through ``(..., 3)`` points (SVD of the centred points; the normal is
+    the right singular vector of the smallest singular value). Needs at least 3 non-collinear points.
+    """
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    P = P[np.isfinite(P).all(axis=1)]
+    if P.shape[0] < 3:
+        raise InputError("bending plane: need at least 3 points")
+    origin = P.mean(axis=0)
+    _, s, vt = np.linalg.svd(P - origin, full_matrices=False)
+    if s[1] <= 1e-9 * max(s[0], 1e-300):
+        raise InputError("bending plane: points are collinear")
+    n = vt[2]
+    if n[2] < 0:
+        n = -n
+    ex = np.array([1.0, 0.0, 0.0])
+    u = ex - (ex @ n) * n
+    if np.linalg.norm(u) < 1e-6:  # plane seen edge-on along x: fall back to the main direction
+        u = vt[0] - (vt[0] @ n) * n
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    r = (P - origin) @ n
+    return BendingPlane(
+        origin, n, np.stack([u, v]), float(np.sqrt(np.mean(r**2))), float(np.abs(r).max())
+    )
+
+
+def tip_angle_deg(points: np.ndarray, n_fit: int = 3, *, base: str = "frame") -> np.ndarray:
+    """Tip angle of each shape: signed angle from the base direction to the tip direction (deg).
+
+    Args:
+        points: ``(N, K, 2)`` in-plane marker coordinates (mm), base first.
+        n_fit: markers in each line fit (the first ``n_fit`` and the last ``n_fit``); a fit over
+            more markers averages their localisation noise (the slope error of a line fit falls
+            as n^-1.5) but measures the direction further from the tip.
+        base: ``frame`` = the base direction of each frame; ``run`` = the median over all frames
+            (the base is clamped, so this removes the base fit's noise at the cost of the small
+            rotation of the first segments).
+
+    Returns:
+        ``(N,)`` deg; the sign follows the in-plane axes (counter-clockwise from u to v positive).
+    """
+    P = np.asarray(points, dtype=np.float64)
+    if P.ndim != 3 or P.shape[2] != 2 or P.shape[1] < 2:
+        raise InputError(f"tip_angle_deg: need (N, K, 2) points, got {P.shape}")
+    if base not in ("frame", "run"):
+        raise ConfigError(f"tip_angle_deg: base must be 'frame' or 'run', got {base!r}")
+    n_fit = int(min(max(n_fit, 2), P.shape[1]))
+    d0 = _direction(P[:, :n_fit])
+    if base == "run":
+        m = np.median(d0, axis=0)
+        d0 = np.broadcast_to(m / np.linalg.norm(m), d0.shape)
+    d1 = _direction(P[:, -n_fit:])
+    cross = d0[:, 0] * d1[:, 1] - d0[:, 1] * d1[:, 0]
+    dot = (d0 * d1).sum(axis=1)
+    return np.degrees(np.arctan2(cross, dot))
+
+
+def _direction(seg: np.ndarray) -> np.ndarray:
+    """Principal direction of ``(N, n, 2)`` point runs, oriented first -> last point."""
+    c = seg - seg.mean(axis=1, keepdims=True)
+    _, _, vt = np.linalg.svd(c, full_matrices=False)
+    d = vt[:, 0, :]
+    flip = ((seg[:, -1] - seg[:, 0]) * d).sum(axis=1) < 0
+    d[flip] *= -1.0
+    return d
+
+
+# ---------------------------------------------------------------------------------------------
+# markers
+
+
+@dataclass(frozen=True, eq=False)
+class MarkerFrames:
+    """Markers of one run pivoted to one row per frame.
+
+    Attributes:
+        frames: ``(N,)`` str frame names, in file order.
+        t: ``(N,)`` float64 s camera time (NaN where unknown).
+        points: ``(N, K, 3)`` float64 mm, left camera frame.
+        substituted: ``(N, K)`` bool, marker substituted by extraction.
+        n_incomplete: frames dropped because a marker was missing or not finite.
+        n_rejected: frames the extraction rejected (from ``markers.frames.parquet``, if present).
+        rejected_reasons: reason -> count for those.
+    """
+
+    frames: np.ndarray
+    t: np.ndarray
+    points: np.ndarray
+    substituted: np.ndarray
+    n_incomplete: int
+    n_rejected: int
+    rejected_reasons: dict[str, int]
+
+
+_MARKER_COLUMNS = ("frame", "t", "marker", "x", "y", "z", "status")
+
+
+def read_markers(
+    path: str | os.PathLike[str], timestamps: str | os.PathLike[str] | None = None
+) -> MarkerFrames:
+    """Read ``markers.parquet`` (the extract schema) into per-frame arrays.
+
+    Args:
+        path: the markers file; ``markers.frames.parquet`` beside it, if present, gives the
+            rejected frames (which are excluded even if they appear in the markers).
+        timestamps: a ``timestamps.csv`` (``frame,t``) used where ``t`` is null.
+
+    Raises:
+        InputError: missing file or columns, marker indices < 1, unknown status values.
+    """
+    import pyarrow.compute as pc
+    import pyarrow.parquet as pq
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: markers file not found")
+    try:
+        tab = pq.read_table(p)
+    except Exception as exc:  # pyarrow raises several types for a corrupt file
+        raise InputError(f"{p}: not a Parquet file ({exc})") from None
+    missing = [c for c in _MARKER_COLUMNS if c not in tab.column_names]
+    if missing:
+        raise InputError(f"{p}: missing column(s) {', '.join(missing)}")
+    if tab.column("frame").null_count or tab.column("marker").null_count:
+        raise InputError(f"{p}: null frame or marker values")
+    # Dictionary encoding numbers the frames in order of first appearance, without Python strings
+    # per row (a paper-scale run has ~30 k marker rows).
+    fenc = pc.dictionary_encode(tab.column("frame").cast("string")).combine_chunks()
+    row_all = fenc.indices.to_numpy(zero_copy_only=False).astype(np.int64)
+    names_all = np.asarray(fenc.dictionary.to_pylist(), dtype=object).astype(str)
+    t = tab.column("t").cast("float64").fill_null(np.nan).to_numpy()
+    marker = tab.column("marker").cast("int64").to_numpy()
+    xyz = np.stack(
+        [tab.column(c).cast("float64").fill_null(np.nan).to_numpy() for c in "xyz"], axis=1
+    )
+    status_col = pc.fill_null(tab.column("status").cast("string"), "")
+    bad_status = sorted(set(pc.unique(status_col).to_pylist()) - {"ok", "substituted"})
+    if bad_status:
+        raise InputError(
+            f"{p}: unknown marker status value(s) {bad_status} (expected ok, substituted)"
+        )
+    is_sub = pc.equal(status_col, "substituted").to_numpy(zero_copy_only=False)
+
+    n_rejected, reasons, rejected_names = 0, {}, set()
+    fpath = p.with_name(p.name.replace(".parquet", ".frames.parquet"))
+    if fpath.is_file():
+        ft = pq.read_table(fpath, columns=["frame", "status", "reason"])
+        fst = np.asarray(ft.column("status").to_pylist(), dtype=object)
+        rej = fst == "rejected"
+        n_rejected = int(rej.sum())
+        rejected_names = set(
+            np.asarray(ft.column("frame").to_pylist(), dtype=object)[rej].astype(str)
+        )
+        r, n = np.unique(
+            np.asarray(ft.column("reason").to_pylist(), dtype=object)[rej].astype(str),
+            return_counts=True,
+        )
+        reasons = {str(a): int(b) for a, b in zip(r, n, strict=True)}
+
+    if tab.num_rows == 0:
+        return MarkerFrames(
+            np.array([], dtype=str),
+            np.array([]),
+            np.zeros((0, 0, 3)),
+            np.zeros((0, 0), bool),
+            0,
+            n_rejected,
+            reasons,
+        )
+    if marker.min() < 1:
+        raise InputError(f"{p}: marker indices must be 1-based, found {marker.min()}")
+    K = int(marker.max())
+    row = row_all
+    nF = names_all.size
+    pts = np.full((nF, K, 3), np.nan)
+    sub = np.zeros((nF, K), dtype=bool)
+    seen = np.zeros((nF, K), dtype=bool)
+    pts[row, marker - 1] = xyz
+    sub[row, marker - 1] = is_sub
+    seen[row, marker - 1] = True
+    tt = np.full(nF, np.nan)
+    has_t = np.isfinite(t)
+    tt[row[has_t]] = t[has_t]
+    fnames = names_all
+    if timestamps is not None and np.isnan(tt).any() and Path(timestamps).is_file():
+        ts = _read_timestamps(Path(timestamps))
+        fill = np.isnan(tt)
+        tt[fill] = [ts.get(f, np.nan) for f in fnames[fill]]
+    complete = seen.all(axis=1) & np.isfinite(pts).all(axis=(1, 2))
+    keep = complete & ~np.isin(fnames, list(rejected_names))
+    return MarkerFrames(
+        frames=fnames[keep],
+        t=tt[keep],
+        points=pts[keep],
+        substituted=sub[keep],
+        n_incomplete=int((~complete).sum()),
+        n_rejected=n_rejected,
+        rejected_reasons=reasons,
+    )
+
+
+def _read_timestamps(path: Path) -> dict[str, float]:
+    import csv
+
+    out: dict[str, float] = {}
+    with path.open(newline="", encoding="utf-8") as fh:
+        for rec in csv.DictReader(fh):
+            try:
+                out[str(rec["frame"])] = float(rec["t"])
+            except (KeyError, ValueError):
+                raise InputError(f"{path}: expected header 'frame,t' and numeric t") from None
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# summary
+
+
+@dataclass
+class RunSummary:
+    """What happened to one run (JSON-friendly through :meth:`to_dict`).
+
+    ``status``: ``ok``, ``excluded`` (by the split config) or ``skipped`` (no markers).
+    Times in s, distances in mm.
+    """
+
+    run: str
+    experiment: str
+    split: str = ""
+    status: str = "ok"
+    reason: str = ""
+    markers_source: str = ""
+    n_frames: int = 0
+    n_rejected: int = 0
+    n_incomplete: int = 0
+    n_paired: int = 0
+    n_dropped: int = 0
+    drop_counts: dict[str, int] = field(default_factory=dict)
+    mean_abs_dt_s: float = float("nan")
+    max_abs_dt_s: float = float("nan")
+    clock_offset_s: float = 0.0
+    offset_estimate: dict[str, Any] | None = None
+    fbg: dict[str, Any] | None = None
+    reference_window_s: list[float] | None = None
+    plane_rms_mm: float = float("nan")
+    plane_max_mm: float = float("nan")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict (NaN as null)."""
+        return _nan_to_none(dataclasses.asdict(self))
+
+
+def _nan_to_none(x: Any) -> Any:
+    if isinstance(x, float) and not np.isfinite(x):
+        return None
+    if isinstance(x, dict):
+        return {k: _nan_to_none(v) for k, v in x.items()}
+    if isinstance(x, list | tuple):
+        return [_nan_to_none(v) for v in x]
+    return x
+
+
+@dataclass
+class DatasetSummary:
+    """Per-run summaries and totals of a build.
+
+    ``clock_offset``: with recording-scope offset estimation, ``{offset_s, stderr_s, runs,
+    estimated}`` (s; the runs whose estimates were pooled), else None.
+    """
+
+    runs: list[RunSummary]
+    clock_offset: dict[str, Any] | None = None
+
+    @property
+    def n_rows(self) -> int:
+        """Rows of the table (paired frames)."""
+        return sum(r.n_paired for r in self.runs)
+
+    @property
+    def n_dropped(self) -> int:
+        """Frames dropped by pairing, over all runs."""
+        return sum(r.n_dropped for r in self.runs)
+
+    def abs_dt_stats(self) -> tuple[float, float]:
+        """(mean, max) |dt| over all paired frames (s), weighting runs by their frame count."""
+        ok = [r for r in self.runs if r.n_paired]
+        if not ok:
+            return float("nan"), float("nan")
+        n = np.array([r.n_paired for r in ok], dtype=np.float64)
+        mean = float(np.sum(n * np.array([r.mean_abs_dt_s for r in ok])) / n.sum())
+        return mean, float(max(r.max_abs_dt_s for r in ok))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-friendly dict."""
+        mean, mx = self.abs_dt_stats()
+        return _nan_to_none(
+            {
+                "n_rows": self.n_rows,
+                "n_dropped": self.n_dropped,
+                "mean_abs_dt_s": mean,
+                "max_abs_dt_s": mx,
+                "clock_offset": self.clock_offset,
+                "runs": [r.to_dict() for r in self.runs],
+            }
+        )
+
+    def format(self) -> str:
+        """A plain-text table, one line per run, then the totals."""
+        lines = [
+            f"{'run':<22} {'experiment':<13} {'split':<5} {'paired':>7} {'dropped':>7} "
+            f"{'rejected':>8} {'mean|dt|':>9} {'max|dt|':>8}  notes"
+        ]
+        for r in self.runs:
+            if r.status != "ok":
+                lines.append(
+                    f"{r.run:<22} {r.experiment:<13} {'-':<5} {'':>7} {'':>7} {'':>8} {'':>9} {'':>8}  {r.status}: {r.reason}"
+                )
+                continue
+            notes = []
+            if r.fbg:
+                notes += [f"fbg {x}" for x in _fbg_problems(r.fbg)]
+            if r.offset_estimate is not None:
+                e = r.offset_estimate
+                notes.append(
+                    f"offset est. {e['offset_s'] * 1e3:+.1f} ± {e['stderr_s'] * 1e3:.1f} ms "
+                    f"(r={e['correlation']:.4f})"
+                )
+            if np.isfinite(r.plane_rms_mm):
+                notes.append(f"plane rms {r.plane_rms_mm:.3f} mm")
+            if r.n_incomplete:
+                notes.append(f"{r.n_incomplete} incomplete")
+            if r.reason:
+                notes.append(r.reason)
+            lines.append(
+                f"{r.run:<22} {r.experiment:<13} {r.split:<5} {r.n_paired:>7d} {r.n_dropped:>7d} "
+                f"{r.n_rejected:>8d} {r.mean_abs_dt_s * 1e3:>7.2f}ms {r.max_abs_dt_s * 1e3:>6.2f}ms  "
+                + "; ".join(notes)
+            )
+        mean, mx = self.abs_dt_stats()
+        co = self.clock_offset
+        if co is not None and co.get("estimated"):
+            lines.append(
+                f"clock offset (FBG - camera): {co['offset_s'] * 1e3:+.2f} ms "
+                f"± {co['stderr_s'] * 1e3:.2f} ms, pooled over {len(co['runs'])} run(s)"
+            )
+        elif co is not None:
+            lines.append("clock offset: no run gave a trusted estimate; configured offset used")
+        lines.append(
+            f"total: {self.n_rows} rows, {self.n_dropped} frames dropped by pairing, "
+            f"mean |dt| {mean * 1e3:.2f} ms, max |dt| {mx * 1e3:.2f} ms"
+        )
+        return "\n".join(lines)
+
+
+def _fbg_problems(rep: dict[str, Any]) -> list[str]:
+    return [f"{k.lower()} {v}" for k, v in rep.get("counts", {}).items() if v and k != "GAP"] + (
+        [f"gaps {rep['n_gaps']}"] if rep.get("n_gaps") else []
+    )
+
+
+@dataclass(frozen=True, eq=False)
+class DatasetResult:
+    """What :func:`build_dataset` returns: the ``pyarrow.Table`` and its :class:`DatasetSummary`."""
+
+    table: Any
+    summary: DatasetSummary
+
+
+# ---------------------------------------------------------------------------------------------
+# the build
+
+
+def _discover_runs(recording: Path) -> list[Path]:
+    if not recording.is_dir():
+        raise InputError(f"{recording}: recording folder not found")
+    runs = sorted(p for p in recording.iterdir() if p.is_dir() and (p / "run.json").is_file())
+    if not runs:
+        raise InputError(f"{recording}: no run folders (sub-folders with run.json)")
+    return runs
+
+
+def _read_run_json(path: Path) -> dict[str, Any]:
+    try:
+        meta = json.loads(path.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: invalid JSON ({exc})") from None
+    for key in ("experiment", "split"):
+        if key not in meta:
+            raise InputError(f"{path}: missing key {key!r}")
+    if meta["split"] not in ("train", "test"):
+        raise InputError(f"{path}: split must be 'train' or 'test', got {meta['split']!r}")
+    return meta
+
+
+def build_dataset(
+    recording: str | os.PathLike[str],
+    out: str | os.PathLike[str] | None = None,
+    *,
+    config: DatasetConfig = DatasetConfig(),
+    markers_dir: str | os.PathLike[str] | None = None,
+    plot_dir: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> DatasetResult:
+    """Build the training table of a recording.
+
+    Args:
+        recording: the recording folder (``REC/<run>/run.json``, ``fbg.csv``...).
+        out: if given, the table is written there (Parquet, atomically) and the summary beside
+            it as ``<stem>.summary.json``.
+        config: :class:`DatasetConfig`.
+        markers_dir: extraction output, ``DIR/<run>/markers.parquet``; a run not found there
+            uses the recording's own ``REC/<run>/markers.parquet`` (simulated extraction).
+        plot_dir: if given, one quick-look PNG per run (``DIR/<run>.png``): corrected signals and
+            the tip angle.
+        progress: show a progress bar (stderr).
+
+    Returns:
+        :class:`DatasetResult` (table + summary). Runs without markers are skipped and listed.
+
+    Raises:
+        InputError: no usable run, malformed inputs, inconsistent marker counts across runs.
+        ConfigError: invalid configuration.
+    """
+    import pyarrow as pa
+    from tqdm import tqdm
+
+    rec = Path(recording)
+    run_dirs = _discover_runs(rec)
+    mdir = Path(markers_dir) if markers_dir is not None else None
+    summaries: list[RunSummary] = []
+    prepared: list[_RunData] = []
+    references: dict[str, list[list[float]]] = {}
+    n_markers: int | None = None
+    proc_template: FbgProcessor | None = None
+
+    bar = tqdm(
+        run_dirs, desc="pair", unit="run", file=sys.stderr, disable=not progress, dynamic_ncols=True
+    )
+    for run_dir in bar:
+        meta = _read_run_json(run_dir / "run.json")
+        name = str(meta.get("run", run_dir.name))
+        experiment = str(meta["experiment"])
+        summ = RunSummary(run=name, experiment=experiment)
+        summaries.append(summ)
+        split, why = config.splits.assign(name, experiment, str(meta["split"]))
+        if split is None:
+            summ.status, summ.reason = "excluded", why
+            continue
+        summ.split = split
+        mpath = None
+        for cand in ([mdir / run_dir.name / "markers.parquet"] if mdir else []) + [
+            run_dir / "markers.parquet"
+        ]:
+            if cand.is_file():
+                mpath = cand
+                break
+        if mpath is None:
+            summ.status = "skipped"
+            summ.reason = (
+                "no markers.parquet (run `gtkit extract` on its frames and pass --markers-dir)"
+            )
+            continue
+        summ.markers_source = str(mpath)
+        bar.set_postfix_str(name)
+        data = _prepare_run(run_dir, mpath, config, summ)
+        k = data.shapes.shape[1]
+        if n_markers is None:
+            n_markers = k
+        elif k != n_markers:
+            raise InputError(f"{mpath}: {k} markers, earlier runs have {n_markers}")
+        prepared.append(data)
+        references[name] = data.processor.reference.tolist()
+        proc_template = proc_template or data.processor
+    bar.close()
+
+    offsets, pooled = _clock_offsets(prepared, config)
+    chunks = []
+    for data in prepared:
+        chunk = _pair_run(data, config, offsets[data.summary.run], plot_dir)
+        chunk["run"] = np.full(chunk["t"].size, data.summary.run, dtype=object)
+        chunk["experiment"] = np.full(chunk["t"].size, data.summary.experiment, dtype=object)
+        chunk["split"] = np.full(chunk["t"].size, data.summary.split, dtype=object)
+        chunks.append(chunk)
+
+    if proc_template is None or n_markers is None:
+        why = "; ".join(f"{s.run}: {s.reason}" for s in summaries if s.status != "ok")
+        raise InputError(f"{rec}: no usable run ({why})")
+
+    summary = DatasetSummary(summaries, clock_offset=pooled)
+    if summary.n_rows == 0:
+        drops: dict[str, int] = {}
+        for s in summaries:
+            for k, v in s.drop_counts.items():
+                drops[k] = drops.get(k, 0) + v
+        raise InputError(f"{rec}: no frame could be paired with the FBG logs (dropped: {drops})")
+    layout = config.layout
+    fcols = layout.feature_columns()
+    cat = {k: np.concatenate([c[k] for c in chunks]) for k in chunks[0]}
+    cols: dict[str, Any] = {
+        "run": pa.array(cat["run"].tolist(), pa.string()),
+        "experiment": pa.array(cat["experiment"].tolist(), pa.string()),
+        "split": pa.array(cat["split"].tolist(), pa.string()),
+        "frame": pa.array(cat["frame"].tolist(), pa.string()),
+        "t": pa.array(cat["t"], pa.float64()),
+        "dt_fbg": pa.array(cat["dt"], pa.float64()),
+    }
+    for j, c in enumerate(fcols):
+        cols[c] = pa.array(cat["features"][:, j], pa.float64())
+    for axis, a in (("x", 0), ("y", 1)):
+        for k in range(n_markers):
+            cols[f"{axis}_{k + 1}"] = pa.array(cat["points"][:, k, a], pa.float64())
+    cols["n_substituted"] = pa.array(cat["n_substituted"], pa.int32())
+    cols["substituted_marker"] = pa.array(cat["substituted_marker"], pa.int32())
+
+    # The processor in the metadata carries the mean of the runs' references: a starting point
+    # for live use only; a live session should re-reference at rest (FbgProcessor.with_reference).
+    mean_ref = np.mean([np.asarray(r) for r in references.values()], axis=0)
+    processor = proc_template.with_reference(mean_ref)
+    metadata = {
+        META_PROCESSOR: json.dumps(processor.to_dict(), sort_keys=True),
+        META_CONFIG: json.dumps(config.to_dict(), sort_keys=True),
+        META_REFERENCES: json.dumps(references, sort_keys=True),
+        META_SUMMARY: json.dumps(summary.to_dict(), sort_keys=True),
+    }
+    table = pa.table(cols).replace_schema_metadata(metadata)
+    if out is not None:
+        outp = Path(out)
+        write_parquet_atomic(outp, table)
+        write_json_atomic(outp.with_name(outp.stem + ".summary.json"), summary.to_dict())
+    return DatasetResult(table=table, summary=summary)
+
+
+@dataclass(eq=False)
+class _RunData:
+    """What one run contributes before pairing (features per FBG sample, shapes per frame)."""
+
+    summary: RunSummary
+    log: Any
+    processor: FbgProcessor
+    features: np.ndarray  # (M, F*G)
+    markers: MarkerFrames
+    shapes: np.ndarray  # (N, K, 2) mm, the table's frame
+    in_plane: np.ndarray  # (N, K, 2) mm, bending plane, for the tip angle
+
+
+def _prepare_run(run_dir: Path, mpath: Path, config: DatasetConfig, summ: RunSummary) -> _RunData:
+    """Read and validate one run: FBG features on its own reference, markers and shapes."""
+    log = read_fbg_csv(run_dir / "fbg.csv", config.layout, config.checks)
+    summ.fbg = log.report.to_dict()
+    if config.reference.file or config.reference.window_s:
+        ref = reference_state(log, config.reference)
+        summ.reference_window_s = list(config.reference.window_s) or None
+    else:
+        win = detect_quiet_start(log, config.reference)
+        ref = reference_state(log, config.reference, window_s=win)
+        summ.reference_window_s = [float(win[0]), float(win[1])]
+    proc = FbgProcessor(ref, config.layout, config.features)
+
+    mk = read_markers(mpath, run_dir / "frames" / "timestamps.csv")
+    summ.n_frames = int(mk.frames.size + mk.n_incomplete)
+    summ.n_rejected = mk.n_rejected
+    summ.n_incomplete = mk.n_incomplete
+    if mk.frames.size == 0:
+        raise InputError(f"{mpath}: no complete frame")
+    plane = fit_bending_plane(mk.points)
+    summ.plane_rms_mm, summ.plane_max_mm = plane.rms_mm, plane.max_mm
+    rel = mk.points - mk.points[:, :1]
+    in_plane = rel @ plane.axes.T
+    shapes = in_plane if config.plane else rel[..., :2]
+    return _RunData(summ, log, proc, proc.features(log.peaks), mk, shapes, in_plane)
+
+
+def _clock_offsets(
+    runs: list[_RunData], config: DatasetConfig
+) -> tuple[dict[str, float], dict[str, Any] | None]:
+    """The clock offset (s) each run is paired with, and the pooled estimate (or None)."""
+    base = config.pairing.clock_offset_s
+    offsets = {r.summary.run: base for r in runs}
+    if not config.offset.estimate:
+        return offsets, None
+    ests = {}
+    for r in runs:
+        summ = r.summary
+        # A long line fit and the clamped base's median direction: timing precision is set by the
+        # tip angle's noise (time-delay error ~ noise / sqrt(sum of squared angle rates)).
+        tip = tip_angle_deg(r.in_plane, config.offset.fit_markers, base="run")
+        try:
+            est = estimate_clock_offset(
+                r.markers.t,
+                tip,
+                r.log.t,
+                r.features,
+                config.offset,
+                valid=r.log.valid,
+                initial_offset_s=base,
+            )
+        except InputError as exc:  # e.g. a run without bending: nothing to correlate
+            summ.reason = f"clock offset not estimated ({exc})"
+            continue
+        summ.offset_estimate = est.to_dict()
+        if est.trusted(config.offset.min_correlation, config.offset.max_stderr_s):
+            ests[summ.run] = est
+        else:
+            summ.reason = (
+                f"clock offset estimate not trusted (r={est.correlation:.3f}, "
+                f"stderr {est.stderr_s * 1e3:.1f} ms, edge={est.at_edge})"
+            )
+    if config.offset.scope == "run":
+        offsets.update({k: e.offset_s for k, e in ests.items()})
+        return offsets, None
+    if not ests:
+        return offsets, {"offset_s": base, "stderr_s": None, "runs": [], "estimated": False}
+    names = sorted(ests)
+    off, se, used = pool_offsets([ests[n] for n in names])
+    offsets = {r.summary.run: off for r in runs}
+    runs_used = [n for n, u in zip(names, used, strict=True) if u]
+    return offsets, {"offset_s": off, "stderr_s": se, "runs": runs_used, "estimated": True}
+
+
+def _pair_run(
+    data: _RunData,
+    config: DatasetConfig,
+    offset_s: float,
+    plot_dir: str | os.PathLike[str] | None,
+) -> dict[str, np.ndarray]:
+    """Pair one run's frames with its FBG log; fills the summary, returns the row chunk."""
+    summ, log, mk, feats = data.summary, data.log, data.markers, data.features
+    params = dataclasses.replace(config.pairing, clock_offset_s=offset_s)
+    summ.clock_offset_s = offset_s
+    gap = (log.flags & np.uint8(FbgFlag.GAP)) != 0
+    pr = pair_times(mk.t, log.t, params, valid=log.valid, gap_before=gap)
+    summ.n_paired, summ.n_dropped = pr.n_paired, pr.n_dropped
+    summ.drop_counts = pr.drop_counts
+    summ.mean_abs_dt_s, summ.max_abs_dt_s = pr.mean_abs_dt_s, pr.max_abs_dt_s
+
+    if plot_dir is not None:
+        from .plots_fbg import plot_run_signals
+
+        v = log.valid
+        plot_run_signals(
+            Path(plot_dir) / f"{summ.run}.png",
+            log.t[v] - offset_s,
+            feats[v],
+            data.processor.feature_columns,
+            mk.t,
+            tip_angle_deg(data.in_plane, config.tip_fit_markers),
+            title=f"{summ.run} ({summ.experiment})",
+            unit=data.processor.unit,
+        )
+
+    keep = pr.keep
+    sub = mk.substituted[keep]
+    n_sub = sub.sum(axis=1).astype(np.int32)
+    first_sub = np.where(n_sub > 0, np.argmax(sub, axis=1) + 1, 0).astype(np.int32)
+    return {
+        "frame": mk.frames[keep].astype(object),
+        "t": mk.t[keep],
+        "dt": pr.dt[keep],
+        "features": pr.apply(feats),
+        "points": data.shapes[keep],
+        "n_substituted": n_sub,
+        "substituted_marker": first_sub,
+    }
+
+
+# ---------------------------------------------------------------------------------------------
+# reading the table
+
+
+def _names(table_or_schema: Any) -> list[str]:
+    if hasattr(table_or_schema, "schema") and hasattr(table_or_schema.schema, "names"):
+        return list(table_or_schema.schema.names)
+    if hasattr(table_or_schema, "names"):
+        return list(table_or_schema.names)
+    if hasattr(table_or_schema, "columns"):
+        return [str(c) for c in table_or_schema.columns]
+    if isinstance(table_or_schema, Sequence):
+        return [str(c) for c in table_or_schema]
+    raise TypeError(
+        f"expected a pyarrow Table/Schema or column names, got {type(table_or_schema).__name__}"
+    )
+
+
+def feature_columns(table_or_schema: Any) -> list[str]:
+    """The feature columns (``dl_ch{c}_p{g}``) in table order, fibre-major."""
+    return [c for c in _names(table_or_schema) if c.startswith("dl_")]
+
+
+def target_columns(table_or_schema: Any) -> list[str]:
+    """The target columns in table order: ``x_1..x_N`` then ``y_1..y_N`` (mm).
+
+    ``table.select(target_columns(t))`` as an ``(R, 2N)`` array reshapes to ``(R, 2, N)``;
+    ``.transpose(0, 2, 1)`` gives ``(R, N, 2)`` shapes.
+    """
+    names = _names(table_or_schema)
+    xs = sorted((int(c[2:]), c) for c in names if c.startswith("x_") and c[2:].isdigit())
+    ys = sorted((int(c[2:]), c) for c in names if c.startswith("y_") and c[2:].isdigit())
+    if [k for k, _ in xs] != [k for k, _ in ys]:
+        raise InputError("training table: x_k and y_k columns do not match")
+    return [c for _, c in xs] + [c for _, c in ys]
+
+
+def read_dataset(path: str | os.PathLike[str]) -> Any:
+    """Read a training table (``pyarrow.Table``), checking the core columns are present."""
+    import pyarrow.parquet as pq
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: training table not found")
+    table = pq.read_table(p)
+    need = [
+        "run",
+        "experiment",
+        "split",
+        "frame",
+        "t",
+        "dt_fbg",
+        "n_substituted",
+        "substituted_marker",
+    ]
+    missing = [c for c in need if c not in table.column_names]
+    if missing or not feature_columns(table) or not target_columns(table):
+        raise InputError(
+            f"{p}: not a gtkit training table (missing {', '.join(missing) or 'feature/target columns'})"
+        )
+    return table
+
+
+def dataset_metadata(table: Any) -> dict[str, Any]:
+    """The table's gtkit metadata, decoded: keys ``fbg_processor``, ``dataset_config``,
+    ``fbg_references``, ``dataset_summary`` (each absent if missing)."""
+    meta = table.schema.metadata or {}
+    out = {}
+    for key in (META_PROCESSOR, META_CONFIG, META_REFERENCES, META_SUMMARY):
+        raw = meta.get(key.encode())
+        if raw is not None:
+            out[key.split(".", 1)[1]] = json.loads(raw)
+    return out
+
+
+def processor_from_table(table: Any) -> FbgProcessor:
+    """The :class:`~gtkit.fbg.FbgProcessor` stored in a training table's metadata."""
+    meta = dataset_metadata(table)
+    if "fbg_processor" not in meta:
+        raise InputError(f"training table has no {META_PROCESSOR} metadata")
+    return FbgProcessor.from_dict(meta["fbg_processor"])
