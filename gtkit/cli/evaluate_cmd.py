@@ -6,11 +6,59 @@ import argparse
 
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser("evaluate", help="(not yet available)")
+    p = sub.add_parser(
+        "evaluate",
+        help="the paper's tables, uncertainty metrics and figures for a trained model",
+        description=(
+            "Evaluate MODEL (and the Lin/Poly baselines beside it) on the test and ood rows of "
+            "DATASET; writes OUT/metrics.json, OUT/index.md and PNG figures."
+        ),
+    )
+    p.add_argument("model", metavar="MODEL", help="model file from `gtkit train` (dse or tpe)")
+    p.add_argument("dataset", metavar="DATASET", help="training table (Parquet)")
+    p.add_argument("--out", required=True, metavar="DIR", help="report folder")
+    p.add_argument("--tpe", metavar="MODEL", help="a tip-only model for Table I")
+    p.add_argument(
+        "--baselines",
+        metavar="JSON",
+        help="baselines file (default: beside MODEL, else fitted on the train rows)",
+    )
+    p.add_argument(
+        "--truth", metavar="DIR", help="simulator truth/ folder: shade contact in Fig. 6"
+    )
+    p.add_argument(
+        "--config", metavar="TOML", help="EvalConfig overrides (top level or [evaluate])"
+    )
+    p.add_argument("--k", type=int, metavar="K", help="MC-dropout passes (overrides the config)")
+    p.add_argument("--seed", type=int, metavar="N", help="seed (overrides the config)")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    from gtkit.errors import GtkitError
+    import dataclasses
+    import sys
 
-    raise GtkitError("this command is not built yet")
+    from gtkit.evaluate import EvalConfig, evaluate
+
+    cfg = EvalConfig.from_file(args.config) if args.config else EvalConfig()
+    changes = {k: v for k, v in (("k", args.k), ("seed", args.seed)) if v is not None}
+    cfg = dataclasses.replace(cfg, **changes)
+    res = evaluate(
+        args.model,
+        args.dataset,
+        args.out,
+        tpe_model=args.tpe,
+        baselines=args.baselines,
+        truth=args.truth,
+        config=cfg,
+    )
+    shape = res.metrics["table_II_shape"]
+    for group in ("freespace", "obstacles"):
+        row = shape.get(group)
+        if row and "DNN" in row:
+            print(
+                f"{group}: DNN shape median {row['DNN']['median']:.3f} mm, max {row['DNN']['max']:.3f} mm",
+                file=sys.stderr,
+            )
+    print(f"report -> {args.out}/index.md", file=sys.stderr)
+    return 0

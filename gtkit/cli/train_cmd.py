@@ -6,11 +6,73 @@ import argparse
 
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser("train", help="(not yet available)")
+    p = sub.add_parser(
+        "train",
+        help="train the shape network (and the Lin/Poly baselines) on a training table",
+        description=(
+            "Train the MC-dropout shape network on the 'train' rows of DATASET and save it as one "
+            "file; the linear and quadratic baselines are fitted on the same rows and saved "
+            "beside it as OUT-stem.baselines.json (model.pt -> model.baselines.json)."
+        ),
+    )
+    p.add_argument("dataset", metavar="DATASET", help="training table (Parquet, from `gtkit pair`)")
+    p.add_argument(
+        "--out", required=True, metavar="MODEL", help="model file to write (e.g. model.pt)"
+    )
+    p.add_argument(
+        "--variant",
+        choices=("dse", "tpe"),
+        default=None,
+        help="dse: all markers (default); tpe: tip only",
+    )
+    p.add_argument("--config", metavar="TOML", help="TrainConfig overrides (top level or [train])")
+    p.add_argument("--epochs", type=int, metavar="N", help="max epochs (overrides the config)")
+    p.add_argument("--seed", type=int, metavar="N", help="seed (overrides the config)")
+    p.add_argument("--no-baselines", action="store_true", help="do not fit the baselines")
+    p.add_argument("--export", metavar="PATH", help="also export a TorchScript module there")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    from gtkit.errors import GtkitError
+    import sys
+    import time
 
-    raise GtkitError("this command is not built yet")
+    from gtkit.baselines import baselines_path, fit_baselines, save_baselines
+    from gtkit.model import TrainConfig, load_table, train
+
+    cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
+    changes = {}
+    if args.variant:
+        changes["variant"] = args.variant
+    if args.epochs is not None:
+        changes["max_epochs"] = args.epochs
+    if args.seed is not None:
+        changes["seed"] = args.seed
+    cfg = cfg.replace(**changes)
+    table = load_table(args.dataset)
+    t0 = time.perf_counter()
+    est = train(table, cfg, out=args.out)
+    dt = time.perf_counter() - t0
+    h = est.history
+    cal = h["calibration"]
+    print(
+        f"trained {cfg.variant} in {dt:.1f} s: {h['epochs_run']} epochs (best {h['best_epoch'] + 1}), "
+        f"val RMSE {min(h['val_rmse_mm']):.4f} mm, omega {est.omega:.3f}, "
+        f"sigma threshold {est.sigma_threshold_mm:.4f} mm (calib coverage {cal['coverage_calib']:.3f}) "
+        f"-> {args.out}",
+        file=sys.stderr,
+    )
+    if not args.no_baselines:
+        tr = table.subset(table.split == "train")
+        tr = tr.subset(
+            ~(~(tr.features == tr.features).all(1) | ~(tr.shapes == tr.shapes).all((1, 2)))
+        )
+        path = save_baselines(
+            baselines_path(args.out),
+            fit_baselines(tr.features, tr.shapes, feature_names=tr.feature_names),
+        )
+        print(f"baselines (linear, poly2) -> {path}", file=sys.stderr)
+    if args.export:
+        est.export_torchscript(args.export)
+        print(f"TorchScript -> {args.export}", file=sys.stderr)
+    return 0

@@ -179,7 +179,14 @@ class ProtocolParams:
         ("tip_right", 1),
     )
     sample_freespace_sides: tuple = ("left",)
-    test_bends_sample: tuple = (("centre_left", 1),)
+    test_bends_sample: tuple = (
+        ("freespace", 1),
+        ("base_right", 1),
+        ("centre_left", 1),
+        ("centre_right", 1),
+        ("tip_left", 1),
+        ("tip_right", 1),
+    )
     sample_speed_mm_s: float = 0.4
     sample_rest_s: float = 1.0
     sample_hold_s: float = 0.0

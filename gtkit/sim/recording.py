@@ -80,12 +80,12 @@ class SimConfig:
 
     Attributes:
         calib_pairs: chessboard stereo pairs in ``calib/`` (0: none) [issue: >= 15].
-        calib_pairs_sample: the same for the ``sample`` preset (noisy 1024 x 768 PNGs are
-            about 330 kB each, so 15 pairs already take 10 MB).
-        frame_format, frame_format_sample: ``png`` or ``jpg`` for camera frames (docs/formats.md
-            allows both). A noisy BGR frame is about 1 MB as PNG, 50 kB as JPEG at quality 90,
-            so the shippable sample uses JPEG.
-        jpeg_quality: JPEG quality, 1-100.
+        calib_pairs_sample: the same for the ``sample`` preset.
+        frame_format, frame_format_sample: ``png`` or ``jpg`` for camera frames and calibration
+            images (docs/formats.md allows both). With realistic sensor noise a BGR frame is about
+            1 MB as PNG and 125 kB as JPEG at quality 95 with 4:4:4 chroma (a grayscale chessboard
+            330 kB vs 130 kB), so the shippable sample uses JPEG and the paper preset PNG.
+        jpeg_quality: JPEG quality, 1-100 (95 keeps marker centroids within 0.04 px).
         board_cols, board_rows, board_square_mm: the chessboard (inner corners, mm).
     """
 
@@ -94,11 +94,11 @@ class SimConfig:
     timing: TimingParams = field(default_factory=TimingParams)
     protocol: ProtocolParams = field(default_factory=ProtocolParams)
     extraction: ExtractionNoiseParams = field(default_factory=ExtractionNoiseParams)
-    calib_pairs: int = 18
+    calib_pairs: int = 40
     calib_pairs_sample: int = 15
     frame_format: str = "png"
     frame_format_sample: str = "jpg"
-    jpeg_quality: int = 90
+    jpeg_quality: int = 95
     board_cols: int = 9
     board_rows: int = 6
     board_square_mm: float = 6.0
@@ -186,7 +186,8 @@ def simulate(
         from .render import BoardSpec, render_calibration_set
 
         board = BoardSpec(cols=cfg.board_cols, rows=cfg.board_rows, square_mm=cfg.board_square_mm)
-        render_calibration_set(rig, out / "calib", n_calib, seed, board, progress=progress)
+        render_calibration_set(rig, out / "calib", n_calib, seed, board, progress=progress,
+                               image_format=fmt, jpeg_quality=cfg.jpeg_quality)
 
     dts: list[np.ndarray] = []
     summary = []
@@ -542,7 +543,7 @@ def _render_frames(
     import cv2
     from tqdm import tqdm
 
-    from .render import Scene, render_pair
+    from .render import Scene, render_pair, write_image
 
     s_dense = np.linspace(0.0, cdm.params.length_mm, DENSE_POINTS)
     seeds = rng.integers(0, 2**31 - 1, size=theta.shape[0])
@@ -568,24 +569,11 @@ def _render_frames(
         left, right, v = render_pair(rig, scene, int(seeds[i]))
         name = f"{i:06d}"
         for which, img in (("left", left), ("right", right)):
-            _write_image(run_dir / "frames" / which / f"{name}.{fmt}", img, quality, cv2)
+            write_image(run_dir / "frames" / which / f"{name}.{fmt}", img, jpeg_quality=quality)
         vis[i] = v
         lines.append(f"{name},{t_log[i]:.6f}")
     write_text_atomic(run_dir / "frames" / "timestamps.csv", "\n".join(lines) + "\n")
     return vis
-
-
-def _write_image(path: Path, image: np.ndarray, quality: int, cv2: Any) -> None:
-    from ..io import atomic_path
-
-    params = (
-        [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
-        if path.suffix == ".jpg"
-        else [cv2.IMWRITE_PNG_COMPRESSION, 6]
-    )
-    with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), image, params):
-            raise InputError(f"{path}: could not write the image")
 
 
 def _fixed(values: np.ndarray, decimals: int) -> Any:

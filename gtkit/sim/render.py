@@ -95,7 +95,7 @@ class RenderStyle:
         distractor_bgr: albedo of the red distractor object.
     """
 
-    blur_sigma_px: float = 0.75
+    blur_sigma_px: float = 0.8
     gain_e_per_dn: float = 80.0
     read_noise_dn: float = 0.35
     hard_noise_factor: float = 5.0
@@ -140,19 +140,30 @@ class RenderStyle:
                 object.__setattr__(self, f.name, tuple(float(v) for v in value))
                 if len(value) != 3:
                     raise ConfigError(f"RenderStyle.{f.name} must hold 3 values, got {len(value)}")
-        positive = ("blur_sigma_px", "gain_e_per_dn", "white_dn", "tube_diameter_mm",
-                    "marker_diameter_mm", "obstacle_height_mm", "probe_diameter_mm",
-                    "hard_noise_factor", "cdm_length_mm")
+        positive = (
+            "blur_sigma_px",
+            "gain_e_per_dn",
+            "white_dn",
+            "tube_diameter_mm",
+            "marker_diameter_mm",
+            "obstacle_height_mm",
+            "probe_diameter_mm",
+            "hard_noise_factor",
+            "cdm_length_mm",
+        )
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"RenderStyle.{name} must be > 0, got {getattr(self, name)}")
         for name in ("ambient", "vignetting", "shadow_strength", "notch_darkness"):
             if not 0.0 <= getattr(self, name) <= 1.0:
-                raise ConfigError(f"RenderStyle.{name} must be in [0, 1], got {getattr(self, name)}")
+                raise ConfigError(
+                    f"RenderStyle.{name} must be in [0, 1], got {getattr(self, name)}"
+                )
         if self.supersamples not in _FIBONACCI:
             raise ConfigError(
                 f"RenderStyle.supersamples must be a Fibonacci number in {_FIBONACCI}, "
-                f"got {self.supersamples}")
+                f"got {self.supersamples}"
+            )
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], *, source: str = "<dict>") -> RenderStyle:
@@ -180,7 +191,9 @@ class RenderStyle:
                 else:
                     kwargs[key] = float(value)
             except (TypeError, ValueError):
-                raise ConfigError(f"{source}: render parameter {key} has a bad value {value!r}") from None
+                raise ConfigError(
+                    f"{source}: render parameter {key} has a bad value {value!r}"
+                ) from None
         try:
             return cls(**kwargs)
         except ConfigError as exc:
@@ -235,7 +248,9 @@ class Scene:
     def __post_init__(self) -> None:
         c = np.asarray(self.centreline, dtype=np.float64)
         if c.ndim != 2 or c.shape[1] != 3 or c.shape[0] < 2 or not np.isfinite(c).all():
-            raise InputError(f"Scene.centreline must be a finite (M >= 2, 3) array, got shape {c.shape}")
+            raise InputError(
+                f"Scene.centreline must be a finite (M >= 2, 3) array, got shape {c.shape}"
+            )
         m = np.asarray(self.markers, dtype=np.float64)
         if m.ndim != 2 or m.shape[1] != 3 or not np.isfinite(m).all():
             raise InputError(f"Scene.markers must be a finite (N, 3) array, got shape {m.shape}")
@@ -244,14 +259,18 @@ class Scene:
         if self.obstacle_xy is not None:
             o = np.asarray(self.obstacle_xy, dtype=np.float64).reshape(-1)
             if o.size != 2 or not np.isfinite(o).all():
-                raise InputError(f"Scene.obstacle_xy must be 2 finite values, got {self.obstacle_xy!r}")
+                raise InputError(
+                    f"Scene.obstacle_xy must be 2 finite values, got {self.obstacle_xy!r}"
+                )
             object.__setattr__(self, "obstacle_xy", o)
         if not self.obstacle_radius_mm > 0:
             raise InputError(f"Scene.obstacle_radius_mm must be > 0, got {self.obstacle_radius_mm}")
         if self.hard_case not in HARD_CASES:
             raise InputError(f"Scene.hard_case must be one of {HARD_CASES}, got {self.hard_case!r}")
         if not 0 <= int(self.hard_marker) <= m.shape[0]:
-            raise InputError(f"Scene.hard_marker must be in 0..{m.shape[0]}, got {self.hard_marker}")
+            raise InputError(
+                f"Scene.hard_marker must be in 0..{m.shape[0]}, got {self.hard_marker}"
+            )
 
 
 @dataclass(frozen=True)
@@ -305,8 +324,14 @@ def _lattice(n: int) -> np.ndarray:
 class _View:
     """One camera of the rig: pose in the bench frame and a cached per-pixel ray map."""
 
-    def __init__(self, K: np.ndarray, D: np.ndarray, R_bc: np.ndarray, t_bc: np.ndarray,
-                 size: tuple[int, int]) -> None:
+    def __init__(
+        self,
+        K: np.ndarray,
+        D: np.ndarray,
+        R_bc: np.ndarray,
+        t_bc: np.ndarray,
+        size: tuple[int, int],
+    ) -> None:
         import cv2
 
         self.K, self.D = np.asarray(K, float), np.asarray(D, float)
@@ -315,13 +340,17 @@ class _View:
         self.centre = -self.R_bc.T @ self.t_bc  # optical centre in the bench frame, mm
         self.f = float(0.5 * (self.K[0, 0] + self.K[1, 1]))
         w, h = size
-        u, v = np.meshgrid(np.arange(-_PAD, w + _PAD, dtype=np.float64),
-                           np.arange(-_PAD, h + _PAD, dtype=np.float64))
+        u, v = np.meshgrid(
+            np.arange(-_PAD, w + _PAD, dtype=np.float64),
+            np.arange(-_PAD, h + _PAD, dtype=np.float64),
+        )
         pts = np.stack([u, v], axis=-1).reshape(-1, 1, 2)
         # The default 5 fixed iterations leave ~1e-2 px error near the corners; iterate to
         # convergence (reprojection error < 1e-8 px).
         crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-        xn = cv2.undistortPoints(pts, self.K, self.D, criteria=crit).reshape(h + 2 * _PAD, w + 2 * _PAD, 2)
+        xn = cv2.undistortPoints(pts, self.K, self.D, criteria=crit).reshape(
+            h + 2 * _PAD, w + 2 * _PAD, 2
+        )
         self.norm = xn  # (H + 4, W + 4, 2) normalised image coordinates, float64
 
     def project(self, points_bench: np.ndarray) -> np.ndarray:
@@ -332,7 +361,9 @@ class _View:
         if p.shape[0] == 0:
             return np.zeros((0, 2))
         rvec, _ = cv2.Rodrigues(self.R_bc)
-        uv, _ = cv2.projectPoints(p.reshape(-1, 1, 3), rvec, self.t_bc.reshape(3, 1), self.K, self.D)
+        uv, _ = cv2.projectPoints(
+            p.reshape(-1, 1, 3), rvec, self.t_bc.reshape(3, 1), self.K, self.D
+        )
         return uv.reshape(-1, 2)
 
     def depth(self, points_bench: np.ndarray) -> np.ndarray:
@@ -353,8 +384,11 @@ class _View:
         c = m[iv, iu]
         ju = 0.5 * (m[iv, iu + 1] - m[iv, iu - 1])
         jv = 0.5 * (m[iv + 1, iu] - m[iv - 1, iu])
-        return (c[:, None, :] + offsets[None, :, 0, None] * ju[:, None, :]
-                + offsets[None, :, 1, None] * jv[:, None, :])
+        return (
+            c[:, None, :]
+            + offsets[None, :, 0, None] * ju[:, None, :]
+            + offsets[None, :, 1, None] * jv[:, None, :]
+        )
 
     def dirs_subpixel(self, u: np.ndarray, v: np.ndarray, offsets: np.ndarray) -> np.ndarray:
         """Ray directions (bench frame) at integer pixels plus sub-pixel offsets, ``(n, k, 3)``."""
@@ -363,9 +397,14 @@ class _View:
 
     def _to_bench(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         R = self.R_bc  # d_bench = R^T (x, y, 1)
-        return np.stack([R[0, 0] * x + R[1, 0] * y + R[2, 0],
-                         R[0, 1] * x + R[1, 1] * y + R[2, 1],
-                         R[0, 2] * x + R[1, 2] * y + R[2, 2]], axis=-1)
+        return np.stack(
+            [
+                R[0, 0] * x + R[1, 0] * y + R[2, 0],
+                R[0, 1] * x + R[1, 1] * y + R[2, 1],
+                R[0, 2] * x + R[1, 2] * y + R[2, 2],
+            ],
+            axis=-1,
+        )
 
 
 def _views(rig: BenchRig) -> tuple[_View, _View]:
@@ -436,8 +475,9 @@ def _irradiance_from(cos: np.ndarray, r2: np.ndarray, style: RenderStyle) -> np.
     return style.ambient + (1.0 - style.ambient) * np.maximum(cos, 0.0) * (rref2 / r2) / cref
 
 
-def _specular(p: np.ndarray, n: np.ndarray, cam: np.ndarray, style: RenderStyle, k: float,
-              shininess: float) -> np.ndarray:
+def _specular(
+    p: np.ndarray, n: np.ndarray, cam: np.ndarray, style: RenderStyle, k: float, shininess: float
+) -> np.ndarray:
     """Blinn-Phong highlight (relative to ``white_dn``), ``(n,)``."""
     light = np.asarray(style.lamp_mm) - p
     light /= np.linalg.norm(light, axis=1, keepdims=True)
@@ -465,8 +505,11 @@ def _value_noise(x: np.ndarray, y: np.ndarray, cell_mm: float, seed: int) -> np.
 def _table_albedo(x: np.ndarray, y: np.ndarray, style: RenderStyle) -> np.ndarray:
     """Albedo ``(H, W, 3)`` of the matte paper-covered table at bench points (H, W)."""
     s = style.table_seed
-    mottle = (0.6 * _value_noise(x, y, 18.0, s) + 0.3 * _value_noise(x, y, 6.0, s)
-              + 0.1 * _value_noise(x, y, 2.5, s))
+    mottle = (
+        0.6 * _value_noise(x, y, 18.0, s)
+        + 0.3 * _value_noise(x, y, 6.0, s)
+        + 0.1 * _value_noise(x, y, 2.5, s)
+    )
     # Paper grain: elongated fibres (anisotropic cells), kept faint so it reads as texture
     # without adding much entropy to the PNGs.
     grain = _value_noise(x * 0.35, y * 1.5, 0.5, s + 1)
@@ -504,7 +547,9 @@ class _Table:
     gray: np.ndarray  # (H, W) float32 DN, luma of ``radiance`` (calibration images)
     _planes: dict[float, tuple[np.ndarray, np.ndarray]] = dataclasses.field(default_factory=dict)
 
-    def planes(self, view: _View, z_axis: float, style: RenderStyle) -> tuple[np.ndarray, np.ndarray]:
+    def planes(
+        self, view: _View, z_axis: float, style: RenderStyle
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Per-pixel bench points ``(H, W, 2)`` for the tube: where the ray crosses the
         tube's upper half (band test and nearest axis point are taken there; rays are within
         ~15 deg of vertical), and the table point moved toward the lamp up to the axis height
@@ -534,8 +579,12 @@ def _make_table(view: _View, style: RenderStyle) -> _Table:
     e = _irradiance(p.reshape(-1, 3), up, style).reshape(h, w, 1).astype(np.float32)
     rad = (style.white_dn * albedo * e).astype(np.float32)
     # float32 is ample for shading and band selection (1e-5 mm at 100 mm).
-    return _Table(radiance=rad, vignette=_vignetting(view, style), xy=p[..., :2].astype(np.float32),
-                  gray=(rad @ _GRAY.astype(np.float32)).astype(np.float32))
+    return _Table(
+        radiance=rad,
+        vignette=_vignetting(view, style),
+        xy=p[..., :2].astype(np.float32),
+        gray=(rad @ _GRAY.astype(np.float32)).astype(np.float32),
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -627,8 +676,13 @@ def _sample_field(field: np.ndarray, origin: np.ndarray, xy: np.ndarray) -> np.n
     # remap takes at most 32767 columns: chunk long point lists.
     step = 32000
     for a in range(0, mx.shape[1], step):
-        out[:, a : a + step] = cv2.remap(field, mx[:, a : a + step], my[:, a : a + step],
-                                         cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+        out[:, a : a + step] = cv2.remap(
+            field,
+            mx[:, a : a + step],
+            my[:, a : a + step],
+            cv2.INTER_LINEAR,
+            borderMode=cv2.BORDER_REPLICATE,
+        )
     return out.reshape(shape)
 
 
@@ -656,8 +710,9 @@ def _nearest_axis(axis: _Axis, q: np.ndarray) -> np.ndarray:
     return j
 
 
-def _tube_layer(view: _View, table: _Table, roi: tuple[int, int, int, int], axis: _Axis,
-                style: RenderStyle) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], dict[str, np.ndarray]]:
+def _tube_layer(
+    view: _View, table: _Table, roi: tuple[int, int, int, int], axis: _Axis, style: RenderStyle
+) -> tuple[np.ndarray, tuple[np.ndarray, np.ndarray], dict[str, np.ndarray]]:
     """The tube within ``roi`` = (x0, y0, x1, y1) of one camera.
 
     Returns ``(shade, (iy, ix), surf)``: the table's shadow factor ``(h, w)`` (ambient
@@ -671,8 +726,10 @@ def _tube_layer(view: _View, table: _Table, roi: tuple[int, int, int, int], axis
     qfull, cfull = table.planes(view, z_axis, style)
     qxy, cxy = qfull[y0:y1, x0:x1], cfull[y0:y1, x0:x1]
     # The maps from pixels to these planes are monotone, so their extremes lie on the border.
-    rim = np.concatenate([a[[0, -1]].reshape(-1, 2) for a in (txy, qxy, cxy)]
-                         + [a[:, [0, -1]].reshape(-1, 2) for a in (txy, qxy, cxy)])
+    rim = np.concatenate(
+        [a[[0, -1]].reshape(-1, 2) for a in (txy, qxy, cxy)]
+        + [a[:, [0, -1]].reshape(-1, 2) for a in (txy, qxy, cxy)]
+    )
     lo, hi = rim.min(axis=0) - 1.0, rim.max(axis=0) + 1.0
     field, origin = _distance_field(axis, lo, hi)
     d_ao = _sample_field(field, origin, txy)
@@ -747,8 +804,15 @@ def _notch_profile(s: np.ndarray, style: RenderStyle) -> np.ndarray:
     return np.where(inside, np.clip((half - np.abs(s - centre)) / 0.05 + 0.5, 0.0, 1.0), 0.0)
 
 
-def _draw_tube(view: _View, table: _Table, img: np.ndarray, zmap: np.ndarray, axis: _Axis,
-               style: RenderStyle, roi: tuple[int, int, int, int]) -> None:
+def _draw_tube(
+    view: _View,
+    table: _Table,
+    img: np.ndarray,
+    zmap: np.ndarray,
+    axis: _Axis,
+    style: RenderStyle,
+    roi: tuple[int, int, int, int],
+) -> None:
     """Composite the tube and its table shadow into ``img``/``zmap`` (both cover ``roi``)."""
     shade, (iy, ix), surf = _tube_layer(view, table, roi, axis, style)
     img *= shade[..., None]
@@ -778,8 +842,9 @@ class _Obstacle:
     z: np.ndarray  # (h, w) mean hit height, mm
 
 
-def _ray_obstacle(o: np.ndarray, d: np.ndarray, cxy: np.ndarray, radius: float, z0: float,
-                  z1: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _ray_obstacle(
+    o: np.ndarray, d: np.ndarray, cxy: np.ndarray, radius: float, z0: float, z1: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """First hit of rays ``o + lam d`` (from above) on a vertical closed cylinder.
 
     Returns ``(hit (n,) bool, point (n, 3), normal (n, 3))``.
@@ -804,7 +869,9 @@ def _ray_obstacle(o: np.ndarray, d: np.ndarray, cxy: np.ndarray, radius: float, 
     return on_top | on_side, point, normal
 
 
-def _make_obstacle(view: _View, cxy: np.ndarray, radius: float, style: RenderStyle) -> _Obstacle | None:
+def _make_obstacle(
+    view: _View, cxy: np.ndarray, radius: float, style: RenderStyle
+) -> _Obstacle | None:
     z0 = _table_z(style)
     z1 = z0 + style.obstacle_height_mm
     ang = np.linspace(0, 2 * np.pi, 73)
@@ -831,13 +898,24 @@ def _make_obstacle(view: _View, cxy: np.ndarray, radius: float, style: RenderSty
     hit_r = hit.reshape(-1, ns)
     cnt = hit_r.sum(axis=1)
     alpha = (cnt / ns).reshape(y1 - y0, x1 - x0)
-    rgb = (rad.reshape(-1, ns, 3).sum(axis=1) / np.maximum(cnt, 1)[:, None]).reshape(y1 - y0, x1 - x0, 3)
+    rgb = (rad.reshape(-1, ns, 3).sum(axis=1) / np.maximum(cnt, 1)[:, None]).reshape(
+        y1 - y0, x1 - x0, 3
+    )
     zz = np.where(hit, p[:, 2], 0.0).reshape(-1, ns).sum(axis=1) / np.maximum(cnt, 1)
-    return _Obstacle(x0, y0, x1, y1, alpha.astype(np.float32), rgb.astype(np.float32),
-                     zz.reshape(y1 - y0, x1 - x0).astype(np.float32))
+    return _Obstacle(
+        x0,
+        y0,
+        x1,
+        y1,
+        alpha.astype(np.float32),
+        rgb.astype(np.float32),
+        zz.reshape(y1 - y0, x1 - x0).astype(np.float32),
+    )
 
 
-def _obstacle_shadow(table: _Table, cxy: np.ndarray, radius: float, style: RenderStyle) -> np.ndarray:
+def _obstacle_shadow(
+    table: _Table, cxy: np.ndarray, radius: float, style: RenderStyle
+) -> np.ndarray:
     """Table shadow factor ``(H, W)`` around the obstacle: contact occlusion + cast shadow."""
     import cv2
 
@@ -879,8 +957,13 @@ def _blur_radius(sigma: float) -> int:
     return int(round(4.0 * sigma)) + 1
 
 
-def _make_setup(view: _View, table: _Table, obst: tuple[float, float, float] | None,
-                base_xyz: tuple[float, ...], style: RenderStyle) -> _Setup:
+def _make_setup(
+    view: _View,
+    table: _Table,
+    obst: tuple[float, float, float] | None,
+    base_xyz: tuple[float, ...],
+    style: RenderStyle,
+) -> _Setup:
     base = table.radiance.copy()
     obstacle = None
     if obst is not None:
@@ -893,14 +976,20 @@ def _make_setup(view: _View, table: _Table, obst: tuple[float, float, float] | N
     # the base is always covered by a frame's re-rendered region of interest.
     if style.base_extension_mm > 0:
         w, h = view.size
-        _draw_tube(view, table, full, zmap, _shaft_axis(np.array(base_xyz), style), style,
-                   (0, 0, w, h))
+        _draw_tube(
+            view, table, full, zmap, _shaft_axis(np.array(base_xyz), style), style, (0, 0, w, h)
+        )
     if obstacle is not None:
         _composite_obstacle(full, zmap, obstacle, 0, 0)
     full *= table.vignette[..., None]
     background = _blur(full, style.blur_sigma_px)
-    return _Setup(base=base, table=table, obstacle=obstacle, background=background,
-                  sigma=_noise_sigma(background, style))
+    return _Setup(
+        base=base,
+        table=table,
+        obstacle=obstacle,
+        background=background,
+        sigma=_noise_sigma(background, style),
+    )
 
 
 def _composite_obstacle(img: np.ndarray, zmap: np.ndarray, ob: _Obstacle, ox: int, oy: int) -> None:
@@ -949,8 +1038,14 @@ class _Flat:
         return (np.abs(lx) <= self.size[0]) & (np.abs(ly) <= self.size[1])
 
 
-def _draw_flats(view: _View, img: np.ndarray, zmap: np.ndarray, flats: list[_Flat],
-                roi: tuple[int, int, int, int], style: RenderStyle) -> None:
+def _draw_flats(
+    view: _View,
+    img: np.ndarray,
+    zmap: np.ndarray,
+    flats: list[_Flat],
+    roi: tuple[int, int, int, int],
+    style: RenderStyle,
+) -> None:
     """Supersample the features over local patches and composite them (coverage-weighted).
 
     All patches get the same size (that of the largest feature) so the sub-pixel rays of every
@@ -965,8 +1060,11 @@ def _draw_flats(view: _View, img: np.ndarray, zmap: np.ndarray, flats: list[_Fla
     uvc = view.project(centres)
     depth = view.depth(centres)
     # The feature's image radius (+5 % for perspective) plus half a pixel diagonal.
-    half = int(math.ceil(max(f.extent() * view.f / z for f, z in zip(flats, depth, strict=True))
-                         * 1.05 + 0.75))
+    half = int(
+        math.ceil(
+            max(f.extent() * view.f / z for f, z in zip(flats, depth, strict=True)) * 1.05 + 0.75
+        )
+    )
     side = 2 * half + 1
     pu0 = np.round(uvc[:, 0]).astype(int) - half
     pv0 = np.round(uvc[:, 1]).astype(int) - half
@@ -1032,8 +1130,9 @@ def _seg_seg_dist(p0: np.ndarray, p1: np.ndarray, q0: np.ndarray, q1: np.ndarray
     return np.linalg.norm(diff, axis=1)
 
 
-def _segment_hits_obstacle(m: np.ndarray, cam: np.ndarray, cxy: np.ndarray, radius: float,
-                           z0: float, z1: float) -> np.ndarray:
+def _segment_hits_obstacle(
+    m: np.ndarray, cam: np.ndarray, cxy: np.ndarray, radius: float, z0: float, z1: float
+) -> np.ndarray:
     """Does the segment from points ``m`` (n, 3) to ``cam`` (3,) pass through the closed
     vertical cylinder? Exact: the horizontal distance along the segment is minimised over
     the part of it that lies within the cylinder's height."""
@@ -1056,8 +1155,14 @@ def _segment_hits_obstacle(m: np.ndarray, cam: np.ndarray, cxy: np.ndarray, radi
     return in_height & (dist < radius)
 
 
-def _visible(view: _View, markers: np.ndarray, cxy: np.ndarray | None, radius: float,
-             probe: _Probe | None, style: RenderStyle) -> np.ndarray:
+def _visible(
+    view: _View,
+    markers: np.ndarray,
+    cxy: np.ndarray | None,
+    radius: float,
+    probe: _Probe | None,
+    style: RenderStyle,
+) -> np.ndarray:
     """Geometric visibility of marker centres: inside the image and not occluded, ``(N,)``."""
     w, h = view.size
     uv = view.project(markers)
@@ -1066,14 +1171,22 @@ def _visible(view: _View, markers: np.ndarray, cxy: np.ndarray | None, radius: f
     cam = np.broadcast_to(view.centre, markers.shape)
     if cxy is not None:
         z0 = _table_z(style)
-        vis &= ~_segment_hits_obstacle(markers, view.centre, cxy, radius, z0, z0 + style.obstacle_height_mm)
+        vis &= ~_segment_hits_obstacle(
+            markers, view.centre, cxy, radius, z0, z0 + style.obstacle_height_mm
+        )
     if probe is not None:
         vis &= _seg_seg_dist(markers, cam, probe.tip, probe.end) > probe.radius
     return vis
 
 
-def _draw_probe(view: _View, img: np.ndarray, zmap: np.ndarray, probe: _Probe,
-                roi: tuple[int, int, int, int], style: RenderStyle) -> None:
+def _draw_probe(
+    view: _View,
+    img: np.ndarray,
+    zmap: np.ndarray,
+    probe: _Probe,
+    roi: tuple[int, int, int, int],
+    style: RenderStyle,
+) -> None:
     """Ray-cast the capsule at the pixels near its projection and composite it on top."""
     import cv2
 
@@ -1127,9 +1240,17 @@ def _draw_probe(view: _View, img: np.ndarray, zmap: np.ndarray, probe: _Probe,
     zmap[iy[alpha > 0.5], ix[alpha > 0.5]] = x[alpha > 0.5, 2]
 
 
-def _choose_probe(views: tuple[_View, _View], markers: np.ndarray, k: int, which: int,
-                  axis: _Axis, cxy: np.ndarray | None, radius: float, style: RenderStyle,
-                  rng: np.random.Generator) -> _Probe | None:
+def _choose_probe(
+    views: tuple[_View, _View],
+    markers: np.ndarray,
+    k: int,
+    which: int,
+    axis: _Axis,
+    cxy: np.ndarray | None,
+    radius: float,
+    style: RenderStyle,
+    rng: np.random.Generator,
+) -> _Probe | None:
     """An instrument tip that hides marker ``k`` (0-based) in view ``which`` only, leaving
     every other marker's visibility unchanged; None if no candidate direction works."""
     m = markers[k]
@@ -1157,8 +1278,14 @@ def _choose_probe(views: tuple[_View, _View], markers: np.ndarray, k: int, which
     return None
 
 
-def _glare_spot(view: _View, marker: np.ndarray, tangent: np.ndarray, style: RenderStyle,
-                rng: np.random.Generator, shape: tuple[int, int]) -> tuple[np.ndarray, tuple[int, int, int, int]]:
+def _glare_spot(
+    view: _View,
+    marker: np.ndarray,
+    tangent: np.ndarray,
+    style: RenderStyle,
+    rng: np.random.Generator,
+    shape: tuple[int, int],
+) -> tuple[np.ndarray, tuple[int, int, int, int]]:
     """Additive specular glint (DN) over a marker: an elongated Gaussian along the tube."""
     offset = (rng.uniform(-0.5, 0.5) * tangent + np.array([0, 0, 0])) * style.marker_diameter_mm
     pts = np.array([marker + offset, marker + offset + tangent * style.glare_length_mm])
@@ -1182,8 +1309,14 @@ def _glare_spot(view: _View, marker: np.ndarray, tangent: np.ndarray, style: Ren
     return spot, (x0, y0, x1, y1)
 
 
-def _place_distractor(views: tuple[_View, _View], axis: _Axis, cxy: np.ndarray | None,
-                      radius: float, style: RenderStyle, rng: np.random.Generator) -> _Flat | None:
+def _place_distractor(
+    views: tuple[_View, _View],
+    axis: _Axis,
+    cxy: np.ndarray | None,
+    radius: float,
+    style: RenderStyle,
+    rng: np.random.Generator,
+) -> _Flat | None:
     """A red object on the table, away from the CDM and the obstacle, seen by both cameras."""
     z = _table_z(style) + 0.4  # a thin piece of red plastic
     kind = ("disc", "ring", "bar")[int(rng.integers(0, 3))]
@@ -1261,28 +1394,48 @@ def _scene_rng(seed: int, tag: int) -> np.random.Generator:
     return np.random.default_rng(np.random.SeedSequence([int(seed), tag]))
 
 
-def _static(rig: BenchRig, scene: Scene, style: RenderStyle, use_cache: bool = True,
-            ) -> tuple[tuple[_View, _View], list[_Setup]]:
+def _static(
+    rig: BenchRig,
+    scene: Scene,
+    style: RenderStyle,
+    use_cache: bool = True,
+) -> tuple[tuple[_View, _View], list[_Setup]]:
     """Ray maps, table layers and static setups of both cameras (cached unless told not)."""
     rk = _rig_key(rig)
     obst = None
     if scene.obstacle_xy is not None:
-        obst = (float(scene.obstacle_xy[0]), float(scene.obstacle_xy[1]), float(scene.obstacle_radius_mm))
+        obst = (
+            float(scene.obstacle_xy[0]),
+            float(scene.obstacle_xy[1]),
+            float(scene.obstacle_radius_mm),
+        )
     base_xyz = tuple(float(x) for x in scene.centreline[0].round(9))
     if not use_cache:
         views = _views(rig)
         tables = [_make_table(v, style) for v in views]
-        return views, [_make_setup(v, t, obst, base_xyz, style) for v, t in zip(views, tables, strict=True)]
+        return views, [
+            _make_setup(v, t, obst, base_xyz, style) for v, t in zip(views, tables, strict=True)
+        ]
     views = _VIEW_CACHE.get(rk, lambda: _views(rig))
     tables = _TABLE_CACHE.get((rk, style), lambda: [_make_table(v, style) for v in views])
     key = (rk, style, obst, base_xyz)
-    setups = _SETUP_CACHE.get(key, lambda: [_make_setup(v, t, obst, base_xyz, style)
-                                            for v, t in zip(views, tables, strict=True)])
+    setups = _SETUP_CACHE.get(
+        key,
+        lambda: [
+            _make_setup(v, t, obst, base_xyz, style) for v, t in zip(views, tables, strict=True)
+        ],
+    )
     return views, setups
 
 
-def render_pair(rig: BenchRig, scene: Scene, seed: int, style: RenderStyle | None = None,
-                *, use_cache: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def render_pair(
+    rig: BenchRig,
+    scene: Scene,
+    seed: int,
+    style: RenderStyle | None = None,
+    *,
+    use_cache: bool = True,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Render one stereo pair of the bench.
 
     Hard cases (``scene.hard_case``): ``"glare"`` puts a saturated specular glint over the
@@ -1333,7 +1486,9 @@ def render_pair(rig: BenchRig, scene: Scene, seed: int, style: RenderStyle | Non
         elif k >= 0 and hard == "hidden" and vis[k].all():
             probe = _choose_probe(views, markers, k, which, axis, cxy, rad, style, rng)
             if probe is not None:
-                vis = np.stack([_visible(vw, markers, cxy, rad, probe, style) for vw in views], axis=1)
+                vis = np.stack(
+                    [_visible(vw, markers, cxy, rad, probe, style) for vw in views], axis=1
+                )
     elif hard == "distractor":
         distractor = _place_distractor(views, axis, cxy, rad, style, rng)
 
@@ -1343,16 +1498,26 @@ def render_pair(rig: BenchRig, scene: Scene, seed: int, style: RenderStyle | Non
         if c == glare_view:
             j = int(np.argmin(np.linalg.norm(axis.p - markers[k], axis=1)))
             glare = _glare_spot(vw, markers[k], axis.t[j], style, rng, vw.size)
-        img, sigma = _render_view(vw, st, scene, axis, style, probe, glare, distractor,
-                                  full=not use_cache)
+        img, sigma = _render_view(
+            vw, st, scene, axis, style, probe, glare, distractor, full=not use_cache
+        )
         factor = style.hard_noise_factor if hard == "noise" else 1.0
         images.append(_add_noise(img, sigma, int(noise_seeds[c]), factor))
     return images[0], images[1], vis
 
 
-def _render_view(view: _View, st: _Setup, scene: Scene, axis: _Axis, style: RenderStyle,
-                 probe: _Probe | None, glare: tuple[np.ndarray, tuple[int, int, int, int]] | None,
-                 distractor: _Flat | None, *, full: bool = False) -> tuple[np.ndarray, np.ndarray]:
+def _render_view(
+    view: _View,
+    st: _Setup,
+    scene: Scene,
+    axis: _Axis,
+    style: RenderStyle,
+    probe: _Probe | None,
+    glare: tuple[np.ndarray, tuple[int, int, int, int]] | None,
+    distractor: _Flat | None,
+    *,
+    full: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
     """Radiance image and its noise rms (both ``(H, W, 3)`` float32 DN, blurred, before
     noise) of one camera: the cached static frame with the region of interest re-rendered."""
     w, h = view.size
@@ -1363,7 +1528,9 @@ def _render_view(view: _View, st: _Setup, scene: Scene, axis: _Axis, style: Rend
     uv = view.project(pts)
     depth = float(np.median(view.depth(pts)))
     pad = (r + 3 * style.shadow_width_mm + 2.5) * view.f / depth + 4
-    boxes = [(uv[:, 0].min() - pad, uv[:, 1].min() - pad, uv[:, 0].max() + pad, uv[:, 1].max() + pad)]
+    boxes = [
+        (uv[:, 0].min() - pad, uv[:, 1].min() - pad, uv[:, 0].max() + pad, uv[:, 1].max() + pad)
+    ]
     flats = _marker_flats(view, scene.markers, style)
     if distractor is not None:
         flats.append(distractor)
@@ -1372,7 +1539,9 @@ def _render_view(view: _View, st: _Setup, scene: Scene, axis: _Axis, style: Rend
         boxes.append((duv[0] - e, duv[1] - e, duv[0] + e, duv[1] + e))
     if probe is not None:
         puv = view.project(np.stack([probe.tip, probe.end]))
-        boxes.append((puv[:, 0].min() - 30, puv[:, 1].min() - 30, puv[:, 0].max() + 30, puv[:, 1].max() + 30))
+        boxes.append(
+            (puv[:, 0].min() - 30, puv[:, 1].min() - 30, puv[:, 0].max() + 30, puv[:, 1].max() + 30)
+        )
     if glare is not None:
         gx0, gy0, gx1, gy1 = glare[1]
         boxes.append((gx0, gy0, gx1, gy1))
@@ -1404,7 +1573,9 @@ def _render_view(view: _View, st: _Setup, scene: Scene, axis: _Axis, style: Rend
     if glare is not None:
         spot, (gx0, gy0, gx1, gy1) = glare
         gx0c, gy0c, gx1c, gy1c = max(gx0, x0), max(gy0, y0), min(gx1, x1), min(gy1, y1)
-        img[gy0c - y0 : gy1c - y0, gx0c - x0 : gx1c - x0] += spot[gy0c - gy0 : gy1c - gy0, gx0c - gx0 : gx1c - gx0, None]
+        img[gy0c - y0 : gy1c - y0, gx0c - x0 : gx1c - x0] += spot[
+            gy0c - gy0 : gy1c - gy0, gx0c - gx0 : gx1c - gx0, None
+        ]
     img *= st.table.vignette[y0:y1, x0:x1, None]
     blurred = _blur(img, style.blur_sigma_px)
     inner = blurred[iy0 - y0 : iy1 - y0, ix0 - x0 : ix1 - x0]
@@ -1421,15 +1592,21 @@ def _marker_flats(view: _View, markers: np.ndarray, style: RenderStyle) -> list[
     up = np.zeros_like(markers)
     up[:, 2] = 1.0
     e = _irradiance(markers, up, style)
-    return [_Flat(centre=m, kind="disc", size=(0.5 * style.marker_diameter_mm, 0.0), angle=0.0,
-                  radiance=style.white_dn * np.asarray(style.marker_bgr) * ek)
-            for m, ek in zip(markers, e, strict=True)]
+    return [
+        _Flat(
+            centre=m,
+            kind="disc",
+            size=(0.5 * style.marker_diameter_mm, 0.0),
+            angle=0.0,
+            radiance=style.white_dn * np.asarray(style.marker_bgr) * ek,
+        )
+        for m, ek in zip(markers, e, strict=True)
+    ]
 
 
 # --------------------------------------------------------------------------------------------
 # Chessboard calibration sets
 # --------------------------------------------------------------------------------------------
-
 
 
 @dataclass(frozen=True)
@@ -1456,8 +1633,12 @@ def _card_outline(board: BoardSpec, n: int = 16) -> np.ndarray:
     x0, y0 = -s - b, -s - b
     x1, y1 = board.cols * s + b, board.rows * s + b
     t = np.linspace(0, 1, n, endpoint=False)
-    edges = [np.c_[x0 + (x1 - x0) * t, np.full(n, y0)], np.c_[np.full(n, x1), y0 + (y1 - y0) * t],
-             np.c_[x1 - (x1 - x0) * t, np.full(n, y1)], np.c_[np.full(n, x0), y1 - (y1 - y0) * t]]
+    edges = [
+        np.c_[x0 + (x1 - x0) * t, np.full(n, y0)],
+        np.c_[np.full(n, x1), y0 + (y1 - y0) * t],
+        np.c_[x1 - (x1 - x0) * t, np.full(n, y1)],
+        np.c_[np.full(n, x0), y1 - (y1 - y0) * t],
+    ]
     e = np.concatenate(edges)
     return np.c_[e, np.zeros(len(e))]
 
@@ -1469,8 +1650,13 @@ def _rotvec(axis: np.ndarray, angle: float) -> np.ndarray:
     return R
 
 
-def board_poses(rig: BenchRig, n_pairs: int = 18, seed: int = 0, board: BoardSpec | None = None,
-                poses: BoardPoseRange | None = None) -> list[tuple[np.ndarray, np.ndarray]]:
+def board_poses(
+    rig: BenchRig,
+    n_pairs: int = 18,
+    seed: int = 0,
+    board: BoardSpec | None = None,
+    poses: BoardPoseRange | None = None,
+) -> list[tuple[np.ndarray, np.ndarray]]:
     """Varied, fully visible chessboard poses for a stereo calibration set.
 
     Board centres are spread over the shared field of view (a shuffled 3 x 3 grid of targets,
@@ -1492,8 +1678,9 @@ def board_poses(rig: BenchRig, n_pairs: int = 18, seed: int = 0, board: BoardSpe
     w, h = c.image_size
     rng = _scene_rng(seed, 0xB0A7D)
     outline = _card_outline(board)
-    centre_local = np.array([(board.cols - 1) * board.square_mm / 2,
-                             (board.rows - 1) * board.square_mm / 2, 0.0])
+    centre_local = np.array(
+        [(board.cols - 1) * board.square_mm / 2, (board.rows - 1) * board.square_mm / 2, 0.0]
+    )
     # The middle of the shared view at depth Z: halfway between the two principal rays.
     c_r = -c.R.T @ c.T
     a_r = c.R.T @ np.array([0.0, 0.0, 1.0])
@@ -1510,7 +1697,12 @@ def board_poses(rig: BenchRig, n_pairs: int = 18, seed: int = 0, board: BoardSpe
         if k % len(cells) == 0:
             cell_order = rng.permutation(len(cells))
         ci, cj = cells[cell_order[k % len(cells)]]
-        z = lo + (hi - lo) * (order[k] + rng.uniform(0.2, 0.8)) / n_pairs
+        # The shared view widens with distance: image corners are reached from far away,
+        # the middle from close up, so depth follows the target's distance from the centre.
+        reach_rank = (abs(ci) + abs(cj)) / 2.0
+        z = lo + (hi - lo) * float(
+            np.clip(0.5 * reach_rank + 0.5 * (order[k] + rng.uniform(0.2, 0.8)) / n_pairs, 0, 1)
+        )
         # Steep tilts about axes that cycle through four directions: with a long lens (a
         # ~24 deg field of view) perspective is all that separates the principal point from
         # a rotation, so every view should carry as much of it as the range allows.
@@ -1526,7 +1718,8 @@ def board_poses(rig: BenchRig, n_pairs: int = 18, seed: int = 0, board: BoardSpe
                 roll *= 0.7
                 z = min(z + 4.0, hi)
             R = _rotvec(np.array([math.cos(phi), math.sin(phi), 0.0]), tilt) @ _rotvec(
-                np.array([0.0, 0.0, 1.0]), roll)
+                np.array([0.0, 0.0, 1.0]), roll
+            )
             reach = 0.5 * z * np.array([w / c.K1[0, 0], h / c.K1[1, 1]])
             target = mid(z) + shrink * np.array([ci * reach[0], cj * reach[1], 0.0]) * 0.8
             target[:2] += rng.normal(0, 0.04, 2) * reach * shrink
@@ -1538,8 +1731,14 @@ def board_poses(rig: BenchRig, n_pairs: int = 18, seed: int = 0, board: BoardSpe
                     break
                 uv = c.project(pts, which)
                 m = poses.margin_px
-                ok = bool(((uv[:, 0] >= m) & (uv[:, 0] <= w - 1 - m)
-                           & (uv[:, 1] >= m) & (uv[:, 1] <= h - 1 - m)).all())
+                ok = bool(
+                    (
+                        (uv[:, 0] >= m)
+                        & (uv[:, 0] <= w - 1 - m)
+                        & (uv[:, 1] >= m)
+                        & (uv[:, 1] <= h - 1 - m)
+                    ).all()
+                )
             if ok:
                 out.append((R, t))
                 break
@@ -1547,12 +1746,14 @@ def board_poses(rig: BenchRig, n_pairs: int = 18, seed: int = 0, board: BoardSpe
         else:
             raise CalibrationError(
                 f"cannot fit the {board.cols}x{board.rows} board of {board.square_mm} mm squares "
-                f"inside both views at {z:.0f} mm (use a smaller board or larger distances)")
+                f"inside both views at {z:.0f} mm (use a smaller board or larger distances)"
+            )
     return out
 
 
-def _board_albedo(X: np.ndarray, Y: np.ndarray, board: BoardSpec,
-                  black: float, white: float) -> np.ndarray:
+def _board_albedo(
+    X: np.ndarray, Y: np.ndarray, board: BoardSpec, black: float, white: float
+) -> np.ndarray:
     """Albedo of the card at board coordinates (mm); NaN off the card."""
     s, b = board.square_mm, board.border_mm
     on_card = (X >= -s - b) & (X <= board.cols * s + b) & (Y >= -s - b) & (Y <= board.rows * s + b)
@@ -1564,9 +1765,18 @@ def _board_albedo(X: np.ndarray, Y: np.ndarray, board: BoardSpec,
     return np.where(on_card, alb, np.nan)
 
 
-def render_board_view(rig: BenchRig, which: str, R: np.ndarray, t: np.ndarray, seed: int,
-                      board: BoardSpec | None = None, style: RenderStyle | None = None,
-                      *, black: float = 0.06, white: float = 0.85) -> np.ndarray:
+def render_board_view(
+    rig: BenchRig,
+    which: str,
+    R: np.ndarray,
+    t: np.ndarray,
+    seed: int,
+    board: BoardSpec | None = None,
+    style: RenderStyle | None = None,
+    *,
+    black: float = 0.06,
+    white: float = 0.85,
+) -> np.ndarray:
     """One grayscale calibration image of the board at pose ``(R, t)`` (left camera frame).
 
     Every pixel's ray (exact distorted model) is intersected with the board plane; pixels
@@ -1620,9 +1830,15 @@ def render_board_view(rig: BenchRig, which: str, R: np.ndarray, t: np.ndarray, s
         # bound for "an edge may cross this pixel" (the pixel spans half of it each way).
         fx = np.abs(np.gradient(X, axis=1)) + np.abs(np.gradient(X, axis=0))
         fy = np.abs(np.gradient(Y, axis=1)) + np.abs(np.gradient(Y, axis=0))
-        dx = np.minimum(np.abs(X - s * np.round(X / s)), np.minimum(np.abs(X - xlo), np.abs(X - xhi)))
-        dy = np.minimum(np.abs(Y - s * np.round(Y / s)), np.minimum(np.abs(Y - ylo), np.abs(Y - yhi)))
-        near_card = (X >= xlo - 2 * fx) & (X <= xhi + 2 * fx) & (Y >= ylo - 2 * fy) & (Y <= yhi + 2 * fy)
+        dx = np.minimum(
+            np.abs(X - s * np.round(X / s)), np.minimum(np.abs(X - xlo), np.abs(X - xhi))
+        )
+        dy = np.minimum(
+            np.abs(Y - s * np.round(Y / s)), np.minimum(np.abs(Y - ylo), np.abs(Y - yhi))
+        )
+        near_card = (
+            (X >= xlo - 2 * fx) & (X <= xhi + 2 * fx) & (Y >= ylo - 2 * fy) & (Y <= yhi + 2 * fy)
+        )
         edge = near_card & ((dx < fx) | (dy < fy)) & (lam > 0)
 
         cover = np.where(np.isnan(alb), 0.0, 1.0)
@@ -1658,19 +1874,48 @@ def render_board_view(rig: BenchRig, which: str, R: np.ndarray, t: np.ndarray, s
     return _add_noise(img, _noise_sigma(img, style), noise_seed, 1.0)
 
 
-def write_png(path: str | os.PathLike[str], image: np.ndarray, compression: int = 6) -> None:
-    """Write an 8-bit image (``(H, W)`` gray or ``(H, W, 3)`` BGR) as PNG, atomically."""
+def write_image(path: str | os.PathLike[str], image: np.ndarray, *, jpeg_quality: int = 95,
+                png_compression: int = 6) -> None:
+    """Write an 8-bit image (``(H, W)`` gray or ``(H, W, 3)`` BGR) atomically; the suffix
+    (``.png`` or ``.jpg``) picks the format.
+
+    JPEG is written with 4:4:4 chroma: the default 4:2:0 halves the colour resolution and smears
+    neighbouring 7 px red markers into one blob (measured: 4:4:4 at quality 95 keeps the
+    centroid error at 0.04 px).
+    """
     import cv2
 
+    suffix = Path(path).suffix.lower()
+    if suffix in (".jpg", ".jpeg"):
+        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality),
+                  cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
+    elif suffix == ".png":
+        params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
+    else:
+        raise ConfigError(f"{path}: image format must be .png or .jpg")
     with atomic_path(path) as tmp:
-        if not cv2.imwrite(str(tmp), image, [cv2.IMWRITE_PNG_COMPRESSION, int(compression)]):
-            raise InputError(f"{path}: could not write PNG")
+        if not cv2.imwrite(str(tmp), image, params):
+            raise InputError(f"{path}: could not write the image")
 
 
-def render_calibration_set(rig: BenchRig, out_dir: str | os.PathLike[str], n_pairs: int = 18,
-                           seed: int = 0, board: BoardSpec | None = None, *,
-                           style: RenderStyle | None = None, poses: BoardPoseRange | None = None,
-                           progress: bool = True) -> list[str]:
+def write_png(path: str | os.PathLike[str], image: np.ndarray, compression: int = 6) -> None:
+    """Write an 8-bit image as PNG, atomically (see :func:`write_image`)."""
+    write_image(Path(path).with_suffix(".png"), image, png_compression=compression)
+
+
+def render_calibration_set(
+    rig: BenchRig,
+    out_dir: str | os.PathLike[str],
+    n_pairs: int = 18,
+    seed: int = 0,
+    board: BoardSpec | None = None,
+    *,
+    style: RenderStyle | None = None,
+    poses: BoardPoseRange | None = None,
+    progress: bool = True,
+    image_format: str = "png",
+    jpeg_quality: int = 95,
+) -> list[str]:
     """Write a stereo chessboard calibration set.
 
     Writes ``out_dir/left/NNN.png`` and ``out_dir/right/NNN.png`` (grayscale 8-bit, identical
@@ -1685,6 +1930,8 @@ def render_calibration_set(rig: BenchRig, out_dir: str | os.PathLike[str], n_pai
         board: the printed board (default :class:`BoardSpec`).
         style, poses: rendering parameters and pose ranges.
         progress: show a tqdm bar on stderr.
+        image_format: ``png`` (default) or ``jpg`` (quality ``jpeg_quality``; the shipped sample
+            uses it to stay small).
     Returns:
         The file names written in each of ``left/`` and ``right/`` (``["000.png", ...]``).
     """
@@ -1699,13 +1946,14 @@ def render_calibration_set(rig: BenchRig, out_dir: str | os.PathLike[str], n_pai
     pose_list = board_poses(rig, n_pairs, seed, board, poses)
     width = max(3, len(str(n_pairs - 1)))
     names: list[str] = []
-    for k, (R, t) in enumerate(tqdm(pose_list, desc="chessboards", unit="pair", file=sys.stderr,
-                                    disable=not progress)):
-        name = f"{k:0{width}d}.png"
+    for k, (R, t) in enumerate(
+        tqdm(pose_list, desc="chessboards", unit="pair", file=sys.stderr, disable=not progress)
+    ):
+        name = f"{k:0{width}d}.{image_format}"
         for which in ("left", "right"):
             sub_seed = int(np.random.SeedSequence([seed, k]).generate_state(1)[0])
             img = render_board_view(rig, which, R, t, sub_seed, board, style)
-            write_png(out / which / name, img)
+            write_image(out / which / name, img, jpeg_quality=jpeg_quality)
         names.append(name)
     write_json_atomic(out / "board.json", board.to_dict())
     return names

@@ -1,0 +1,423 @@
+"""Evaluation of the shape network against the baselines: the paper's tables and uncertainty.
+
+:func:`evaluate` runs the DNN (MC dropout), the linear and the quadratic baselines on the
+``test`` and ``ood`` rows of a training table and computes
+
+* **Tables I and II** of the paper: median and max Euclidean error (mm) of Lin, Poly and DNN for
+  the tip (TPE) and the whole shape (DSE), per experiment group: Freespace, Obstacles (all) and
+  each obstacle placement, OOD placements marked. An error is the Euclidean distance of one
+  marker's estimate from its truth; "max" is the highest single-marker error of the group; the
+  shape statistics pool all markers of all samples, the tip statistics the last marker only.
+* **Uncertainty**: Spearman correlation of sigma and error, the false-positive rate (error above
+  a threshold while sigma is below one), the AUROC of sigma for telling OOD from in-distribution
+  samples, coverage of the conformal intervals ``u = omega * sigma`` on test and OOD rows.
+
+Per-sample quantities: a sample's error is its largest marker error, its sigma the largest
+radial marker sigma (:meth:`ShapeEstimator.sample_sigma`). :mod:`gtkit.report` draws the figures
+and writes ``metrics.json`` and ``index.md``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, InputError
+from .model import (
+    ShapeEstimator,
+    TableData,
+    _load_toml,
+    conformal_scores,
+    dataclass_from_dict,
+    load_table,
+)
+
+PLACEMENTS = ("base_left", "base_right", "centre_left", "centre_right", "tip_left", "tip_right")
+# the paper's DNN numbers (Tables I-II), for the side-by-side in the report
+PAPER_DNN = {
+    "shape": {
+        "freespace": {"median": 0.031, "max": 1.021},
+        "obstacles": {"median": 0.058, "max": 2.180},
+    },
+    "tip": {"freespace": {"median": 0.085}},
+}
+
+
+@dataclass(frozen=True)
+class EvalConfig:
+    """Evaluation parameters.
+
+    Attributes:
+        k: Monte-Carlo passes K.
+        seed: seeds the dropout masks.
+        error_threshold_mm: an error above this is "large" (false-positive rate).
+        sigma_threshold_mm: a sample sigma below this is "confident"; 0 = the model's
+            calibrated ``sigma_threshold_mm``.
+        hist_bins: bins per axis of the Fig. 7 error-vs-sigma histograms.
+        shapes_run: run drawn in Fig. 5 ("" = the first freespace test run).
+        tracking_run: run drawn in Fig. 6 ("" = the first OOD run, else the first obstacle run).
+        stages: bending stages drawn in Fig. 5.
+        backend: MC-dropout backend (``auto`` | ``rust`` | ``torch``).
+        chunk: samples per prediction call (progress granularity).
+    """
+
+    k: int = 100
+    seed: int = 0
+    error_threshold_mm: float = 1.0
+    sigma_threshold_mm: float = 0.0
+    hist_bins: int = 60
+    shapes_run: str = ""
+    tracking_run: str = ""
+    stages: int = 4
+    backend: str = "auto"
+    chunk: int = 4096
+
+    def __post_init__(self) -> None:
+        if self.k < 1 or self.stages < 1 or self.hist_bins < 2 or self.chunk < 1:
+            raise ConfigError("k, stages, chunk must be >= 1 and hist_bins >= 2")
+        if self.error_threshold_mm <= 0 or self.sigma_threshold_mm < 0:
+            raise ConfigError("error_threshold_mm must be > 0 and sigma_threshold_mm >= 0")
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str]) -> EvalConfig:
+        """Read a TOML file: top-level keys or an ``[evaluate]`` table."""
+        data = _load_toml(path)
+        if isinstance(data.get("evaluate"), dict):
+            data = data["evaluate"]
+        return dataclass_from_dict(cls, data, source=str(path))
+
+
+@dataclass
+class Predictions:
+    """One method's estimates on the evaluated rows.
+
+    Attributes:
+        name: ``"Lin"``, ``"Poly"``, ``"DNN"`` (or ``"DNN-TPE"``).
+        markers: ``(M,)`` 1-based markers it estimates.
+        shape: ``(N, M, 2)`` mm; sigma: ``(N, M, 2)`` mm (zero for point estimates).
+    """
+
+    name: str
+    markers: np.ndarray
+    shape: np.ndarray
+    sigma: np.ndarray
+
+    def errors(self, truth: np.ndarray) -> np.ndarray:
+        """Euclidean error per marker, ``(N, M)`` mm, against ``truth (N, all markers, 2)``."""
+        return np.linalg.norm(self.shape - truth[:, self.markers - 1, :], axis=-1)
+
+
+@dataclass
+class EvalResult:
+    """What :func:`evaluate` computed: the metrics dict and the arrays behind the figures."""
+
+    metrics: dict[str, Any]
+    data: TableData
+    predictions: dict[str, Predictions]
+    dnn: ShapeEstimator
+    contact: dict[str, np.ndarray] = field(default_factory=dict)
+    out: Path | None = None
+
+
+def _predict_chunked(
+    est: Any, features: np.ndarray, cfg: EvalConfig, desc: str
+) -> tuple[np.ndarray, np.ndarray]:
+    from tqdm import tqdm
+
+    shapes, sigmas = [], []
+    starts = range(0, len(features), cfg.chunk)
+    for i, i0 in enumerate(tqdm(starts, desc=desc, unit="chunk", file=sys.stderr, leave=False)):
+        s, g = est.predict(
+            features[i0 : i0 + cfg.chunk], k=cfg.k, seed=cfg.seed + i, backend=cfg.backend
+        )
+        shapes.append(s)
+        sigmas.append(g)
+    return np.concatenate(shapes), np.concatenate(sigmas)
+
+
+def auroc(scores_pos: np.ndarray, scores_neg: np.ndarray) -> float:
+    """Area under the ROC curve of a score separating positives from negatives.
+
+    Mann-Whitney form with average ranks for ties: ``(R_pos - n_pos (n_pos + 1) / 2) /
+    (n_pos n_neg)``; 0.5 = no separation, 1 = positives always score higher.
+    """
+    from scipy.stats import rankdata
+
+    pos, neg = np.asarray(scores_pos, float).ravel(), np.asarray(scores_neg, float).ravel()
+    if len(pos) == 0 or len(neg) == 0:
+        return float("nan")
+    ranks = rankdata(np.concatenate([pos, neg]))
+    r_pos = ranks[: len(pos)].sum()
+    return float((r_pos - len(pos) * (len(pos) + 1) / 2) / (len(pos) * len(neg)))
+
+
+def spearman(a: np.ndarray, b: np.ndarray) -> float:
+    """Spearman rank correlation of two equally long vectors (NaN when undefined)."""
+    from scipy.stats import spearmanr
+
+    a, b = np.asarray(a, float).ravel(), np.asarray(b, float).ravel()
+    if len(a) < 3 or np.all(a == a[0]) or np.all(b == b[0]):
+        return float("nan")
+    return float(spearmanr(a, b).statistic)
+
+
+def error_stats(err: np.ndarray) -> dict[str, float]:
+    """``{"median", "mean", "p95", "max", "n"}`` of an error array (mm), pooled over all entries."""
+    e = np.asarray(err, float).ravel()
+    if e.size == 0:
+        return {
+            "median": float("nan"),
+            "mean": float("nan"),
+            "p95": float("nan"),
+            "max": float("nan"),
+            "n": 0,
+        }
+    return {
+        "median": float(np.median(e)),
+        "mean": float(np.mean(e)),
+        "p95": float(np.quantile(e, 0.95)),
+        "max": float(np.max(e)),
+        "n": int(e.size),
+    }
+
+
+def experiment_groups(data: TableData) -> list[tuple[str, np.ndarray, bool]]:
+    """The table groups: ``(name, row mask (N,), is_ood)`` for freespace, obstacles (all) and
+    each placement present, in the paper's order; a placement is OOD when its rows are ``ood``."""
+    groups: list[tuple[str, np.ndarray, bool]] = []
+    free = data.experiment == "freespace"
+    if free.any():
+        groups.append(("freespace", free, bool((data.split[free] == "ood").all())))
+    obst = ~free
+    if obst.any():
+        groups.append(("obstacles", obst, False))
+    known = [p for p in PLACEMENTS if (data.experiment == p).any()]
+    others = sorted(set(data.experiment[obst]) - set(PLACEMENTS))
+    for name in known + others:
+        m = data.experiment == name
+        groups.append((name, m, bool((data.split[m] == "ood").all())))
+    return groups
+
+
+def _uncertainty(
+    dnn: ShapeEstimator, pred: Predictions, data: TableData, cfg: EvalConfig
+) -> dict[str, Any]:
+    truth = data.shapes[:, pred.markers - 1, :]
+    err_m = np.linalg.norm(pred.shape - truth, axis=-1)  # (N, M)
+    sig_m = ShapeEstimator.marker_sigma(pred.sigma)  # (N, M)
+    err_s, sig_s = err_m.max(axis=1), sig_m.max(axis=1)
+    scores = conformal_scores(pred.shape - truth, pred.sigma)
+    sig_thr = cfg.sigma_threshold_mm or dnn.sigma_threshold_mm
+    ind, ood = data.split == "test", data.split == "ood"
+    om = dnn.interval_omega()[None, :]
+    out: dict[str, Any] = {
+        "omega": dnn.omega,
+        "interval_mode": dnn.config.interval_mode,
+        "omega_markers": [float(v) for v in dnn.interval_omega()],
+        "coverage_target": dnn.config.coverage,
+        "sigma_threshold_mm": sig_thr,
+        "error_threshold_mm": cfg.error_threshold_mm,
+        "per_sample_definition": "error = largest marker error; sigma = largest radial marker sigma",
+        "auroc_ood_vs_test": auroc(sig_s[ood], sig_s[ind]),
+    }
+    for name, m in (("test", ind), ("ood", ood), ("all", ind | ood)):
+        large = err_s[m] > cfg.error_threshold_mm
+        confident = sig_s[m] < sig_thr
+        out[name] = {
+            "n_samples": int(m.sum()),
+            "mean_sigma_mm": float(np.mean(sig_s[m])) if m.any() else float("nan"),
+            "median_sigma_mm": float(np.median(sig_s[m])) if m.any() else float("nan"),
+            "mean_error_mm": float(np.mean(err_s[m])) if m.any() else float("nan"),
+            "spearman_sample": spearman(sig_s[m], err_s[m]),
+            "spearman_marker": spearman(sig_m[m], err_m[m]),
+            "coverage_markers": float(np.mean(scores[m] <= om)) if m.any() else float("nan"),
+            "coverage_markers_pooled_omega": float(np.mean(scores[m] <= dnn.omega))
+            if m.any()
+            else float("nan"),
+            "coverage_samples_all_markers": float(np.mean((scores[m] <= om).all(axis=1)))
+            if m.any()
+            else float("nan"),
+            "n_large_error": int(large.sum()),
+            # of the samples with a large error, the share the sigma test would have let through
+            "fpr_large_error_missed": float(np.mean(confident[large])) if large.any() else 0.0,
+            # of all samples, the share that are confidently wrong
+            "rate_confident_and_wrong": float(np.mean(large & confident))
+            if m.any()
+            else float("nan"),
+            "warning_rate": float(np.mean(~confident)) if m.any() else float("nan"),
+        }
+    return out
+
+
+def evaluate(
+    model: str | os.PathLike[str] | ShapeEstimator,
+    dataset: Any,
+    out: str | os.PathLike[str] | None = None,
+    *,
+    tpe_model: str | os.PathLike[str] | ShapeEstimator | None = None,
+    baselines: str | os.PathLike[str] | dict[str, Any] | None = None,
+    truth: str | os.PathLike[str] | None = None,
+    config: EvalConfig = EvalConfig(),
+) -> EvalResult:
+    """Evaluate a trained model (and the baselines) on the test and OOD rows of a table.
+
+    Args:
+        model: a DSE (or TPE) model file or :class:`ShapeEstimator`.
+        dataset: the training table (path or ``pyarrow.Table``); ``test`` and ``ood`` rows are
+            evaluated.
+        out: report folder; when given, :func:`gtkit.report.write_report` writes
+            ``metrics.json``, ``index.md`` and the PNG figures there.
+        tpe_model: an optional tip-only model for Table I (else the DSE model's tip is used).
+        baselines: the baselines file or ``{kind: model}``; default: the file beside the model
+            (``X.baselines.json``), else they are fitted on the table's ``train`` rows.
+        truth: a simulator ``truth/`` folder; its ``<run>/frames.parquet`` ``in_contact`` shades
+            the contact intervals in Fig. 6.
+        config: :class:`EvalConfig`.
+
+    Returns:
+        :class:`EvalResult` (``metrics`` holds every table number).
+    """
+    from .baselines import baselines_path, fit_baselines, load_baselines
+
+    models: list[ShapeEstimator] = []
+    for m in (model, tpe_model):
+        if m is None:
+            continue
+        models.append(m if isinstance(m, ShapeEstimator) else ShapeEstimator.load(m))
+    dse = next((m for m in models if m.variant == "dse"), None)
+    tpe = next((m for m in models if m.variant == "tpe"), None)
+    dnn = dse or tpe
+    assert dnn is not None
+    table = load_table(dataset)
+    if table.feature_names != dnn.feature_names:
+        raise InputError(
+            f"{table.source}: feature columns {table.feature_names} do not match the model's "
+            f"{dnn.feature_names}"
+        )
+    if int(dnn.markers.max()) > table.n_markers:
+        raise InputError(
+            f"{table.source}: has {table.n_markers} markers, the model needs {dnn.markers.max()}"
+        )
+
+    if baselines is None:
+        path = baselines_path(model) if not isinstance(model, ShapeEstimator) else None
+        if path is not None and path.is_file():
+            base = load_baselines(path)
+        else:
+            tr = table.subset(table.split == "train")
+            if len(tr.t) == 0:
+                raise InputError(
+                    f"{table.source}: no baselines file and no train rows to fit them on"
+                )
+            base = fit_baselines(tr.features, tr.shapes, feature_names=tr.feature_names)
+    elif isinstance(baselines, dict):
+        base = baselines
+    else:
+        base = load_baselines(baselines)
+
+    data = table.subset(np.isin(table.split, ["test", "ood"]))
+    if len(data.t) == 0:
+        raise InputError(f"{table.source}: no test or ood rows to evaluate")
+    preds: dict[str, Predictions] = {}
+    for kind, label in (("linear", "Lin"), ("poly2", "Poly")):
+        if kind in base:
+            s, g = base[kind].predict(data.features)
+            preds[label] = Predictions(label, base[kind].markers, s, g)
+    if dse is not None:
+        s, g = _predict_chunked(dse, data.features, config, "DNN (DSE) MC dropout")
+        preds["DNN"] = Predictions("DNN", dse.markers, s, g)
+    if tpe is not None:
+        s, g = _predict_chunked(tpe, data.features, config, "DNN (TPE) MC dropout")
+        preds["DNN-TPE"] = Predictions("DNN-TPE", tpe.markers, s, g)
+
+    tip = table.n_markers
+    tables: dict[str, Any] = {"shape": {}, "tip": {}}
+    groups = experiment_groups(data)
+    for gname, mask, is_ood in groups:
+        for which in ("shape", "tip"):
+            row: dict[str, Any] = {"ood": is_ood, "n_samples": int(mask.sum())}
+            for label, p in preds.items():
+                if which == "shape" and p.markers.size < table.n_markers:
+                    continue
+                err = p.errors(data.shapes)[mask]
+                if which == "tip":
+                    col = np.flatnonzero(p.markers == tip)
+                    if col.size == 0:
+                        continue
+                    err = err[:, col[0]]
+                key = label
+                if which == "tip" and label == "DNN" and tpe is not None:
+                    key = "DNN-DSE"
+                if which == "tip" and label == "DNN-TPE":
+                    key = "DNN"
+                row[key] = error_stats(err)
+            tables[which][gname] = row
+    main = preds.get("DNN") or preds["DNN-TPE"]
+    metrics: dict[str, Any] = {
+        "table_I_tip": tables["tip"],
+        "table_II_shape": tables["shape"],
+        "uncertainty": _uncertainty(dnn, main, data, config),
+        "paper_dnn": PAPER_DNN,
+        "models": {
+            "dnn_variant": dnn.variant,
+            "tip_from": "TPE model" if tpe is not None else "DSE model (tip marker)",
+            "k": config.k,
+            "seed": config.seed,
+            "n_markers": table.n_markers,
+            "n_eval_samples": int(len(data.t)),
+            "ood_experiments": sorted({g for g, _, o in groups if o}),
+            "training": {
+                v.variant: {
+                    "epochs_run": v.history.get("epochs_run"),
+                    "best_epoch": v.history.get("best_epoch"),
+                    "split": v.history.get("split"),
+                    "calibration": v.history.get("calibration"),
+                }
+                for v in models
+            },
+        },
+        "per_marker_median_error_mm": {
+            label: [
+                float(v) for v in np.median(p.errors(data.shapes)[data.split == "test"], axis=0)
+            ]
+            for label, p in preds.items()
+            if (data.split == "test").any()
+        },
+    }
+    contact = _read_contact(truth, data) if truth is not None else {}
+    result = EvalResult(metrics, data, preds, dnn, contact, Path(out) if out is not None else None)
+    if out is not None:
+        from .report import write_report
+
+        write_report(result, Path(out), config)
+    return result
+
+
+def _read_contact(truth: str | os.PathLike[str], data: TableData) -> dict[str, np.ndarray]:
+    """``{run: in_contact (n_rows_of_run,) bool}`` aligned with the table rows, from
+    ``truth/<run>/frames.parquet`` (joined on ``frame``); runs without a file are skipped."""
+    import pyarrow.parquet as pq
+
+    root = Path(truth)
+    if not root.is_dir():
+        raise InputError(f"{root}: truth folder not found")
+    out: dict[str, np.ndarray] = {}
+    for run in np.unique(data.run):
+        path = root / run / "frames.parquet"
+        if not path.is_file():
+            continue
+        try:
+            t = pq.read_table(path, columns=["frame", "in_contact"])
+        except Exception as exc:  # noqa: BLE001 - any unreadable truth file is reported alike
+            raise InputError(f"{path}: cannot read frame/in_contact ({exc})") from exc
+        lookup = dict(
+            zip(t.column("frame").to_pylist(), t.column("in_contact").to_pylist(), strict=True)
+        )
+        frames = data.frame[data.run == run]
+        out[str(run)] = np.array([bool(lookup.get(f, False)) for f in frames])
+    return out

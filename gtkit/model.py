@@ -1,0 +1,1219 @@
+"""The uncertainty-aware shape network: an MLP from FBG wavelength shifts to marker positions.
+
+The model is the paper's: a fully connected network ``F -> 512 -> 256 -> 2M`` with ReLU and
+dropout ``d = 0.3`` after each hidden layer, trained with Adam on the MSE of per-feature min-max
+normalised inputs. Two variants share the code: **DSE** (distal shape estimation, all M = 30
+markers) and **TPE** (tip position estimation, M = 1, the last marker).
+
+Uncertainty is Monte-Carlo dropout (Gal & Ghahramani, "Dropout as a Bayesian approximation",
+ICML 2016): K stochastic passes with dropout on give the predictive mean and the per-coordinate
+standard deviation sigma (the paper's Eq. 4, ``sigma^2 = 1/K sum_k (y_k - mean)^2``). Beyond the
+paper, the interval multiplier omega of ``u = omega * sigma`` comes from split-conformal
+calibration (Vovk et al. 2005; Lei et al., JASA 2018) on a calibration split held out of the
+training runs, so that a stated fraction of markers falls inside its ``omega * sigma`` ellipse.
+By default omega is calibrated per marker (``omega_markers``): near the fixed base MC-dropout
+sigma is tiny while the labels keep their measurement noise, so one pooled multiplier would be
+set by the base markers and make the tip intervals many times too wide.
+
+Splits carved from the table's ``train`` rows (never from ``test``/``ood``): rows are grouped in
+contiguous blocks of ``block_s`` seconds of one run (or whole runs, see :class:`TrainConfig`);
+whole groups go to *fit*, *val* (early stopping) or *calib* (conformal omega and the sigma
+warning threshold). Random frames would leak: neighbouring frames at 15 Hz are near-duplicates.
+
+A saved model is one ``torch.save`` file holding the weights, the normalisation, the config, the
+training history, the table's FbgProcessor dict, omega and the sigma threshold.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import io
+import json
+import math
+import os
+import re
+import sys
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .errors import ConfigError, InputError
+from .io import atomic_path, write_bytes_atomic
+
+MODEL_FORMAT = "gtkit.shape_estimator"
+MODEL_FORMAT_VERSION = 1
+VARIANTS = ("dse", "tpe")
+_FEATURE_RE = re.compile(r"^dl_ch(\d+)_p(\d+)$")
+_TARGET_RE = re.compile(r"^([xy])_(\d+)$")
+_RANGE_FLOOR = 1e-9  # a feature or coordinate with a smaller training range is treated as constant
+
+
+# --------------------------------------------------------------------------------------------
+# configuration
+
+
+def _load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib  # type: ignore[no-redef]
+    p = Path(path)
+    try:
+        with p.open("rb") as fh:
+            return tomllib.load(fh)
+    except FileNotFoundError as exc:
+        raise ConfigError(f"{p}: config file not found") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML ({exc})") from exc
+
+
+def dataclass_from_dict(cls: type, data: dict[str, Any], source: str = "config") -> Any:
+    """Build the frozen dataclass ``cls`` from ``data``, rejecting unknown keys and bad types.
+
+    Lists are converted to tuples where the default is a tuple. Raises :class:`ConfigError`
+    naming ``source`` and the offending key.
+    """
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(fields))
+    if unknown:
+        raise ConfigError(f"{source}: unknown key(s) {unknown} for {cls.__name__}")
+    kwargs: dict[str, Any] = {}
+    defaults = cls()
+    for key, value in data.items():
+        default = getattr(defaults, key)
+        if isinstance(default, tuple) and isinstance(value, list):
+            value = tuple(value)
+        if isinstance(default, bool) and not isinstance(value, bool):
+            raise ConfigError(f"{source}: {key} must be true/false, got {value!r}")
+        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if default is not None and not isinstance(value, type(default)):
+            raise ConfigError(
+                f"{source}: {key} must be {type(default).__name__}, got {type(value).__name__}"
+            )
+        kwargs[key] = value
+    return cls(**kwargs)
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training recipe of the shape network (defaults: the paper's model, tuned on validation).
+
+    Attributes:
+        variant: ``"dse"`` (all markers, output 2M) or ``"tpe"`` (tip only, output 2).
+        hidden: hidden layer widths (paper: 512, 256).
+        dropout: dropout probability after each hidden layer (paper: 0.3); also the MC rate.
+        lr: Adam learning rate.
+        weight_decay: Adam L2 weight decay (0 = none).
+        batch_size: mini-batch size (samples).
+        max_epochs: hard cap on epochs.
+        patience: stop after this many epochs without a better validation loss.
+        lr_patience: halve the learning rate after this many epochs without improvement
+            (``ReduceLROnPlateau``; 0 disables).
+        min_lr: floor of the learning-rate schedule.
+        target_norm: ``"global"`` centres every output coordinate on its training mid-range and
+            divides all by one common scale (the largest half-range), so the loss stays
+            proportional to mm^2 while outputs are O(1); ``"per_coordinate"`` min-max scales each
+            output to [-1, 1] (up-weights the near-immobile base markers); ``"none"``: raw mm.
+        holdout_unit: how validation/calibration rows are carved from the ``train`` rows:
+            ``"block"`` (contiguous ``block_s`` blocks of a run), ``"run"`` (whole runs), or
+            ``"auto"`` (runs when there are at least ``min_runs_for_run_split`` training runs, so
+            that a tenth of them is still a representative hold-out).
+        block_s: length of one hold-out block (s); about one paper bend (~70 s at 0.1 mm/s).
+        min_runs_for_run_split: see ``holdout_unit``.
+        val_fraction: fraction of training rows (by whole groups) for early stopping.
+        calib_fraction: fraction of training rows (by whole groups) for conformal calibration.
+        coverage: target fraction of markers inside ``omega * sigma`` (split conformal).
+        interval_mode: ``"per_marker"`` (one conformal omega per marker, each covering
+            ``coverage`` of its marker) or ``"pooled"`` (one omega over all markers).
+        sigma_quantile: quantile of the per-sample sigma on the calibration split used as the
+            warning threshold (0.99 = warn on the 1 % least certain in-distribution samples).
+        mc_samples: default K of Monte-Carlo dropout (paper: 100).
+        seed: seeds the split, the weight init, the batch order and dropout.
+        num_threads: torch intra-op threads for training. 1 by default: measured on the 2-core
+            box, an epoch of 60 k samples at batch 1024 took 2.2 s with 1 thread and 19 s with 2
+            when other work shares the cores (OpenMP barriers stall on a descheduled thread).
+    """
+
+    variant: str = "dse"
+    hidden: tuple[int, ...] = (512, 256)
+    dropout: float = 0.3
+    lr: float = 2e-3
+    weight_decay: float = 0.0
+    batch_size: int = 1024
+    max_epochs: int = 200
+    patience: int = 15
+    lr_patience: int = 5
+    min_lr: float = 1e-5
+    target_norm: str = "global"
+    holdout_unit: str = "auto"
+    block_s: float = 60.0
+    min_runs_for_run_split: int = 30
+    val_fraction: float = 0.1
+    calib_fraction: float = 0.1
+    coverage: float = 0.95
+    interval_mode: str = "per_marker"
+    sigma_quantile: float = 0.99
+    mc_samples: int = 100
+    seed: int = 0
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if not self.hidden or any(int(h) <= 0 for h in self.hidden):
+            raise ConfigError(f"hidden must be positive widths, got {self.hidden!r}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.target_norm not in ("global", "per_coordinate", "none"):
+            raise ConfigError(
+                f"target_norm must be global|per_coordinate|none, got {self.target_norm!r}"
+            )
+        if self.interval_mode not in ("per_marker", "pooled"):
+            raise ConfigError(
+                f"interval_mode must be per_marker|pooled, got {self.interval_mode!r}"
+            )
+        if self.holdout_unit not in ("auto", "block", "run"):
+            raise ConfigError(f"holdout_unit must be auto|block|run, got {self.holdout_unit!r}")
+        for name in ("val_fraction", "calib_fraction"):
+            if not 0.0 < getattr(self, name) < 0.5:
+                raise ConfigError(f"{name} must be in (0, 0.5), got {getattr(self, name)}")
+        if not 0.0 < self.coverage < 1.0 or not 0.0 < self.sigma_quantile <= 1.0:
+            raise ConfigError("coverage must be in (0, 1) and sigma_quantile in (0, 1]")
+        for name in ("batch_size", "max_epochs", "mc_samples", "num_threads"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if self.lr <= 0 or self.block_s <= 0:
+            raise ConfigError("lr and block_s must be > 0")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
+        """Build from a dict (e.g. the ``[train]`` table of a TOML file); unknown keys raise."""
+        return dataclass_from_dict(cls, dict(data), source)
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str]) -> TrainConfig:
+        """Read a TOML file: either top-level keys or a ``[train]`` table."""
+        data = _load_toml(path)
+        if "train" in data and isinstance(data["train"], dict):
+            data = data["train"]
+        return cls.from_dict(data, source=str(path))
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (tuples as lists) for saving."""
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        return d
+
+
+# --------------------------------------------------------------------------------------------
+# the training table
+
+
+def feature_columns(schema: Any) -> list[str]:
+    """Names of the mode-corrected FBG feature columns ``dl_ch{c}_p{g}`` in (c, g) order.
+
+    ``schema``: a ``pyarrow.Schema``/``Table`` or a list of column names.
+    """
+    names = _names(schema)
+    found = [(int(m[1]), int(m[2]), n) for n in names if (m := _FEATURE_RE.match(n))]
+    return [n for _, _, n in sorted(found)]
+
+
+def target_columns(schema: Any) -> list[str]:
+    """Names of the marker columns: ``x_1..x_N`` then ``y_1..y_N`` (marker order)."""
+    names = _names(schema)
+    found = [(m[1], int(m[2]), n) for n in names if (m := _TARGET_RE.match(n))]
+    xs = [n for c, _, n in sorted(found) if c == "x"]
+    ys = [n for c, _, n in sorted(found) if c == "y"]
+    return xs + ys
+
+
+def _names(schema: Any) -> list[str]:
+    if hasattr(schema, "schema"):
+        schema = schema.schema
+    if hasattr(schema, "names"):
+        return list(schema.names)
+    return list(schema)
+
+
+@dataclass
+class TableData:
+    """The numeric content of a training table, as numpy arrays.
+
+    Attributes:
+        features: ``(N, F)`` float64 nm, mode-corrected shifts.
+        shapes: ``(N, M, 2)`` float64 mm, marker positions relative to marker 1.
+        run, experiment, split, frame: ``(N,)`` str arrays.
+        t: ``(N,)`` float64 s.
+        feature_names: the F feature column names.
+        metadata: the table's key/value metadata, decoded as str.
+        source: where it came from (for error messages).
+    """
+
+    features: np.ndarray
+    shapes: np.ndarray
+    run: np.ndarray
+    experiment: np.ndarray
+    split: np.ndarray
+    frame: np.ndarray
+    t: np.ndarray
+    feature_names: list[str]
+    metadata: dict[str, str]
+    source: str
+
+    @property
+    def n_markers(self) -> int:
+        """Number of markers N of the table."""
+        return int(self.shapes.shape[1])
+
+    def subset(self, mask: np.ndarray) -> TableData:
+        """Rows where the boolean ``mask`` (N,) is true."""
+        return dataclasses.replace(
+            self,
+            features=self.features[mask],
+            shapes=self.shapes[mask],
+            run=self.run[mask],
+            experiment=self.experiment[mask],
+            split=self.split[mask],
+            frame=self.frame[mask],
+            t=self.t[mask],
+        )
+
+    def fbg_processor(self) -> dict[str, Any] | None:
+        """The FbgProcessor dict stored under ``gtkit.fbg_processor``, or None."""
+        raw = self.metadata.get("gtkit.fbg_processor")
+        if raw is None:
+            return None
+        try:
+            return json.loads(raw)
+        except json.JSONDecodeError as exc:
+            raise InputError(f"{self.source}: metadata gtkit.fbg_processor is not JSON") from exc
+
+
+def load_table(table: Any) -> TableData:
+    """Read a training table (``pyarrow.Table`` or path to Parquet) into :class:`TableData`.
+
+    Raises :class:`InputError` naming the file when columns are missing or malformed.
+    """
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    if isinstance(table, TableData):
+        return table
+    source = "<table>"
+    if isinstance(table, (str, os.PathLike)):
+        source = str(table)
+        try:
+            table = pq.read_table(source)
+        except FileNotFoundError as exc:
+            raise InputError(f"{source}: training table not found") from exc
+        except (OSError, pa.ArrowInvalid) as exc:
+            raise InputError(f"{source}: not a readable Parquet file ({exc})") from exc
+    if not isinstance(table, pa.Table):
+        raise InputError(f"{source}: expected a pyarrow.Table or a Parquet path")
+    feats = feature_columns(table)
+    targs = target_columns(table)
+    missing = [
+        c for c in ("run", "experiment", "split", "frame", "t") if c not in table.column_names
+    ]
+    if missing:
+        raise InputError(f"{source}: training table lacks column(s) {missing}")
+    if not feats:
+        raise InputError(f"{source}: training table has no dl_ch*_p* feature columns")
+    n_x = sum(1 for c in targs if c.startswith("x_"))
+    if n_x == 0 or len(targs) != 2 * n_x:
+        raise InputError(f"{source}: training table needs matching x_k/y_k marker columns")
+    expected = [f"x_{k}" for k in range(1, n_x + 1)] + [f"y_{k}" for k in range(1, n_x + 1)]
+    if targs != expected:
+        raise InputError(f"{source}: marker columns must be x_1..x_{n_x}, y_1..y_{n_x}")
+    if table.num_rows == 0:
+        raise InputError(f"{source}: training table is empty")
+
+    def num(cols: list[str]) -> np.ndarray:
+        return np.column_stack(
+            [table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in cols]
+        )
+
+    def text(col: str) -> np.ndarray:
+        return np.asarray(table.column(col).to_pylist(), dtype=object).astype(str)
+
+    xy = num(targs)
+    meta = {k.decode(): v.decode() for k, v in (table.schema.metadata or {}).items()}
+    return TableData(
+        features=num(feats),
+        shapes=np.stack([xy[:, :n_x], xy[:, n_x:]], axis=-1),
+        run=text("run"),
+        experiment=text("experiment"),
+        split=text("split"),
+        frame=text("frame"),
+        t=table.column("t").to_numpy(zero_copy_only=False).astype(np.float64),
+        feature_names=feats,
+        metadata=meta,
+        source=source,
+    )
+
+
+def holdout_groups(data: TableData, config: TrainConfig) -> tuple[np.ndarray, str]:
+    """Assign every row to a hold-out group; returns ``(group id (N,) int, unit name)``.
+
+    Groups are whole runs or contiguous ``block_s`` blocks of one run (see
+    :class:`TrainConfig`); ids are numbered in sorted (run, block) order so they are stable.
+    """
+    runs = np.unique(data.run)
+    unit = config.holdout_unit
+    if unit == "auto":
+        unit = "run" if len(runs) >= config.min_runs_for_run_split else "block"
+    if unit == "run":
+        _, gid = np.unique(data.run, return_inverse=True)
+        return gid.astype(np.int64), "run"
+    keys = np.empty(len(data.t), dtype=object)
+    for r in runs:
+        m = data.run == r
+        block = np.floor((data.t[m] - data.t[m].min()) / config.block_s).astype(np.int64)
+        keys[m] = [f"{r}\x00{b:09d}" for b in block]
+    _, gid = np.unique(keys.astype(str), return_inverse=True)
+    return gid.astype(np.int64), f"block:{config.block_s:g}s"
+
+
+def split_roles(data: TableData, config: TrainConfig) -> tuple[np.ndarray, dict[str, Any]]:
+    """Split the ``train`` rows into fit / val / calib by whole groups (seeded).
+
+    Returns ``(role (N,) str array with "fit"|"val"|"calib"|"" (not a train row), info)``.
+    Raises :class:`ConfigError` when there are too few groups to hold any out.
+    """
+    is_train = data.split == "train"
+    if not is_train.any():
+        raise InputError(f"{data.source}: no rows with split == 'train'")
+    train = data.subset(is_train)
+    gid, unit = holdout_groups(train, config)
+    n_groups = int(gid.max()) + 1
+    if n_groups < 3:
+        raise ConfigError(
+            f"{data.source}: only {n_groups} hold-out group(s) ({unit}) in the training rows; "
+            "need >= 3 (lower block_s or use holdout_unit='block')"
+        )
+    rng = np.random.default_rng(config.seed)
+    order = rng.permutation(n_groups)
+    sizes = np.bincount(gid, minlength=n_groups)
+    n = len(gid)
+    role_of_group = np.full(n_groups, "fit", dtype=object)
+    pos = 0
+    for name, frac in (("val", config.val_fraction), ("calib", config.calib_fraction)):
+        goal, acc = frac * n, 0
+        # whole groups until the next one would overshoot the goal by more than half its size;
+        # at least one group per role and at least one left over for fitting
+        while pos < n_groups - 1:
+            size = sizes[order[pos]]
+            if acc > 0 and acc + size / 2 > goal:
+                break
+            role_of_group[order[pos]] = name
+            acc += size
+            pos += 1
+    role_train = role_of_group[gid].astype(str)
+    if not (role_train == "fit").any():
+        raise ConfigError(f"{data.source}: no training rows left to fit after the hold-out")
+    role = np.full(len(data.t), "", dtype=object)
+    role[is_train] = role_train
+    info = {
+        "unit": unit,
+        "n_groups": n_groups,
+        "rows": {r: int((role_train == r).sum()) for r in ("fit", "val", "calib")},
+    }
+    return role.astype(str), info
+
+
+# --------------------------------------------------------------------------------------------
+# the network
+
+
+def _build_mlp(n_in: int, hidden: tuple[int, ...], n_out: int, dropout: float) -> Any:
+    import torch.nn as nn
+
+    layers: list[Any] = []
+    width = n_in
+    for h in hidden:
+        layers += [nn.Linear(width, int(h)), nn.ReLU(), nn.Dropout(dropout)]
+        width = int(h)
+    layers.append(nn.Linear(width, n_out))
+    return nn.Sequential(*layers)
+
+
+def _linear_weights(net: Any) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The ``(W (out, in), b (out,))`` float32 pairs of the network's Linear layers, in order."""
+    import torch.nn as nn
+
+    return [
+        (
+            m.weight.detach().cpu().numpy().astype(np.float32),
+            m.bias.detach().cpu().numpy().astype(np.float32),
+        )
+        for m in net
+        if isinstance(m, nn.Linear)
+    ]
+
+
+def mc_forward_torch(
+    weights: list[tuple[Any, Any]], x: Any, k: int, p: float, generator: Any, chunk: int = 64
+) -> tuple[Any, Any]:
+    """Monte-Carlo dropout through a ReLU MLP in torch, all K passes in one batched call.
+
+    The first layer's pre-activation does not depend on the dropout masks (dropout acts on its
+    output), so it is computed once per sample and only expanded to the K passes afterwards.
+
+    Args:
+        weights: ``[(W (out, in), b (out,))]`` float32 tensors, the last pair the output layer.
+        x: ``(N, F)`` float32 tensor, normalised inputs.
+        k: number of passes K.
+        p: dropout probability; kept units are scaled by ``1 / (1 - p)`` (inverted dropout).
+        generator: a ``torch.Generator`` for the masks.
+        chunk: samples per batched call (bounds memory at ``chunk * K * width`` floats).
+
+    Returns:
+        ``(mean (N, O), std (N, O))`` float32 tensors, std with the 1/K normalisation (Eq. 4).
+    """
+    import torch
+
+    keep = 1.0 - p
+    means, stds = [], []
+    with torch.inference_mode():
+        for i0 in range(0, x.shape[0], chunk):
+            xb = x[i0 : i0 + chunk]
+            nb = xb.shape[0]
+            w0, b0 = weights[0]
+            h = torch.relu(torch.addmm(b0, xb, w0.T))  # (nb, H1), shared by all passes
+            h = h.unsqueeze(1).expand(nb, k, h.shape[1]).reshape(nb * k, -1)
+            for w, b in weights[1:]:
+                if p > 0:
+                    mask = torch.empty_like(h).bernoulli_(keep, generator=generator)
+                    h = h * mask * (1.0 / keep)
+                h = torch.addmm(b, h, w.T)
+                if w is not weights[-1][0]:
+                    h = torch.relu(h)
+            y = h.reshape(nb, k, -1)
+            means.append(y.mean(1))
+            stds.append(y.std(1, correction=0))
+    return torch.cat(means), torch.cat(stds)
+
+
+def _rust_kernel() -> Any:
+    """The compiled MC-dropout kernel class ``gtkit._gtkit.McDropoutMlp``, or None if absent."""
+    try:
+        from . import _gtkit
+    except ImportError:
+        return None
+    return getattr(_gtkit, "McDropoutMlp", None)
+
+
+class ShapeEstimator:
+    """A trained shape network with its normalisation, uncertainty calibration and metadata.
+
+    Use :func:`train` to make one and :meth:`load` to read one. :meth:`predict` maps
+    mode-corrected FBG shifts ``(N, F)`` nm to marker positions ``(N, M, 2)`` mm (marker 1 at
+    the origin; M = 30 for DSE, 1 for TPE) and their per-coordinate MC-dropout sigma in mm.
+
+    Attributes:
+        config: the :class:`TrainConfig` it was trained with.
+        feature_names: the F input columns, in order.
+        markers: ``(M,)`` 1-based marker indices of the outputs.
+        omega: pooled split-conformal multiplier (float) over all markers; a marker is inside
+            ``u = omega * sigma`` when ``(ex/ux)^2 + (ey/uy)^2 <= 1``.
+        omega_markers: ``(M,)`` per-marker conformal multipliers; :meth:`interval` uses them
+            when ``config.interval_mode == "per_marker"`` (the default).
+        sigma_threshold_mm: warn when :meth:`sample_sigma` exceeds this (mm).
+        fbg_processor: the table's FbgProcessor dict (or None), to rebuild the live features.
+        history: training history (per-epoch losses, split info, calibration numbers).
+    """
+
+    def __init__(
+        self,
+        *,
+        config: TrainConfig,
+        state_dict: dict[str, Any],
+        feature_names: list[str],
+        markers: list[int],
+        x_min: np.ndarray,
+        x_range: np.ndarray,
+        y_offset: np.ndarray,
+        y_scale: np.ndarray,
+        omega: float = float("nan"),
+        omega_markers: Any = None,
+        sigma_threshold_mm: float = float("nan"),
+        fbg_processor: dict[str, Any] | None = None,
+        history: dict[str, Any] | None = None,
+    ) -> None:
+        import torch
+
+        self.config = config
+        self.feature_names = list(feature_names)
+        self.markers = np.asarray(markers, dtype=np.int64)
+        self.x_min = np.asarray(x_min, dtype=np.float64)
+        self.x_range = np.asarray(x_range, dtype=np.float64)
+        self.y_offset = np.asarray(y_offset, dtype=np.float64)
+        self.y_scale = np.asarray(y_scale, dtype=np.float64)
+        self.omega = float(omega)
+        self.omega_markers = (
+            np.full(len(markers), self.omega)
+            if omega_markers is None
+            else np.asarray(omega_markers, dtype=np.float64)
+        )
+        self.sigma_threshold_mm = float(sigma_threshold_mm)
+        self.fbg_processor = fbg_processor
+        self.history = history or {}
+        n_out = 2 * len(self.markers)
+        self.net = _build_mlp(len(self.feature_names), tuple(config.hidden), n_out, config.dropout)
+        self.net.load_state_dict(state_dict)
+        self.net.eval()
+        self._weights_np = _linear_weights(self.net)
+        self._weights_t = [(torch.from_numpy(w), torch.from_numpy(b)) for w, b in self._weights_np]
+        self._kernel: Any = None
+        self._calls = 0
+
+    # ---- shapes and normalisation
+
+    @property
+    def variant(self) -> str:
+        """``"dse"`` or ``"tpe"``."""
+        return self.config.variant
+
+    @property
+    def n_markers(self) -> int:
+        """Number of output markers M."""
+        return int(len(self.markers))
+
+    def _normalise(self, features: np.ndarray) -> np.ndarray:
+        return ((features - self.x_min) / self.x_range).astype(np.float32)
+
+    def _check_features(self, features: Any) -> tuple[np.ndarray, bool]:
+        f = np.asarray(features, dtype=np.float64)
+        single = f.ndim == 1
+        if single:
+            f = f[None, :]
+        if f.ndim != 2 or f.shape[1] != len(self.feature_names):
+            raise InputError(
+                f"features must be (N, {len(self.feature_names)}) or ({len(self.feature_names)},) nm, "
+                f"got shape {np.shape(features)}"
+            )
+        return f, single
+
+    def _to_shape(self, y: np.ndarray, std: bool) -> np.ndarray:
+        """Normalised network outputs ``(N, 2M)`` -> ``(N, M, 2)`` mm (x block, then y block)."""
+        y = y.astype(np.float64) * self.y_scale + (0.0 if std else self.y_offset)
+        m = self.n_markers
+        return np.stack([y[:, :m], y[:, m:]], axis=-1)
+
+    # ---- inference
+
+    def predict(
+        self,
+        features: Any,
+        k: int | None = None,
+        mc: bool = True,
+        seed: int | None = None,
+        *,
+        backend: str = "auto",
+        num_threads: int | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Estimate the shape and its MC-dropout uncertainty.
+
+        Args:
+            features: ``(N, F)`` or ``(F,)`` float nm, mode-corrected shifts in
+                :attr:`feature_names` order.
+            k: Monte-Carlo passes K (default ``config.mc_samples``, 100).
+            mc: False gives the deterministic network (dropout off) and sigma = 0.
+            seed: seeds the dropout masks; None draws a fresh, reproducible seed from the
+                estimator's own stream (config seed + call count).
+            backend: ``"rust"`` (the compiled kernel, fastest), ``"torch"`` or ``"auto"`` (rust
+                when compiled in). The two give statistically identical, not bitwise equal, draws.
+            num_threads: threads for a batch (None: 1 for a single sample, else all cores).
+
+        Returns:
+            ``(shape, sigma)``: ``(N, M, 2)`` float64 mm each (``(M, 2)`` for a single sample);
+            shape is the MC mean (Eq. 3), sigma the per-coordinate standard deviation (Eq. 4).
+        """
+        f, single = self._check_features(features)
+        xn = self._normalise(f)
+        k = int(self.config.mc_samples if k is None else k)
+        if k < 1:
+            raise ConfigError(f"k must be >= 1, got {k}")
+        if seed is None:
+            seed = (self.config.seed * 1_000_003 + self._calls) % (2**63)
+            self._calls += 1
+        if not mc or self.config.dropout == 0.0:
+            mean = self._forward_plain(xn)
+            std = np.zeros_like(mean)
+        else:
+            mean, std = self._forward_mc(xn, k, int(seed), backend, num_threads)
+        shape, sigma = self._to_shape(mean, False), self._to_shape(std, True)
+        if single:
+            return shape[0], sigma[0]
+        return shape, sigma
+
+    def _forward_plain(self, xn: np.ndarray) -> np.ndarray:
+        import torch
+
+        with torch.inference_mode():
+            return self.net(torch.from_numpy(xn)).numpy()
+
+    def _forward_mc(
+        self, xn: np.ndarray, k: int, seed: int, backend: str, num_threads: int | None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        if backend not in ("auto", "rust", "torch"):
+            raise ConfigError(f"backend must be auto|rust|torch, got {backend!r}")
+        kernel_cls = _rust_kernel() if backend in ("auto", "rust") else None
+        if backend == "rust" and kernel_cls is None:
+            raise ConfigError("backend='rust' but gtkit._gtkit has no McDropoutMlp (rebuild gtkit)")
+        if kernel_cls is not None:
+            if self._kernel is None:
+                self._kernel = kernel_cls(
+                    [w for w, _ in self._weights_np],
+                    [b for _, b in self._weights_np],
+                    float(self.config.dropout),
+                )
+            threads = num_threads if num_threads is not None else (1 if len(xn) == 1 else 0)
+            mean, std = self._kernel.run(np.ascontiguousarray(xn), k, seed, threads)
+            return np.asarray(mean), np.asarray(std)
+        import torch
+
+        gen = torch.Generator().manual_seed(seed)
+        old = torch.get_num_threads()
+        if num_threads:
+            torch.set_num_threads(num_threads)
+        try:
+            mean, std = mc_forward_torch(
+                self._weights_t, torch.from_numpy(xn), k, float(self.config.dropout), gen
+            )
+        finally:
+            torch.set_num_threads(old)
+        return mean.numpy(), std.numpy()
+
+    @staticmethod
+    def marker_sigma(sigma: np.ndarray) -> np.ndarray:
+        """Radial sigma per marker ``sqrt(sx^2 + sy^2)``: ``(..., M, 2)`` -> ``(..., M)`` mm."""
+        return np.sqrt(np.sum(np.square(sigma), axis=-1))
+
+    def sample_sigma(self, sigma: np.ndarray) -> np.ndarray:
+        """One uncertainty per sample, the largest radial marker sigma: ``(N, M, 2)`` -> ``(N,)`` mm."""
+        return self.marker_sigma(np.asarray(sigma)).max(axis=-1)
+
+    def warn(self, sigma: np.ndarray) -> np.ndarray:
+        """``(N,)`` bool: the sample's sigma is above :attr:`sigma_threshold_mm` (do not trust)."""
+        return self.sample_sigma(sigma) > self.sigma_threshold_mm
+
+    def interval(self, sigma: np.ndarray) -> np.ndarray:
+        """The conformal interval half-widths ``u = omega * sigma``, same shape as sigma
+        ``(..., M, 2)`` mm (per-marker omega unless ``interval_mode == "pooled"``)."""
+        return self.interval_omega()[:, None] * np.asarray(sigma)
+
+    def interval_omega(self) -> np.ndarray:
+        """The multiplier applied to each marker's sigma, ``(M,)``."""
+        if self.config.interval_mode == "pooled":
+            return np.full(self.n_markers, self.omega)
+        return self.omega_markers
+
+    # ---- persistence
+
+    def to_dict(self) -> dict[str, Any]:
+        """Everything :meth:`save` writes (tensors and plain Python values)."""
+        import torch
+
+        return {
+            "format": MODEL_FORMAT,
+            "version": MODEL_FORMAT_VERSION,
+            "config": self.config.to_dict(),
+            "state_dict": {k: v.detach().clone() for k, v in self.net.state_dict().items()},
+            "feature_names": list(self.feature_names),
+            "markers": [int(m) for m in self.markers],
+            "normalisation": {
+                "x_min": torch.from_numpy(self.x_min.copy()),
+                "x_range": torch.from_numpy(self.x_range.copy()),
+                "y_offset": torch.from_numpy(self.y_offset.copy()),
+                "y_scale": torch.from_numpy(self.y_scale.copy()),
+            },
+            "omega": self.omega,
+            "omega_markers": [float(v) for v in self.omega_markers],
+            "sigma_threshold_mm": self.sigma_threshold_mm,
+            "fbg_processor": json.dumps(self.fbg_processor, sort_keys=True)
+            if self.fbg_processor is not None
+            else "",
+            "history": json.dumps(self.history, sort_keys=True),
+        }
+
+    def save(self, path: str | os.PathLike[str]) -> Path:
+        """Write the model as one ``torch.save`` file (atomically); returns the path."""
+        import torch
+
+        p = Path(path)
+        # through a buffer: torch.save names the archive's root folder after the file, and the
+        # temporary name of an atomic write would make the bytes differ from run to run
+        buf = io.BytesIO()
+        torch.save(self.to_dict(), buf)
+        write_bytes_atomic(p, buf.getvalue())
+        return p
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> ShapeEstimator:
+        """Read a model written by :meth:`save`; raises :class:`InputError` naming the file."""
+        import pickle
+        import zipfile
+
+        import torch
+
+        p = Path(path)
+        if not p.is_file():
+            raise InputError(f"{p}: model file not found")
+        try:
+            d = torch.load(p, map_location="cpu", weights_only=True)
+        except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError) as exc:
+            raise InputError(f"{p}: not a gtkit model file ({exc.__class__.__name__})") from exc
+        if not isinstance(d, dict) or d.get("format") != MODEL_FORMAT:
+            raise InputError(f"{p}: not a gtkit model file (format tag missing)")
+        if d.get("version") != MODEL_FORMAT_VERSION:
+            raise InputError(f"{p}: model format version {d.get('version')} is not supported")
+        norm = d["normalisation"]
+        fbg = d.get("fbg_processor") or ""
+        return cls(
+            config=TrainConfig.from_dict(d["config"], source=str(p)),
+            state_dict=d["state_dict"],
+            feature_names=d["feature_names"],
+            markers=d["markers"],
+            x_min=norm["x_min"].numpy(),
+            x_range=norm["x_range"].numpy(),
+            y_offset=norm["y_offset"].numpy(),
+            y_scale=norm["y_scale"].numpy(),
+            omega=d["omega"],
+            omega_markers=d.get("omega_markers"),
+            sigma_threshold_mm=d["sigma_threshold_mm"],
+            fbg_processor=json.loads(fbg) if fbg else None,
+            history=json.loads(d["history"]),
+        )
+
+    def export_torchscript(self, path: str | os.PathLike[str]) -> Path:
+        """Export for deployment outside Python (TorchScript, loadable from LibTorch/C++).
+
+        The exported module's ``forward(features (N, F) float32 nm, k: int, mc: bool)`` returns
+        ``(shape (N, M, 2), sigma (N, M, 2))`` float32 mm, normalisation included; with ``mc``
+        the K passes run with dropout on (seed with ``torch.manual_seed`` in the host). Its
+        attributes ``omega``, ``omega_markers`` (list, per marker) and ``sigma_threshold_mm``
+        carry the calibration.
+        """
+        import torch
+
+        module = _ExportedEstimator(self)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", FutureWarning)
+            scripted = torch.jit.script(module)
+            p = Path(path)
+            with atomic_path(p) as tmp:
+                scripted.save(str(tmp))
+        return p
+
+
+def load_torchscript(path: str | os.PathLike[str]) -> Any:
+    """Load a module written by :meth:`ShapeEstimator.export_torchscript` (for tests/tools)."""
+    import torch
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: exported model not found")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", FutureWarning)
+        return torch.jit.load(str(p), map_location="cpu")
+
+
+def _exported_module_class() -> type:
+    import torch
+    import torch.nn as nn
+
+    class ExportedEstimator(nn.Module):
+        """TorchScript-able MC-dropout estimator (see ShapeEstimator.export_torchscript)."""
+
+        def __init__(self, est: ShapeEstimator) -> None:
+            super().__init__()
+            # a frozen copy: the deployed module never needs gradients
+            self.layers = nn.ModuleList(
+                [
+                    copy.deepcopy(m).requires_grad_(False)
+                    for m in est.net
+                    if isinstance(m, nn.Linear)
+                ]
+            )
+            self.register_buffer("x_min", torch.tensor(est.x_min, dtype=torch.float32))
+            self.register_buffer("x_range", torch.tensor(est.x_range, dtype=torch.float32))
+            self.register_buffer("y_offset", torch.tensor(est.y_offset, dtype=torch.float32))
+            self.register_buffer("y_scale", torch.tensor(est.y_scale, dtype=torch.float32))
+            self.omega = float(est.omega)
+            self.omega_markers = [float(v) for v in est.interval_omega()]
+            self.sigma_threshold_mm = float(est.sigma_threshold_mm)
+            self.p = float(est.config.dropout)
+            self.n_markers = est.n_markers
+
+        def forward(
+            self, features: torch.Tensor, k: int = 100, mc: bool = True
+        ) -> tuple[torch.Tensor, torch.Tensor]:
+            x = (features.to(torch.float32) - self.x_min) / self.x_range
+            n = x.shape[0]
+            reps = k if mc else 1
+            h = x
+            last = len(self.layers) - 1
+            for i, layer in enumerate(self.layers):
+                h = layer(h)
+                if i == 0:
+                    h = h.unsqueeze(1).expand(n, reps, h.shape[1]).reshape(n * reps, h.shape[1])
+                if i < last:
+                    h = torch.nn.functional.dropout(torch.relu(h), self.p, mc)
+            y = h.reshape(n, reps, -1)
+            mean = y.mean(1) * self.y_scale + self.y_offset
+            std = y.std(1, correction=0) * self.y_scale
+            m = self.n_markers
+            shape = torch.stack([mean[:, :m], mean[:, m:]], dim=-1)
+            sigma = torch.stack([std[:, :m], std[:, m:]], dim=-1)
+            return shape, sigma
+
+    return ExportedEstimator
+
+
+def _ExportedEstimator(est: ShapeEstimator) -> Any:  # noqa: N802 - reads as a class at call sites
+    return _exported_module_class()(est)
+
+
+# --------------------------------------------------------------------------------------------
+# training
+
+
+def _target_normalisation(y: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """Offset and scale ``(2M,)`` so that ``(y - offset) / scale`` is O(1)."""
+    lo, hi = y.min(axis=0), y.max(axis=0)
+    mid, half = (lo + hi) / 2.0, (hi - lo) / 2.0
+    if mode == "none":
+        return np.zeros_like(mid), np.ones_like(mid)
+    if mode == "global":
+        s = max(float(half.max()), _RANGE_FLOOR)
+        return mid, np.full_like(mid, s)
+    return mid, np.where(half > _RANGE_FLOOR, half, 1.0)
+
+
+def conformal_quantile(scores: np.ndarray, coverage: float) -> float:
+    """Split-conformal quantile: the ``ceil((n + 1) coverage) / n`` empirical quantile.
+
+    With n exchangeable calibration scores this bounds the miss rate of a new score at
+    ``1 - coverage`` (Lei et al. 2018, Lemma 1). ``scores``: any shape, finite values used.
+    """
+    s = np.sort(np.asarray(scores, dtype=np.float64).ravel())
+    s = s[np.isfinite(s)]
+    n = len(s)
+    if n == 0:
+        return float("nan")
+    rank = math.ceil((n + 1) * coverage)
+    return float(s[min(rank, n) - 1])
+
+
+def conformal_scores(err: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """Nonconformity per marker: the elliptical radius ``sqrt((ex/sx)^2 + (ey/sy)^2)``.
+
+    ``err``, ``sigma``: ``(N, M, 2)`` mm (error = estimate - truth). Returns ``(N, M)``; a marker
+    is inside the interval ``u = omega * sigma`` exactly when its score is <= omega.
+    """
+    s = np.maximum(np.asarray(sigma, dtype=np.float64), 1e-12)
+    return np.sqrt(np.sum(np.square(np.asarray(err) / s), axis=-1))
+
+
+def _rows_with_bad_values(data: TableData) -> np.ndarray:
+    return ~(np.isfinite(data.features).all(axis=1) & np.isfinite(data.shapes).all(axis=(1, 2)))
+
+
+def train(
+    table: Any,
+    config: TrainConfig = TrainConfig(),
+    *,
+    out: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> ShapeEstimator:
+    """Train the shape network on the ``train`` rows of a training table.
+
+    Args:
+        table: a ``pyarrow.Table`` in the training-table schema (docs/formats.md) or its path.
+        config: the recipe (:class:`TrainConfig`).
+        out: if given, the model is saved there.
+        progress: show a tqdm bar over epochs (stderr).
+
+    Returns:
+        The trained :class:`ShapeEstimator` (best validation epoch), with omega and the sigma
+        threshold calibrated on the held-out calibration groups.
+    """
+    import torch
+    from tqdm import tqdm
+
+    data = load_table(table)
+    bad = _rows_with_bad_values(data)
+    dropped = {"non_finite_values": int(bad[data.split == "train"].sum())}
+    data = data.subset(~bad)
+    role, split_info = split_roles(data, config)
+    m_all = data.n_markers
+    markers = list(range(1, m_all + 1)) if config.variant == "dse" else [m_all]
+    idx = np.asarray(markers) - 1
+
+    def targets(d: TableData, mask: np.ndarray) -> np.ndarray:
+        s = d.shapes[mask][:, idx, :]
+        return np.concatenate([s[..., 0], s[..., 1]], axis=1)  # x block, y block
+
+    fit, val, cal = (role == "fit"), (role == "val"), (role == "calib")
+    x_fit = data.features[fit]
+    x_min = x_fit.min(axis=0)
+    x_range = x_fit.max(axis=0) - x_min
+    x_range = np.where(x_range > _RANGE_FLOOR, x_range, 1.0)
+    y_fit = targets(data, fit)
+    y_offset, y_scale = _target_normalisation(y_fit, config.target_norm)
+
+    def tens(x: np.ndarray) -> Any:
+        return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+
+    xf = tens((x_fit - x_min) / x_range)
+    yf = tens((y_fit - y_offset) / y_scale)
+    xv = tens((data.features[val] - x_min) / x_range)
+    yv = tens((targets(data, val) - y_offset) / y_scale)
+
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(config.num_threads)
+    torch.manual_seed(config.seed)
+    gen = torch.Generator().manual_seed(config.seed)
+    net = _build_mlp(xf.shape[1], tuple(config.hidden), yf.shape[1], config.dropout)
+    opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    sched = (
+        torch.optim.lr_scheduler.ReduceLROnPlateau(
+            opt, factor=0.5, patience=config.lr_patience, min_lr=config.min_lr
+        )
+        if config.lr_patience > 0
+        else None
+    )
+    loss_fn = torch.nn.MSELoss()
+    best_val, best_epoch, best_state = float("inf"), -1, None
+    hist: dict[str, list[float]] = {"train_loss": [], "val_loss": [], "val_rmse_mm": [], "lr": []}
+    n_fit = xf.shape[0]
+    bar = tqdm(
+        range(config.max_epochs),
+        desc=f"train {config.variant}",
+        unit="epoch",
+        file=sys.stderr,
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    try:
+        for epoch in bar:
+            net.train()
+            perm = torch.randperm(n_fit, generator=gen)
+            total = 0.0
+            for i0 in range(0, n_fit, config.batch_size):
+                b = perm[i0 : i0 + config.batch_size]
+                opt.zero_grad(set_to_none=True)
+                loss = loss_fn(net(xf[b]), yf[b])
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * len(b)
+            net.eval()
+            with torch.inference_mode():
+                err = net(xv) - yv
+                vloss = float(torch.mean(err**2))
+            scale = torch.from_numpy(y_scale.astype(np.float32))
+            vrmse = float(torch.sqrt(torch.mean((err * scale) ** 2)))
+            hist["train_loss"].append(total / n_fit)
+            hist["val_loss"].append(vloss)
+            hist["val_rmse_mm"].append(vrmse)
+            hist["lr"].append(opt.param_groups[0]["lr"])
+            if sched is not None:
+                sched.step(vloss)
+            # relative improvement threshold: float noise must not reset the patience counter
+            if vloss < best_val * (1.0 - 1e-4):
+                best_val, best_epoch = vloss, epoch
+                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+            bar.set_postfix(loss=f"{total / n_fit:.2e}", val_mm=f"{vrmse:.4f}", best=best_epoch)
+            if epoch - best_epoch >= config.patience:
+                break
+    finally:
+        bar.close()
+        torch.set_num_threads(old_threads)
+    assert best_state is not None
+    history: dict[str, Any] = {
+        **hist,
+        "best_epoch": best_epoch,
+        "epochs_run": len(hist["train_loss"]),
+        "best_val_loss": best_val,
+        "split": split_info,
+        "dropped_rows": dropped,
+        "table": data.source,
+    }
+    est = ShapeEstimator(
+        config=config,
+        state_dict=best_state,
+        feature_names=data.feature_names,
+        markers=markers,
+        x_min=x_min,
+        x_range=x_range,
+        y_offset=y_offset,
+        y_scale=y_scale,
+        fbg_processor=data.fbg_processor(),
+        history=history,
+    )
+    calibrate(est, data.features[cal], data.shapes[cal][:, idx, :])
+    if out is not None:
+        est.save(out)
+    return est
+
+
+def calibrate(est: ShapeEstimator, features: np.ndarray, shapes: np.ndarray) -> dict[str, float]:
+    """Set ``est.omega``, ``est.omega_markers`` and ``est.sigma_threshold_mm`` from held-out
+    calibration samples (split conformal).
+
+    Args:
+        est: the estimator (modified in place).
+        features: ``(N, F)`` nm, calibration inputs.
+        shapes: ``(N, M, 2)`` mm, their true marker positions (the estimator's markers).
+
+    Returns:
+        The calibration numbers (also stored in ``est.history["calibration"]``).
+    """
+    cfg = est.config
+    if len(features) == 0:
+        raise ConfigError("calibration split is empty: raise calib_fraction")
+    mean, sigma = est.predict(features, k=cfg.mc_samples, seed=cfg.seed + 1)
+    scores = conformal_scores(mean - shapes, sigma)
+    est.omega = conformal_quantile(scores, cfg.coverage)
+    est.omega_markers = np.array(
+        [conformal_quantile(scores[:, m], cfg.coverage) for m in range(scores.shape[1])]
+    )
+    est.sigma_threshold_mm = float(np.quantile(est.sample_sigma(sigma), cfg.sigma_quantile))
+    info = {
+        "n_samples": int(len(features)),
+        "omega": est.omega,
+        "sigma_threshold_mm": est.sigma_threshold_mm,
+        "coverage_target": cfg.coverage,
+        "coverage_calib": float(np.mean(scores <= est.interval_omega()[None, :])),
+        "coverage_calib_pooled": float(np.mean(scores <= est.omega)),
+        "omega_markers": [float(v) for v in est.omega_markers],
+        "median_error_mm": float(np.median(np.linalg.norm(mean - shapes, axis=-1))),
+    }
+    est.history["calibration"] = info
+    return info
+
+
+# --------------------------------------------------------------------------------------------
+# a synthetic table, for tests and benchmarks
+
+
+SYNTHETIC_EXPERIMENTS = (
+    "freespace",
+    "base_left",
+    "base_right",
+    "centre_left",
+    "centre_right",
+    "tip_left",
+    "tip_right",
+)
+
+
+def make_synthetic_table(
+    *,
+    n_markers: int = 30,
+    runs_per_experiment: int = 2,
+    bends_per_run: int = 2,
+    bend_s: float = 12.0,
+    fps: float = 15.0,
+    noise_nm: float = 0.002,
+    ood: tuple[str, ...] = ("base_left", "centre_left"),
+    test_runs: int = 1,
+    seed: int = 0,
+) -> Any:
+    """A small training table in the contract schema, from a known planar bending model.
+
+    Each bend sweeps a latent tip angle 0 -> theta_max -> 0 (a raised cosine); the curvature
+    along the 35 mm CDM is uniform in free space and reshaped near the obstacle for the other
+    experiments (a Gaussian bump whose place and sign depend on the placement). Markers sit every
+    1.2 mm from s = 0.6 mm, relative to marker 1; the four gratings of fibre 1 read
+    ``delta * kappa`` (delta = 0.1 mm, 1545 nm, gauge 0.796) at s = 4, 12, 20, 28 mm, fibre 2
+    the negative (mode-corrected antisymmetry), plus white noise ``noise_nm``.
+
+    Per experiment the last ``test_runs`` runs are ``test``; all runs of the ``ood`` placements
+    are ``ood`` (never trained on). Returns a ``pyarrow.Table`` (rows: frames, 15 Hz).
+    """
+    import pyarrow as pa
+
+    rng = np.random.default_rng(seed)
+    length, s_dense = 35.0, np.linspace(0.0, 35.0, 701)
+    s_mark = 0.6 + 1.2 * np.arange(n_markers)
+    s_grat = np.array([4.0, 12.0, 20.0, 28.0])
+    bump = {"base": 6.0, "centre": 17.0, "tip": 30.0}
+    cols: dict[str, list[Any]] = {c: [] for c in ("run", "experiment", "split", "frame", "t")}
+    feats: list[np.ndarray] = []
+    shapes: list[np.ndarray] = []
+    for exp in SYNTHETIC_EXPERIMENTS:
+        for r in range(runs_per_experiment):
+            run = f"{exp}_{r + 1:02d}"
+            split = (
+                "ood"
+                if exp in ood
+                else ("test" if r >= runs_per_experiment - test_runs else "train")
+            )
+            n = int(bends_per_run * bend_s * fps)
+            t = np.arange(n) / fps
+            phase = (t % bend_s) / bend_s
+            theta_max = np.deg2rad(rng.uniform(60.0, 85.0, bends_per_run))[
+                (t // bend_s).astype(int)
+            ]
+            theta = theta_max * 0.5 * (1 - np.cos(2 * np.pi * phase))
+            if exp == "freespace":
+                shape_k = np.ones_like(s_dense)
+            else:
+                place, side = exp.split("_")
+                sign = -1.0 if side == "left" else 1.0
+                shape_k = 1.0 + 0.8 * sign * np.exp(-0.5 * ((s_dense - bump[place]) / 4.0) ** 2)
+            shape_k = shape_k / np.trapezoid(shape_k, s_dense) * length
+            kappa = theta[:, None] / length * shape_k[None, :]  # (n, S) 1/mm
+            ds = np.diff(s_dense)
+            phi = np.concatenate(
+                [np.zeros((n, 1)), np.cumsum(0.5 * (kappa[:, 1:] + kappa[:, :-1]) * ds, 1)], 1
+            )
+            xd = np.concatenate([np.zeros((n, 1)), np.cumsum(np.sin(phi[:, 1:]) * ds, 1)], 1)
+            yd = np.concatenate([np.zeros((n, 1)), np.cumsum(np.cos(phi[:, 1:]) * ds, 1)], 1)
+            xm = np.stack([np.interp(s_mark, s_dense, row) for row in xd])
+            ym = np.stack([np.interp(s_mark, s_dense, row) for row in yd])
+            shapes.append(np.stack([xm - xm[:, :1], ym - ym[:, :1]], axis=-1))
+            k_g = np.stack([np.interp(s_grat, s_dense, row) for row in kappa])
+            f1 = 1545.0 * 0.796 * 0.1 * k_g
+            feats.append(np.concatenate([f1, -f1], axis=1) + rng.normal(0.0, noise_nm, (n, 8)))
+            cols["run"] += [run] * n
+            cols["experiment"] += [exp] * n
+            cols["split"] += [split] * n
+            cols["frame"] += [f"{i:06d}" for i in range(n)]
+            cols["t"] += list(t)
+    f = np.concatenate(feats)
+    sh = np.concatenate(shapes)
+    nrow = len(f)
+    arrays: dict[str, Any] = {
+        "run": pa.array(cols["run"], pa.string()),
+        "experiment": pa.array(cols["experiment"], pa.string()),
+        "split": pa.array(cols["split"], pa.string()),
+        "frame": pa.array(cols["frame"], pa.string()),
+        "t": pa.array(np.asarray(cols["t"], dtype=np.float64)),
+        "dt_fbg": pa.array(np.zeros(nrow)),
+    }
+    for i, name in enumerate([f"dl_ch{c}_p{g}" for c in (1, 2) for g in range(1, 5)]):
+        arrays[name] = pa.array(f[:, i])
+    for k in range(n_markers):
+        arrays[f"x_{k + 1}"] = pa.array(sh[:, k, 0])
+    for k in range(n_markers):
+        arrays[f"y_{k + 1}"] = pa.array(sh[:, k, 1])
+    arrays["n_substituted"] = pa.array(np.zeros(nrow, dtype=np.int32))
+    arrays["substituted_marker"] = pa.array(np.zeros(nrow, dtype=np.int32))
+    meta = {
+        "gtkit.fbg_processor": json.dumps({"synthetic": True, "fibres": 2, "gratings": 4}),
+        "gtkit.dataset_config": json.dumps({"synthetic": True, "seed": seed}),
+    }
+    return pa.table(arrays).replace_schema_metadata(meta)

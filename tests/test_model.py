@@ -1,0 +1,277 @@
+"""Specifications of the shape network, its MC-dropout uncertainty, export and the baselines."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from gtkit.baselines import (
+    RegressionBaseline,
+    baselines_path,
+    fit_baselines,
+    load_baselines,
+    save_baselines,
+)
+from gtkit.errors import ConfigError, InputError
+from gtkit.model import (
+    ShapeEstimator,
+    TrainConfig,
+    _rust_kernel,
+    conformal_quantile,
+    feature_columns,
+    load_table,
+    load_torchscript,
+    make_synthetic_table,
+    split_roles,
+    target_columns,
+    train,
+)
+
+# small and fast: a narrow net, few epochs; the behaviours under test do not need the paper size
+FAST = TrainConfig(
+    hidden=(64, 32),
+    max_epochs=12,
+    patience=50,
+    batch_size=128,
+    block_s=6.0,
+    mc_samples=30,
+    num_threads=1,
+)
+
+
+@pytest.fixture(scope="module")
+def table():
+    return make_synthetic_table(runs_per_experiment=2, bends_per_run=2, bend_s=8.0, seed=1)
+
+
+@pytest.fixture(scope="module")
+def est(table):
+    return train(table, FAST, progress=False)
+
+
+def test_table_columns_follow_the_contract(table):
+    assert feature_columns(table) == [f"dl_ch{c}_p{g}" for c in (1, 2) for g in range(1, 5)]
+    assert target_columns(table) == [f"x_{k}" for k in range(1, 31)] + [
+        f"y_{k}" for k in range(1, 31)
+    ]
+    d = load_table(table)
+    assert d.shapes.shape == (table.num_rows, 30, 2)
+    np.testing.assert_array_equal(d.shapes[:, 0, :], 0.0)  # marker 1 is the origin
+    try:  # the dataset builder's helpers, where present, must agree with ours
+        from gtkit import dataset
+    except ImportError:
+        return
+    assert dataset.feature_columns(table) == feature_columns(table)
+    assert dataset.target_columns(table) == target_columns(table)
+
+
+def test_training_reduces_the_loss(est):
+    h = est.history
+    assert h["epochs_run"] == FAST.max_epochs
+    # the first epoch starts from random weights; a working optimiser cuts the loss many-fold
+    assert h["train_loss"][-1] < 0.2 * h["train_loss"][0]
+    assert min(h["val_loss"]) < 0.2 * h["val_loss"][0]
+    assert h["val_loss"][h["best_epoch"]] == min(h["val_loss"])
+
+
+def test_holdout_takes_whole_blocks_of_train_rows_only(table):
+    d = load_table(table)
+    role, info = split_roles(d, FAST)
+    assert set(role[d.split != "train"]) == {""}
+    assert set(role[d.split == "train"]) == {"fit", "val", "calib"}
+    # a 6 s block is never shared between roles: no near-duplicate frames leak across
+    for run in np.unique(d.run[d.split == "train"]):
+        m = d.run == run
+        block = np.floor((d.t[m] - d.t[m].min()) / FAST.block_s)
+        for b in np.unique(block):
+            assert len(set(role[m][block == b])) == 1
+    assert abs(info["rows"]["val"] / (d.split == "train").sum() - FAST.val_fraction) < 0.1
+
+
+def test_too_few_groups_is_a_config_error(table):
+    import pyarrow.compute as pc
+
+    one_run = table.filter(pc.equal(table["experiment"], "freespace"))  # one train run
+    with pytest.raises(ConfigError, match=r"only 1 hold-out group\(s\) \(run\)"):
+        train(one_run, FAST.replace(holdout_unit="run"), progress=False)
+
+
+def test_save_load_round_trip_gives_identical_predictions(est, tmp_path, table):
+    path = est.save(tmp_path / "m.pt")
+    back = ShapeEstimator.load(path)
+    x = load_table(table).features[:50]
+    for mc in (False, True):
+        a = est.predict(x, k=20, mc=mc, seed=3, backend="torch")
+        b = back.predict(x, k=20, mc=mc, seed=3, backend="torch")
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
+    assert back.omega == est.omega and back.sigma_threshold_mm == est.sigma_threshold_mm
+    assert back.history == est.history and back.config == est.config
+    assert back.fbg_processor == {"synthetic": True, "fibres": 2, "gratings": 4}
+
+
+def test_same_seed_gives_byte_identical_model_files(table, tmp_path):
+    cfg = FAST.replace(max_epochs=2)
+    a = train(table, cfg, out=tmp_path / "a.pt", progress=False)
+    train(table, cfg, out=tmp_path / "b.pt", progress=False)
+    assert (tmp_path / "a.pt").read_bytes() == (tmp_path / "b.pt").read_bytes()
+    assert a.history["epochs_run"] == 2
+
+
+def test_single_sample_and_batch_shapes(est, table):
+    x = load_table(table).features[:4]
+    s, g = est.predict(x[0], k=10, seed=0)
+    assert s.shape == (30, 2) and g.shape == (30, 2)
+    s, g = est.predict(x, k=10, seed=0)
+    assert s.shape == (4, 30, 2) and g.shape == (4, 30, 2)
+    with pytest.raises(InputError, match=r"features must be \(N, 8\)"):
+        est.predict(np.zeros((2, 7)))
+
+
+def test_sigma_is_zero_without_dropout_and_grows_far_outside_training(est, table):
+    d = load_table(table)
+    x = d.features[d.split == "train"][::7]
+    _, g_off = est.predict(x, mc=False)
+    np.testing.assert_array_equal(g_off, 0.0)
+    _, g_in = est.predict(x, k=50, seed=1)
+    far = x * 6.0  # shifts six times the largest trained bend
+    _, g_far = est.predict(far, k=50, seed=1)
+    assert np.median(est.sample_sigma(g_far)) > 3 * np.median(est.sample_sigma(g_in))
+
+
+def test_conformal_omega_covers_the_stated_fraction_of_calibration_markers(est):
+    cal = est.history["calibration"]
+    assert cal["coverage_target"] == 0.95
+    # the conformal quantile is the ceil((n + 1) 0.95)-th of n scores, so without ties exactly
+    # that many of them are inside; per marker n is the number of calibration samples,
+    # pooled it is n * M
+    n = cal["n_samples"]
+    assert cal["coverage_calib"] == pytest.approx(math.ceil((n + 1) * 0.95) / n)
+    assert cal["coverage_calib_pooled"] == pytest.approx(math.ceil((30 * n + 1) * 0.95) / (30 * n))
+    assert est.omega > 0 and est.sigma_threshold_mm > 0
+    assert est.omega_markers.shape == (30,) and (est.omega_markers > 0).all()
+    assert est.interval(np.ones((2, 30, 2))).shape == (2, 30, 2)
+
+
+def test_conformal_quantile_is_the_finite_sample_rank():
+    s = np.arange(1, 20, dtype=float)  # n = 19: rank ceil(20 * 0.9) = 18
+    assert conformal_quantile(s, 0.9) == 18.0
+    assert conformal_quantile(s, 0.99) == 19.0
+
+
+@pytest.mark.skipif(_rust_kernel() is None, reason="gtkit._gtkit built without McDropoutMlp")
+def test_rust_kernel_matches_torch_statistically(est, table):
+    d = load_table(table)
+    x = d.features[d.split == "test"][::40]
+    k = 400
+    m_r, s_r = est.predict(x, k=k, seed=5, backend="rust")
+    m_t, s_t = est.predict(x, k=k, seed=5, backend="torch")
+    # mean: difference of two independent K-sample means has sd sigma * sqrt(2 / K)
+    se = np.maximum(s_t, 1e-6) * np.sqrt(2.0 / k)
+    assert np.mean(np.abs(m_r - m_t) / se) < 1.2  # E|z| = 0.8 for a standard normal
+    # sigma: relative standard error of a sample sd is about 1 / sqrt(2K); pooled over outputs
+    rel = s_r[..., :][s_t > 1e-3] / s_t[s_t > 1e-3]
+    assert abs(np.mean(rel) - 1.0) < 0.02
+    m0, _ = est.predict(x, mc=False)
+    m_r0, s_r0 = est.predict(x, k=1, seed=0, backend="rust")  # noqa: F841 - one pass runs
+    m1, s1 = est.predict(x, k=k, seed=5, backend="rust", num_threads=2)
+    np.testing.assert_array_equal(m1, m_r)  # threading does not change the draws
+    np.testing.assert_array_equal(s1, s_r)
+    assert m0.shape == m_r.shape
+
+
+def test_torchscript_export_matches_torch(est, table, tmp_path):
+    import torch
+
+    mod = load_torchscript(est.export_torchscript(tmp_path / "m.ts"))
+    d = load_table(table)
+    x = d.features[d.split == "test"][::30]
+    s_ts, g_ts = mod(torch.from_numpy(x.astype(np.float32)), 1, False)
+    s_py, _ = est.predict(x, mc=False)
+    np.testing.assert_allclose(s_ts.numpy(), s_py, atol=1e-5)  # mm
+    np.testing.assert_array_equal(g_ts.numpy(), 0.0)
+    k = 400
+    torch.manual_seed(0)
+    s_ts, g_ts = mod(torch.from_numpy(x.astype(np.float32)), k, True)
+    s_py, g_py = est.predict(x, k=k, seed=0, backend="torch")
+    se = np.maximum(g_py, 1e-6) * np.sqrt(2.0 / k)
+    assert np.mean(np.abs(s_ts.numpy() - s_py) / se) < 1.2
+    ok = g_py > 1e-3
+    assert abs(np.mean(g_ts.numpy()[ok] / g_py[ok]) - 1.0) < 0.02
+    assert mod.omega == pytest.approx(est.omega)
+
+
+def test_tpe_variant_predicts_the_tip_only(table):
+    tpe = train(table, FAST.replace(variant="tpe", max_epochs=3), progress=False)
+    s, g = tpe.predict(load_table(table).features[:3], k=5, seed=0)
+    assert s.shape == (3, 1, 2) and g.shape == (3, 1, 2)
+    assert list(tpe.markers) == [30]
+
+
+def test_config_from_toml_overrides_and_rejects_unknown_keys(tmp_path):
+    p = tmp_path / "train.toml"
+    p.write_text("[train]\nvariant = 'tpe'\nhidden = [128, 64]\nlr = 1\n")
+    cfg = TrainConfig.from_file(p)
+    assert cfg.variant == "tpe" and cfg.hidden == (128, 64) and cfg.lr == 1.0
+    p.write_text("learning_rate = 0.1\n")
+    with pytest.raises(ConfigError, match=r"train.toml: unknown key\(s\) \['learning_rate'\]"):
+        TrainConfig.from_file(p)
+
+
+def test_loading_a_non_model_file_names_it(tmp_path):
+    p = tmp_path / "junk.pt"
+    p.write_bytes(b"not a model")
+    with pytest.raises(InputError, match="junk.pt: not a gtkit model file"):
+        ShapeEstimator.load(p)
+
+
+# ---- baselines
+
+
+def _antisymmetric_features(n: int, seed: int) -> np.ndarray:
+    rng = np.random.default_rng(seed)
+    f1 = rng.uniform(-1.0, 2.0, (n, 4))
+    return np.concatenate([f1, -f1], axis=1)  # fibre 2 = -fibre 1: rank 4 of 8
+
+
+def test_linear_baseline_recovers_an_exact_linear_relation_despite_rank_deficiency():
+    x = _antisymmetric_features(300, 0)
+    rng = np.random.default_rng(1)
+    a, b = rng.normal(size=(8, 6)), rng.normal(size=6)
+    y = (x @ a + b).reshape(-1, 3, 2)
+    model = RegressionBaseline.fit("linear", x, y)
+    xt = _antisymmetric_features(50, 2)
+    s, g = model.predict(xt)
+    np.testing.assert_allclose(s, (xt @ a + b).reshape(-1, 3, 2), atol=1e-5)
+    np.testing.assert_array_equal(g, 0.0)
+
+
+def test_poly_baseline_recovers_an_exact_quadratic_relation():
+    x = _antisymmetric_features(500, 3)
+    y = np.stack(
+        [3 * x[:, 0] ** 2 - x[:, 1] * x[:, 2] + 0.5, x[:, 3] - 2 * x[:, 0] * x[:, 3]], axis=1
+    )
+    model = RegressionBaseline.fit("poly2", x, y[:, None, :])
+    xt = _antisymmetric_features(40, 4)
+    yt = np.stack(
+        [3 * xt[:, 0] ** 2 - xt[:, 1] * xt[:, 2] + 0.5, xt[:, 3] - 2 * xt[:, 0] * xt[:, 3]], axis=1
+    )
+    np.testing.assert_allclose(model.predict(xt)[0][:, 0, :], yt, atol=1e-5)
+    # a linear model cannot represent it: the check above is not trivially satisfied
+    lin = RegressionBaseline.fit("linear", x, y[:, None, :])
+    assert np.abs(lin.predict(xt)[0][:, 0, :] - yt).max() > 0.5
+
+
+def test_baselines_save_load_round_trip_is_exact(tmp_path):
+    x = _antisymmetric_features(200, 5)
+    y = np.stack([x[:, 0] * x[:, 1], x[:, 2]], axis=1)[:, None, :]
+    models = fit_baselines(x, y)
+    path = save_baselines(baselines_path(tmp_path / "model.pt"), models)
+    assert path.name == "model.baselines.json"
+    back = load_baselines(path)
+    for kind in ("linear", "poly2"):
+        np.testing.assert_array_equal(back[kind].predict(x)[0], models[kind].predict(x)[0])
+    with pytest.raises(InputError, match="nothere.json: baselines file not found"):
+        load_baselines(tmp_path / "nothere.json")
