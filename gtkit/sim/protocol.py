@@ -181,17 +181,15 @@ class ProtocolParams:
     sample_freespace_sides: tuple = ("left",)
     test_bends_sample: tuple = (
         ("freespace", 1),
-        ("base_right", 1),
         ("centre_left", 1),
         ("centre_right", 1),
         ("tip_left", 1),
-        ("tip_right", 1),
     )
     sample_speed_mm_s: float = 0.4
     sample_rest_s: float = 1.0
     sample_hold_s: float = 0.0
     clip_experiment: str = "base_left"
-    clip_frames: int = 20
+    clip_frames: int = 16
     clip_start_cable_mm: float = 3.0
     placement: PlacementParams = PlacementParams()
 

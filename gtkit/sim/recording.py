@@ -85,7 +85,8 @@ class SimConfig:
             images (docs/formats.md allows both). With realistic sensor noise a BGR frame is about
             1 MB as PNG and 125 kB as JPEG at quality 95 with 4:4:4 chroma (a grayscale chessboard
             330 kB vs 130 kB), so the shippable sample uses JPEG and the paper preset PNG.
-        jpeg_quality: JPEG quality, 1-100 (95 keeps marker centroids within 0.04 px).
+        jpeg_quality: JPEG quality of camera frames, 1-100 (95 keeps marker centroids within 0.04 px).
+        calib_jpeg_quality: JPEG quality of grayscale chessboard images (no chroma to lose).
         board_cols, board_rows, board_square_mm: the chessboard (inner corners, mm).
     """
 
@@ -99,6 +100,7 @@ class SimConfig:
     frame_format: str = "png"
     frame_format_sample: str = "jpg"
     jpeg_quality: int = 95
+    calib_jpeg_quality: int = 90
     board_cols: int = 9
     board_rows: int = 6
     board_square_mm: float = 6.0
@@ -187,7 +189,7 @@ def simulate(
 
         board = BoardSpec(cols=cfg.board_cols, rows=cfg.board_rows, square_mm=cfg.board_square_mm)
         render_calibration_set(rig, out / "calib", n_calib, seed, board, progress=progress,
-                               image_format=fmt, jpeg_quality=cfg.jpeg_quality)
+                               image_format=fmt, jpeg_quality=cfg.calib_jpeg_quality)
 
     dts: list[np.ndarray] = []
     summary = []
