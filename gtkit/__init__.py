@@ -39,6 +39,11 @@ _API = {
     "read_dataset": "gtkit.dataset:read_dataset",
     "simulate": "gtkit.sim.recording:simulate",
     "SimConfig": "gtkit.sim.recording:SimConfig",
+    "Scene": "gtkit.sim.render:Scene",
+    "RenderStyle": "gtkit.sim.render:RenderStyle",
+    "BoardSpec": "gtkit.sim.render:BoardSpec",
+    "render_pair": "gtkit.sim.render:render_pair",
+    "render_calibration_set": "gtkit.sim.render:render_calibration_set",
     "ShapeEstimator": "gtkit.model:ShapeEstimator",
     "TrainConfig": "gtkit.model:TrainConfig",
     "train": "gtkit.model:train",
@@ -47,6 +52,10 @@ _API = {
     "load_baselines": "gtkit.baselines:load_baselines",
     "EvalConfig": "gtkit.evaluate:EvalConfig",
     "evaluate": "gtkit.evaluate:evaluate",
+    "ExtractParams": "gtkit.extract:ExtractParams",
+    "ExtractSummary": "gtkit.extract:ExtractSummary",
+    "PairAnalysis": "gtkit.extract:PairAnalysis",
+    "analyze_pair": "gtkit.extract:analyze_pair",
 }
 
 __all__ = sorted(_API)

@@ -5,9 +5,17 @@
 //! per-frame pipeline run over many frames with rayon. `python` (feature "python") is the
 //! only module that knows about Python.
 
+pub mod chain;
+pub mod curve;
 pub mod error;
+pub mod imageio;
+pub mod mc_dropout; // MC-dropout kernel (shape-network engineer)
+pub mod params;
+pub mod pipeline;
+pub mod segment;
+pub mod stereo;
 
-pub use error::Error;
+pub use error::{Error, Result};
 
 #[cfg(feature = "python")]
 mod python;

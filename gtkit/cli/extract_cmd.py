@@ -1,4 +1,4 @@
-"""`gtkit extract` (argument definitions only; the work is in the Python API)."""
+"""`gtkit extract` (argument definitions only; the work is in :mod:`gtkit.extract`)."""
 
 from __future__ import annotations
 
@@ -6,11 +6,54 @@ import argparse
 
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
-    p = sub.add_parser("extract", help="(not yet available)")
+    p = sub.add_parser(
+        "extract",
+        help="stereo frame pairs -> 3-D marker positions (markers.parquet)",
+        description="Segment the red markers in every stereo pair of FRAMES (left/ and right/ with "
+        "identical names), order them base -> tip, triangulate them in the left camera frame (mm) "
+        "and handle outliers; writes markers.parquet and markers.frames.parquet beside it.",
+    )
+    p.add_argument(
+        "frames",
+        metavar="FRAMES",
+        help="folder with left/ and right/ (and optional timestamps.csv)",
+    )
+    p.add_argument(
+        "--calib", required=True, help="stereo.yaml (OpenCV FileStorage) from gtkit calibrate"
+    )
+    p.add_argument(
+        "--out", default="markers.parquet", help="output markers table (default: %(default)s)"
+    )
+    p.add_argument(
+        "--markers", type=int, default=None, help="number of markers, base to tip (default 30)"
+    )
+    p.add_argument("--params", default=None, help="TOML or YAML file overriding extract parameters")
+    p.add_argument(
+        "--threads", type=int, default=None, help="worker threads (default: all usable cores)"
+    )
+    p.add_argument(
+        "--no-resume", action="store_true", help="ignore part files of an interrupted run"
+    )
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
     return p
 
 
 def run(args: argparse.Namespace) -> int:
-    from gtkit.errors import GtkitError
+    import dataclasses
 
-    raise GtkitError("this command is not built yet")
+    from gtkit.extract import ExtractParams, extract
+
+    params = ExtractParams.from_file(args.params) if args.params else ExtractParams()
+    if args.markers is not None:
+        params = dataclasses.replace(params, n_markers=args.markers)
+    summary = extract(
+        args.frames,
+        args.out,
+        calib=args.calib,
+        params=params,
+        num_threads=args.threads,
+        resume=not args.no_resume,
+        progress=not args.quiet,
+    )
+    print(summary.format())
+    return 0

@@ -1,0 +1,912 @@
+"""`gtkit extract`: stereo frame pairs -> 3-D marker positions (the ground truth).
+
+The per-frame work (decode, colour segmentation, chain ordering base -> tip, stereo
+correspondence and triangulation, constant-curvature outlier handling) runs in the Rust core
+(:mod:`gtkit._gtkit`), in parallel over a chunk of pairs with the GIL released. This module
+drives it: lists the frames, locates the base anchor, runs chunks under a progress bar, keeps
+one Parquet part file per chunk in a hidden work folder beside the output (so an interrupted
+run resumes where it stopped), then streams the parts into ``markers.parquet`` and
+``markers.frames.parquet`` (one row group per chunk) and renames them into place atomically.
+
+Outputs follow ``docs/formats.md``: markers in the left camera frame (mm), pixels in the
+original images, one frame-level row per input frame with its status and rejection reason.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import hashlib
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import time
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from .camera import StereoCalib, load_stereo
+from .errors import ConfigError, InputError
+from .io import atomic_path
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+FORMAT_VERSION = 1  # bump when the part-file layout or the columns change
+
+
+@dataclass(frozen=True)
+class ExtractParams:
+    """Every tunable of the extraction, with its default (one source of defaults: the Rust core
+    holds the same values and a test checks that they agree).
+
+    Segmentation (HSV in OpenCV units: hue 0..180 wraps at 0, saturation 0..1, value 0..255):
+        n_markers: markers on the manipulator, base to tip (30).
+        hue_centre: marker hue, 0 = red (wraps: 175 and 3 are both red).
+        hue_tol: accepted hue distance from ``hue_centre``.
+        sat_min, val_min: minimum HSV saturation (0..1) and value (0..255).
+        chroma_min: minimum ``max(R,G,B) - min(R,G,B)`` of a marker pixel.
+        edge_chroma: centroid weights are ``chroma - edge_chroma`` over the blob and a one-pixel
+            rim (so anti-aliased edges count and centroids stay unbiased).
+        seed_chroma: a blob must hold at least one pixel this saturated.
+        area_min_px, area_max_px: absolute blob area limits, px.
+        area_rel_min, area_rel_max: blob area limits relative to the image's median marker area.
+        elong_max: largest principal-axis ratio of a single marker blob.
+        partial_area_ratio: a blob below this fraction of the median area is a partly hidden
+            marker; its centre is a circle of the median radius fitted to its visible rim.
+        split_area_ratio, split_elong_min: a blob this many times the median area and this
+            elongated is split into two touching markers.
+        max_blobs: more candidate blobs than this rejects the frame (``too_many_blobs``).
+    Chain (ordering base -> tip):
+        spacing_px: expected marker spacing in the image, px (0 = estimated per image).
+        search_radius: search radius around the predicted next marker, fraction of the spacing.
+        anchor_radius: largest distance of marker 1 from the base anchor, fraction of spacing.
+        beam_width, max_missing, miss_cost, max_turn_rad: beam search width, markers a chain
+            may skip, cost of a skip ((deviation / spacing)^2 units), largest turn per step (rad).
+        base_left, base_right: ``(u, v)`` px of marker 1 in each view; None = located
+            automatically from ``anchor_frames`` frames spread over the recording.
+        anchor_frames: frames sampled to locate the base.
+    Stereo and outliers:
+        refine: refine the linear triangulation by Gauss-Newton on the reprojection error.
+        undistort_iters: iterations of the undistortion fixed point.
+        epipolar_tol_px: largest distance from the epipolar line, px.
+        reproj_tol_px: largest RMS reprojection error of a kept marker, px.
+        continuity_floor_mm, continuity_k: a marker farther from the constant-curvature arc
+            through its neighbours than ``max(floor, k * robust sigma)`` is an outlier (mm).
+        spacing_tol: largest relative deviation of a marker spacing from the frame's median.
+        max_substituted: outliers a frame may have and still be kept by substitution (1).
+    Driving:
+        chunk_size: pairs per parallel chunk, part file and Parquet row group.
+    """
+
+    n_markers: int = 30
+    hue_centre: float = 0.0
+    hue_tol: float = 14.0
+    sat_min: float = 0.40
+    val_min: float = 50.0
+    chroma_min: float = 40.0
+    edge_chroma: float = 8.0
+    seed_chroma: float = 90.0
+    area_min_px: float = 5.0
+    area_max_px: float = 1500.0
+    area_rel_min: float = 0.25
+    area_rel_max: float = 3.2
+    elong_max: float = 3.0
+    split_area_ratio: float = 1.55
+    split_elong_min: float = 1.35
+    partial_area_ratio: float = 0.88
+    max_blobs: int = 2000
+    spacing_px: float = 0.0
+    search_radius: float = 0.45
+    anchor_radius: float = 0.6
+    beam_width: int = 16
+    max_missing: int = 3
+    miss_cost: float = 0.6
+    max_turn_rad: float = 0.45
+    refine: bool = True
+    undistort_iters: int = 20
+    epipolar_tol_px: float = 1.5
+    reproj_tol_px: float = 1.0
+    continuity_floor_mm: float = 0.15
+    continuity_k: float = 6.0
+    spacing_tol: float = 0.35
+    max_substituted: int = 1
+    anchor_frames: int = 24
+    base_left: tuple[float, float] | None = None
+    base_right: tuple[float, float] | None = None
+    chunk_size: int = 256
+
+    def __post_init__(self) -> None:
+        for name in ("base_left", "base_right"):
+            v = getattr(self, name)
+            if v is not None:
+                try:
+                    t = tuple(float(x) for x in v)
+                except (TypeError, ValueError):
+                    raise ConfigError(f"{name} must be two numbers (u, v) px, got {v!r}") from None
+                if len(t) != 2 or not all(math.isfinite(x) for x in t):
+                    raise ConfigError(f"{name} must be two finite numbers (u, v) px, got {v!r}")
+                object.__setattr__(self, name, t)
+        if (self.base_left is None) != (self.base_right is None):
+            raise ConfigError("base_left and base_right must be given together")
+        if int(self.chunk_size) < 1:
+            raise ConfigError(f"chunk_size must be >= 1, got {self.chunk_size}")
+        from . import _gtkit
+
+        try:
+            _gtkit.check_params(self.core_dict())
+        except ValueError as exc:
+            raise ConfigError(str(exc)) from None
+
+    def core_dict(self) -> dict[str, float]:
+        """The parameters the Rust core takes, ``name -> float`` (booleans as 0/1)."""
+        skip = {"base_left", "base_right", "chunk_size"}
+        return {
+            f.name: float(getattr(self, f.name))
+            for f in dataclasses.fields(self)
+            if f.name not in skip
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        """All fields as plain JSON-able values."""
+        d = dataclasses.asdict(self)
+        for name in ("base_left", "base_right"):
+            if d[name] is not None:
+                d[name] = list(d[name])
+        return d
+
+    @classmethod
+    def from_dict(cls, values: dict[str, Any], *, source: str = "<dict>") -> ExtractParams:
+        """Defaults overridden by ``values`` (flat mapping; an ``extract`` sub-table is used when
+        present). Raises ConfigError naming ``source`` and the bad key."""
+        if isinstance(values.get("extract"), dict):
+            values = values["extract"]
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - set(fields))
+        if unknown:
+            raise ConfigError(f"{source}: unknown extract parameter(s) {', '.join(unknown)}")
+        kwargs: dict[str, Any] = {}
+        for key, value in values.items():
+            default = getattr(cls, key)
+            try:
+                if key in ("base_left", "base_right"):
+                    kwargs[key] = None if value is None else tuple(float(v) for v in value)
+                elif isinstance(default, bool):
+                    if not isinstance(value, bool):
+                        raise ValueError
+                    kwargs[key] = value
+                elif isinstance(default, int):
+                    if isinstance(value, bool) or (
+                        isinstance(value, float) and not value.is_integer()
+                    ):
+                        raise ValueError
+                    kwargs[key] = int(value)
+                else:
+                    kwargs[key] = float(value)
+            except (TypeError, ValueError):
+                raise ConfigError(
+                    f"{source}: extract parameter {key} has a bad value {value!r}"
+                ) from None
+        try:
+            return cls(**kwargs)
+        except ConfigError as exc:
+            raise ConfigError(f"{source}: {exc}") from None
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str]) -> ExtractParams:
+        """Read overrides from TOML (``.toml``) or YAML (``.yaml``/``.yml``; flat ``key: value``
+        lines, or PyYAML when installed). Raises ConfigError naming the file."""
+        p = Path(path)
+        if not p.is_file():
+            raise ConfigError(f"{p}: parameter file not found")
+        text = p.read_text(encoding="utf-8", errors="replace")
+        if p.suffix.lower() in (".yaml", ".yml"):
+            data = _load_yaml(text, p)
+        else:
+            try:
+                import tomllib
+            except ModuleNotFoundError:  # Python 3.10
+                import tomli as tomllib  # type: ignore[no-redef]
+            try:
+                data = tomllib.loads(text)
+            except tomllib.TOMLDecodeError as exc:
+                raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+        if not isinstance(data, dict):
+            raise ConfigError(f"{p}: expected a mapping of parameters")
+        return cls.from_dict(data, source=str(p))
+
+
+def _load_yaml(text: str, path: Path) -> dict[str, Any]:
+    try:
+        import yaml  # type: ignore[import-untyped]
+    except ModuleNotFoundError:
+        yaml = None
+    if yaml is not None:
+        try:
+            return yaml.safe_load(text) or {}
+        except yaml.YAMLError as exc:
+            raise ConfigError(f"{path}: not valid YAML ({exc})") from None
+    # Without PyYAML: the flat subset parameters need (`key: value`, optional `extract:` header,
+    # numbers, booleans, null, [a, b] lists), parsed with JSON's scalar rules.
+    out: dict[str, Any] = {}
+    for lineno, raw in enumerate(text.splitlines(), 1):
+        line = raw.split("#", 1)[0].rstrip()
+        if not line.strip() or line.strip() == "---":
+            continue
+        key, sep, value = line.strip().partition(":")
+        if not sep:
+            raise ConfigError(f"{path}:{lineno}: expected 'key: value'")
+        value = value.strip()
+        if value == "" and key == "extract":
+            continue
+        low = value.lower()
+        if low in ("true", "false"):
+            out[key] = low == "true"
+        elif low in ("null", "~", "none"):
+            out[key] = None
+        else:
+            try:
+                out[key] = json.loads(value)
+            except json.JSONDecodeError:
+                raise ConfigError(f"{path}:{lineno}: cannot read value {value!r}") from None
+    return out
+
+
+@dataclass
+class ExtractSummary:
+    """What an extraction did.
+
+    Attributes:
+        markers_path, frames_path: the two Parquet files written.
+        n_frames: input frames (every one has a row in the frame table).
+        n_ok, n_substituted, n_rejected: frames by status.
+        rejected_by_reason: reason -> count.
+        elapsed_s: wall time of the run, s; pairs_per_s: frames per second of wall time.
+        chunks_total, chunks_reused: chunks in the run and those taken from an earlier,
+            interrupted run.
+        anchors: ``{"left": (u, v), "right": (u, v)}`` px of marker 1 used for every frame.
+        anchor_source: "params", "estimated" or "none" (no chain in the sampled frames).
+        anchor_ambiguous: the estimated base could not be told from the tip (no motion).
+        worth_looking: ``(frame, why)`` frames to inspect: rejected, substituted, highest
+            reprojection error.
+    """
+
+    markers_path: Path
+    frames_path: Path
+    n_frames: int
+    n_ok: int
+    n_substituted: int
+    n_rejected: int
+    rejected_by_reason: dict[str, int]
+    elapsed_s: float
+    pairs_per_s: float
+    chunks_total: int
+    chunks_reused: int
+    anchors: dict[str, tuple[float, float]]
+    anchor_source: str
+    anchor_ambiguous: bool
+    worth_looking: list[tuple[str, str]] = field(default_factory=list)
+
+    def format(self) -> str:
+        """Human-readable multi-line summary."""
+        pct = (lambda n: 100.0 * n / self.n_frames) if self.n_frames else (lambda n: 0.0)
+        lines = [
+            f"frames: {self.n_frames}  ok: {self.n_ok} ({pct(self.n_ok):.1f} %)  "
+            f"substituted: {self.n_substituted} ({pct(self.n_substituted):.1f} %)  "
+            f"rejected: {self.n_rejected} ({pct(self.n_rejected):.1f} %)",
+        ]
+        for reason, n in sorted(self.rejected_by_reason.items(), key=lambda kv: (-kv[1], kv[0])):
+            lines.append(f"  rejected {reason}: {n}")
+        lines.append(
+            f"speed: {self.pairs_per_s:.1f} pairs/s ({self.elapsed_s:.1f} s"
+            + (
+                f", {self.chunks_reused}/{self.chunks_total} chunks resumed"
+                if self.chunks_reused
+                else ""
+            )
+            + ")"
+        )
+        if self.anchors:
+            lu, lv = self.anchors["left"]
+            ru, rv = self.anchors["right"]
+            note = (
+                " (ambiguous: base and tip equally stable; give base_left/base_right)"
+                if self.anchor_ambiguous
+                else ""
+            )
+            lines.append(
+                f"base anchor ({self.anchor_source}): left ({lu:.1f}, {lv:.1f}) px, right ({ru:.1f}, {rv:.1f}) px{note}"
+            )
+        else:
+            lines.append("base anchor: not found (no complete marker chain in the sampled frames)")
+        if self.worth_looking:
+            lines.append("worth looking at:")
+            lines.extend(f"  {frame}: {why}" for frame, why in self.worth_looking)
+        lines.append(f"wrote {self.markers_path} and {self.frames_path}")
+        return "\n".join(lines)
+
+    def __str__(self) -> str:
+        return self.format()
+
+
+@dataclass
+class PairAnalysis:
+    """Everything the engine found in one pair (for inspection).
+
+    Attributes:
+        frame: the frame name (file stem).
+        status: "ok" | "substituted" | "rejected"; reason: "" or the rejection reason;
+            detail: free text for a rejection.
+        blobs_left, blobs_right: ``(B, 2)`` px blob centroids, original images.
+        chain_left, chain_right: ``(N,)`` int index into the blobs per marker, -1 = not found
+            (empty when no chain was built).
+        markers: marker columns of ``markers.parquet`` for this frame (arrays of length N:
+            marker, x, y, z mm, u_left, v_left, u_right, v_right px, reproj_err px, status),
+            or None when rejected.
+        outliers: 1-based markers judged outliers.
+        anchors: the base anchors used, ``{"left": (u, v), "right": (u, v)}`` px.
+    """
+
+    frame: str
+    status: str
+    reason: str
+    detail: str
+    blobs_left: np.ndarray
+    blobs_right: np.ndarray
+    chain_left: np.ndarray
+    chain_right: np.ndarray
+    markers: dict[str, np.ndarray] | None
+    outliers: list[int]
+    anchors: dict[str, tuple[float, float]]
+
+
+# ---------------------------------------------------------------------------------------------
+# Inputs
+# ---------------------------------------------------------------------------------------------
+
+
+def _natural_key(name: str) -> tuple[Any, ...]:
+    return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name))
+
+
+def _list_side(folder: Path) -> dict[str, Path]:
+    out: dict[str, Path] = {}
+    for p in folder.iterdir():
+        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."):
+            if p.stem in out:
+                raise InputError(
+                    f"{folder}: frame {p.stem!r} exists twice ({out[p.stem].name}, {p.name})"
+                )
+            out[p.stem] = p
+    return out
+
+
+def list_pairs(frames_dir: str | os.PathLike[str]) -> list[tuple[str, Path | None, Path | None]]:
+    """``(frame, left path or None, right path or None)`` for every frame in ``left/`` or
+    ``right/`` (PNG/JPEG), in natural order of the frame names.
+
+    Raises:
+        InputError: the folder or its ``left/`` / ``right/`` is missing, or holds no frames.
+    """
+    root = Path(frames_dir)
+    if not root.is_dir():
+        raise InputError(f"{root}: frames folder not found")
+    sides = []
+    for name in ("left", "right"):
+        d = root / name
+        if not d.is_dir():
+            raise InputError(
+                f"{root}: no {name}/ folder (expected left/ and right/ with identical file names)"
+            )
+        sides.append(_list_side(d))
+    names = sorted(set(sides[0]) | set(sides[1]), key=_natural_key)
+    if not names:
+        raise InputError(f"{root}: no frames (PNG or JPEG) in left/ or right/")
+    return [(n, sides[0].get(n), sides[1].get(n)) for n in names]
+
+
+def read_timestamps(path: Path) -> dict[str, float]:
+    """``frame -> t`` (s) from a ``frame,t`` CSV. Raises InputError naming the file and line."""
+    out: dict[str, float] = {}
+    with path.open(newline="", encoding="utf-8") as fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None or [h.strip() for h in header[:2]] != ["frame", "t"]:
+            raise InputError(f"{path}: expected the header 'frame,t', got {header!r}")
+        for lineno, row in enumerate(reader, 2):
+            if not row or not "".join(row).strip():
+                continue
+            if len(row) < 2:
+                raise InputError(f"{path}:{lineno}: expected 'frame,t'")
+            try:
+                t = float(row[1])
+            except ValueError:
+                raise InputError(f"{path}:{lineno}: bad time {row[1]!r}") from None
+            out[row[0].strip()] = t
+    return out
+
+
+def _calib_dict(calib: StereoCalib) -> dict[str, Any]:
+    w, h = calib.image_size
+    return {
+        "K1": np.ascontiguousarray(calib.K1, dtype=np.float64),
+        "D1": np.ascontiguousarray(calib.D1, dtype=np.float64),
+        "K2": np.ascontiguousarray(calib.K2, dtype=np.float64),
+        "D2": np.ascontiguousarray(calib.D2, dtype=np.float64),
+        "R": np.ascontiguousarray(calib.R, dtype=np.float64),
+        "T": np.ascontiguousarray(calib.T, dtype=np.float64),
+        "image_width": int(w),
+        "image_height": int(h),
+    }
+
+
+def _resolve_calib(calib: StereoCalib | str | os.PathLike[str]) -> tuple[StereoCalib, str]:
+    if isinstance(calib, StereoCalib):
+        return calib, "<StereoCalib>"
+    return load_stereo(calib), str(calib)
+
+
+def _check_sizes(
+    pairs: list[tuple[str, Path | None, Path | None]], calib: StereoCalib, calib_name: str
+) -> None:
+    """The first readable pair must match the calibration's image size (a whole recording at
+    the wrong size is an input error, not thousands of rejections)."""
+    from . import _gtkit
+
+    for _, lp, rp in pairs:
+        if lp is None or rp is None:
+            continue
+        try:
+            sizes = [(p, _gtkit.image_size(str(p))) for p in (lp, rp)]
+        except (OSError, ValueError):
+            continue
+        for p, (w, h) in sizes:
+            if (w, h) != tuple(calib.image_size):
+                cw, ch = calib.image_size
+                raise InputError(
+                    f"{p}: image is {w}x{h} px but the calibration {calib_name} is for {cw}x{ch} px"
+                )
+        return
+
+
+def _complete(pairs: list[tuple[str, Path | None, Path | None]]) -> list[tuple[str, Path, Path]]:
+    return [(n, lp, rp) for n, lp, rp in pairs if lp is not None and rp is not None]
+
+
+def _anchors(
+    pairs: list[tuple[str, Path | None, Path | None]],
+    calib_d: dict[str, Any],
+    params: ExtractParams,
+    threads: int,
+) -> tuple[dict[str, tuple[float, float]], str, bool]:
+    if params.base_left is not None and params.base_right is not None:
+        return {"left": params.base_left, "right": params.base_right}, "params", False
+    from . import _gtkit
+
+    full = _complete(pairs)
+    if not full:
+        return {}, "none", False
+    k = max(1, min(params.anchor_frames, len(full)))
+    # Evenly spread (deterministic) so the sample sees the tip move.
+    idx = sorted({round(i * (len(full) - 1) / max(k - 1, 1)) for i in range(k)})
+    sample = [full[i] for i in idx]
+    est = _gtkit.estimate_anchors(
+        [str(s[1]) for s in sample],
+        [str(s[2]) for s in sample],
+        calib_d,
+        params.core_dict(),
+        threads,
+    )
+    if est is None:
+        return {}, "none", False
+    return (
+        {"left": tuple(est["left"]), "right": tuple(est["right"])},
+        "estimated",
+        bool(est["ambiguous"]),
+    )
+
+
+def _anchor_tuple(anchors: dict[str, tuple[float, float]]) -> tuple[float, float, float, float]:
+    if not anchors:
+        return (math.nan, math.nan, math.nan, math.nan)
+    return (*anchors["left"], *anchors["right"])
+
+
+# ---------------------------------------------------------------------------------------------
+# Tables
+# ---------------------------------------------------------------------------------------------
+
+
+def markers_schema() -> Any:
+    """Arrow schema of ``markers.parquet``."""
+    import pyarrow as pa
+
+    f64 = pa.float64()
+    return pa.schema(
+        [
+            ("frame", pa.string()),
+            ("t", f64),
+            ("marker", pa.int32()),
+            ("x", f64),
+            ("y", f64),
+            ("z", f64),
+            ("u_left", f64),
+            ("v_left", f64),
+            ("u_right", f64),
+            ("v_right", f64),
+            ("reproj_err", f64),
+            ("status", pa.string()),
+        ]
+    )
+
+
+def frames_schema() -> Any:
+    """Arrow schema of ``markers.frames.parquet``."""
+    import pyarrow as pa
+
+    return pa.schema(
+        [
+            ("frame", pa.string()),
+            ("t", pa.float64()),
+            ("status", pa.string()),
+            ("reason", pa.string()),
+            ("n_left", pa.int32()),
+            ("n_right", pa.int32()),
+            ("n_outliers", pa.int32()),
+            ("max_reproj_err", pa.float64()),
+        ]
+    )
+
+
+def _names(codes: np.ndarray, names: list[str]) -> Any:
+    import pyarrow as pa
+
+    return pa.DictionaryArray.from_arrays(pa.array(codes.astype(np.int32)), pa.array(names)).cast(
+        pa.string()
+    )
+
+
+def _chunk_tables(
+    cols: dict[str, Any], frames: list[str], times: list[float | None]
+) -> tuple[Any, Any]:
+    import pyarrow as pa
+
+    from . import _gtkit
+
+    fi = cols["frame_index"]
+    tarr = pa.array(times, type=pa.float64())
+    frame_arr = pa.array(frames, type=pa.string())
+    markers = pa.Table.from_arrays(
+        [
+            frame_arr.take(pa.array(fi)),
+            tarr.take(pa.array(fi)),
+            pa.array(cols["marker"], pa.int32()),
+            *(
+                pa.array(cols[c], pa.float64())
+                for c in ("x", "y", "z", "u_left", "v_left", "u_right", "v_right", "reproj_err")
+            ),
+            _names(cols["marker_status"], ["ok", "substituted"]),
+        ],
+        schema=markers_schema(),
+    )
+    frames_t = pa.Table.from_arrays(
+        [
+            frame_arr,
+            tarr,
+            _names(cols["status"], _gtkit.status_names()),
+            _names(cols["reason"], _gtkit.reason_names()),
+            pa.array(cols["n_left"], pa.int32()),
+            pa.array(cols["n_right"], pa.int32()),
+            pa.array(cols["n_outliers"], pa.int32()),
+            pa.array(cols["max_reproj_err"], pa.float64()),
+        ],
+        schema=frames_schema(),
+    )
+    return markers, frames_t
+
+
+def _fingerprint(base: dict[str, Any], chunk: list[tuple[str, Path | None, Path | None]]) -> str:
+    h = hashlib.sha256(json.dumps(base, sort_keys=True).encode())
+    for name, lp, rp in chunk:
+        h.update(name.encode() + b"\0")
+        for p in (lp, rp):
+            if p is None:
+                h.update(b"-\0")
+            else:
+                try:
+                    st = p.stat()
+                    h.update(f"{p}|{st.st_size}|{st.st_mtime_ns}\0".encode())
+                except OSError:
+                    h.update(f"{p}|unreadable\0".encode())
+    return h.hexdigest()[:20]
+
+
+def _write_part(path: Path, table: Any) -> None:
+    import pyarrow.parquet as pq
+
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+
+
+def _worth_looking(frames_tables: list[Any], limit: int = 5) -> list[tuple[str, str]]:
+    import pyarrow as pa
+
+    if not frames_tables:
+        return []
+    t = pa.concat_tables(frames_tables)
+    frame = t.column("frame").to_pylist()
+    status = t.column("status").to_pylist()
+    reason = t.column("reason").to_pylist()
+    nout = t.column("n_outliers").to_numpy()
+    err = t.column("max_reproj_err").to_numpy(zero_copy_only=False)
+    out: list[tuple[str, str]] = []
+    rej = [i for i, s in enumerate(status) if s == "rejected"]
+    out += [(frame[i], f"rejected: {reason[i]}") for i in rej[:limit]]
+    if len(rej) > limit:
+        out.append(("...", f"{len(rej) - limit} more rejected frames"))
+    sub = [i for i, s in enumerate(status) if s == "substituted"]
+    out += [(frame[i], f"substituted ({nout[i]} outlier)") for i in sub[:limit]]
+    if len(sub) > limit:
+        out.append(("...", f"{len(sub) - limit} more substituted frames"))
+    finite = np.flatnonzero(np.isfinite(err))
+    for i in finite[np.argsort(-err[finite], kind="stable")][:3]:
+        out.append((frame[i], f"max reprojection error {err[i]:.3f} px"))
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# API
+# ---------------------------------------------------------------------------------------------
+
+
+def _threads(num_threads: int | None) -> int:
+    if num_threads is None:
+        try:
+            return max(1, len(os.sched_getaffinity(0)))
+        except AttributeError:  # not Linux
+            return max(1, os.cpu_count() or 1)
+    if num_threads < 1:
+        raise ConfigError(f"num_threads must be >= 1, got {num_threads}")
+    return int(num_threads)
+
+
+def _params(
+    params: ExtractParams | dict[str, Any] | str | os.PathLike[str] | None,
+) -> ExtractParams:
+    if params is None:
+        return ExtractParams()
+    if isinstance(params, ExtractParams):
+        return params
+    if isinstance(params, dict):
+        return ExtractParams.from_dict(params)
+    return ExtractParams.from_file(params)
+
+
+def frames_path_for(out: str | os.PathLike[str]) -> Path:
+    """The frame table beside ``out``: ``markers.parquet`` -> ``markers.frames.parquet``."""
+    o = Path(out)
+    return o.with_name(o.stem + ".frames" + (o.suffix or ".parquet"))
+
+
+def extract(
+    frames_dir: str | os.PathLike[str],
+    out: str | os.PathLike[str],
+    *,
+    calib: StereoCalib | str | os.PathLike[str],
+    params: ExtractParams | dict[str, Any] | str | os.PathLike[str] | None = None,
+    num_threads: int | None = None,
+    resume: bool = True,
+    progress: bool = True,
+) -> ExtractSummary:
+    """Extract 3-D marker positions from every stereo pair of ``frames_dir``.
+
+    Args:
+        frames_dir: folder with ``left/`` and ``right/`` (identical PNG/JPEG names) and
+            optionally ``timestamps.csv`` (``frame,t``, s).
+        out: ``markers.parquet`` path; the frame table goes beside it
+            (:func:`frames_path_for`).
+        calib: a :class:`~gtkit.camera.StereoCalib` or a ``stereo.yaml`` path.
+        params: :class:`ExtractParams`, a dict of overrides, or a TOML/YAML file.
+        num_threads: worker threads of the Rust core (default: the usable CPU cores).
+        resume: reuse the part files of an interrupted run whose inputs and parameters match.
+        progress: show a tqdm bar (pairs/s, ETA) on stderr.
+    Returns:
+        An :class:`ExtractSummary` (also worth printing).
+    Raises:
+        InputError: missing folders, no frames, a bad timestamps file, images whose size does
+            not match the calibration. CalibrationError: unreadable calibration.
+            ConfigError: bad parameters.
+    """
+    import pyarrow.parquet as pq
+    from tqdm import tqdm
+
+    from . import __version__, _gtkit
+
+    t0 = time.perf_counter()
+    p = _params(params)
+    threads = _threads(num_threads)
+    cal, cal_name = _resolve_calib(calib)
+    calib_d = _calib_dict(cal)
+    root = Path(frames_dir)
+    pairs = list_pairs(root)
+    ts_path = root / "timestamps.csv"
+    stamps = read_timestamps(ts_path) if ts_path.is_file() else {}
+    _check_sizes(pairs, cal, cal_name)
+    anchors, anchor_source, ambiguous = _anchors(pairs, calib_d, p, threads)
+
+    out_path = Path(out)
+    frames_out = frames_path_for(out_path)
+    work = out_path.parent / f".{out_path.name}.parts"
+    base = {
+        "format": FORMAT_VERSION,
+        "core": _gtkit.core_version(),
+        "params": p.to_dict(),
+        "anchors": {k: list(v) for k, v in anchors.items()},
+        "calib": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in calib_d.items()},
+        "timestamps": hashlib.sha256(json.dumps(stamps, sort_keys=True).encode()).hexdigest(),
+    }
+    if not resume and work.exists():
+        shutil.rmtree(work)
+    work.mkdir(parents=True, exist_ok=True)
+
+    cs = int(p.chunk_size)
+    chunks = [pairs[i : i + cs] for i in range(0, len(pairs), cs)]
+    a4 = _anchor_tuple(anchors)
+    core = p.core_dict()
+    part_files: list[tuple[Path, Path]] = []
+    reused = 0
+    bar = tqdm(
+        total=len(pairs),
+        unit="pair",
+        desc="extract",
+        file=sys.stderr,
+        disable=not progress,
+        dynamic_ncols=True,
+        smoothing=0.1,
+    )
+    try:
+        for ci, chunk in enumerate(chunks):
+            fp = _fingerprint(base, chunk)
+            mpath = work / f"chunk_{ci:06d}.{fp}.markers.parquet"
+            fpath = work / f"chunk_{ci:06d}.{fp}.frames.parquet"
+            if resume and mpath.is_file() and fpath.is_file():
+                reused += 1
+            else:
+                cols = _gtkit.extract_chunk(
+                    [None if lp is None else str(lp) for _, lp, _ in chunk],
+                    [None if rp is None else str(rp) for _, _, rp in chunk],
+                    calib_d,
+                    core,
+                    a4,
+                    threads,
+                )
+                names = [n for n, _, _ in chunk]
+                m_t, f_t = _chunk_tables(cols, names, [stamps.get(n) for n in names])
+                _write_part(mpath, m_t)
+                _write_part(fpath, f_t)  # written last: its presence marks a complete chunk
+            part_files.append((mpath, fpath))
+            bar.update(len(chunk))
+    finally:
+        bar.close()
+
+    meta = {
+        b"gtkit.version": __version__.encode(),
+        b"gtkit.extract_params": json.dumps(p.to_dict(), sort_keys=True).encode(),
+        b"gtkit.anchors": json.dumps(
+            {k: list(v) for k, v in anchors.items()}, sort_keys=True
+        ).encode(),
+    }
+    frames_tables = []
+    with atomic_path(out_path) as tmp_m, atomic_path(frames_out) as tmp_f:
+        mw = pq.ParquetWriter(tmp_m, markers_schema().with_metadata(meta), compression="zstd")
+        fw = pq.ParquetWriter(tmp_f, frames_schema().with_metadata(meta), compression="zstd")
+        try:
+            for mpath, fpath in part_files:
+                # One row group per chunk: memory stays flat in the number of frames.
+                mw.write_table(pq.read_table(mpath).replace_schema_metadata(meta))
+                ft = pq.read_table(fpath).replace_schema_metadata(meta)
+                fw.write_table(ft)
+                frames_tables.append(
+                    ft.select(["frame", "status", "reason", "n_outliers", "max_reproj_err"])
+                )
+        finally:
+            mw.close()
+            fw.close()
+    shutil.rmtree(work, ignore_errors=True)
+
+    status = Counter()
+    reasons: Counter[str] = Counter()
+    for ft in frames_tables:
+        status.update(ft.column("status").to_pylist())
+        reasons.update(r for r in ft.column("reason").to_pylist() if r)
+    elapsed = time.perf_counter() - t0
+    return ExtractSummary(
+        markers_path=out_path,
+        frames_path=frames_out,
+        n_frames=len(pairs),
+        n_ok=status.get("ok", 0),
+        n_substituted=status.get("substituted", 0),
+        n_rejected=status.get("rejected", 0),
+        rejected_by_reason=dict(sorted(reasons.items())),
+        elapsed_s=elapsed,
+        pairs_per_s=len(pairs) / elapsed if elapsed > 0 else math.inf,
+        chunks_total=len(chunks),
+        chunks_reused=reused,
+        anchors=anchors,
+        anchor_source=anchor_source,
+        anchor_ambiguous=ambiguous,
+        worth_looking=_worth_looking(frames_tables),
+    )
+
+
+def analyze_pair(
+    left_path: str | os.PathLike[str] | None,
+    right_path: str | os.PathLike[str] | None,
+    calib: StereoCalib | str | os.PathLike[str],
+    params: ExtractParams | dict[str, Any] | str | os.PathLike[str] | None = None,
+) -> PairAnalysis:
+    """Run the engine on one pair and return every intermediate result.
+
+    The base anchor comes from ``params`` (``base_left``/``base_right``) or, when the pair
+    sits in a frames folder (``.../left/NAME``, ``.../right/NAME``), is located from that
+    folder's frames exactly as :func:`extract` does; otherwise from this pair alone.
+    A missing path (None or not a file) gives a ``missing_*_image`` rejection.
+    """
+    from . import _gtkit
+
+    p = _params(params)
+    cal, _ = _resolve_calib(calib)
+    calib_d = _calib_dict(cal)
+    lp = Path(left_path) if left_path is not None else None
+    rp = Path(right_path) if right_path is not None else None
+    frame = (lp or rp).stem if (lp or rp) else ""
+    if p.base_left is not None and p.base_right is not None:
+        anchors = {"left": p.base_left, "right": p.base_right}
+    else:
+        anchors = {}
+        folder = lp.parent.parent if lp is not None else None
+        if folder is not None and (folder / "left").is_dir() and (folder / "right").is_dir():
+            try:
+                anchors, _, _ = _anchors(list_pairs(folder), calib_d, p, _threads(None))
+            except InputError:
+                anchors = {}
+        if not anchors and lp is not None and rp is not None and lp.is_file() and rp.is_file():
+            anchors, _, _ = _anchors([(frame, lp, rp)], calib_d, p, 1)
+    lb = lp.read_bytes() if lp is not None and lp.is_file() else None
+    rb = rp.read_bytes() if rp is not None and rp.is_file() else None
+    res = _gtkit.analyze_pair_bytes(lb, rb, calib_d, p.core_dict(), _anchor_tuple(anchors))
+    status = _gtkit.status_names()[int(res["status"][0])]
+    markers = None
+    if status != "rejected":
+        markers = {
+            c: np.asarray(res[c])
+            for c in (
+                "marker",
+                "x",
+                "y",
+                "z",
+                "u_left",
+                "v_left",
+                "u_right",
+                "v_right",
+                "reproj_err",
+            )
+        }
+        markers["status"] = np.where(np.asarray(res["marker_status"]) == 1, "substituted", "ok")
+    return PairAnalysis(
+        frame=frame,
+        status=status,
+        reason=_gtkit.reason_names()[int(res["reason"][0])],
+        detail=str(res["detail"][0]),
+        blobs_left=np.asarray(res["blobs_left"]).reshape(-1, 2),
+        blobs_right=np.asarray(res["blobs_right"]).reshape(-1, 2),
+        chain_left=np.asarray(res["chain_left"], dtype=np.int64),
+        chain_right=np.asarray(res["chain_right"], dtype=np.int64),
+        markers=markers,
+        outliers=[int(k) for k in res["outliers"]],
+        anchors=anchors,
+    )

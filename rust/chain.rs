@@ -1,0 +1,409 @@
+//! Ordering the blobs of one image base -> tip.
+//!
+//! A beam search over chains that start at the base anchor (marker 1 sits at the fixed end of
+//! the manipulator, stable across frames) and step by about one marker spacing in a smoothly
+//! turning direction. Each step predicts the next marker by continuing the last step with the
+//! last turn (a discrete constant-curvature model) and scores candidates by their squared distance
+//! from the prediction in units of the spacing; a marker may be skipped at a fixed cost (hidden
+//! or merged marker). Blobs far from every prediction (a red distractor elsewhere in the image)
+//! are never visited, and a distractor next to the chain loses against the marker that fits the
+//! spacing and the direction.
+
+use crate::params::Params;
+
+/// An ordered chain: `slots[k]` is the blob index of marker k+1, or -1 when skipped.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Chain {
+    pub slots: Vec<i64>,
+    /// Sum of the step costs (dimensionless).
+    pub cost: f64,
+    /// Spacing used to start the search, px.
+    pub spacing: f64,
+    /// Skipped slots.
+    pub n_missing: usize,
+}
+
+/// Median nearest-neighbour distance of the points, px (`None` for fewer than two points).
+pub fn estimate_spacing(pts: &[[f64; 2]]) -> Option<f64> {
+    if pts.len() < 2 {
+        return None;
+    }
+    let mut nn: Vec<f64> = pts
+        .iter()
+        .enumerate()
+        .map(|(i, a)| {
+            pts.iter()
+                .enumerate()
+                .filter(|(j, _)| *j != i)
+                .map(|(_, b)| dist(*a, *b))
+                .fold(f64::INFINITY, f64::min)
+        })
+        .collect();
+    crate::segment::median(&mut nn).filter(|d| *d > 0.0)
+}
+
+#[inline]
+fn dist(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+#[derive(Clone)]
+struct State {
+    slots: Vec<i64>,
+    used: Vec<u64>,
+    pos: [f64; 2],
+    /// Slot that `pos` stands for (it lags behind while markers are skipped before the first
+    /// step has given a direction).
+    pos_slot: usize,
+    dir: Option<[f64; 2]>,
+    turn: f64,
+    step: f64,
+    cost: f64,
+    missing: usize,
+    consecutive: usize,
+}
+
+impl State {
+    fn is_used(&self, i: usize) -> bool {
+        self.used[i / 64] >> (i % 64) & 1 == 1
+    }
+
+    fn observe(&self, i: usize, b: [f64; 2], cost: f64, max_turn: f64) -> Option<State> {
+        let s = [b[0] - self.pos[0], b[1] - self.pos[1]];
+        let len = (s[0] * s[0] + s[1] * s[1]).sqrt();
+        if len < 1e-9 {
+            return None;
+        }
+        let nd = [s[0] / len, s[1] / len];
+        let turn = match self.dir {
+            Some(d) => {
+                let ang = (d[0] * nd[1] - d[1] * nd[0]).atan2(d[0] * nd[0] + d[1] * nd[1]);
+                if ang.abs() > max_turn {
+                    return None;
+                }
+                ang
+            }
+            None => 0.0,
+        };
+        let mut next = self.clone();
+        next.pos_slot = self.slots.len();
+        next.slots.push(i as i64);
+        next.used[i / 64] |= 1 << (i % 64);
+        next.pos = b;
+        next.dir = Some(nd);
+        next.turn = turn;
+        // The step length follows perspective and foreshortening changes along the chain slowly.
+        next.step = if self.dir.is_some() && self.consecutive == 0 {
+            0.6 * self.step + 0.4 * len
+        } else {
+            self.step
+        };
+        next.cost += cost;
+        next.consecutive = 0;
+        Some(next)
+    }
+}
+
+fn rotate(d: [f64; 2], a: f64) -> [f64; 2] {
+    let (s, c) = a.sin_cos();
+    [c * d[0] - s * d[1], s * d[0] + c * d[1]]
+}
+
+/// Order `pts` (blob centroids, px) into a chain of `p.n_markers` slots starting at `anchor`
+/// (expected image position of marker 1, px). `None` when no chain with at most `p.max_missing`
+/// skipped markers exists.
+pub fn order_chain(pts: &[[f64; 2]], anchor: [f64; 2], p: &Params) -> Option<Chain> {
+    order_chain_with(pts, anchor, p, p.max_missing)
+}
+
+fn order_chain_with(
+    pts: &[[f64; 2]],
+    anchor: [f64; 2],
+    p: &Params,
+    max_missing: usize,
+) -> Option<Chain> {
+    let n = p.n_markers;
+    let spacing = if p.spacing_px > 0.0 {
+        p.spacing_px
+    } else {
+        estimate_spacing(pts)?
+    };
+    if !anchor[0].is_finite()
+        || !anchor[1].is_finite()
+        || pts.iter().any(|q| !q[0].is_finite() || !q[1].is_finite())
+    {
+        return None;
+    }
+    let words = pts.len().div_ceil(64).max(1);
+    let root = State {
+        slots: Vec::with_capacity(n),
+        used: vec![0; words],
+        pos: anchor,
+        pos_slot: 0,
+        dir: None,
+        turn: 0.0,
+        step: spacing,
+        cost: 0.0,
+        missing: 0,
+        consecutive: 0,
+    };
+    let mut beam: Vec<State> = Vec::new();
+    for (i, &q) in pts.iter().enumerate() {
+        let d = dist(q, anchor);
+        if d <= p.anchor_radius * spacing {
+            let mut s = root.clone();
+            s.slots.push(i as i64);
+            s.used[i / 64] |= 1 << (i % 64);
+            s.pos = q;
+            s.cost = (d / spacing).powi(2);
+            beam.push(s);
+        }
+    }
+    if max_missing > 0 {
+        let mut s = root.clone();
+        s.slots.push(-1);
+        s.cost = p.miss_cost;
+        s.missing = 1;
+        s.consecutive = 1;
+        beam.push(s);
+    }
+    for _ in 1..n {
+        let mut children: Vec<State> = Vec::new();
+        for st in &beam {
+            match st.dir {
+                None => {
+                    // No direction yet: any blob as many spacings away from the current point as
+                    // slots separate them (one, or more across skipped markers).
+                    let gap = (st.slots.len() - st.pos_slot) as f64;
+                    let expect = st.step * gap;
+                    for (i, &q) in pts.iter().enumerate() {
+                        if st.is_used(i) {
+                            continue;
+                        }
+                        let d = dist(q, st.pos);
+                        if d >= expect - 0.5 * st.step && d <= expect + 0.6 * st.step {
+                            let c = ((d - expect) / st.step).powi(2);
+                            if let Some(c2) = st.observe(i, q, c, p.max_turn_rad) {
+                                children.push(c2);
+                            }
+                        }
+                    }
+                    if st.missing < max_missing && st.consecutive < 2 {
+                        let mut s = st.clone();
+                        s.slots.push(-1);
+                        s.cost += p.miss_cost;
+                        s.missing += 1;
+                        s.consecutive += 1;
+                        children.push(s);
+                    }
+                }
+                Some(dir) => {
+                    let d = rotate(dir, st.turn);
+                    let pred = [st.pos[0] + d[0] * st.step, st.pos[1] + d[1] * st.step];
+                    let r = p.search_radius * st.step;
+                    for (i, &q) in pts.iter().enumerate() {
+                        if st.is_used(i) {
+                            continue;
+                        }
+                        let e = dist(q, pred);
+                        if e <= r {
+                            if let Some(c2) =
+                                st.observe(i, q, (e / st.step).powi(2), p.max_turn_rad)
+                            {
+                                children.push(c2);
+                            }
+                        }
+                    }
+                    if st.missing < max_missing && st.consecutive < 2 {
+                        let mut s = st.clone();
+                        s.pos_slot = s.slots.len();
+                        s.slots.push(-1);
+                        s.pos = pred;
+                        s.dir = Some(d);
+                        s.cost += p.miss_cost;
+                        s.missing += 1;
+                        s.consecutive += 1;
+                        children.push(s);
+                    }
+                }
+            }
+        }
+        if children.is_empty() {
+            return None;
+        }
+        // Stable sort keeps generation order on ties: the search is deterministic.
+        children.sort_by(|a, b| a.cost.total_cmp(&b.cost));
+        // Paths that agree on their last two slots can only differ in the past: keep the cheapest.
+        let mut kept: Vec<State> = Vec::with_capacity(p.beam_width);
+        for c in children {
+            let k = c.slots.len();
+            let key = (c.slots[k - 1], c.slots[k - 2]);
+            if kept.iter().any(|o| (o.slots[k - 1], o.slots[k - 2]) == key) {
+                continue;
+            }
+            kept.push(c);
+            if kept.len() == p.beam_width {
+                break;
+            }
+        }
+        beam = kept;
+    }
+    let best = beam.into_iter().next()?;
+    if best.slots.iter().all(|&s| s < 0) {
+        return None;
+    }
+    Some(Chain {
+        n_missing: best.missing,
+        cost: best.cost,
+        spacing,
+        slots: best.slots,
+    })
+}
+
+/// Find the two ends of the best complete chain through the blobs of one image, without an
+/// anchor: every end-like blob (at most one neighbour within 1.6 spacings) is tried as a start.
+/// Returns `(first end, last end, chain)`; the chain is ordered from the first end.
+pub fn find_ends(pts: &[[f64; 2]], p: &Params) -> Option<([f64; 2], [f64; 2], Chain)> {
+    let spacing = if p.spacing_px > 0.0 {
+        p.spacing_px
+    } else {
+        estimate_spacing(pts)?
+    };
+    let mut starts: Vec<(usize, usize)> = pts
+        .iter()
+        .enumerate()
+        .map(|(i, a)| {
+            (
+                pts.iter()
+                    .filter(|b| dist(*a, **b) <= 1.6 * spacing)
+                    .count()
+                    - 1,
+                i,
+            )
+        })
+        .filter(|(c, _)| *c <= 1)
+        .collect();
+    starts.sort();
+    starts.truncate(12);
+    let mut best: Option<([f64; 2], [f64; 2], Chain)> = None;
+    for (_, i) in starts {
+        let Some(ch) = order_chain_with(pts, pts[i], p, 1) else {
+            continue;
+        };
+        if ch.slots[0] != i as i64 {
+            continue;
+        }
+        let last = *ch.slots.iter().rev().find(|&&s| s >= 0).unwrap() as usize;
+        if best.as_ref().is_none_or(|b| ch.cost < b.2.cost) {
+            best = Some((pts[i], pts[last], ch));
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Points on an arc: start (u0, v0), heading `h0`, turning `dturn` per step, spacing `d`.
+    pub fn arc(n: usize, d: f64, h0: f64, dturn: f64) -> Vec<[f64; 2]> {
+        let mut pts = vec![[300.0, 100.0]];
+        let mut h = h0;
+        for _ in 1..n {
+            let last = *pts.last().unwrap();
+            pts.push([last[0] + d * h.cos(), last[1] + d * h.sin()]);
+            h += dturn;
+        }
+        pts
+    }
+
+    fn shuffled(pts: &[[f64; 2]], seed: u64) -> (Vec<[f64; 2]>, Vec<usize>) {
+        // Deterministic permutation (LCG), returning where each original point went.
+        let mut idx: Vec<usize> = (0..pts.len()).collect();
+        let mut s = seed;
+        for i in (1..idx.len()).rev() {
+            s = s
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            idx.swap(i, (s >> 33) as usize % (i + 1));
+        }
+        let out = idx.iter().map(|&i| pts[i]).collect();
+        let mut pos = vec![0; pts.len()];
+        for (k, &i) in idx.iter().enumerate() {
+            pos[i] = k;
+        }
+        (out, pos)
+    }
+
+    #[test]
+    fn straight_and_bent_chains_are_ordered_from_the_anchor() {
+        let p = Params::default();
+        for (h0, turn) in [(1.57, 0.0), (1.2, 0.05), (0.3, -0.06), (2.5, 0.045)] {
+            let truth = arc(30, 10.0, h0, turn);
+            let (pts, pos) = shuffled(&truth, 7);
+            let ch = order_chain(&pts, truth[0], &p).unwrap();
+            let expect: Vec<i64> = (0..30).map(|k| pos[k] as i64).collect();
+            assert_eq!(ch.slots, expect, "h0 {h0} turn {turn}");
+            assert_eq!(ch.n_missing, 0);
+        }
+    }
+
+    #[test]
+    fn a_distractor_next_to_the_chain_and_far_away_is_ignored() {
+        let p = Params::default();
+        let truth = arc(30, 10.0, 1.4, 0.04);
+        let mut pts = truth.clone();
+        pts.push([truth[12][0] + 7.0, truth[12][1] - 6.0]); // beside marker 13, off the path
+        pts.push([900.0, 700.0]);
+        let ch = order_chain(&pts, truth[0], &p).unwrap();
+        assert_eq!(ch.slots, (0..30).collect::<Vec<i64>>());
+    }
+
+    #[test]
+    fn a_hidden_marker_leaves_a_gap_in_its_slot() {
+        let p = Params::default();
+        let truth = arc(30, 10.0, 1.4, 0.04);
+        for hidden in [0usize, 1, 9, 29] {
+            let pts: Vec<_> = truth
+                .iter()
+                .enumerate()
+                .filter(|(k, _)| *k != hidden)
+                .map(|(_, q)| *q)
+                .collect();
+            let ch = order_chain(&pts, truth[0], &p).unwrap();
+            let expect: Vec<i64> = (0..30)
+                .map(|k| {
+                    if k == hidden {
+                        -1
+                    } else if k < hidden {
+                        k as i64
+                    } else {
+                        k as i64 - 1
+                    }
+                })
+                .collect();
+            assert_eq!(ch.slots, expect, "hidden {hidden}");
+            assert_eq!(ch.n_missing, 1);
+        }
+    }
+
+    #[test]
+    fn ends_are_found_without_an_anchor() {
+        let p = Params::default();
+        let truth = arc(30, 10.0, 0.9, 0.05);
+        let (pts, _) = shuffled(&truth, 3);
+        let (a, b, ch) = find_ends(&pts, &p).unwrap();
+        let ends = [truth[0], truth[29]];
+        assert!(ends.contains(&a) && ends.contains(&b) && a != b);
+        assert_eq!(ch.n_missing, 0);
+    }
+
+    #[test]
+    fn too_few_blobs_or_no_anchor_blob_gives_no_chain() {
+        let p = Params::default();
+        let truth = arc(30, 10.0, 0.9, 0.05);
+        assert!(order_chain(&truth[..20], truth[0], &p).is_none());
+        assert!(order_chain(&truth, [2000.0, 2000.0], &p).is_none());
+        assert!(order_chain(&[], truth[0], &p).is_none());
+    }
+}

@@ -1,0 +1,364 @@
+//! Constant-curvature arcs through neighbouring markers: the predictor used both to judge a
+//! marker's continuity with its neighbours and to substitute a single outlier.
+//!
+//! Markers sit one per segment at nearly equal arc-length spacing, so a marker's expected arc
+//! length is linear in its index; locally the manipulator bends with nearly constant curvature
+//! (the paper's substitution rule), so a circle through three neighbours, parametrised by angle
+//! linear in the index, predicts the missing one.
+
+use crate::stereo::{norm, sub, Vec3};
+
+fn cross(a: &Vec3, b: &Vec3) -> Vec3 {
+    [
+        a[1] * b[2] - a[2] * b[1],
+        a[2] * b[0] - a[0] * b[2],
+        a[0] * b[1] - a[1] * b[0],
+    ]
+}
+
+fn dot(a: &Vec3, b: &Vec3) -> f64 {
+    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+}
+
+fn scale(a: &Vec3, s: f64) -> Vec3 {
+    [a[0] * s, a[1] * s, a[2] * s]
+}
+
+/// Least-squares line `value = alpha + beta * index` through three (index, value) samples.
+fn fit_linear(idx: [f64; 3], val: [f64; 3]) -> (f64, f64) {
+    let mi = idx.iter().sum::<f64>() / 3.0;
+    let mv = val.iter().sum::<f64>() / 3.0;
+    let sxx: f64 = idx.iter().map(|i| (i - mi).powi(2)).sum();
+    let sxy: f64 = idx
+        .iter()
+        .zip(val.iter())
+        .map(|(i, v)| (i - mi) * (v - mv))
+        .sum();
+    let beta = sxy / sxx;
+    (mv - beta * mi, beta)
+}
+
+/// The point at index `target` on the circle through three points at indices `idx`
+/// (distinct), taking arc length (angle) linear in the index. Nearly collinear points fall back
+/// to the straight line (curvature -> 0 is the limit of the arc).
+pub fn arc_point(idx: [f64; 3], pts: [Vec3; 3], target: f64) -> Vec3 {
+    let (a, b, c) = (pts[0], pts[1], pts[2]);
+    let ab = sub(&b, &a);
+    let ac = sub(&c, &a);
+    let n = cross(&ab, &ac);
+    let nn = norm(&n);
+    let chord = norm(&ab) * norm(&ac);
+    if nn <= 1e-9 * chord.max(1e-300) {
+        let mut out = [0.0; 3];
+        for (k, o) in out.iter_mut().enumerate() {
+            let (al, be) = fit_linear(idx, [a[k], b[k], c[k]]);
+            *o = al + be * target;
+        }
+        return out;
+    }
+    // Circumcentre: a + (|ac|^2 (n x ab) + |ab|^2 (ac x n)) / (2 |n|^2).
+    let t1 = scale(&cross(&n, &ab), dot(&ac, &ac));
+    let t2 = scale(&cross(&ac, &n), dot(&ab, &ab));
+    let o = [
+        a[0] + (t1[0] + t2[0]) / (2.0 * nn * nn),
+        a[1] + (t1[1] + t2[1]) / (2.0 * nn * nn),
+        a[2] + (t1[2] + t2[2]) / (2.0 * nn * nn),
+    ];
+    let ra = sub(&a, &o);
+    let r = norm(&ra);
+    let e1 = scale(&ra, 1.0 / r);
+    let e2 = cross(&scale(&n, 1.0 / nn), &e1);
+    // Angles measured from a, in the rotation sense a -> b -> c (n's orientation), unwrapped.
+    let ang = |p: &Vec3| {
+        let d = sub(p, &o);
+        let t = dot(&d, &e2).atan2(dot(&d, &e1));
+        if t < 0.0 {
+            t + std::f64::consts::TAU
+        } else {
+            t
+        }
+    };
+    let (al, be) = fit_linear(idx, [0.0, ang(&b), ang(&c)]);
+    let th = al + be * target;
+    let (s, cth) = th.sin_cos();
+    [
+        o[0] + r * (cth * e1[0] + s * e2[0]),
+        o[1] + r * (cth * e1[1] + s * e2[1]),
+        o[2] + r * (cth * e1[2] + s * e2[2]),
+    ]
+}
+
+/// Predict marker `i` (0-based) from its nearest usable neighbours (`pts[j]` Some and not
+/// `excluded[j]`), at most three slots away on each side: the mean of the arcs
+/// (l2, l1, r1) and (l1, r1, r2) inside the chain, an extrapolated arc (3 nearest on one side)
+/// at its ends. `None` when fewer than three usable neighbours are near enough.
+pub fn predict(pts: &[Option<Vec3>], excluded: &[bool], i: usize) -> Option<Vec3> {
+    predict_with_gain(pts, excluded, i).map(|(p, _)| p)
+}
+
+/// Lagrange weights of quadratic interpolation through indices `js` evaluated at `i`: the
+/// straight-line limit of the arc predictor, used to scale its noise.
+fn lagrange(js: [usize; 3], i: usize) -> [f64; 3] {
+    let x = js.map(|v| v as f64);
+    let t = i as f64;
+    [
+        (t - x[1]) * (t - x[2]) / ((x[0] - x[1]) * (x[0] - x[2])),
+        (t - x[0]) * (t - x[2]) / ((x[1] - x[0]) * (x[1] - x[2])),
+        (t - x[0]) * (t - x[1]) / ((x[2] - x[0]) * (x[2] - x[1])),
+    ]
+}
+
+/// [`predict`] plus the noise gain of the residual `marker - prediction`: sqrt(1 + sum w^2) for
+/// the predictor's weights w on the neighbours (about 1.4 inside the chain, 4.5 when
+/// extrapolating to an end), so that residuals of different markers can share one tolerance.
+pub fn predict_with_gain(pts: &[Option<Vec3>], excluded: &[bool], i: usize) -> Option<(Vec3, f64)> {
+    let usable = |j: usize| pts[j].is_some() && !excluded[j];
+    let left: Vec<usize> = (i.saturating_sub(4)..i)
+        .rev()
+        .filter(|&j| usable(j))
+        .take(3)
+        .collect();
+    let right: Vec<usize> = (i + 1..(i + 5).min(pts.len()))
+        .filter(|&j| usable(j))
+        .take(3)
+        .collect();
+    let arc = |js: [usize; 3]| {
+        arc_point(
+            [js[0] as f64, js[1] as f64, js[2] as f64],
+            [
+                pts[js[0]].unwrap(),
+                pts[js[1]].unwrap(),
+                pts[js[2]].unwrap(),
+            ],
+            i as f64,
+        )
+    };
+    let mut sets: Vec<[usize; 3]> = Vec::new();
+    if !left.is_empty() && !right.is_empty() {
+        if left.len() >= 2 {
+            sets.push([left[1], left[0], right[0]]);
+        }
+        if right.len() >= 2 {
+            sets.push([left[0], right[0], right[1]]);
+        }
+    }
+    if sets.is_empty() {
+        if left.len() >= 3 {
+            sets.push([left[2], left[1], left[0]]);
+        } else if right.len() >= 3 {
+            sets.push([right[0], right[1], right[2]]);
+        }
+    }
+    if sets.is_empty() {
+        return None;
+    }
+    let k = sets.len() as f64;
+    let mut out = [0.0; 3];
+    let mut weights: Vec<(usize, f64)> = Vec::new();
+    for js in &sets {
+        let p = arc(*js);
+        for c in 0..3 {
+            out[c] += p[c] / k;
+        }
+        for (j, w) in js.iter().zip(lagrange(*js, i)) {
+            match weights.iter_mut().find(|e| e.0 == *j) {
+                Some(e) => e.1 += w / k,
+                None => weights.push((*j, w / k)),
+            }
+        }
+    }
+    let gain = (1.0 + weights.iter().map(|(_, w)| w * w).sum::<f64>()).sqrt();
+    Some((out, gain))
+}
+
+/// Continuity check of a chain of 3-D markers (mm). Markers already flagged in `flags` (missing
+/// in a view, off the epipolar line, far in reprojection) are excluded from every prediction.
+/// Iteratively flags the worst marker while it is
+///
+/// * farther than `max(floor_mm, k * robust sigma)` from the arc through its neighbours
+///   (sigma = 1.4826 * median absolute residual of the frame), or
+/// * breaks the spacing: every spacing to an unflagged neighbour deviates from the frame's
+///   median spacing by more than `spacing_tol` (relative),
+///
+/// stopping after `limit` flags (more than that rejects the frame anyway).
+/// Returns the gain-normalised residual (mm) of each marker (NaN where no prediction exists).
+pub fn continuity_flags(
+    pts: &[Option<Vec3>],
+    flags: &mut [bool],
+    floor_mm: f64,
+    k: f64,
+    spacing_tol: f64,
+    limit: usize,
+) -> Vec<f64> {
+    let n = pts.len();
+    let mut resid = vec![f64::NAN; n];
+    for _round in 0..=limit {
+        if flags.iter().filter(|f| **f).count() > limit {
+            break;
+        }
+        for i in 0..n {
+            // Residuals scaled to the gain of an interior predictor (sqrt 2): one tolerance fits
+            // interior markers and the noisier extrapolated ends.
+            resid[i] = match (pts[i], predict_with_gain(pts, flags, i)) {
+                (Some(p), Some((q, gain))) if !flags[i] => {
+                    norm(&sub(&p, &q)) * std::f64::consts::SQRT_2 / gain
+                }
+                _ => f64::NAN,
+            };
+        }
+        let mut r: Vec<f64> = resid.iter().copied().filter(|v| v.is_finite()).collect();
+        let Some(med) = crate::segment::median(&mut r) else {
+            break;
+        };
+        let tol = floor_mm.max(k * 1.4826 * med);
+        // Spacing between consecutive unflagged markers, per index step.
+        let mut gaps: Vec<(usize, usize, f64)> = Vec::new();
+        let mut prev: Option<usize> = None;
+        for j in 0..n {
+            if pts[j].is_some() && !flags[j] {
+                if let Some(a) = prev {
+                    gaps.push((
+                        a,
+                        j,
+                        norm(&sub(&pts[j].unwrap(), &pts[a].unwrap())) / (j - a) as f64,
+                    ));
+                }
+                prev = Some(j);
+            }
+        }
+        let mut gv: Vec<f64> = gaps.iter().map(|g| g.2).collect();
+        let med_gap = crate::segment::median(&mut gv).unwrap_or(0.0);
+        let gap_bad = |a: usize, b: usize| {
+            gaps.iter()
+                .find(|g| g.0 == a && g.1 == b)
+                .is_some_and(|g| (g.2 - med_gap).abs() > spacing_tol * med_gap)
+        };
+        let mut suspects: Vec<usize> = Vec::new();
+        for i in 0..n {
+            if flags[i] || pts[i].is_none() {
+                continue;
+            }
+            let score = if resid[i].is_finite() {
+                resid[i] / tol
+            } else {
+                0.0
+            };
+            let nb: Vec<(usize, usize)> = gaps
+                .iter()
+                .filter(|g| g.0 == i || g.1 == i)
+                .map(|g| (g.0, g.1))
+                .collect();
+            let spacing_broken =
+                med_gap > 0.0 && !nb.is_empty() && nb.iter().all(|&(a, b)| gap_bad(a, b));
+            if score > 1.0 || spacing_broken {
+                suspects.push(i);
+            }
+        }
+        // One bad marker also spoils its neighbours' predictions, so the largest residual need
+        // not be the culprit: flag the suspect whose exclusion best explains the others
+        // (smallest sum of squared residuals of the remaining markers).
+        let mut worst: Option<(usize, f64)> = None;
+        for &c in &suspects {
+            let mut trial = flags.to_vec();
+            trial[c] = true;
+            let mut ss = 0.0;
+            for j in 0..n {
+                if trial[j] {
+                    continue;
+                }
+                if let (Some(p), Some((q, gain))) = (pts[j], predict_with_gain(pts, &trial, j)) {
+                    ss += (norm(&sub(&p, &q)) / gain).powi(2);
+                }
+            }
+            if worst.is_none_or(|w| ss < w.1) {
+                worst = Some((c, ss));
+            }
+        }
+        match worst {
+            Some((i, _)) => flags[i] = true,
+            None => break,
+        }
+    }
+    resid
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Markers on a planar arc of curvature `kappa` (1/mm), spacing `ds` mm, tilted in 3-D.
+    fn arc_markers(n: usize, ds: f64, kappa: f64) -> Vec<Vec3> {
+        (0..n)
+            .map(|i| {
+                let s = i as f64 * ds;
+                let (x, y) = if kappa.abs() < 1e-12 {
+                    (0.0, s)
+                } else {
+                    ((1.0 - (kappa * s).cos()) / kappa, (kappa * s).sin() / kappa)
+                };
+                // Tilt the plane so that the test is not axis-aligned.
+                [x + 10.0, 0.8 * y + 5.0, 300.0 + 0.6 * y]
+            })
+            .collect()
+    }
+
+    #[test]
+    fn arc_through_three_points_recovers_a_circle_and_a_line() {
+        for kappa in [0.0, 0.01, 0.045, -0.03] {
+            let m = arc_markers(10, 1.2, kappa);
+            for (idx, target) in [
+                ([2usize, 3, 5], 4usize),
+                ([1, 3, 4], 2),
+                ([5, 6, 7], 8),
+                ([3, 4, 5], 1),
+            ] {
+                let got = arc_point(idx.map(|v| v as f64), idx.map(|j| m[j]), target as f64);
+                assert!(
+                    norm(&sub(&got, &m[target])) < 1e-9,
+                    "kappa {kappa} {idx:?}: {got:?} vs {:?}",
+                    m[target]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn predict_interior_and_end_markers_on_an_arc() {
+        let m: Vec<Option<Vec3>> = arc_markers(30, 1.2, 0.04).into_iter().map(Some).collect();
+        let none = vec![false; 30];
+        for i in [0, 1, 14, 28, 29] {
+            let q = predict(&m, &none, i).unwrap();
+            assert!(norm(&sub(&q, &m[i].unwrap())) < 1e-9, "{i}");
+        }
+        let mut holes = m.clone();
+        holes[14] = None;
+        assert!(norm(&sub(&predict(&holes, &none, 15).unwrap(), &m[15].unwrap())) < 1e-9);
+    }
+
+    #[test]
+    fn one_displaced_marker_is_flagged_and_nothing_else() {
+        let clean: Vec<Option<Vec3>> = arc_markers(30, 1.2, 0.035).into_iter().map(Some).collect();
+        for bad in [0usize, 7, 29] {
+            let mut m = clean.clone();
+            let mut p = m[bad].unwrap();
+            p[2] += 0.8;
+            m[bad] = Some(p);
+            let mut flags = vec![false; 30];
+            continuity_flags(&m, &mut flags, 0.15, 6.0, 0.35, 1);
+            let got: Vec<usize> = (0..30).filter(|&i| flags[i]).collect();
+            assert_eq!(got, vec![bad]);
+        }
+        let mut flags = vec![false; 30];
+        continuity_flags(&clean, &mut flags, 0.15, 6.0, 0.35, 1);
+        assert!(flags.iter().all(|f| !f));
+    }
+
+    #[test]
+    fn two_swapped_markers_give_more_than_one_flag() {
+        let mut m: Vec<Option<Vec3>> = arc_markers(30, 1.2, 0.02).into_iter().map(Some).collect();
+        m.swap(10, 11);
+        let mut flags = vec![false; 30];
+        continuity_flags(&m, &mut flags, 0.15, 6.0, 0.35, 1);
+        assert!(flags.iter().filter(|f| **f).count() > 1);
+    }
+}

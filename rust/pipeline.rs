@@ -1,0 +1,785 @@
+//! The per-frame pipeline (decode -> segment -> chain -> stereo -> outliers) and its parallel
+//! driver over a chunk of frame pairs.
+//!
+//! Bad frames are data: every pair yields a [`FrameResult`] with a status and a reason; only
+//! unusable arguments (a bad calibration, bad parameters, a thread pool that cannot start) are
+//! errors. Parallelism uses a rayon pool built per call with the caller's thread count, never
+//! the global pool (a live global pool deadlocks processes forked later, e.g. by a torch
+//! DataLoader).
+
+use std::path::{Path, PathBuf};
+
+use rayon::prelude::*;
+
+use crate::chain::{find_ends, order_chain};
+use crate::curve::{continuity_flags, predict};
+use crate::error::{Error, Result};
+use crate::imageio::{decode, read_image, ReadFailure, RgbImage};
+use crate::params::Params;
+use crate::segment::{median, segment};
+use crate::stereo::{StereoRig, Vec3};
+
+/// Frame status codes (`markers.frames.parquet` column `status`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum FrameStatus {
+    Ok = 0,
+    Substituted = 1,
+    Rejected = 2,
+}
+
+impl FrameStatus {
+    pub const NAMES: [&'static str; 3] = ["ok", "substituted", "rejected"];
+}
+
+/// Why a frame was rejected (`markers.frames.parquet` column `reason`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum Reason {
+    None = 0,
+    MissingLeftImage,
+    MissingRightImage,
+    ReadError,
+    DecodeError,
+    WrongImageSize,
+    NoMarkers,
+    TooManyBlobs,
+    ChainNotFound,
+    TooManyOutliers,
+}
+
+impl Reason {
+    pub const NAMES: [&'static str; 10] = [
+        "",
+        "missing_left_image",
+        "missing_right_image",
+        "read_error",
+        "decode_error",
+        "wrong_image_size",
+        "no_markers",
+        "too_many_blobs",
+        "chain_not_found",
+        "too_many_outliers",
+    ];
+}
+
+/// Base anchors: expected image position of marker 1 in each view, px.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Anchors {
+    pub left: [f64; 2],
+    pub right: [f64; 2],
+}
+
+/// One marker of a kept frame.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct MarkerRow {
+    /// mm, left camera frame.
+    pub xyz: Vec3,
+    /// Measured centroids, px in the original images (NaN where the marker was not seen).
+    pub uv_left: [f64; 2],
+    pub uv_right: [f64; 2],
+    /// RMS reprojection error over both views, px (NaN when substituted).
+    pub reproj_err: f64,
+    pub substituted: bool,
+}
+
+/// Everything known about one frame pair.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameResult {
+    pub status: FrameStatus,
+    pub reason: Reason,
+    /// Free-text detail for a rejection (decoder message, sizes), for inspection only.
+    pub detail: String,
+    pub n_left: usize,
+    pub n_right: usize,
+    pub n_outliers: usize,
+    /// Largest reprojection error of a kept (non-substituted) marker, px (NaN if none).
+    pub max_reproj_err: f64,
+    /// `n_markers` rows for a kept frame, empty for a rejected one.
+    pub markers: Vec<MarkerRow>,
+    pub blobs_left: Vec<[f64; 2]>,
+    pub blobs_right: Vec<[f64; 2]>,
+    /// Blob index per marker slot (-1 = not found); empty when no chain was built.
+    pub chain_left: Vec<i64>,
+    pub chain_right: Vec<i64>,
+    /// 1-based markers judged outliers.
+    pub outliers: Vec<usize>,
+}
+
+impl FrameResult {
+    fn rejected(reason: Reason, detail: String) -> Self {
+        Self {
+            status: FrameStatus::Rejected,
+            reason,
+            detail,
+            n_left: 0,
+            n_right: 0,
+            n_outliers: 0,
+            max_reproj_err: f64::NAN,
+            markers: Vec::new(),
+            blobs_left: Vec::new(),
+            blobs_right: Vec::new(),
+            chain_left: Vec::new(),
+            chain_right: Vec::new(),
+            outliers: Vec::new(),
+        }
+    }
+}
+
+/// Process one decoded pair.
+pub fn process_images(
+    left: &RgbImage,
+    right: &RgbImage,
+    rig: &StereoRig,
+    anchors: &Anchors,
+    p: &Params,
+) -> FrameResult {
+    for (img, name) in [(left, "left"), (right, "right")] {
+        if img.width != rig.width || img.height != rig.height {
+            return FrameResult::rejected(
+                Reason::WrongImageSize,
+                format!(
+                    "{name} image is {}x{}, calibration is {}x{}",
+                    img.width, img.height, rig.width, rig.height
+                ),
+            );
+        }
+    }
+    let sl = segment(left, p);
+    let sr = segment(right, p);
+    let mut out = FrameResult::rejected(Reason::None, String::new());
+    out.n_left = sl.blobs.len();
+    out.n_right = sr.blobs.len();
+    out.blobs_left = sl.blobs.iter().map(|b| [b.u, b.v]).collect();
+    out.blobs_right = sr.blobs.iter().map(|b| [b.u, b.v]).collect();
+    if sl.too_many || sr.too_many {
+        out.reason = Reason::TooManyBlobs;
+        out.detail = format!("more than {} candidate blobs", p.max_blobs);
+        return out;
+    }
+    if sl.blobs.is_empty() || sr.blobs.is_empty() {
+        out.reason = Reason::NoMarkers;
+        return out;
+    }
+    let (Some(cl), Some(cr)) = (
+        order_chain(&out.blobs_left, anchors.left, p),
+        order_chain(&out.blobs_right, anchors.right, p),
+    ) else {
+        out.reason = Reason::ChainNotFound;
+        return out;
+    };
+    out.chain_left = cl.slots.clone();
+    out.chain_right = cr.slots.clone();
+    let n = p.n_markers;
+    let e = rig.essential();
+    let obs = |chain: &[i64], blobs: &[[f64; 2]], k: usize| {
+        (chain[k] >= 0).then(|| blobs[chain[k] as usize])
+    };
+    let mut flags = vec![false; n];
+    let mut pts: Vec<Option<Vec3>> = vec![None; n];
+    let mut reproj = vec![f64::NAN; n];
+    let mut uvl = vec![[f64::NAN; 2]; n];
+    let mut uvr = vec![[f64::NAN; 2]; n];
+    for k in 0..n {
+        let (ol, or) = (
+            obs(&cl.slots, &out.blobs_left, k),
+            obs(&cr.slots, &out.blobs_right, k),
+        );
+        if let Some(u) = ol {
+            uvl[k] = u;
+        }
+        if let Some(u) = or {
+            uvr[k] = u;
+        }
+        let (Some(ul), Some(ur)) = (ol, or) else {
+            flags[k] = true;
+            continue;
+        };
+        let xl = rig.left.undistort(ul[0], ul[1], p.undistort_iters);
+        let xr = rig.right.undistort(ur[0], ur[1], p.undistort_iters);
+        let x = rig.triangulate(xl, xr, p.refine);
+        match x {
+            Some(x) if x[2] > 0.0 && x.iter().all(|v| v.is_finite()) => {
+                reproj[k] = rig.reprojection_rms(&x, ul, ur);
+                let epi = rig.epipolar_distance_px(&e, xl, xr);
+                if epi > p.epipolar_tol_px || reproj[k] > p.reproj_tol_px {
+                    flags[k] = true;
+                }
+                pts[k] = Some(x);
+            }
+            _ => flags[k] = true,
+        }
+    }
+    if flags.iter().filter(|f| **f).count() <= p.max_substituted {
+        continuity_flags(
+            &pts,
+            &mut flags,
+            p.continuity_floor_mm,
+            p.continuity_k,
+            p.spacing_tol,
+            p.max_substituted,
+        );
+    }
+    out.outliers = (0..n).filter(|&k| flags[k]).map(|k| k + 1).collect();
+    out.n_outliers = out.outliers.len();
+    if out.n_outliers > p.max_substituted {
+        out.reason = Reason::TooManyOutliers;
+        out.detail = format!("{} outlier markers", out.n_outliers);
+        return out;
+    }
+    let mut markers = Vec::with_capacity(n);
+    for k in 0..n {
+        if flags[k] {
+            let Some(x) = predict(&pts, &flags, k) else {
+                out.reason = Reason::TooManyOutliers;
+                out.detail = format!("marker {} has too few neighbours to substitute", k + 1);
+                return out;
+            };
+            markers.push(MarkerRow {
+                xyz: x,
+                uv_left: uvl[k],
+                uv_right: uvr[k],
+                reproj_err: f64::NAN,
+                substituted: true,
+            });
+        } else {
+            markers.push(MarkerRow {
+                xyz: pts[k].unwrap(),
+                uv_left: uvl[k],
+                uv_right: uvr[k],
+                reproj_err: reproj[k],
+                substituted: false,
+            });
+        }
+    }
+    out.max_reproj_err = markers
+        .iter()
+        .filter(|m| !m.substituted)
+        .map(|m| m.reproj_err)
+        .fold(f64::NAN, f64::max);
+    out.status = if out.n_outliers > 0 {
+        FrameStatus::Substituted
+    } else {
+        FrameStatus::Ok
+    };
+    out.markers = markers;
+    out
+}
+
+fn failure(side_missing: Reason, f: ReadFailure) -> FrameResult {
+    let _ = side_missing;
+    match f {
+        ReadFailure::Read(m) => FrameResult::rejected(Reason::ReadError, m),
+        ReadFailure::Decode(m) => FrameResult::rejected(Reason::DecodeError, m),
+    }
+}
+
+/// Process one pair given as encoded bytes (`None` = that image is missing).
+pub fn process_bytes(
+    left: Option<&[u8]>,
+    right: Option<&[u8]>,
+    rig: &StereoRig,
+    anchors: &Anchors,
+    p: &Params,
+) -> FrameResult {
+    let Some(lb) = left else {
+        return FrameResult::rejected(Reason::MissingLeftImage, String::new());
+    };
+    let Some(rb) = right else {
+        return FrameResult::rejected(Reason::MissingRightImage, String::new());
+    };
+    let l = match decode(lb) {
+        Ok(i) => i,
+        Err(f) => return failure(Reason::None, prefix(f, "left")),
+    };
+    let r = match decode(rb) {
+        Ok(i) => i,
+        Err(f) => return failure(Reason::None, prefix(f, "right")),
+    };
+    process_images(&l, &r, rig, anchors, p)
+}
+
+fn prefix(f: ReadFailure, what: &str) -> ReadFailure {
+    match f {
+        ReadFailure::Read(m) => ReadFailure::Read(format!("{what}: {m}")),
+        ReadFailure::Decode(m) => ReadFailure::Decode(format!("{what}: {m}")),
+    }
+}
+
+fn with_path(f: ReadFailure, path: &Path) -> ReadFailure {
+    match f {
+        ReadFailure::Decode(m) => ReadFailure::Decode(format!("{}: {m}", path.display())),
+        other => other,
+    }
+}
+
+/// Process one pair given as paths (`None` = that image is missing).
+pub fn process_paths(
+    left: Option<&Path>,
+    right: Option<&Path>,
+    rig: &StereoRig,
+    anchors: &Anchors,
+    p: &Params,
+) -> FrameResult {
+    let Some(lp) = left else {
+        return FrameResult::rejected(Reason::MissingLeftImage, String::new());
+    };
+    let Some(rp) = right else {
+        return FrameResult::rejected(Reason::MissingRightImage, String::new());
+    };
+    let l = match read_image(lp) {
+        Ok(i) => i,
+        Err(f) => return failure(Reason::None, with_path(f, lp)),
+    };
+    let r = match read_image(rp) {
+        Ok(i) => i,
+        Err(f) => return failure(Reason::None, with_path(f, rp)),
+    };
+    process_images(&l, &r, rig, anchors, p)
+}
+
+/// A rayon pool of exactly `threads` workers (0 = one per core), private to this call.
+pub fn pool(threads: usize) -> Result<rayon::ThreadPool> {
+    let n = if threads == 0 {
+        std::thread::available_parallelism()
+            .map(|v| v.get())
+            .unwrap_or(1)
+    } else {
+        threads
+    };
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(n)
+        .build()
+        .map_err(|e| Error::InvalidArgument(format!("cannot start {n} worker threads: {e}")))
+}
+
+/// A pair of optional paths (`None` = that image is missing).
+pub type PathPair = (Option<PathBuf>, Option<PathBuf>);
+
+/// Process a chunk of pairs in parallel; results in input order.
+pub fn run_paths(
+    pairs: &[PathPair],
+    rig: &StereoRig,
+    anchors: &Anchors,
+    p: &Params,
+    threads: usize,
+) -> Result<Vec<FrameResult>> {
+    p.validate()?;
+    Ok(pool(threads)?.install(|| {
+        pairs
+            .par_iter()
+            .map(|(l, r)| process_paths(l.as_deref(), r.as_deref(), rig, anchors, p))
+            .collect()
+    }))
+}
+
+/// Process pre-decoded pairs in parallel; results in input order.
+pub fn run_images(
+    pairs: &[(&RgbImage, &RgbImage)],
+    rig: &StereoRig,
+    anchors: &Anchors,
+    p: &Params,
+    threads: usize,
+) -> Result<Vec<FrameResult>> {
+    p.validate()?;
+    Ok(pool(threads)?.install(|| {
+        pairs
+            .par_iter()
+            .map(|(l, r)| process_images(l, r, rig, anchors, p))
+            .collect()
+    }))
+}
+
+/// Result of locating the base anchors from a sample of frames.
+#[derive(Clone, Debug, PartialEq)]
+pub struct AnchorEstimate {
+    pub anchors: Anchors,
+    /// Frames whose chain ends were found in both views.
+    pub frames_used: usize,
+    /// Of those, frames with a chain end within half a spacing of the left anchor.
+    pub support: usize,
+    /// Both ends were equally stable (no motion in the sample): the base was chosen as the
+    /// straighter end, which is a guess; give the anchors explicitly in that case.
+    pub ambiguous: bool,
+}
+
+fn d2(a: [f64; 2], b: [f64; 2]) -> f64 {
+    ((a[0] - b[0]).powi(2) + (a[1] - b[1]).powi(2)).sqrt()
+}
+
+fn median_point(pts: &[[f64; 2]]) -> [f64; 2] {
+    let mut u: Vec<f64> = pts.iter().map(|q| q[0]).collect();
+    let mut v: Vec<f64> = pts.iter().map(|q| q[1]).collect();
+    [
+        median(&mut u).unwrap_or(f64::NAN),
+        median(&mut v).unwrap_or(f64::NAN),
+    ]
+}
+
+/// Deviation of the first markers of a chain from their chord, px: a straightness measure used
+/// only to break the tie when both chain ends are equally stable.
+fn head_bend(chain: &[i64], blobs: &[[f64; 2]]) -> f64 {
+    let pts: Vec<[f64; 2]> = chain
+        .iter()
+        .take(8)
+        .filter(|&&s| s >= 0)
+        .map(|&s| blobs[s as usize])
+        .collect();
+    if pts.len() < 3 {
+        return f64::INFINITY;
+    }
+    let (a, b) = (pts[0], *pts.last().unwrap());
+    let len = d2(a, b).max(1e-9);
+    pts.iter()
+        .map(|q| ((b[0] - a[0]) * (q[1] - a[1]) - (b[1] - a[1]) * (q[0] - a[0])).abs() / len)
+        .sum::<f64>()
+}
+
+/// Locate marker 1 in both views from a sample of pairs (paths), without prior knowledge.
+///
+/// Per frame, the best complete chain through the blobs gives two ends. The base is the fixed
+/// end, so across frames the base ends pile up on one spot while the tip ends move: the left
+/// anchor is the end position supported by the most frames. The right view's chain direction is
+/// then the one whose markers lie on the epipolar lines of the left chain's markers (true
+/// correspondence), which ties the right anchor to the same physical end.
+pub fn estimate_anchors(
+    pairs: &[(PathBuf, PathBuf)],
+    rig: &StereoRig,
+    p: &Params,
+    threads: usize,
+) -> Result<Option<AnchorEstimate>> {
+    p.validate()?;
+    let per_frame: Vec<Option<FrameEnds>> = pool(threads)?.install(|| {
+        pairs
+            .par_iter()
+            .map(|(l, r)| {
+                let li = read_image(l).ok()?;
+                let ri = read_image(r).ok()?;
+                frame_ends(&li, &ri, p)
+            })
+            .collect()
+    });
+    let frames: Vec<FrameEnds> = per_frame.into_iter().flatten().collect();
+    Ok(anchors_from_ends(&frames, rig, p))
+}
+
+/// Same as [`estimate_anchors`] for decoded images.
+pub fn estimate_anchors_images(
+    pairs: &[(&RgbImage, &RgbImage)],
+    rig: &StereoRig,
+    p: &Params,
+) -> Option<AnchorEstimate> {
+    let frames: Vec<FrameEnds> = pairs
+        .iter()
+        .filter_map(|(l, r)| frame_ends(l, r, p))
+        .collect();
+    anchors_from_ends(&frames, rig, p)
+}
+
+struct FrameEnds {
+    blobs_l: Vec<[f64; 2]>,
+    blobs_r: Vec<[f64; 2]>,
+    ends_l: ([f64; 2], [f64; 2], Vec<i64>, f64),
+    ends_r: ([f64; 2], [f64; 2], Vec<i64>),
+}
+
+fn frame_ends(l: &RgbImage, r: &RgbImage, p: &Params) -> Option<FrameEnds> {
+    let bl: Vec<[f64; 2]> = segment(l, p).blobs.iter().map(|b| [b.u, b.v]).collect();
+    let br: Vec<[f64; 2]> = segment(r, p).blobs.iter().map(|b| [b.u, b.v]).collect();
+    let (a, b, cl) = find_ends(&bl, p)?;
+    let (c, d, cr) = find_ends(&br, p)?;
+    Some(FrameEnds {
+        blobs_l: bl,
+        blobs_r: br,
+        ends_l: (a, b, cl.slots, cl.spacing),
+        ends_r: (c, d, cr.slots),
+    })
+}
+
+fn anchors_from_ends(frames: &[FrameEnds], rig: &StereoRig, p: &Params) -> Option<AnchorEstimate> {
+    if frames.is_empty() {
+        return None;
+    }
+    let mut sp: Vec<f64> = frames.iter().map(|f| f.ends_l.3).collect();
+    let radius = 0.5 * median(&mut sp)?;
+    let support = |q: [f64; 2]| {
+        frames
+            .iter()
+            .filter(|f| d2(f.ends_l.0, q).min(d2(f.ends_l.1, q)) <= radius)
+            .count()
+    };
+    let cands: Vec<[f64; 2]> = frames
+        .iter()
+        .flat_map(|f| [f.ends_l.0, f.ends_l.1])
+        .collect();
+    let mut best = (0usize, cands[0]);
+    for &q in &cands {
+        let s = support(q);
+        if s > best.0 {
+            best = (s, q);
+        }
+    }
+    // Orient each frame's left chain so that it starts at the end nearest the chosen point.
+    let orient = |f: &FrameEnds, q: [f64; 2]| d2(f.ends_l.0, q) <= d2(f.ends_l.1, q);
+    let tips: Vec<[f64; 2]> = frames
+        .iter()
+        .map(|f| {
+            if orient(f, best.1) {
+                f.ends_l.1
+            } else {
+                f.ends_l.0
+            }
+        })
+        .collect();
+    let tip_med = median_point(&tips);
+    let tip_support = tips.iter().filter(|t| d2(**t, tip_med) <= radius).count();
+    let mut chosen = best.1;
+    let ambiguous = tip_support * 10 >= best.0 * 8;
+    if ambiguous {
+        // No motion to tell the ends apart: prefer the straighter end as the base (the clamped
+        // base bends least under contact); recorded as ambiguous.
+        let bend = |from_best: bool| -> f64 {
+            frames
+                .iter()
+                .map(|f| {
+                    let mut slots = f.ends_l.2.clone();
+                    if orient(f, best.1) != from_best {
+                        slots.reverse();
+                    }
+                    head_bend(&slots, &f.blobs_l)
+                })
+                .sum()
+        };
+        if bend(false) < bend(true) {
+            chosen = tip_med;
+        }
+    }
+    let e = rig.essential();
+    let mut bases_l = Vec::new();
+    let mut bases_r = Vec::new();
+    for f in frames {
+        let fwd_l = orient(f, chosen);
+        let mut sl = f.ends_l.2.clone();
+        if !fwd_l {
+            sl.reverse();
+        }
+        bases_l.push(if fwd_l { f.ends_l.0 } else { f.ends_l.1 });
+        // Right chain direction by the epipolar constraint over all corresponding markers.
+        let score = |reverse: bool| {
+            let mut sr = f.ends_r.2.clone();
+            if reverse {
+                sr.reverse();
+            }
+            let mut d: Vec<f64> = sl
+                .iter()
+                .zip(sr.iter())
+                .filter(|(a, b)| **a >= 0 && **b >= 0)
+                .map(|(&a, &b)| {
+                    let ul = f.blobs_l[a as usize];
+                    let ur = f.blobs_r[b as usize];
+                    let xl = rig.left.undistort(ul[0], ul[1], p.undistort_iters);
+                    let xr = rig.right.undistort(ur[0], ur[1], p.undistort_iters);
+                    rig.epipolar_distance_px(&e, xl, xr)
+                })
+                .collect();
+            median(&mut d).unwrap_or(f64::INFINITY)
+        };
+        bases_r.push(if score(false) <= score(true) {
+            f.ends_r.0
+        } else {
+            f.ends_r.1
+        });
+    }
+    let left = median_point(&bases_l);
+    let right = median_point(&bases_r);
+    let support = frames
+        .iter()
+        .filter(|f| d2(f.ends_l.0, left).min(d2(f.ends_l.1, left)) <= radius)
+        .count();
+    let _ = p;
+    Some(AnchorEstimate {
+        anchors: Anchors { left, right },
+        frames_used: frames.len(),
+        support,
+        ambiguous,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::segment::tests::{draw_disc, GREY, RED};
+    use crate::stereo::norm;
+    use crate::stereo::tests::test_rig;
+
+    /// Markers on a planar arc in a plane facing the cameras, left-frame mm.
+    pub fn markers_3d(n: usize, kappa: f64) -> Vec<Vec3> {
+        (0..n)
+            .map(|i| {
+                let s = 0.6 + 1.2 * i as f64;
+                let (x, y) = if kappa.abs() < 1e-12 {
+                    (0.0, s)
+                } else {
+                    ((1.0 - (kappa * s).cos()) / kappa, (kappa * s).sin() / kappa)
+                };
+                [x - 2.0, y - 17.0, 300.0 + 0.05 * y]
+            })
+            .collect()
+    }
+
+    pub fn render(rig: &StereoRig, pts: &[Vec3], skip_left: &[usize]) -> (RgbImage, RgbImage) {
+        let mut l = RgbImage::filled(rig.width, rig.height, GREY);
+        let mut r = RgbImage::filled(rig.width, rig.height, GREY);
+        for (k, x) in pts.iter().enumerate() {
+            let (pl, pr) = rig.project(x);
+            if !skip_left.contains(&k) {
+                draw_disc(&mut l, pl[0], pl[1], 3.4, RED);
+            }
+            draw_disc(&mut r, pr[0], pr[1], 3.4, RED);
+        }
+        (l, r)
+    }
+
+    fn anchors_of(rig: &StereoRig, pts: &[Vec3]) -> Anchors {
+        let (pl, pr) = rig.project(&pts[0]);
+        Anchors {
+            left: pl,
+            right: pr,
+        }
+    }
+
+    #[test]
+    fn clean_pair_is_triangulated_to_the_truth() {
+        let rig = test_rig();
+        let p = Params::default();
+        let truth = markers_3d(30, 0.03);
+        let (l, r) = render(&rig, &truth, &[]);
+        let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &p);
+        assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
+        assert_eq!(res.markers.len(), 30);
+        for (m, t) in res.markers.iter().zip(truth.iter()) {
+            // Centroid error of ~0.02 px becomes ~0.01-0.05 mm in depth at 300 mm.
+            assert!(norm(&crate::stereo::sub(&m.xyz, t)) < 0.1, "{m:?} vs {t:?}");
+            assert!(m.reproj_err < 0.2);
+        }
+    }
+
+    #[test]
+    fn a_marker_hidden_in_one_view_is_substituted_on_the_arc() {
+        let rig = test_rig();
+        let p = Params::default();
+        let truth = markers_3d(30, 0.035);
+        for hidden in [0usize, 12, 29] {
+            let (l, r) = render(&rig, &truth, &[hidden]);
+            let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &p);
+            assert_eq!(
+                res.status,
+                FrameStatus::Substituted,
+                "hidden {hidden}: {res:?}"
+            );
+            assert_eq!(res.outliers, vec![hidden + 1]);
+            let m = res.markers[hidden];
+            assert!(
+                m.substituted
+                    && m.reproj_err.is_nan()
+                    && m.uv_left[0].is_nan()
+                    && m.uv_right[0].is_finite()
+            );
+            assert!(
+                norm(&crate::stereo::sub(&m.xyz, &truth[hidden])) < 0.3,
+                "hidden {hidden}: {m:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn two_hidden_markers_reject_the_frame() {
+        let rig = test_rig();
+        let truth = markers_3d(30, 0.02);
+        let (l, r) = render(&rig, &truth, &[5, 20]);
+        let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &Params::default());
+        assert_eq!(
+            (res.status, res.reason),
+            (FrameStatus::Rejected, Reason::TooManyOutliers)
+        );
+        assert!(res.markers.is_empty());
+    }
+
+    #[test]
+    fn bad_inputs_are_recorded_rejections() {
+        let rig = test_rig();
+        let p = Params::default();
+        let a = Anchors {
+            left: [500.0, 300.0],
+            right: [400.0, 300.0],
+        };
+        let blank = RgbImage::filled(rig.width, rig.height, GREY);
+        assert_eq!(
+            process_images(&blank, &blank, &rig, &a, &p).reason,
+            Reason::NoMarkers
+        );
+        let small = RgbImage::filled(64, 48, GREY);
+        assert_eq!(
+            process_images(&small, &blank, &rig, &a, &p).reason,
+            Reason::WrongImageSize
+        );
+        assert_eq!(
+            process_bytes(None, Some(b"x"), &rig, &a, &p).reason,
+            Reason::MissingLeftImage
+        );
+        assert_eq!(
+            process_bytes(Some(b"x"), None, &rig, &a, &p).reason,
+            Reason::MissingRightImage
+        );
+        assert_eq!(
+            process_bytes(Some(b"x"), Some(b"y"), &rig, &a, &p).reason,
+            Reason::DecodeError
+        );
+        let missing = process_paths(
+            Some(Path::new("/nonexistent/a.png")),
+            Some(Path::new("/nonexistent/b.png")),
+            &rig,
+            &a,
+            &p,
+        );
+        assert_eq!(missing.reason, Reason::ReadError);
+    }
+
+    #[test]
+    fn anchors_are_found_from_moving_frames_and_match_marker_one() {
+        let rig = test_rig();
+        let p = Params::default();
+        let frames: Vec<(RgbImage, RgbImage)> = [0.0, 0.015, 0.03, 0.045]
+            .iter()
+            .map(|&k| render(&rig, &markers_3d(30, k), &[]))
+            .collect();
+        let refs: Vec<(&RgbImage, &RgbImage)> = frames.iter().map(|(l, r)| (l, r)).collect();
+        let est = estimate_anchors_images(&refs, &rig, &p).unwrap();
+        let truth = anchors_of(&rig, &markers_3d(30, 0.0));
+        assert!(
+            d2(est.anchors.left, truth.left) < 0.5 && d2(est.anchors.right, truth.right) < 0.5,
+            "{est:?} vs {truth:?}"
+        );
+        assert!(!est.ambiguous);
+        assert_eq!(est.support, 4);
+    }
+
+    #[test]
+    fn parallel_chunk_equals_serial_results() {
+        let rig = test_rig();
+        let p = Params::default();
+        let frames: Vec<(RgbImage, RgbImage)> = [0.0, 0.02, 0.04]
+            .iter()
+            .map(|&k| render(&rig, &markers_3d(30, k), &[]))
+            .collect();
+        let refs: Vec<(&RgbImage, &RgbImage)> = frames.iter().map(|(l, r)| (l, r)).collect();
+        let a = anchors_of(&rig, &markers_3d(30, 0.0));
+        let par = run_images(&refs, &rig, &a, &p, 2).unwrap();
+        let ser: Vec<FrameResult> = refs
+            .iter()
+            .map(|(l, r)| process_images(l, r, &rig, &a, &p))
+            .collect();
+        // Debug text compares NaN fields too.
+        assert_eq!(format!("{par:?}"), format!("{ser:?}"));
+    }
+}

@@ -1,0 +1,807 @@
+//! Colour segmentation of the markers: HSV membership with hue wrap-around, connected components
+//! over run-length encoded rows, area/shape filters, intensity-weighted sub-pixel centroids and the
+//! splitting of two touching markers.
+//!
+//! Pixel coordinates follow the gtkit convention: `(u, v)` = (column, row) with the origin at the
+//! centre of the top-left pixel, so pixel `(x, y)` is the point `(x, y)`.
+
+use crate::imageio::RgbImage;
+use crate::params::Params;
+
+/// One marker candidate.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct Blob {
+    /// Intensity-weighted centroid, px.
+    pub u: f64,
+    pub v: f64,
+    /// Pixel count.
+    pub area: f64,
+    /// Sum of the centroid weights (chroma).
+    pub weight: f64,
+    /// Principal standard deviations of the pixel cloud, px (major >= minor).
+    pub major: f64,
+    pub minor: f64,
+    /// True when this blob is one half of a split pair of touching markers.
+    pub split: bool,
+}
+
+/// Segmentation of one image.
+#[derive(Clone, Debug, Default)]
+pub struct Segmentation {
+    /// Kept blobs, sorted by (v, u).
+    pub blobs: Vec<Blob>,
+    /// Connected components before filtering.
+    pub n_components: usize,
+    /// More candidates than `max_blobs`: the frame is unusable (blobs is empty).
+    pub too_many: bool,
+}
+
+/// Precomputed membership test (kept in integers where possible: this runs per pixel).
+#[derive(Clone, Copy)]
+struct Classifier {
+    chroma_min: i32,
+    edge: i32,
+    val_min: i32,
+    sat_min: f32,
+    hue_centre: f32,
+    hue_tol: f32,
+}
+
+impl Classifier {
+    fn new(p: &Params) -> Self {
+        Self {
+            chroma_min: p.chroma_min.ceil() as i32,
+            edge: p.edge_chroma.max(0.0).round() as i32,
+            val_min: p.val_min.ceil() as i32,
+            sat_min: p.sat_min as f32,
+            hue_centre: p.hue_centre as f32,
+            hue_tol: p.hue_tol as f32,
+        }
+    }
+
+    /// Centroid weight of any pixel near a blob: hue-gated chroma above the edge floor.
+    #[inline]
+    fn edge_weight(&self, r: u8, g: u8, b: u8) -> f64 {
+        let (ri, gi, bi) = (r as i32, g as i32, b as i32);
+        let mx = ri.max(gi).max(bi);
+        let c = mx - ri.min(gi).min(bi);
+        if c <= self.edge || !self.hue_ok(ri, gi, bi, mx, c) {
+            return 0.0;
+        }
+        (c - self.edge) as f64
+    }
+
+    /// Chroma of a pixel of the marker hue (any saturation), 0 for other hues.
+    #[inline]
+    fn gated_chroma(&self, r: u8, g: u8, b: u8) -> f64 {
+        let (ri, gi, bi) = (r as i32, g as i32, b as i32);
+        let mx = ri.max(gi).max(bi);
+        let c = mx - ri.min(gi).min(bi);
+        if c == 0 || !self.hue_ok(ri, gi, bi, mx, c) {
+            0.0
+        } else {
+            c as f64
+        }
+    }
+
+    #[inline(always)]
+    fn hue_ok(&self, r: i32, g: i32, b: i32, mx: i32, c: i32) -> bool {
+        // OpenCV's 8-bit hue: degrees / 2 in [0, 180).
+        let cf = c as f32;
+        let mut h = if mx == r {
+            60.0 * (g - b) as f32 / cf
+        } else if mx == g {
+            120.0 + 60.0 * (b - r) as f32 / cf
+        } else {
+            240.0 + 60.0 * (r - g) as f32 / cf
+        };
+        if h < 0.0 {
+            h += 360.0;
+        }
+        let mut dh = (h * 0.5 - self.hue_centre).abs();
+        if dh > 90.0 {
+            dh = 180.0 - dh;
+        }
+        dh <= self.hue_tol
+    }
+
+    /// Chroma of a member pixel, 0 for a non-member. Chroma is linear in the marker's coverage of
+    /// a pixel blended with a grey background, which makes it the right centroid weight.
+    #[inline(always)]
+    fn weight(&self, r: u8, g: u8, b: u8) -> u16 {
+        let (r, g, b) = (r as i32, g as i32, b as i32);
+        let mx = r.max(g).max(b);
+        let mn = r.min(g).min(b);
+        let c = mx - mn;
+        // Nearly every background pixel leaves here, before any division.
+        if c < self.chroma_min || mx < self.val_min {
+            return 0;
+        }
+        if (c as f32) < self.sat_min * mx as f32 {
+            return 0;
+        }
+        if self.hue_ok(r, g, b, mx, c) {
+            c as u16
+        } else {
+            0
+        }
+    }
+}
+
+/// Member-pixel weight map of an image (0 = background), for inspection and tests.
+pub fn weight_map(img: &RgbImage, p: &Params) -> Vec<u16> {
+    let cl = Classifier::new(p);
+    img.data
+        .chunks_exact(3)
+        .map(|px| cl.weight(px[0], px[1], px[2]))
+        .collect()
+}
+
+const BLOCK: usize = 16;
+
+struct Run {
+    y: u32,
+    x0: u32,
+    x1: u32,    // inclusive
+    start: u32, // index of its first weight in `weights`
+}
+
+#[derive(Clone, Copy, Default)]
+struct Acc {
+    n: f64,
+    sw: f64,
+    swx: f64,
+    swy: f64,
+    sx: f64,
+    sy: f64,
+    sxx: f64,
+    sxy: f64,
+    syy: f64,
+    maxw: u16,
+    first_run: u32,
+}
+
+impl Acc {
+    fn add(&mut self, x: f64, y: f64, w: f64) {
+        self.n += 1.0;
+        self.sw += w;
+        self.swx += w * x;
+        self.swy += w * y;
+        self.sx += x;
+        self.sy += y;
+        self.sxx += x * x;
+        self.sxy += x * y;
+        self.syy += y * y;
+    }
+
+    /// (cxx, cxy, cyy) of the unweighted pixel cloud, each pixel a unit square (+1/12).
+    fn cov(&self) -> (f64, f64, f64) {
+        let mx = self.sx / self.n;
+        let my = self.sy / self.n;
+        (
+            self.sxx / self.n - mx * mx + 1.0 / 12.0,
+            self.sxy / self.n - mx * my,
+            self.syy / self.n - my * my + 1.0 / 12.0,
+        )
+    }
+
+    fn shape(&self) -> (f64, f64, [f64; 2]) {
+        let (a, b, c) = self.cov();
+        let tr = 0.5 * (a + c);
+        let disc = (0.25 * (a - c) * (a - c) + b * b).sqrt();
+        let l1 = (tr + disc).max(1e-12);
+        let l2 = (tr - disc).max(1e-12);
+        let dir = if b.abs() > 1e-12 {
+            let (dx, dy) = (l1 - c, b);
+            let n = (dx * dx + dy * dy).sqrt();
+            [dx / n, dy / n]
+        } else if a >= c {
+            [1.0, 0.0]
+        } else {
+            [0.0, 1.0]
+        };
+        (l1.sqrt(), l2.sqrt(), dir)
+    }
+
+    fn blob(&self, split: bool) -> Blob {
+        let (major, minor, _) = self.shape();
+        Blob {
+            u: self.swx / self.sw,
+            v: self.swy / self.sw,
+            area: self.n,
+            weight: self.sw,
+            major,
+            minor,
+            split,
+        }
+    }
+}
+
+fn find(parent: &mut [u32], mut i: u32) -> u32 {
+    while parent[i as usize] != i {
+        let g = parent[parent[i as usize] as usize];
+        parent[i as usize] = g;
+        i = g;
+    }
+    i
+}
+
+fn union(parent: &mut [u32], a: u32, b: u32) {
+    let (ra, rb) = (find(parent, a), find(parent, b));
+    if ra != rb {
+        // Smaller index as root keeps the labelling independent of scan details.
+        let (lo, hi) = if ra < rb { (ra, rb) } else { (rb, ra) };
+        parent[hi as usize] = lo;
+    }
+}
+
+/// Segment the markers of one image.
+///
+/// Pipeline: per-pixel HSV membership (hue wrap at 0/180) -> runs per row -> 8-connected
+/// components by union-find over runs (one pass, sparse: only member pixels are stored) ->
+/// absolute then median-relative area filters -> elongated blobs of about twice the median area
+/// are split into two touching markers by 2-means along the major axis; other elongated blobs
+/// (streaks, edges of a red object) are dropped -> chroma-weighted centroids.
+pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
+    let cl = Classifier::new(p);
+    let (w, h) = (img.width, img.height);
+    let mut runs: Vec<Run> = Vec::new();
+    let mut weights: Vec<u16> = Vec::new();
+    let mut parent: Vec<u32> = Vec::new();
+    let mut prev = 0..0usize;
+    for y in 0..h {
+        let row = &img.data[y * w * 3..(y + 1) * w * 3];
+        let cur_start = runs.len();
+        let mut open = false;
+        // Nearly all pixels are grey: test blocks of 16 pixels branch-free for any pixel with
+        // enough chroma and classify pixel by pixel only inside such blocks (~3x faster).
+        let cmin = cl.chroma_min.clamp(0, 255) as u8;
+        for (b, block) in row.chunks(BLOCK * 3).enumerate() {
+            let mut hit = false;
+            for px in block.chunks_exact(3) {
+                let mx = px[0].max(px[1]).max(px[2]);
+                let mn = px[0].min(px[1]).min(px[2]);
+                hit |= mx - mn >= cmin;
+            }
+            if !hit {
+                open = false;
+                continue;
+            }
+            for (k, px) in block.chunks_exact(3).enumerate() {
+                let x = b * BLOCK + k;
+                let wt = cl.weight(px[0], px[1], px[2]);
+                if wt > 0 {
+                    if !open {
+                        let id = runs.len() as u32;
+                        runs.push(Run {
+                            y: y as u32,
+                            x0: x as u32,
+                            x1: x as u32,
+                            start: weights.len() as u32,
+                        });
+                        parent.push(id);
+                        open = true;
+                    } else {
+                        runs.last_mut().unwrap().x1 = x as u32;
+                    }
+                    weights.push(wt);
+                } else {
+                    open = false;
+                }
+            }
+        }
+        let cur = cur_start..runs.len();
+        // 8-connectivity: runs touch when their column spans overlap after widening by one.
+        let mut j = prev.start;
+        for i in cur.clone() {
+            let (x0, x1) = (runs[i].x0, runs[i].x1);
+            while j < prev.end && runs[j].x1 + 1 < x0 {
+                j += 1;
+            }
+            let mut k = j;
+            while k < prev.end && runs[k].x0 <= x1 + 1 {
+                union(&mut parent, i as u32, k as u32);
+                k += 1;
+            }
+        }
+        prev = cur;
+    }
+
+    // Accumulate per component; components numbered in order of their first run (scan order).
+    let mut comp_of_root = vec![u32::MAX; runs.len()];
+    let mut accs: Vec<Acc> = Vec::new();
+    let mut next_run = vec![u32::MAX; runs.len()];
+    let mut last_run: Vec<u32> = Vec::new();
+    #[allow(clippy::needless_range_loop)] // `i` is also the run id stored in the link lists
+    for i in 0..runs.len() {
+        let r = find(&mut parent, i as u32) as usize;
+        if comp_of_root[r] == u32::MAX {
+            comp_of_root[r] = accs.len() as u32;
+            accs.push(Acc {
+                first_run: i as u32,
+                ..Acc::default()
+            });
+            last_run.push(i as u32);
+        } else {
+            let c = comp_of_root[r] as usize;
+            next_run[last_run[c] as usize] = i as u32;
+            last_run[c] = i as u32;
+        }
+        let acc = &mut accs[comp_of_root[r] as usize];
+        let run = &runs[i];
+        for (k, x) in (run.x0..=run.x1).enumerate() {
+            let wt = weights[run.start as usize + k];
+            acc.maxw = acc.maxw.max(wt);
+            acc.add(x as f64, run.y as f64, wt as f64);
+        }
+    }
+    let n_components = accs.len();
+
+    let candidates: Vec<&Acc> = accs
+        .iter()
+        .filter(|a| a.n >= p.area_min_px && a.n <= p.area_max_px && a.maxw as f64 >= p.seed_chroma)
+        .collect();
+    if candidates.len() > p.max_blobs {
+        return Segmentation {
+            blobs: Vec::new(),
+            n_components,
+            too_many: true,
+        };
+    }
+    // The median area of compact candidates is the marker size in this image (most blobs are
+    // markers), which makes the relative filters independent of lens and distance.
+    let mut compact: Vec<f64> = candidates
+        .iter()
+        .filter(|a| {
+            let (ma, mi, _) = a.shape();
+            ma / mi < p.split_elong_min
+        })
+        .map(|a| a.n)
+        .collect();
+    if compact.is_empty() {
+        compact = candidates.iter().map(|a| a.n).collect();
+    }
+    let median_area = median(&mut compact).unwrap_or(0.0);
+    // Radius of a whole marker's half-coverage edge: sum of chroma / peak chroma is its
+    // coverage-weighted area (pi r^2), taken over the blobs of about the median size.
+    let mut radii: Vec<f64> = candidates
+        .iter()
+        .filter(|a| (a.n - median_area).abs() <= 0.12 * median_area && a.maxw > 0)
+        .map(|a| (a.sw / a.maxw as f64 / std::f64::consts::PI).sqrt())
+        .collect();
+    let disc_radius = median(&mut radii).unwrap_or(0.0);
+
+    let mut blobs = Vec::new();
+    for a in candidates {
+        if a.n < p.area_rel_min * median_area {
+            continue;
+        }
+        let (major, minor, dir) = a.shape();
+        let elong = major / minor;
+        if a.n >= p.split_area_ratio * median_area
+            && elong >= p.split_elong_min
+            && a.n <= 3.0 * median_area
+        {
+            if let Some((b1, b2)) =
+                split_two(a, dir, &runs, &weights, &next_run, p.elong_max.min(2.0))
+            {
+                blobs.push(b1);
+                blobs.push(b2);
+                continue;
+            }
+        }
+        if a.n > p.area_rel_max * median_area || elong > p.elong_max {
+            continue;
+        }
+        let mut b = a.blob(false);
+        if let Some((u, v, wsum)) = rim_centroid(img, &cl, a, &runs, &next_run) {
+            b.u = u;
+            b.v = v;
+            b.weight = wsum;
+        }
+        if a.n < p.partial_area_ratio * median_area && disc_radius > 0.0 {
+            if let Some((u, v)) = rim_circle(img, &cl, a, &runs, &next_run, disc_radius, [b.u, b.v])
+            {
+                b.u = u;
+                b.v = v;
+            }
+        }
+        blobs.push(b);
+    }
+    blobs.sort_by(|a, b| a.v.total_cmp(&b.v).then(a.u.total_cmp(&b.u)));
+    Segmentation {
+        blobs,
+        n_components,
+        too_many: false,
+    }
+}
+
+/// Chroma-weighted centroid over the component's bounding box grown by one pixel, counting the
+/// component's own pixels and faint rim pixels (below the membership threshold), but not the
+/// pixels of another component. Cutting the rim at a threshold would bias the centroid of an
+/// anti-aliased disc by up to ~0.05 px depending on its sub-pixel phase.
+fn rim_centroid(
+    img: &RgbImage,
+    cl: &Classifier,
+    a: &Acc,
+    runs: &[Run],
+    next_run: &[u32],
+) -> Option<(f64, f64, f64)> {
+    let mut spans: Vec<(u32, u32, u32)> = Vec::new();
+    let mut r = a.first_run;
+    while r != u32::MAX {
+        let run = &runs[r as usize];
+        spans.push((run.y, run.x0, run.x1));
+        r = next_run[r as usize];
+    }
+    let x0 = spans.iter().map(|s| s.1).min()?.saturating_sub(1) as usize;
+    let x1 = (spans.iter().map(|s| s.2).max()? as usize + 1).min(img.width - 1);
+    let y0 = spans.first()?.0.saturating_sub(1) as usize;
+    let y1 = (spans.last()?.0 as usize + 1).min(img.height - 1);
+    let (mut sw, mut su, mut sv) = (0.0, 0.0, 0.0);
+    for y in y0..=y1 {
+        let own: Vec<(u32, u32)> = spans
+            .iter()
+            .filter(|s| s.0 as usize == y)
+            .map(|s| (s.1, s.2))
+            .collect();
+        for x in x0..=x1 {
+            let i = (y * img.width + x) * 3;
+            let (rr, gg, bb) = (img.data[i], img.data[i + 1], img.data[i + 2]);
+            let mine = own.iter().any(|&(s, e)| x as u32 >= s && x as u32 <= e);
+            if !mine && cl.weight(rr, gg, bb) > 0 {
+                continue; // a member pixel of another component
+            }
+            let w = cl.edge_weight(rr, gg, bb);
+            sw += w;
+            su += w * x as f64;
+            sv += w * y as f64;
+        }
+    }
+    (sw > 0.0).then(|| (su / sw, sv / sw, sw))
+}
+
+/// Centre of a partly hidden disc of known radius: a circle fitted by Gauss-Newton to the
+/// component's rim, dropping rim points well inside the circle, which belong to the occluding
+/// edge rather than to the disc (a trimmed least-squares fit, cf. Rousseeuw's least trimmed
+/// squares). Rim points are sub-pixel: along each member -> non-member pixel step, the place
+/// where the chroma crosses half the blob's peak (the edge of an anti-aliased disc).
+fn rim_circle(
+    img: &RgbImage,
+    cl: &Classifier,
+    a: &Acc,
+    runs: &[Run],
+    next_run: &[u32],
+    radius: f64,
+    start: [f64; 2],
+) -> Option<(f64, f64)> {
+    let mut px: Vec<(i64, i64)> = Vec::new();
+    let mut r = a.first_run;
+    while r != u32::MAX {
+        let run = &runs[r as usize];
+        for x in run.x0..=run.x1 {
+            px.push((x as i64, run.y as i64));
+        }
+        r = next_run[r as usize];
+    }
+    let (x0, y0) = (
+        px.iter().map(|p| p.0).min()? - 1,
+        px.iter().map(|p| p.1).min()? - 1,
+    );
+    let (w, h) = (
+        (px.iter().map(|p| p.0).max()? - x0 + 2) as usize,
+        (px.iter().map(|p| p.1).max()? - y0 + 2) as usize,
+    );
+    let mut mask = vec![false; w * h];
+    for &(x, y) in &px {
+        mask[(y - y0) as usize * w + (x - x0) as usize] = true;
+    }
+    let member = |x: i64, y: i64| {
+        let (i, j) = (x - x0, y - y0);
+        i >= 0
+            && j >= 0
+            && (i as usize) < w
+            && (j as usize) < h
+            && mask[j as usize * w + i as usize]
+    };
+    let chroma = |x: i64, y: i64| -> f64 {
+        if x < 0 || y < 0 || x as usize >= img.width || y as usize >= img.height {
+            return 0.0;
+        }
+        let i = (y as usize * img.width + x as usize) * 3;
+        cl.gated_chroma(img.data[i], img.data[i + 1], img.data[i + 2])
+    };
+    let half = 0.5 * a.maxw as f64;
+    let mut pts: Vec<[f64; 2]> = Vec::new();
+    for &(x, y) in &px {
+        for (dx, dy) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)] {
+            if !member(x + dx, y + dy) {
+                let (c1, c0) = (chroma(x, y), chroma(x + dx, y + dy));
+                let t = if c1 > c0 {
+                    ((c1 - half) / (c1 - c0)).clamp(-0.5, 1.0)
+                } else {
+                    0.5
+                };
+                pts.push([x as f64 + t * dx as f64, y as f64 + t * dy as f64]);
+            }
+        }
+    }
+    if pts.len() < 8 {
+        return None;
+    }
+    let mut c = start;
+    for _ in 0..20 {
+        let (mut jtj, mut jtr) = ([[0.0f64; 2]; 2], [0.0f64; 2]);
+        let mut used = 0;
+        for q in &pts {
+            let (dx, dy) = (q[0] - c[0], q[1] - c[1]);
+            let d = (dx * dx + dy * dy).sqrt();
+            if d < 1e-9 || d < radius - 0.6 {
+                continue;
+            }
+            used += 1;
+            let res = d - radius;
+            let j = [-dx / d, -dy / d];
+            for i in 0..2 {
+                jtr[i] += j[i] * res;
+                for k in 0..2 {
+                    jtj[i][k] += j[i] * j[k];
+                }
+            }
+        }
+        let det = jtj[0][0] * jtj[1][1] - jtj[0][1] * jtj[1][0];
+        if used < 6 || det.abs() < 1e-9 {
+            return None;
+        }
+        let step = [
+            (jtj[1][1] * jtr[0] - jtj[0][1] * jtr[1]) / det,
+            (jtj[0][0] * jtr[1] - jtj[1][0] * jtr[0]) / det,
+        ];
+        c = [c[0] - step[0], c[1] - step[1]];
+        if step[0].abs() + step[1].abs() < 1e-7 {
+            break;
+        }
+    }
+    // A fit that wandered off the blob is not a marker centre.
+    ((c[0] - start[0]).hypot(c[1] - start[1]) <= radius).then_some((c[0], c[1]))
+}
+
+/// Split a component into two by weighted 2-means of its pixels' projections on the major axis
+/// (Lloyd's algorithm in one dimension: converges in a few iterations on two touching discs).
+fn split_two(
+    a: &Acc,
+    dir: [f64; 2],
+    runs: &[Run],
+    weights: &[u16],
+    next_run: &[u32],
+    max_half_elong: f64,
+) -> Option<(Blob, Blob)> {
+    let (cx, cy) = (a.sx / a.n, a.sy / a.n);
+    let mut px: Vec<(f64, f64, f64, f64)> = Vec::with_capacity(a.n as usize);
+    let mut r = a.first_run;
+    while r != u32::MAX {
+        let run = &runs[r as usize];
+        for (k, x) in (run.x0..=run.x1).enumerate() {
+            let (xf, yf) = (x as f64, run.y as f64);
+            let t = (xf - cx) * dir[0] + (yf - cy) * dir[1];
+            px.push((xf, yf, weights[run.start as usize + k] as f64, t));
+        }
+        r = next_run[r as usize];
+    }
+    let mut thr = 0.0;
+    for _ in 0..20 {
+        let (mut s1, mut w1, mut s2, mut w2) = (0.0, 0.0, 0.0, 0.0);
+        for &(_, _, w, t) in &px {
+            if t < thr {
+                s1 += w * t;
+                w1 += w;
+            } else {
+                s2 += w * t;
+                w2 += w;
+            }
+        }
+        if w1 == 0.0 || w2 == 0.0 {
+            return None;
+        }
+        let next = 0.5 * (s1 / w1 + s2 / w2);
+        if (next - thr).abs() < 1e-9 {
+            break;
+        }
+        thr = next;
+    }
+    let mut halves = [Acc::default(), Acc::default()];
+    for &(x, y, w, t) in &px {
+        halves[(t >= thr) as usize].add(x, y, w);
+    }
+    let (b1, b2) = (halves[0].blob(true), halves[1].blob(true));
+    // Each half must look like one marker, not a piece of a streak.
+    let compact = |b: &Blob| b.area >= 3.0 && b.major / b.minor <= max_half_elong;
+    (compact(&b1) && compact(&b2)).then_some((b1, b2))
+}
+
+pub(crate) fn median(v: &mut [f64]) -> Option<f64> {
+    if v.is_empty() {
+        return None;
+    }
+    v.sort_by(|a, b| a.total_cmp(b));
+    let n = v.len();
+    Some(if n % 2 == 1 {
+        v[n / 2]
+    } else {
+        0.5 * (v[n / 2 - 1] + v[n / 2])
+    })
+}
+
+#[cfg(test)]
+pub(crate) mod tests {
+    use super::*;
+
+    /// Draw an anti-aliased disc (area coverage by 8x8 supersampling) blended over the image.
+    pub fn draw_disc(img: &mut RgbImage, cu: f64, cv: f64, radius: f64, rgb: [u8; 3]) {
+        let (w, h) = (img.width as i64, img.height as i64);
+        let (x0, x1) = (
+            (cu - radius - 1.0).floor() as i64,
+            (cu + radius + 1.0).ceil() as i64,
+        );
+        let (y0, y1) = (
+            (cv - radius - 1.0).floor() as i64,
+            (cv + radius + 1.0).ceil() as i64,
+        );
+        for y in y0.max(0)..=y1.min(h - 1) {
+            for x in x0.max(0)..=x1.min(w - 1) {
+                let mut cov = 0.0;
+                for sy in 0..8 {
+                    for sx in 0..8 {
+                        let px = x as f64 - 0.5 + (sx as f64 + 0.5) / 8.0;
+                        let py = y as f64 - 0.5 + (sy as f64 + 0.5) / 8.0;
+                        if (px - cu).powi(2) + (py - cv).powi(2) <= radius * radius {
+                            cov += 1.0 / 64.0;
+                        }
+                    }
+                }
+                if cov > 0.0 {
+                    let i = ((y * w + x) * 3) as usize;
+                    for (px, &fg) in img.data[i..i + 3].iter_mut().zip(rgb.iter()) {
+                        let bg = *px as f64;
+                        *px = (bg + cov * (fg as f64 - bg)).round() as u8;
+                    }
+                }
+            }
+        }
+    }
+
+    pub const RED: [u8; 3] = [200, 30, 35];
+    pub const GREY: [u8; 3] = [110, 110, 110];
+
+    #[test]
+    fn centroid_of_disc_is_subpixel_accurate() {
+        let p = Params::default();
+        for (k, &(cu, cv)) in [(40.3, 30.7), (71.55, 12.25), (15.0, 50.0), (90.81, 44.13)]
+            .iter()
+            .enumerate()
+        {
+            let mut img = RgbImage::filled(120, 64, GREY);
+            draw_disc(&mut img, cu, cv, 3.5, RED);
+            let seg = segment(&img, &p);
+            assert_eq!(seg.blobs.len(), 1, "case {k}");
+            let b = seg.blobs[0];
+            // The test disc itself (8x8 supersampled coverage, 8-bit rounding) is exact to ~0.015 px.
+            assert!(
+                (b.u - cu).abs() < 0.02 && (b.v - cv).abs() < 0.02,
+                "case {k}: {b:?}"
+            );
+            assert!(
+                (b.area - std::f64::consts::PI * 3.5 * 3.5).abs() < 12.0,
+                "{b:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn hue_wraps_around_zero() {
+        let p = Params::default();
+        let mut img = RgbImage::filled(80, 40, GREY);
+        draw_disc(&mut img, 20.0, 20.0, 4.0, [200, 30, 60]); // hue ~ 176: magenta side of red
+        draw_disc(&mut img, 60.0, 20.0, 4.0, [200, 55, 30]); // hue ~ 4: orange side of red
+        let seg = segment(&img, &p);
+        assert_eq!(seg.blobs.len(), 2);
+        // Green and blue discs are not markers.
+        let mut img = RgbImage::filled(80, 40, GREY);
+        draw_disc(&mut img, 20.0, 20.0, 4.0, [30, 200, 30]);
+        draw_disc(&mut img, 60.0, 20.0, 4.0, [30, 30, 200]);
+        assert!(segment(&img, &p).blobs.is_empty());
+    }
+
+    #[test]
+    fn a_partly_occluded_marker_keeps_its_true_centre() {
+        let p = Params::default();
+        let mut img = RgbImage::filled(120, 40, GREY);
+        for k in 0..8 {
+            draw_disc(&mut img, 8.0 + 12.0 * k as f64, 10.0, 3.4, RED);
+        }
+        draw_disc(&mut img, 60.3, 30.2, 3.4, RED);
+        // A grey occluder cuts the right third of the last disc.
+        for y in 20..40 {
+            for x in 62..70 {
+                let i = (y * 120 + x) * 3;
+                img.data[i..i + 3].copy_from_slice(&GREY);
+            }
+        }
+        let seg = segment(&img, &p);
+        let b = seg.blobs.iter().find(|b| b.v > 20.0).unwrap();
+        // Its centroid sits ~0.7 px left of the centre; the rim fit brings it within ~0.1 px.
+        assert!(
+            (b.u - 60.3).abs() < 0.12 && (b.v - 30.2).abs() < 0.12,
+            "{b:?}"
+        );
+    }
+
+    #[test]
+    fn two_touching_markers_are_split_into_two_centroids() {
+        let p = Params::default();
+        let mut img = RgbImage::filled(100, 60, GREY);
+        // Plenty of ordinary markers set the median area.
+        for k in 0..6 {
+            draw_disc(&mut img, 10.0 + 12.0 * k as f64, 10.0, 3.5, RED);
+        }
+        draw_disc(&mut img, 40.0, 40.0, 3.5, RED);
+        draw_disc(&mut img, 46.6, 41.0, 3.5, RED);
+        let seg = segment(&img, &p);
+        let split: Vec<_> = seg.blobs.iter().filter(|b| b.split).collect();
+        assert_eq!(split.len(), 2, "{:?}", seg.blobs);
+        let (a, b) = if split[0].u < split[1].u {
+            (split[0], split[1])
+        } else {
+            (split[1], split[0])
+        };
+        assert!(
+            (a.u - 40.0).abs() < 0.6 && (a.v - 40.0).abs() < 0.6,
+            "{a:?}"
+        );
+        assert!(
+            (b.u - 46.6).abs() < 0.6 && (b.v - 41.0).abs() < 0.6,
+            "{b:?}"
+        );
+    }
+
+    #[test]
+    fn specks_streaks_and_big_patches_are_filtered() {
+        let p = Params::default();
+        let mut img = RgbImage::filled(200, 100, GREY);
+        for k in 0..8 {
+            draw_disc(&mut img, 10.0 + 12.0 * k as f64, 10.0, 3.5, RED);
+        }
+        draw_disc(&mut img, 150.0, 50.0, 0.7, RED); // speck
+        draw_disc(&mut img, 100.0, 70.0, 15.0, RED); // big patch
+        for x in 20..80 {
+            for y in 60..62 {
+                let i = (y * 200 + x) * 3;
+                img.data[i..i + 3].copy_from_slice(&RED); // streak
+            }
+        }
+        let seg = segment(&img, &p);
+        assert_eq!(seg.blobs.len(), 8, "{:?}", seg.blobs);
+        assert!(seg.n_components >= 11);
+    }
+
+    #[test]
+    fn empty_image_has_no_blobs_and_too_many_is_flagged() {
+        let mut p = Params::default();
+        assert!(segment(&RgbImage::filled(50, 50, GREY), &p)
+            .blobs
+            .is_empty());
+        let mut img = RgbImage::filled(200, 200, GREY);
+        for k in 0..100 {
+            draw_disc(
+                &mut img,
+                10.0 + 18.0 * (k % 10) as f64,
+                10.0 + 18.0 * (k / 10) as f64,
+                3.0,
+                RED,
+            );
+        }
+        p.max_blobs = 50;
+        let seg = segment(&img, &p);
+        assert!(seg.too_many && seg.blobs.is_empty());
+    }
+}

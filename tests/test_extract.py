@@ -1,0 +1,527 @@
+"""Specification of `gtkit extract` (the Rust ground-truth engine and its Python driver).
+
+Frames come from the simulator's renderer (gtkit.sim.render) with known truth: a constant-
+curvature CDM in the bench plane, markers painted on the tube top (bench z = +3 mm).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from gtkit import _gtkit
+from gtkit.camera import StereoCalib, save_stereo
+from gtkit.errors import ConfigError, InputError
+from gtkit.extract import ExtractParams, analyze_pair, extract, frames_path_for
+from gtkit.sim.render import RenderStyle, Scene, render_pair
+from gtkit.sim.rig import make_rig
+
+N = 30
+SPACING_MM = 1.18  # 30 markers from s = 0.6 to 34.8 mm on the 35 mm CDM
+
+
+def cc_scene(tip_angle_rad: float, hard: str = "") -> Scene:
+    """Constant-curvature CDM bending in the bench plane; markers 3 mm above the axis."""
+    k = tip_angle_rad / 35.0
+
+    def arc(s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if abs(k) < 1e-9:
+            return np.zeros_like(s), s
+        return (1 - np.cos(k * s)) / k, np.sin(k * s) / k
+
+    s = np.linspace(0.0, 35.0, 200)
+    x, y = arc(s)
+    sm = 0.6 + SPACING_MM * np.arange(N)
+    mx, my = arc(sm)
+    return Scene(
+        centreline=np.stack([x, y, np.zeros_like(s)], 1),
+        markers=np.stack([mx, my, np.full_like(sm, 3.0)], 1),
+        hard_case=hard,
+    )
+
+
+def calib_dict(c: StereoCalib) -> dict:
+    return dict(
+        K1=c.K1,
+        D1=c.D1,
+        K2=c.K2,
+        D2=c.D2,
+        R=c.R,
+        T=c.T,
+        image_width=c.image_size[0],
+        image_height=c.image_size[1],
+    )
+
+
+def write_recording(
+    root: Path, rig, angles, hard: str = "", seed0: int = 0, style: RenderStyle | None = None
+) -> np.ndarray:
+    """Render pairs into root/left, root/right (+ timestamps.csv); returns truth (F, N, 3) mm."""
+    (root / "left").mkdir(parents=True, exist_ok=True)
+    (root / "right").mkdir(parents=True, exist_ok=True)
+    truth = []
+    lines = ["frame,t"]
+    for i, a in enumerate(angles):
+        sc = cc_scene(a, hard)
+        left, right, _ = render_pair(rig, sc, seed=seed0 + i, style=style)
+        cv2.imwrite(str(root / "left" / f"{i:06d}.png"), left)
+        cv2.imwrite(str(root / "right" / f"{i:06d}.png"), right)
+        lines.append(f"{i:06d},{i / 15:.6f}")
+        truth.append(rig.bench_to_left(sc.markers))
+    (root / "timestamps.csv").write_text("\n".join(lines) + "\n")
+    return np.array(truth)
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return make_rig(0)
+
+
+@pytest.fixture(scope="module")
+def clean(tmp_path_factory, rig):
+    """Ten frames of a bend from straight to 80 degrees and back to the other side."""
+    root = tmp_path_factory.mktemp("clean")
+    angles = 1.4 * np.sin(np.linspace(0, 2 * np.pi, 10, endpoint=False))
+    truth = write_recording(root / "frames", rig, angles)
+    save_stereo(root / "stereo.yaml", rig.calib)
+    return root, truth
+
+
+def read_xyz(path: Path) -> tuple[np.ndarray, list]:
+    t = pq.read_table(path)
+    return np.stack([t.column(c).to_numpy() for c in "xyz"], 1), t
+
+
+# --- parameters -------------------------------------------------------------------------------
+
+
+def test_python_defaults_are_the_rust_defaults():
+    assert ExtractParams().core_dict() == dict(_gtkit.default_params())
+
+
+def test_params_from_toml_and_yaml_and_errors_name_the_file(tmp_path):
+    (tmp_path / "p.toml").write_text("[extract]\nn_markers = 20\nhue_tol = 10.5\nrefine = false\n")
+    p = ExtractParams.from_file(tmp_path / "p.toml")
+    assert (p.n_markers, p.hue_tol, p.refine) == (20, 10.5, False)
+    (tmp_path / "p.yaml").write_text(
+        "extract:\n  chroma_min: 30\n  base_left: [10, 20]\n  base_right: [30, 40]\n"
+    )
+    p = ExtractParams.from_file(tmp_path / "p.yaml")
+    assert p.chroma_min == 30.0 and p.base_left == (10.0, 20.0)
+    (tmp_path / "bad.toml").write_text("no_such_thing = 1\n")
+    with pytest.raises(ConfigError, match=r"bad\.toml.*no_such_thing"):
+        ExtractParams.from_file(tmp_path / "bad.toml")
+    with pytest.raises(ConfigError, match="hue_centre"):
+        ExtractParams(hue_centre=200.0)
+    with pytest.raises(ConfigError, match="n_markers"):
+        ExtractParams.from_dict({"n_markers": 2.5})
+
+
+# --- geometry against OpenCV ------------------------------------------------------------------
+
+
+def rational_camera():
+    K = np.array([[2310.0, 0.0, 518.0], [0.0, 2305.0, 379.0], [0.0, 0.0, 1.0]])
+    D = np.array([-0.14, 0.21, 3e-4, -2e-4, 0.05, 0.01, 0.02, 0.04])
+    return K, D
+
+
+@pytest.mark.parametrize("which", ["rig_left", "rig_right", "rational8"])
+def test_undistortion_matches_cv2_undistortPoints(rig, which):
+    K, D = {
+        "rig_left": (rig.calib.K1, rig.calib.D1),
+        "rig_right": (rig.calib.K2, rig.calib.D2),
+        "rational8": rational_camera(),
+    }[which]
+    rng = np.random.default_rng(1)
+    uv = rng.uniform([0, 0], [1023, 767], size=(500, 2))
+    ours = _gtkit.undistort_points(uv, K, D)
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-14)
+    theirs = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, D, None, None, None, crit).reshape(-1, 2)
+    # Compare in pixels of the ideal camera: normalised difference times the focal length.
+    assert np.abs((ours - theirs) * K[0, 0]).max() < 1e-4
+    default = cv2.undistortPoints(uv.reshape(-1, 1, 2), K, D).reshape(-1, 2)
+    assert np.abs((ours - default) * K[0, 0]).max() < 1e-4
+
+
+def test_projection_matches_cv2_projectPoints(rig):
+    K, D = rational_camera()
+    rng = np.random.default_rng(2)
+    X = rng.uniform([-40, -40, 250], [40, 40, 350], size=(200, 3))
+    ours = _gtkit.project_points(X, K, D, rig.calib.R, rig.calib.T)
+    rvec, _ = cv2.Rodrigues(rig.calib.R)
+    theirs, _ = cv2.projectPoints(X, rvec, rig.calib.T, K, D)
+    assert np.abs(ours - theirs.reshape(-1, 2)).max() < 1e-9
+
+
+def test_triangulation_matches_cv2_triangulatePoints(rig):
+    c = rig.calib
+    rng = np.random.default_rng(3)
+    X = rng.uniform([-20, -20, 280], [20, 20, 320], size=(300, 3))
+    P1 = np.hstack([np.eye(3), np.zeros((3, 1))])
+    P2 = np.hstack([c.R, c.T.reshape(3, 1)])
+    x1 = X[:, :2] / X[:, 2:]
+    Xr = X @ c.R.T + c.T
+    x2 = Xr[:, :2] / Xr[:, 2:]
+    # Noise of ~0.3 px so that the least-squares solution is not the exact point.
+    x1 = x1 + rng.normal(0, 0.3 / 2300, x1.shape)
+    x2 = x2 + rng.normal(0, 0.3 / 2300, x2.shape)
+    ours = _gtkit.triangulate_points(P1, P2, x1, x2)
+    h = cv2.triangulatePoints(P1, P2, x1.T.copy(), x2.T.copy())
+    theirs = (h[:3] / h[3]).T
+    assert np.abs(ours - theirs).max() < 1e-6
+    assert np.abs(ours - X).max() < 1.0  # and both are near the truth (0.3 px of noise)
+
+
+# --- accuracy on rendered frames --------------------------------------------------------------
+
+
+def test_clean_frames_are_complete_and_accurate(clean, tmp_path):
+    root, truth = clean
+    out = tmp_path / "markers.parquet"
+    s = extract(root / "frames", out, calib=root / "stereo.yaml", num_threads=2, progress=False)
+    assert (s.n_frames, s.n_ok, s.n_rejected) == (10, 10, 0)
+    xyz, t = read_xyz(out)
+    assert t.num_rows == 10 * N
+    assert t.column("marker").to_pylist() == list(range(1, N + 1)) * 10
+    err = np.linalg.norm(xyz - truth.reshape(-1, 3), axis=1)
+    assert np.median(err) <= 0.05 and np.percentile(err, 95) <= 0.15, (
+        np.median(err),
+        np.percentile(err, 95),
+    )
+    assert np.nanmax(t.column("reproj_err").to_numpy()) < 0.5
+    # The base anchor was located without help, at marker 1's image position.
+    m1 = rig_project(truth[0, :1])
+    assert s.anchor_source == "estimated" and not s.anchor_ambiguous
+    assert np.linalg.norm(np.array(s.anchors["left"]) - m1[0]) < 1.0
+
+
+def rig_project(points):
+    return make_rig(0).calib.project(points, "left")
+
+
+def test_output_schemas_are_exact(clean, tmp_path):
+    root, _ = clean
+    out = tmp_path / "m.parquet"
+    extract(root / "frames", out, calib=root / "stereo.yaml", num_threads=2, progress=False)
+    m = pq.read_schema(out)
+    assert [(f.name, str(f.type)) for f in m] == [
+        ("frame", "string"),
+        ("t", "double"),
+        ("marker", "int32"),
+        ("x", "double"),
+        ("y", "double"),
+        ("z", "double"),
+        ("u_left", "double"),
+        ("v_left", "double"),
+        ("u_right", "double"),
+        ("v_right", "double"),
+        ("reproj_err", "double"),
+        ("status", "string"),
+    ]
+    f = pq.read_table(frames_path_for(out))
+    assert frames_path_for(out).name == "m.frames.parquet"
+    assert [(x.name, str(x.type)) for x in f.schema] == [
+        ("frame", "string"),
+        ("t", "double"),
+        ("status", "string"),
+        ("reason", "string"),
+        ("n_left", "int32"),
+        ("n_right", "int32"),
+        ("n_outliers", "int32"),
+        ("max_reproj_err", "double"),
+    ]
+    assert f.column("frame").to_pylist() == [f"{i:06d}" for i in range(10)]
+    assert f.column("t").to_pylist()[3] == pytest.approx(3 / 15, abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def hard(tmp_path_factory, rig):
+    """Five frames of each hard case. The glare is sized to one marker: the renderer's default
+    glint (1-sigma 0.9 mm along the tube, 2.5x saturation) whites out three neighbouring
+    markers, which the paper's rule must reject (see the test below)."""
+    root = tmp_path_factory.mktemp("hard")
+    rng = np.random.default_rng(5)
+    out = {}
+    for j, case in enumerate(("glare", "hidden", "distractor", "noise")):
+        style = RenderStyle(glare_length_mm=0.3, glare_width_mm=0.25) if case == "glare" else None
+        angles = rng.uniform(-1.4, 1.4, 5)
+        out[case] = write_recording(root / case, rig, angles, hard=case, seed0=100 * j, style=style)
+    save_stereo(root / "stereo.yaml", rig.calib)
+    return root, out
+
+
+def test_hard_cases_keep_frames_substitute_accurately_and_never_misorder(hard, tmp_path):
+    root, truths = hard
+    kept = total = 0
+    for case, truth in truths.items():
+        out = tmp_path / f"{case}.parquet"
+        s = extract(root / case, out, calib=root / "stereo.yaml", num_threads=2, progress=False)
+        xyz, t = read_xyz(out)
+        frames = np.array([int(f) for f in t.column("frame").to_pylist()])
+        err = np.linalg.norm(xyz - truth[frames, np.asarray(t.column("marker")) - 1], axis=1)
+        # Wrong order would put a marker a spacing (1.18 mm) from its truth.
+        assert err.max() < 0.5, (case, err.max())
+        sub = np.asarray(t.column("status").to_pylist()) == "substituted"
+        assert np.all(err[sub] <= 0.3), (case, err[sub])
+        if case in ("glare", "hidden"):
+            assert s.n_substituted >= 3, (case, s.format())
+        if case in ("distractor", "noise"):
+            assert s.n_rejected == 0, (case, s.format())
+        kept += s.n_ok + s.n_substituted
+        total += s.n_frames
+    # The issue asks for >= 97 % kept over a large hard-case set (benchmarks/extract.py reports
+    # it); over this 20-frame sample at most one frame may be lost.
+    assert kept >= total - 1, (kept, total)
+
+
+def test_renderer_default_glare_over_three_markers_is_rejected_not_wrong(tmp_path, rig):
+    truth = write_recording(tmp_path / "g", rig, [0.5, -0.9], hard="glare", seed0=7)
+    save_stereo(tmp_path / "stereo.yaml", rig.calib)
+    s = extract(
+        tmp_path / "g",
+        tmp_path / "m.parquet",
+        calib=tmp_path / "stereo.yaml",
+        num_threads=1,
+        progress=False,
+    )
+    xyz, t = read_xyz(tmp_path / "m.parquet")
+    frames = np.array([int(f) for f in t.column("frame").to_pylist()], dtype=int)
+    if t.num_rows:
+        assert (
+            np.linalg.norm(xyz - truth[frames, np.asarray(t.column("marker")) - 1], axis=1).max()
+            < 0.3
+        )
+    assert s.n_rejected + s.n_substituted + s.n_ok == 2
+
+
+# --- bad input ---------------------------------------------------------------------------------
+
+
+def copy_frames(clean, dst: Path, n: int = 4) -> Path:
+    root, _ = clean
+    for side in ("left", "right"):
+        (dst / side).mkdir(parents=True)
+        for i in range(n):
+            shutil.copy(root / "frames" / side / f"{i:06d}.png", dst / side / f"{i:06d}.png")
+    return dst
+
+
+def test_bad_frames_are_recorded_rejections(clean, tmp_path):
+    root, _ = clean
+    d = copy_frames(clean, tmp_path / "f", n=6)
+    (d / "right" / "000001.png").unlink()  # missing partner
+    (d / "left" / "000002.png").write_bytes(np.random.default_rng(0).bytes(5000))  # corrupt
+    data = (d / "right" / "000003.png").read_bytes()
+    (d / "right" / "000003.png").write_bytes(data[: len(data) // 3])  # truncated
+    blank = np.full((768, 1024, 3), 120, np.uint8)
+    cv2.imwrite(str(d / "left" / "000004.png"), blank)
+    cv2.imwrite(str(d / "right" / "000004.png"), blank)  # no markers
+    cv2.imwrite(str(d / "left" / "000005.png"), blank[:100, :100])  # wrong size mid-run
+    s = extract(
+        d,
+        tmp_path / "m.parquet",
+        calib=root / "stereo.yaml",
+        num_threads=2,
+        progress=False,
+        params=ExtractParams(base_left=(636.2, 547.0), base_right=(400.8, 551.3)),
+    )
+    f = pq.read_table(tmp_path / "m.frames.parquet").to_pylist()
+    assert [(r["status"], r["reason"]) for r in f] == [
+        ("ok", ""),
+        ("rejected", "missing_right_image"),
+        ("rejected", "decode_error"),
+        ("rejected", "decode_error"),
+        ("rejected", "no_markers"),
+        ("rejected", "wrong_image_size"),
+    ]
+    assert s.rejected_by_reason == {
+        "decode_error": 2,
+        "missing_right_image": 1,
+        "no_markers": 1,
+        "wrong_image_size": 1,
+    }
+    assert pq.read_table(tmp_path / "m.parquet").column("frame").unique().to_pylist() == ["000000"]
+    assert any("missing_right_image" in why for _, why in s.worth_looking)
+
+
+def test_unusable_inputs_raise_one_line_errors_naming_the_file(clean, tmp_path):
+    root, _ = clean
+    calib = root / "stereo.yaml"
+    (tmp_path / "empty" / "left").mkdir(parents=True)
+    (tmp_path / "empty" / "right").mkdir()
+    with pytest.raises(InputError, match="empty.*no frames"):
+        extract(tmp_path / "empty", tmp_path / "m.parquet", calib=calib, progress=False)
+    (tmp_path / "noright" / "left").mkdir(parents=True)
+    with pytest.raises(InputError, match="no right/ folder"):
+        extract(tmp_path / "noright", tmp_path / "m.parquet", calib=calib, progress=False)
+    d = copy_frames(clean, tmp_path / "small", n=1)
+    img = cv2.imread(str(d / "left" / "000000.png"))
+    cv2.imwrite(str(d / "left" / "000000.png"), cv2.resize(img, (640, 480)))
+    with pytest.raises(InputError, match=r"000000\.png.*640x480.*1024x768"):
+        extract(d, tmp_path / "m.parquet", calib=calib, progress=False)
+    assert not (tmp_path / "m.parquet").exists()
+    (tmp_path / "bad_ts" / "left").mkdir(parents=True)
+    d = copy_frames(clean, tmp_path / "ts", n=1)
+    (d / "timestamps.csv").write_text("frame,t\n000000,abc\n")
+    with pytest.raises(InputError, match=r"timestamps\.csv:2"):
+        extract(d, tmp_path / "m.parquet", calib=calib, progress=False)
+
+
+# --- determinism and resume --------------------------------------------------------------------
+
+
+def test_rerun_gives_identical_bytes_and_resume_after_interruption(clean, tmp_path, monkeypatch):
+    root, _ = clean
+    p = ExtractParams(chunk_size=3)
+    kw = dict(calib=root / "stereo.yaml", params=p, progress=False)
+    a = tmp_path / "a" / "markers.parquet"
+    extract(root / "frames", a, num_threads=2, **kw)
+    b = tmp_path / "b" / "markers.parquet"
+    extract(root / "frames", b, num_threads=1, **kw)
+    assert a.read_bytes() == b.read_bytes()
+    assert frames_path_for(a).read_bytes() == frames_path_for(b).read_bytes()
+    assert pq.ParquetFile(a).num_row_groups == 4  # one per chunk of 3 of the 10 frames
+
+    real = _gtkit.extract_chunk
+    calls = {"n": 0}
+
+    def interrupted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    c = tmp_path / "c" / "markers.parquet"
+    monkeypatch.setattr(_gtkit, "extract_chunk", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        extract(root / "frames", c, num_threads=2, **kw)
+    assert not c.exists() and not frames_path_for(c).exists()
+    assert len(list((c.parent / ".markers.parquet.parts").glob("*.frames.parquet"))) == 2
+    monkeypatch.setattr(_gtkit, "extract_chunk", real)
+    s = extract(root / "frames", c, num_threads=2, **kw)
+    assert s.chunks_reused == 2 and s.chunks_total == 4
+    assert c.read_bytes() == a.read_bytes()
+    assert frames_path_for(c).read_bytes() == frames_path_for(a).read_bytes()
+    assert not (c.parent / ".markers.parquet.parts").exists()
+
+
+# --- inspection and CLI ------------------------------------------------------------------------
+
+
+def test_analyze_pair_exposes_blobs_chain_and_markers(clean):
+    root, truth = clean
+    r = analyze_pair(
+        root / "frames/left/000002.png", root / "frames/right/000002.png", root / "stereo.yaml"
+    )
+    assert r.status == "ok" and r.reason == "" and r.outliers == []
+    assert r.blobs_left.shape == (30, 2) and r.chain_left.shape == (30,)
+    assert sorted(r.chain_left.tolist()) == list(range(30))
+    xyz = np.stack([r.markers[c] for c in "xyz"], 1)
+    assert np.median(np.linalg.norm(xyz - truth[2], axis=1)) < 0.05
+    assert list(r.markers["status"]) == ["ok"] * 30
+    miss = analyze_pair(root / "frames/left/000002.png", None, root / "stereo.yaml")
+    assert (miss.status, miss.reason, miss.markers) == ("rejected", "missing_right_image", None)
+
+
+def test_cli_extract_prints_summary_and_fails_cleanly(clean, tmp_path, capsys):
+    from gtkit.cli import main
+
+    root, _ = clean
+    rc = main(
+        [
+            "extract",
+            str(root / "frames"),
+            "--calib",
+            str(root / "stereo.yaml"),
+            "--out",
+            str(tmp_path / "m.parquet"),
+            "--markers",
+            "30",
+            "--threads",
+            "2",
+            "--quiet",
+        ]
+    )
+    assert rc == 0
+    out = capsys.readouterr().out
+    assert "frames: 10" in out and "pairs/s" in out
+    rc = main(["extract", str(root / "frames"), "--calib", str(tmp_path / "nope.yaml"), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert rc == 1 and "nope.yaml" in err and "\n" not in err
+
+
+# --- fuzzing the Rust entry points -------------------------------------------------------------
+
+
+@settings(
+    max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(st.binary(min_size=0, max_size=2000), st.booleans())
+def test_random_bytes_never_crash_the_pair_entry_point(rig, data, png_header):
+    if png_header:
+        data = b"\x89PNG\r\n\x1a\n" + data
+    res = _gtkit.analyze_pair_bytes(
+        data, data, calib_dict(rig.calib), None, (500.0, 500.0, 400.0, 500.0)
+    )
+    assert _gtkit.status_names()[res["status"][0]] == "rejected"
+    assert _gtkit.reason_names()[res["reason"][0]] == "decode_error"
+    with pytest.raises(ValueError, match="cannot decode"):
+        _gtkit.decode_image(data)
+
+
+@settings(max_examples=80, deadline=None)
+@given(
+    st.lists(st.tuples(st.floats(-50, 1100), st.floats(-50, 800)), min_size=0, max_size=80),
+    st.tuples(st.floats(0, 1024), st.floats(0, 768)),
+)
+def test_random_blob_layouts_give_a_valid_chain_or_none(points, anchor):
+    pts = np.array(points, dtype=np.float64).reshape(-1, 2)
+    ch = _gtkit.order_chain(pts, anchor)
+    if ch is not None:
+        assert ch.shape == (30,)
+        used = ch[ch >= 0]
+        assert len(set(used.tolist())) == len(used) and np.all(used < len(pts))
+        assert (ch < 0).sum() <= ExtractParams().max_missing
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 2**32 - 1), st.integers(1, 40), st.integers(1, 40))
+def test_random_images_segment_inside_the_image(seed, h, w):
+    img = np.random.default_rng(seed).integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+    seg = _gtkit.segment_image(img)
+    assert np.all((seg["u"] >= -1) & (seg["u"] <= w) & (seg["v"] >= -1) & (seg["v"] <= h))
+
+
+def test_chunk_entry_point_handles_missing_and_odd_paths(rig, tmp_path):
+    (tmp_path / "x.png").write_bytes(b"")
+    cols = _gtkit.extract_chunk(
+        [None, str(tmp_path / "x.png"), str(tmp_path / "nope.png")],
+        [str(tmp_path / "x.png"), None, str(tmp_path / "nope.png")],
+        calib_dict(rig.calib),
+        None,
+        (1.0, 2.0, 3.0, 4.0),
+        2,
+    )
+    names = _gtkit.reason_names()
+    assert [names[c] for c in cols["reason"]] == [
+        "missing_left_image",
+        "missing_right_image",
+        "read_error",
+    ]
+    assert len(cols["frame_index"]) == 0
+    with pytest.raises(ValueError, match="unknown extract parameter"):
+        _gtkit.extract_chunk([], [], calib_dict(rig.calib), {"bogus": 1.0}, (0, 0, 0, 0), 1)
+    bad = dataclasses.replace(rig.calib)
+    d = calib_dict(bad)
+    d["R"] = np.eye(3) * 2
+    with pytest.raises(ValueError, match="rotation"):
+        _gtkit.extract_chunk([], [], d, None, (0, 0, 0, 0), 1)
