@@ -55,18 +55,18 @@ def ensure_frames(cache: Path, pairs: int, hard: int) -> None:
         if hard and not (d / "truth.npy").is_file():
             print(f"rendering {hard} {case} pairs into {d} (once) ...", file=sys.stderr)
             d.mkdir(parents=True, exist_ok=True)
-            # The renderer's default glint whites out three markers (a rejected frame by the
-            # paper's rule); report both that and a one-marker glint.
+            # The renderer's default glint covers one marker; a long one (reported last,
+            # "glarelong") whites out three, which the paper's rule rejects.
             angles = np.random.default_rng(11 + j).uniform(-1.4, 1.4, hard)
             np.save(
                 d / "truth.npy", write_recording(d, rig, angles, hard=case, seed0=1000 * (j + 1))
             )
         if case == "glare" and hard:
-            d1 = cache / f"glare1m{hard}"
+            d1 = cache / f"glarelong{hard}"
             if not (d1 / "truth.npy").is_file():
                 d1.mkdir(parents=True, exist_ok=True)
                 angles = np.random.default_rng(11).uniform(-1.4, 1.4, hard)
-                style = RenderStyle(glare_length_mm=0.3, glare_width_mm=0.25)
+                style = RenderStyle(glare_length_mm=0.9, glare_width_mm=0.45)  # long glint
                 np.save(
                     d1 / "truth.npy",
                     write_recording(d1, rig, angles, hard="glare", seed0=1000, style=style),
@@ -269,7 +269,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp())
     print(accuracy(frames, calib_path, tmp, "clean"))
     if args.hard:
-        for case in ("glare1m", "glare", "hidden", "distractor", "noise"):
+        for case in ("glare", "hidden", "distractor", "noise", "glarelong"):
             print(accuracy(cache / f"{case}{args.hard}", calib_path, tmp, case))
 
 

@@ -218,6 +218,18 @@ def fit_baselines(
     }
 
 
+def fit_table_baselines(table: Any, config: BaselineConfig = BaselineConfig()) -> dict[str, RegressionBaseline]:
+    """Fit both baselines on the ``train`` rows of a training table (path or ``pyarrow.Table``),
+    the same rows the network trains on; rows with a missing feature or marker are left out."""
+    from .model import load_table
+
+    data = load_table(table)
+    tr = data.subset(data.split == "train")
+    ok = np.isfinite(tr.features).all(axis=1) & np.isfinite(tr.shapes).all(axis=(1, 2))
+    tr = tr.subset(ok)
+    return fit_baselines(tr.features, tr.shapes, feature_names=tr.feature_names, config=config)
+
+
 def save_baselines(path: str | os.PathLike[str], models: dict[str, RegressionBaseline]) -> Path:
     """Write ``{kind: model}`` as one JSON file (atomically)."""
     write_json_atomic(

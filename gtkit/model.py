@@ -110,6 +110,8 @@ class TrainConfig:
         lr: Adam learning rate.
         weight_decay: Adam L2 weight decay (0 = none).
         batch_size: mini-batch size (samples).
+        min_steps_per_epoch: on small tables the batch shrinks (never below 32) so an epoch
+            still takes at least this many optimiser steps.
         max_epochs: hard cap on epochs.
         patience: stop after this many epochs without a better validation loss.
         lr_patience: halve the learning rate after this many epochs without improvement
@@ -145,6 +147,7 @@ class TrainConfig:
     lr: float = 2e-3
     weight_decay: float = 0.0
     batch_size: int = 1024
+    min_steps_per_epoch: int = 32
     max_epochs: int = 200
     patience: int = 15
     lr_patience: int = 5
@@ -998,6 +1001,10 @@ def train(
     best_val, best_epoch, best_state = float("inf"), -1, None
     hist: dict[str, list[float]] = {"train_loss": [], "val_loss": [], "val_rmse_mm": [], "lr": []}
     n_fit = xf.shape[0]
+    # A small table (a short recording) would get one or two Adam steps per epoch at the
+    # paper-scale batch size, so early stopping would end training before it converged: keep at
+    # least min_steps_per_epoch steps (the batch never drops below 32 samples).
+    batch_size = int(min(config.batch_size, max(32, n_fit // max(1, config.min_steps_per_epoch))))
     bar = tqdm(
         range(config.max_epochs),
         desc=f"train {config.variant}",
@@ -1011,8 +1018,8 @@ def train(
             net.train()
             perm = torch.randperm(n_fit, generator=gen)
             total = 0.0
-            for i0 in range(0, n_fit, config.batch_size):
-                b = perm[i0 : i0 + config.batch_size]
+            for i0 in range(0, n_fit, batch_size):
+                b = perm[i0 : i0 + batch_size]
                 opt.zero_grad(set_to_none=True)
                 loss = loss_fn(net(xf[b]), yf[b])
                 loss.backward()

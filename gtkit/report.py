@@ -389,3 +389,28 @@ def _jsonable(obj: Any) -> Any:
     if isinstance(obj, np.bool_):
         return bool(obj)
     return obj
+
+
+def table_rows(metrics: dict[str, Any]) -> list[str]:
+    """Plain-text rows of Tables I and II from a ``metrics.json`` dict (for terminal summaries):
+    median / max error in mm per experiment and model."""
+    lines: list[str] = []
+    for key, title in (("table_I_tip", "Table I, tip error"), ("table_II_shape", "Table II, shape error")):
+        table = metrics.get(key) or {}
+        if not table:
+            continue
+        methods = [m for m in ("Lin", "Poly", "DNN") if any(m in row for row in table.values())]
+        lines.append(f"{title} (median / max, mm):")
+        lines.append(f"  {'experiment':<22}" + "".join(f"{m:>16}" for m in methods))
+        order = ["freespace", "obstacles", "base_left", "base_right", "centre_left", "centre_right",
+                 "tip_left", "tip_right"]
+        names = sorted(table, key=lambda n: (order.index(n) if n in order else len(order), n))
+        for name in names:
+            row = table[name]
+            label = name + (" (OOD)" if row.get("ood") else "")
+            cells = []
+            for m in methods:
+                st = row.get(m)
+                cells.append(f"{_fmt(st['median'])} / {_fmt(st['max'])}" if st else "–")
+            lines.append(f"  {label:<22}" + "".join(f"{c:>16}" for c in cells))
+    return lines

@@ -390,15 +390,17 @@ def run(recording: str | os.PathLike[str] = "sample_data", results: str | os.Pat
     train_outputs = [dse_path, baselines_path(dse_path)] + ([tpe_path] if cfg.run.tpe else [])
 
     def do_train() -> str:
-        from .baselines import fit_baselines, save_baselines
-        from .model import train
+        from .baselines import fit_table_baselines, save_baselines
+        from .model import load_table, train
 
-        est = train(dataset, cfg.train, out=dse_path, progress=progress)
-        save_baselines(baselines_path(dse_path), fit_baselines(dataset))
-        note = f"DSE: {len(est.history.get('val_loss', [])) if isinstance(est.history, dict) else '?'} epochs"
+        table = load_table(dataset)
+        est = train(table, cfg.train, out=dse_path, progress=progress)
+        save_baselines(baselines_path(dse_path), fit_table_baselines(table))
+        h = est.history
+        note = f"DSE {h['epochs_run']} epochs, val RMSE {min(h['val_rmse_mm']):.3f} mm"
         if cfg.run.tpe:
-            train(dataset, cfg.train_tpe, out=tpe_path, progress=progress)
-            note += ", TPE trained"
+            tpe = train(table, cfg.train_tpe, out=tpe_path, progress=progress)
+            note += f"; TPE {tpe.history['epochs_run']} epochs, val RMSE {min(tpe.history['val_rmse_mm']):.3f} mm"
         return note
 
     stage("train", "train", cfg.section("train"), {"dataset": file_digest(dataset)}, train_outputs, do_train)

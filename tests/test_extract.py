@@ -245,16 +245,14 @@ def test_output_schemas_are_exact(clean, tmp_path):
 
 @pytest.fixture(scope="module")
 def hard(tmp_path_factory, rig):
-    """Five frames of each hard case. The glare is sized to one marker: the renderer's default
-    glint (1-sigma 0.9 mm along the tube, 2.5x saturation) whites out three neighbouring
-    markers, which the paper's rule must reject (see the test below)."""
+    """Five frames of each hard case, with the renderer's defaults (a glint about one marker
+    long; a longer one whites out neighbours too, see the test below)."""
     root = tmp_path_factory.mktemp("hard")
     rng = np.random.default_rng(5)
     out = {}
     for j, case in enumerate(("glare", "hidden", "distractor", "noise")):
-        style = RenderStyle(glare_length_mm=0.3, glare_width_mm=0.25) if case == "glare" else None
         angles = rng.uniform(-1.4, 1.4, 5)
-        out[case] = write_recording(root / case, rig, angles, hard=case, seed0=100 * j, style=style)
+        out[case] = write_recording(root / case, rig, angles, hard=case, seed0=100 * j)
     save_stereo(root / "stereo.yaml", rig.calib)
     return root, out
 
@@ -283,8 +281,11 @@ def test_hard_cases_keep_frames_substitute_accurately_and_never_misorder(hard, t
     assert kept >= total - 1, (kept, total)
 
 
-def test_renderer_default_glare_over_three_markers_is_rejected_not_wrong(tmp_path, rig):
-    truth = write_recording(tmp_path / "g", rig, [0.5, -0.9], hard="glare", seed0=7)
+def test_long_glare_over_three_markers_is_rejected_not_wrong(tmp_path, rig):
+    # A glint of 1-sigma 0.9 mm along the tube at 2.5x saturation whites out three neighbouring
+    # markers: more than one outlier, so the paper's rule rejects the frame.
+    long_glare = RenderStyle(glare_length_mm=0.9, glare_width_mm=0.45)
+    truth = write_recording(tmp_path / "g", rig, [0.5, -0.9], hard="glare", seed0=7, style=long_glare)
     save_stereo(tmp_path / "stereo.yaml", rig.calib)
     s = extract(
         tmp_path / "g",

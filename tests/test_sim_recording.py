@@ -13,6 +13,7 @@ import pytest
 from gtkit.cli import main
 from gtkit.errors import ConfigError, InputError
 from gtkit.sim.recording import simulate
+from gtkit.sim.protocol import ProtocolParams
 from gtkit.sim.rig import make_rig
 
 # A reduced sample: three bend runs plus the rendered clip, one calibration pair.
@@ -167,7 +168,7 @@ def test_fbg_log_matches_truth_and_timing_model(rec):
 def test_clip_frames_are_rendered_and_the_rest_is_simulated_extraction(rec):
     clip = rec / "base_left_01"
     meta = json.loads((clip / "run.json").read_text())
-    assert meta["frames_rendered"] == N_RENDER and meta["n_frames"] == 20
+    assert meta["frames_rendered"] == N_RENDER and meta["n_frames"] == ProtocolParams().clip_frames
     rows = (clip / "frames" / "timestamps.csv").read_text().splitlines()
     assert rows[0] == "frame,t" and len(rows) == N_RENDER + 1
     for name in [r.split(",")[0] for r in rows[1:]]:

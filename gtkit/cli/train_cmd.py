@@ -37,7 +37,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
     import time
 
-    from gtkit.baselines import baselines_path, fit_baselines, save_baselines
+    from gtkit.baselines import baselines_path, fit_table_baselines, save_baselines
     from gtkit.model import TrainConfig, load_table, train
 
     cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
@@ -63,14 +63,7 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     if not args.no_baselines:
-        tr = table.subset(table.split == "train")
-        tr = tr.subset(
-            ~(~(tr.features == tr.features).all(1) | ~(tr.shapes == tr.shapes).all((1, 2)))
-        )
-        path = save_baselines(
-            baselines_path(args.out),
-            fit_baselines(tr.features, tr.shapes, feature_names=tr.feature_names),
-        )
+        path = save_baselines(baselines_path(args.out), fit_table_baselines(table))
         print(f"baselines (linear, poly2) -> {path}", file=sys.stderr)
     if args.export:
         est.export_torchscript(args.export)

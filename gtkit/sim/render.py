@@ -126,8 +126,8 @@ class RenderStyle:
     shadow_width_mm: float = 1.0
     supersamples: int = 21
     glare_peak: float = 2.5
-    glare_length_mm: float = 0.9
-    glare_width_mm: float = 0.45
+    glare_length_mm: float = 0.35
+    glare_width_mm: float = 0.3
     probe_diameter_mm: float = 1.6
     probe_height_mm: float = 18.0
     probe_bgr: tuple[float, float, float] = (0.35, 0.36, 0.38)
