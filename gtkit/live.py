@@ -72,8 +72,10 @@ class ReplaySource:
         fibres, gratings: layout of the peak columns after ``t``.
         speed: 1.0 plays at the log's own rate (sleeping to match its ``t``), 2.0 twice as fast,
             0 (or ``None``) as fast as possible.
-        clock_stamps: stamp samples with the wall-clock time of their release instead of the
-            log's ``t`` (so latency is measured end to end, as with a live interrogator).
+        clock_stamps: when replaying in real time (``speed > 0``), stamp samples with the
+            wall-clock time of their release instead of the log's ``t``, so latency is measured
+            end to end as with a live interrogator. As fast as possible, samples keep the log's
+            ``t`` (the reference window and gap checks need it) and latency counts from arrival.
     """
 
     def __init__(self, path: str | Path, fibres: int = 2, gratings: int = 4, speed: float | None = 1.0,
@@ -90,7 +92,7 @@ class ReplaySource:
         self.t = data[:, 0]
         self.peaks = data[:, 1:1 + fibres * gratings].reshape(-1, fibres, gratings)
         self.speed = speed or 0.0
-        self.clock_stamps = clock_stamps
+        self.wall_clock_stamps = bool(clock_stamps and self.speed > 0)
         self.stats = SourceStats()
         self.expected_period_s = float(np.median(np.diff(self.t))) if len(self.t) > 1 else 0.01
 
@@ -104,7 +106,7 @@ class ReplaySource:
                 time.sleep(delay)
             now = time.time()
             self.stats.samples += 1
-            yield LiveSample(i, release if self.clock_stamps else float(self.t[i]), self.peaks[i], now)
+            yield LiveSample(i, release if self.wall_clock_stamps else float(self.t[i]), self.peaks[i], now)
 
 
 class Sm130Source:
@@ -115,12 +117,17 @@ class Sm130Source:
     next buffered sample); a reply whose peak count per channel differs from ``gratings`` is
     counted and skipped, since the grating order is then unknown. Iteration ends when the
     instrument stays unreachable past the timeout.
+
+    ``clock_synced``: the instrument's time stamps share this computer's clock (NTP/PTP, or the
+    emulator on the same machine), so latency is measured from acquisition; otherwise from
+    arrival at gtkit.
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int = PORT, fibres: int = 2, gratings: int = 4,
                  reconnect_timeout_s: float = 5.0, retry_s: float = 0.05, command: str = "#GET_DATA",
-                 expected_period_s: float = 0.01) -> None:
+                 expected_period_s: float = 0.01, clock_synced: bool = True) -> None:
         self.host, self.port = host, port
+        self.wall_clock_stamps = clock_synced
         self.fibres, self.gratings = fibres, gratings
         self.reconnect_timeout_s = reconnect_timeout_s
         self.retry_s = retry_s
@@ -199,7 +206,8 @@ class LiveStats:
         comp = np.asarray(self.compute_ms) if self.compute_ms else np.zeros(1)
         out = {
             "samples": self.samples,
-            "rate_hz": self.samples / self.duration_s if self.duration_s > 0 else 0.0,
+            "rate_hz": (self.source.samples if self.source else self.samples) / self.duration_s
+            if self.duration_s > 0 else 0.0,
             "warnings": self.warnings,
             "gaps": self.gaps,
             "missing_samples": self.missing_samples,
@@ -212,6 +220,21 @@ class LiveStats:
             out["reconnects"] = self.source.reconnects
             out["wrong_peak_count"] = self.source.wrong_peak_count
         return out
+
+
+def processor_of(estimator: Any) -> Any:
+    """The :class:`gtkit.fbg.FbgProcessor` a model was trained with (layout, mode correction,
+    normalisation), rebuilt from the dict the model file stores.
+
+    Raises:
+        InputError: the model was trained on a table without FBG processing metadata.
+    """
+    from .fbg import FbgProcessor
+
+    d = getattr(estimator, "fbg_processor", None)
+    if not d:
+        raise InputError("the model file holds no FBG processor (train it on a table built by gtkit pair)")
+    return FbgProcessor.from_dict(d)
 
 
 class UdpSink:
@@ -245,12 +268,11 @@ def run_live(estimator: Any, source: Any, *, processor: Any = None, reference_s:
     Returns:
         :class:`LiveStats` with counts and latency percentiles.
     """
-    from .fbg import FbgProcessor
-
     stats = LiveStats(source=getattr(source, "stats", None))
     sink_udp = UdpSink(udp) if udp else None
     threshold = float(getattr(estimator, "sigma_threshold_mm", np.inf) or np.inf)
     period = float(getattr(source, "expected_period_s", 0.01))
+    from_acquisition = bool(getattr(source, "wall_clock_stamps", False))
     q: queue.Queue[LiveSample | None] = queue.Queue()
     stop = threading.Event()
     error: list[BaseException] = []
@@ -266,6 +288,10 @@ def run_live(estimator: Any, source: Any, *, processor: Any = None, reference_s:
         finally:
             q.put(None)
 
+    # The reader thread must get the GIL back quickly when a reply arrives: the default 5 ms
+    # switch interval would add up to 5 ms (and, compounded, tens of ms) to a sample's latency.
+    old_switch = sys.getswitchinterval()
+    sys.setswitchinterval(2e-4)
     thread = threading.Thread(target=reader, name="gtkit-live-source", daemon=True)
     thread.start()
     rng_seed = seed
@@ -301,15 +327,16 @@ def run_live(estimator: Any, source: Any, *, processor: Any = None, reference_s:
                 ref_buf.extend(s.peaks for s in batch if s.t - t_first <= reference_s)
                 if batch[-1].t - t_first <= reference_s:
                     continue
-                base = estimator.fbg_processor
-                processor = FbgProcessor.from_dict(base.to_dict()).with_reference(np.mean(ref_buf, axis=0))
+                processor = processor_of(estimator).with_reference(np.mean(ref_buf, axis=0))
                 batch = [s for s in batch if s.t - t_first > reference_s]
                 if not batch:
                     continue
             c0 = time.perf_counter()
             peaks = np.stack([s.peaks for s in batch])
             feats = processor.features(peaks)
-            shape, sigma = estimator.predict(feats, k=k, mc=True, seed=rng_seed)
+            # One thread: a live batch is a handful of samples, and a thread pool per call
+            # costs more than it saves while competing with the reader for the two cores.
+            shape, sigma = estimator.predict(feats, k=k, mc=True, seed=rng_seed, num_threads=1)
             rng_seed += 1
             stats.compute_ms.append((time.perf_counter() - c0) * 1e3)
             stats.batches += 1
@@ -317,7 +344,7 @@ def run_live(estimator: Any, source: Any, *, processor: Any = None, reference_s:
                 smax = float(sigma[j].max())
                 warn = bool(smax > threshold)
                 now = time.time()
-                latency = (now - s.t) * 1e3 if s.t > 1e9 else (now - s.received) * 1e3
+                latency = (now - (s.t if from_acquisition else s.received)) * 1e3
                 rec = {"seq": s.seq, "t": s.t, "shape_mm": np.round(shape[j], 4).tolist(),
                        "sigma_mm": np.round(sigma[j], 4).tolist(), "sigma_max_mm": round(smax, 5),
                        "warning": warn, "latency_ms": round(latency, 3)}
@@ -337,6 +364,7 @@ def run_live(estimator: Any, source: Any, *, processor: Any = None, reference_s:
                 break
     finally:
         stop.set()
+        sys.setswitchinterval(old_switch)
         stats.duration_s = time.time() - start
     if error and not isinstance(error[0], (KeyboardInterrupt, StopIteration)):
         raise error[0]

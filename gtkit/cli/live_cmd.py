@@ -31,11 +31,11 @@ def run(args: argparse.Namespace) -> int:
     import sys
 
     from gtkit.io import write_json_atomic
-    from gtkit.live import ReplaySource, Sm130Source, run_live
+    from gtkit.live import ReplaySource, Sm130Source, processor_of, run_live
     from gtkit.model import ShapeEstimator
 
     est = ShapeEstimator.load(args.model)
-    layout = est.fbg_processor.layout
+    layout = processor_of(est).layout
     if args.source.startswith("sm130://"):
         hostport = args.source[len("sm130://"):]
         host, _, port = hostport.partition(":")

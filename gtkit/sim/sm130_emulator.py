@@ -70,11 +70,12 @@ class Sm130Emulator:
         self._thread: threading.Thread | None = None
 
     @classmethod
-    def from_fbg_csv(cls, path: str | Path, fibres: int = 2, gratings: int = 4, **kwargs) -> Sm130Emulator:
-        """Build from an ``fbg.csv`` (``t, ch1_p1..chF_pG``, nm)."""
+    def from_fbg_csv(cls, path: str | Path, fibres: int = 2, gratings: int = 4, repeat: int = 1,
+                     **kwargs) -> Sm130Emulator:
+        """Build from an ``fbg.csv`` (``t, ch1_p1..chF_pG``, nm), played ``repeat`` times over."""
         data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
         peaks = data[:, 1:1 + fibres * gratings].reshape(-1, fibres, gratings)
-        return cls(peaks=peaks, **kwargs)
+        return cls(peaks=np.concatenate([peaks] * max(1, int(repeat))), **kwargs)
 
     # -- lifecycle ----------------------------------------------------------------------------
     def start(self) -> Sm130Emulator:
@@ -227,9 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--rate", type=float, default=100.0, help="samples per second (Hz)")
     ap.add_argument("--fibres", type=int, default=2)
     ap.add_argument("--gratings", type=int, default=4)
+    ap.add_argument("--repeat", type=int, default=1, help="play the log this many times over")
     args = ap.parse_args(argv)
-    emu = Sm130Emulator.from_fbg_csv(args.fbg_csv, args.fibres, args.gratings, host=args.host,
-                                     port=args.port, rate_hz=args.rate)
+    emu = Sm130Emulator.from_fbg_csv(args.fbg_csv, args.fibres, args.gratings, repeat=args.repeat,
+                                     host=args.host, port=args.port, rate_hz=args.rate)
     with emu:
         print(f"sm130 emulator on {args.host}:{emu.port}, {len(emu.peaks)} samples at {args.rate:g} Hz", flush=True)
         try:

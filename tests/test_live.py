@@ -1,0 +1,121 @@
+"""`gtkit live`: shape and sigma per FBG sample, from a replayed log or an sm130 stream."""
+
+from __future__ import annotations
+
+import io
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from gtkit.cli import main
+from gtkit.live import ReplaySource, Sm130Source, processor_of, run_live
+from gtkit.model import ShapeEstimator
+from gtkit.sim.sm130_emulator import Sm130Emulator
+
+SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
+LOG = SAMPLE / "freespace_02" / "fbg.csv"
+
+
+@pytest.fixture(scope="module")
+def model(sample_results):
+    out, _ = sample_results
+    return out / "model" / "dse.pt"
+
+
+def _lines(buf: io.StringIO) -> list[dict]:
+    return [json.loads(line) for line in buf.getvalue().splitlines()]
+
+
+def test_replay_estimates_every_sample_after_the_reference_window(model):
+    est = ShapeEstimator.load(model)
+    buf = io.StringIO()
+    src = ReplaySource(LOG, speed=0)  # as fast as possible
+    stats = run_live(est, src, reference_s=2.0, k=20, out=buf)
+    recs = _lines(buf)
+    n = len(src.t)
+    n_ref = int(np.sum(src.t - src.t[0] <= 2.0 + 1e-9))
+    assert stats.samples == len(recs) == n - n_ref
+    assert [r["seq"] for r in recs] == list(range(n_ref, n))
+    first = recs[0]
+    assert np.asarray(first["shape_mm"]).shape == (30, 2) and np.asarray(first["sigma_mm"]).shape == (30, 2)
+    assert first["shape_mm"][0] == pytest.approx([0.0, 0.0], abs=0.05)  # marker 1 is the origin
+    # The CDM is straight at the start of the log: the tip lies ~34 mm from the base.
+    assert np.linalg.norm(first["shape_mm"][-1]) == pytest.approx(34.0, abs=1.5)
+    # The simulated interrogator log itself lost a few samples (its packet-drop model): live
+    # reports exactly those gaps.
+    dt = np.diff(src.t[n_ref - 1:])
+    assert stats.gaps == int(np.sum(dt > 1.5 * np.median(dt)))
+    assert stats.missing_samples == int(np.sum(np.round(dt[dt > 1.5 * np.median(dt)] / np.median(dt)) - 1))
+
+
+def test_live_features_match_the_training_table(model, sample_results):
+    """The live path applies the same reference + mode correction as `gtkit pair`."""
+    import pyarrow.parquet as pq
+
+    out, _ = sample_results
+    est = ShapeEstimator.load(model)
+    proc = processor_of(est)
+    src = ReplaySource(LOG, speed=0)
+    ref = src.peaks[src.t - src.t[0] <= 2.0].mean(axis=0)
+    feats = proc.with_reference(ref).features(src.peaks)
+    table = pq.read_table(out / "dataset.parquet")
+    sel = np.asarray(table.column("run").to_pylist()) == "freespace_02"
+    col = {name: np.asarray(table.column(name))[sel] for name in table.column_names if name != "run"}
+    cols = [c for c in table.column_names if c.startswith("dl_")]
+    # Nearest FBG sample of each paired frame: t_fbg = t + dt_fbg on the log's clock.
+    t_fbg = col["t"] + col["dt_fbg"]
+    idx = np.clip(np.searchsorted(src.t, t_fbg - 1e-6), 0, len(src.t) - 1)
+    assert np.abs(src.t[idx] - t_fbg).max() < 1e-5
+    # The training reference is the run's detected quiet start, the live one its first 2 s:
+    # both are the straight CDM at rest, so they agree to the noise (a few pm).
+    assert np.abs(feats[idx] - np.stack([col[c] for c in cols], axis=1)).max() < 0.01
+
+
+def test_stream_survives_disconnect_and_corrupt_reply_without_losing_samples(model):
+    est = ShapeEstimator.load(model)
+    peaks = np.loadtxt(LOG, delimiter=",", skiprows=1)[:500, 1:].reshape(-1, 2, 4)
+    buf = io.StringIO()
+    with Sm130Emulator(peaks, rate_hz=250.0, disconnect_at=(300,), corrupt_at=(350,)) as emu:
+        src = Sm130Source(port=emu.port, reconnect_timeout_s=1.0, expected_period_s=1 / 250.0)
+        stats = run_live(est, src, reference_s=0.5, k=20, out=buf)
+    recs = _lines(buf)
+    seqs = [r["seq"] for r in recs]
+    assert seqs == list(range(seqs[0], 500)) and stats.missing_samples == 0 and stats.gaps == 0
+    assert src.stats.reconnects == 1 and src.stats.malformed == 1
+    assert stats.summary()["latency_ms"]["p99"] > 0
+
+
+def test_sigma_warning_fires_for_inputs_far_outside_training(model, tmp_path):
+    est = ShapeEstimator.load(model)
+    data = np.loadtxt(LOG, delimiter=",", skiprows=1)[:400]
+    # After the 2 s reference, fibre 1 grating 4 jumps by 100 nm (12x a full bend's shift).
+    bad = data.copy()
+    bad[300:, 4] += 100.0
+    path = tmp_path / "fbg.csv"
+    np.savetxt(path, bad, delimiter=",", header="t,ch1_p1,ch1_p2,ch1_p3,ch1_p4,ch2_p1,ch2_p2,ch2_p3,ch2_p4",
+               comments="", fmt="%.6f")
+    buf = io.StringIO()
+    run_live(est, ReplaySource(path, speed=0), reference_s=2.0, k=50, out=buf)
+    recs = _lines(buf)
+    normal = [r for r in recs if r["seq"] < 300]
+    far = [r for r in recs if r["seq"] >= 300]
+    assert np.mean([r["sigma_max_mm"] for r in far]) > 3 * np.mean([r["sigma_max_mm"] for r in normal])
+    assert all(r["warning"] for r in far)
+    assert not any(r["warning"] for r in normal)  # the straight CDM at rest is well inside
+
+
+def test_cli_replays_a_log_to_json_lines(model, capsys, tmp_path):
+    stats = tmp_path / "stats.json"
+    rc = main(["live", str(model), "--source", str(LOG), "--speed", "0", "--k", "10", "--stats", str(stats)])
+    assert rc == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) > 100 and json.loads(lines[0])["shape_mm"]
+    assert json.loads(stats.read_text())["samples"] == len(lines)
+
+
+def test_unreachable_interrogator_is_a_one_line_error(model, capsys):
+    rc = main(["live", str(model), "--source", "sm130://127.0.0.1:1", "--k", "10"])
+    assert rc == 1
+    assert "127.0.0.1:1" in capsys.readouterr().err
