@@ -218,7 +218,9 @@ def fit_baselines(
     }
 
 
-def fit_table_baselines(table: Any, config: BaselineConfig = BaselineConfig()) -> dict[str, RegressionBaseline]:
+def fit_table_baselines(
+    table: Any, config: BaselineConfig = BaselineConfig()
+) -> dict[str, RegressionBaseline]:
     """Fit both baselines on the ``train`` rows of a training table (path or ``pyarrow.Table``),
     the same rows the network trains on; rows with a missing feature or marker are left out."""
     from .model import load_table

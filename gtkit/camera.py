@@ -58,7 +58,9 @@ class StereoCalib:
         for name in ("D1", "D2"):
             arr = np.asarray(getattr(self, name), dtype=np.float64).reshape(-1)
             if arr.size not in (4, 5, 8, 12, 14):
-                raise CalibrationError(f"{name} must hold 4, 5, 8, 12 or 14 coefficients, got {arr.size}")
+                raise CalibrationError(
+                    f"{name} must hold 4, 5, 8, 12 or 14 coefficients, got {arr.size}"
+                )
             object.__setattr__(self, name, arr)
         t = np.asarray(self.T, dtype=np.float64).reshape(-1)
         if t.size != 3:
@@ -101,7 +103,9 @@ class StereoCalib:
 
     def essential(self) -> np.ndarray:
         """Essential matrix ``E = [T]x R`` (mm units), ``x_r^T E x_l = 0`` for normalised points."""
-        tx = np.array([[0, -self.T[2], self.T[1]], [self.T[2], 0, -self.T[0]], [-self.T[1], self.T[0], 0]])
+        tx = np.array(
+            [[0, -self.T[2], self.T[1]], [self.T[2], 0, -self.T[0]], [-self.T[1], self.T[0], 0]]
+        )
         return tx @ self.R
 
     def fundamental(self) -> np.ndarray:
@@ -128,7 +132,9 @@ def load_stereo(path: str | os.PathLike[str]) -> StereoCalib:
     try:
         fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
     except cv2.error as exc:
-        raise CalibrationError(f"{p}: not an OpenCV FileStorage YAML file ({exc.msg.strip() if hasattr(exc, 'msg') else exc})") from None
+        raise CalibrationError(
+            f"{p}: not an OpenCV FileStorage YAML file ({exc.msg.strip() if hasattr(exc, 'msg') else exc})"
+        ) from None
     if not fs.isOpened():
         raise CalibrationError(f"{p}: not an OpenCV FileStorage YAML file")
     try:
@@ -176,7 +182,9 @@ def _read_node(node: Any) -> Any:
     return None
 
 
-def save_stereo(path: str | os.PathLike[str], calib: StereoCalib, extras: dict[str, Any] | None = None) -> None:
+def save_stereo(
+    path: str | os.PathLike[str], calib: StereoCalib, extras: dict[str, Any] | None = None
+) -> None:
     """Write ``calib`` as OpenCV FileStorage YAML, atomically.
 
     Always written: ``image_width, image_height, K1, D1, K2, D2, R, T (mm), E, F``; then every

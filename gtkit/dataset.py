@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from .config import from_mapping, load_toml
 from .errors import ConfigError, InputError
 from .fbg import (
     FbgCheckParams,
@@ -39,9 +40,7 @@ from .fbg import (
     FbgProcessor,
     ReferenceParams,
     _asdict,
-    dataclass_from_mapping,
     detect_quiet_start,
-    load_toml,
     read_fbg_csv,
     reference_state,
 )
@@ -173,7 +172,7 @@ class DatasetConfig:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str = "dataset config") -> DatasetConfig:
         """Build from a dict; unknown keys raise :class:`ConfigError` naming ``where``."""
-        return dataclass_from_mapping(cls, data, where)
+        return from_mapping(cls, data, where)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> DatasetConfig:

@@ -27,13 +27,12 @@ from typing import Any
 
 import numpy as np
 
+from .config import from_mapping, load_toml
 from .errors import ConfigError, InputError
 from .model import (
     ShapeEstimator,
     TableData,
-    _load_toml,
     conformal_scores,
-    dataclass_from_dict,
     load_table,
 )
 
@@ -86,10 +85,10 @@ class EvalConfig:
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> EvalConfig:
         """Read a TOML file: top-level keys or an ``[evaluate]`` table."""
-        data = _load_toml(path)
+        data = load_toml(path)
         if isinstance(data.get("evaluate"), dict):
             data = data["evaluate"]
-        return dataclass_from_dict(cls, data, source=str(path))
+        return from_mapping(cls, data, str(path))
 
 
 @dataclass

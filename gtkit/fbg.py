@@ -38,13 +38,14 @@ from typing import Any
 
 import numpy as np
 
+from .config import from_mapping
 from .errors import ConfigError, InputError
 from .io import write_json_atomic
 
 if sys.version_info >= (3, 11):
-    import tomllib
+    pass
 else:  # pragma: no cover - Python 3.10 only
-    import tomli as tomllib
+    pass
 
 __all__ = [
     "FbgLayout",
@@ -66,69 +67,6 @@ __all__ = [
 
 # ---------------------------------------------------------------------------------------------
 # parameters
-
-
-def dataclass_from_mapping(cls: type, data: Mapping[str, Any], where: str = "config") -> Any:
-    """Build the frozen dataclass ``cls`` from a mapping, rejecting unknown keys.
-
-    Lists become tuples (so the result stays hashable and TOML arrays fit tuple fields); a
-    nested dataclass field accepts a table. ``where`` names the source in error messages.
-    """
-    if not isinstance(data, Mapping):
-        raise ConfigError(
-            f"{where}: expected a table for {cls.__name__}, got {type(data).__name__}"
-        )
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ConfigError(
-            f"{where}: unknown key(s) {', '.join(unknown)} for {cls.__name__} "
-            f"(known: {', '.join(sorted(fields))})"
-        )
-    kwargs: dict[str, Any] = {}
-    for name, value in data.items():
-        default = fields[name].default
-        key = f"{where}.{name}"
-        if dataclasses.is_dataclass(default):
-            if not isinstance(value, Mapping):
-                raise ConfigError(f"{key}: expected a table, got {value!r}")
-            value = dataclass_from_mapping(type(default), value, key)
-        elif isinstance(default, bool):
-            if not isinstance(value, bool):
-                raise ConfigError(f"{key}: expected true/false, got {value!r}")
-        elif isinstance(default, int):
-            if isinstance(value, bool) or not isinstance(value, int):
-                raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        elif isinstance(default, float):
-            if isinstance(value, bool) or not isinstance(value, int | float):
-                raise ConfigError(f"{key}: expected a number, got {value!r}")
-            value = float(value)
-        elif isinstance(default, str):
-            if not isinstance(value, str):
-                raise ConfigError(f"{key}: expected a string, got {value!r}")
-        elif isinstance(default, tuple):
-            if not isinstance(value, list | tuple):
-                raise ConfigError(f"{key}: expected a list, got {value!r}")
-            value = tuple(value)
-        kwargs[name] = value
-    try:
-        return cls(**kwargs)
-    except ConfigError:
-        raise
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"{where}: {exc}") from None
-
-
-def load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
-    """Read a TOML file into a dict; a missing or malformed file raises :class:`ConfigError`."""
-    p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise ConfigError(f"{p}: config file not found") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: invalid TOML ({exc})") from None
 
 
 def _asdict(obj: Any) -> dict[str, Any]:
@@ -221,7 +159,7 @@ class FbgLayout:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str = "layout") -> FbgLayout:
         """Build from a dict (e.g. a TOML table); unknown keys raise :class:`ConfigError`."""
-        return dataclass_from_mapping(cls, data, where)
+        return from_mapping(cls, data, where)
 
 
 @dataclass(frozen=True)
@@ -858,9 +796,7 @@ class FbgProcessor:
         """Inverse of :meth:`to_dict` (``unit`` and ``feature_columns`` are derived, not read)."""
         try:
             layout = FbgLayout.from_dict(data.get("layout", {}), "fbg_processor.layout")
-            options = dataclass_from_mapping(
-                FbgOptions, data.get("options", {}), "fbg_processor.options"
-            )
+            options = from_mapping(FbgOptions, data.get("options", {}), "fbg_processor.options")
             return cls(np.asarray(data["reference_nm"], dtype=np.float64), layout, options)
         except KeyError as exc:
             raise ConfigError(f"fbg_processor: missing {exc}") from None

@@ -78,8 +78,14 @@ class ReplaySource:
             ``t`` (the reference window and gap checks need it) and latency counts from arrival.
     """
 
-    def __init__(self, path: str | Path, fibres: int = 2, gratings: int = 4, speed: float | None = 1.0,
-                 clock_stamps: bool = True) -> None:
+    def __init__(
+        self,
+        path: str | Path,
+        fibres: int = 2,
+        gratings: int = 4,
+        speed: float | None = 1.0,
+        clock_stamps: bool = True,
+    ) -> None:
         p = Path(path)
         if not p.is_file():
             raise InputError(f"{p}: FBG log not found")
@@ -88,9 +94,11 @@ class ReplaySource:
         except ValueError as exc:
             raise InputError(f"{p}: not a numeric CSV FBG log ({exc})") from None
         if data.shape[1] < 1 + fibres * gratings:
-            raise InputError(f"{p}: expected {1 + fibres * gratings} columns, found {data.shape[1]}")
+            raise InputError(
+                f"{p}: expected {1 + fibres * gratings} columns, found {data.shape[1]}"
+            )
         self.t = data[:, 0]
-        self.peaks = data[:, 1:1 + fibres * gratings].reshape(-1, fibres, gratings)
+        self.peaks = data[:, 1 : 1 + fibres * gratings].reshape(-1, fibres, gratings)
         self.speed = speed or 0.0
         self.wall_clock_stamps = bool(clock_stamps and self.speed > 0)
         self.stats = SourceStats()
@@ -106,7 +114,9 @@ class ReplaySource:
                 time.sleep(delay)
             now = time.time()
             self.stats.samples += 1
-            yield LiveSample(i, release if self.wall_clock_stamps else float(self.t[i]), self.peaks[i], now)
+            yield LiveSample(
+                i, release if self.wall_clock_stamps else float(self.t[i]), self.peaks[i], now
+            )
 
 
 class Sm130Source:
@@ -123,9 +133,18 @@ class Sm130Source:
     arrival at gtkit.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int = PORT, fibres: int = 2, gratings: int = 4,
-                 reconnect_timeout_s: float = 5.0, retry_s: float = 0.05, command: str = "#GET_DATA",
-                 expected_period_s: float = 0.01, clock_synced: bool = True) -> None:
+    def __init__(
+        self,
+        host: str = "127.0.0.1",
+        port: int = PORT,
+        fibres: int = 2,
+        gratings: int = 4,
+        reconnect_timeout_s: float = 5.0,
+        retry_s: float = 0.05,
+        command: str = "#GET_DATA",
+        expected_period_s: float = 0.01,
+        clock_synced: bool = True,
+    ) -> None:
         self.host, self.port = host, port
         self.wall_clock_stamps = clock_synced
         self.fibres, self.gratings = fibres, gratings
@@ -207,13 +226,18 @@ class LiveStats:
         out = {
             "samples": self.samples,
             "rate_hz": (self.source.samples if self.source else self.samples) / self.duration_s
-            if self.duration_s > 0 else 0.0,
+            if self.duration_s > 0
+            else 0.0,
             "warnings": self.warnings,
             "gaps": self.gaps,
             "missing_samples": self.missing_samples,
             "batches": self.batches,
-            "latency_ms": {f"p{q}": float(np.percentile(lat, q)) for q in (50, 95, 99)} | {"max": float(lat.max())},
-            "compute_ms_per_batch": {"p50": float(np.percentile(comp, 50)), "p99": float(np.percentile(comp, 99))},
+            "latency_ms": {f"p{q}": float(np.percentile(lat, q)) for q in (50, 95, 99)}
+            | {"max": float(lat.max())},
+            "compute_ms_per_batch": {
+                "p50": float(np.percentile(comp, 50)),
+                "p99": float(np.percentile(comp, 99)),
+            },
         }
         if self.source is not None:
             out["malformed"] = self.source.malformed
@@ -233,7 +257,9 @@ def processor_of(estimator: Any) -> Any:
 
     d = getattr(estimator, "fbg_processor", None)
     if not d:
-        raise InputError("the model file holds no FBG processor (train it on a table built by gtkit pair)")
+        raise InputError(
+            "the model file holds no FBG processor (train it on a table built by gtkit pair)"
+        )
     return FbgProcessor.from_dict(d)
 
 
@@ -251,10 +277,19 @@ class UdpSink:
         self.sock.sendto(line.encode("utf-8"), self.addr)
 
 
-def run_live(estimator: Any, source: Any, *, processor: Any = None, reference_s: float = 2.0,
-             k: int = 100, out: IO[str] | None = sys.stdout, udp: str | None = None,
-             duration_s: float | None = None, seed: int = 0,
-             on_result: Callable[[dict[str, Any]], None] | None = None) -> LiveStats:
+def run_live(
+    estimator: Any,
+    source: Any,
+    *,
+    processor: Any = None,
+    reference_s: float = 2.0,
+    k: int = 100,
+    out: IO[str] | None = sys.stdout,
+    udp: str | None = None,
+    duration_s: float | None = None,
+    seed: int = 0,
+    on_result: Callable[[dict[str, Any]], None] | None = None,
+) -> LiveStats:
     """Estimate shape and sigma for every sample of ``source`` until it ends (or ``duration_s``).
 
     Args:
@@ -345,9 +380,15 @@ def run_live(estimator: Any, source: Any, *, processor: Any = None, reference_s:
                 warn = bool(smax > threshold)
                 now = time.time()
                 latency = (now - (s.t if from_acquisition else s.received)) * 1e3
-                rec = {"seq": s.seq, "t": s.t, "shape_mm": np.round(shape[j], 4).tolist(),
-                       "sigma_mm": np.round(sigma[j], 4).tolist(), "sigma_max_mm": round(smax, 5),
-                       "warning": warn, "latency_ms": round(latency, 3)}
+                rec = {
+                    "seq": s.seq,
+                    "t": s.t,
+                    "shape_mm": np.round(shape[j], 4).tolist(),
+                    "sigma_mm": np.round(sigma[j], 4).tolist(),
+                    "sigma_max_mm": round(smax, 5),
+                    "warning": warn,
+                    "latency_ms": round(latency, 3),
+                }
                 line = json.dumps(rec, separators=(",", ":"))
                 if out is not None:
                     out.write(line + "\n")

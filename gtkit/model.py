@@ -41,6 +41,7 @@ from typing import Any
 
 import numpy as np
 
+from .config import from_mapping, load_toml
 from .errors import ConfigError, InputError
 from .io import atomic_path, write_bytes_atomic
 
@@ -54,49 +55,6 @@ _RANGE_FLOOR = 1e-9  # a feature or coordinate with a smaller training range is 
 
 # --------------------------------------------------------------------------------------------
 # configuration
-
-
-def _load_toml(path: str | os.PathLike[str]) -> dict[str, Any]:
-    try:
-        import tomllib
-    except ModuleNotFoundError:  # Python 3.10
-        import tomli as tomllib  # type: ignore[no-redef]
-    p = Path(path)
-    try:
-        with p.open("rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError as exc:
-        raise ConfigError(f"{p}: config file not found") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{p}: not valid TOML ({exc})") from exc
-
-
-def dataclass_from_dict(cls: type, data: dict[str, Any], source: str = "config") -> Any:
-    """Build the frozen dataclass ``cls`` from ``data``, rejecting unknown keys and bad types.
-
-    Lists are converted to tuples where the default is a tuple. Raises :class:`ConfigError`
-    naming ``source`` and the offending key.
-    """
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(fields))
-    if unknown:
-        raise ConfigError(f"{source}: unknown key(s) {unknown} for {cls.__name__}")
-    kwargs: dict[str, Any] = {}
-    defaults = cls()
-    for key, value in data.items():
-        default = getattr(defaults, key)
-        if isinstance(default, tuple) and isinstance(value, list):
-            value = tuple(value)
-        if isinstance(default, bool) and not isinstance(value, bool):
-            raise ConfigError(f"{source}: {key} must be true/false, got {value!r}")
-        if isinstance(default, float) and isinstance(value, int) and not isinstance(value, bool):
-            value = float(value)
-        if default is not None and not isinstance(value, type(default)):
-            raise ConfigError(
-                f"{source}: {key} must be {type(default).__name__}, got {type(value).__name__}"
-            )
-        kwargs[key] = value
-    return cls(**kwargs)
 
 
 @dataclass(frozen=True)
@@ -196,12 +154,12 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
         """Build from a dict (e.g. the ``[train]`` table of a TOML file); unknown keys raise."""
-        return dataclass_from_dict(cls, dict(data), source)
+        return from_mapping(cls, dict(data), source)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> TrainConfig:
         """Read a TOML file: either top-level keys or a ``[train]`` table."""
-        data = _load_toml(path)
+        data = load_toml(path)
         if "train" in data and isinstance(data["train"], dict):
             data = data["train"]
         return cls.from_dict(data, source=str(path))

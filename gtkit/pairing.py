@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
+from .config import from_mapping
 from .errors import ConfigError, InputError
-from .fbg import dataclass_from_mapping
 
 __all__ = [
     "PairingParams",
@@ -76,7 +76,7 @@ class PairingParams:
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], where: str = "pairing") -> PairingParams:
         """Build from a dict (TOML table); unknown keys raise :class:`ConfigError`."""
-        return dataclass_from_mapping(cls, data, where)
+        return from_mapping(cls, data, where)
 
 
 @dataclass(frozen=True, eq=False)

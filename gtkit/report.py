@@ -395,15 +395,26 @@ def table_rows(metrics: dict[str, Any]) -> list[str]:
     """Plain-text rows of Tables I and II from a ``metrics.json`` dict (for terminal summaries):
     median / max error in mm per experiment and model."""
     lines: list[str] = []
-    for key, title in (("table_I_tip", "Table I, tip error"), ("table_II_shape", "Table II, shape error")):
+    for key, title in (
+        ("table_I_tip", "Table I, tip error"),
+        ("table_II_shape", "Table II, shape error"),
+    ):
         table = metrics.get(key) or {}
         if not table:
             continue
         methods = [m for m in ("Lin", "Poly", "DNN") if any(m in row for row in table.values())]
         lines.append(f"{title} (median / max, mm):")
         lines.append(f"  {'experiment':<22}" + "".join(f"{m:>16}" for m in methods))
-        order = ["freespace", "obstacles", "base_left", "base_right", "centre_left", "centre_right",
-                 "tip_left", "tip_right"]
+        order = [
+            "freespace",
+            "obstacles",
+            "base_left",
+            "base_right",
+            "centre_left",
+            "centre_right",
+            "tip_left",
+            "tip_right",
+        ]
         names = sorted(table, key=lambda n: (order.index(n) if n in order else len(order), n))
         for name in names:
             row = table[name]

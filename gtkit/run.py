@@ -90,7 +90,9 @@ class RunResult:
 
 
 # -- configuration --------------------------------------------------------------------------------
-def load_run_config(recording: Path, config: str | os.PathLike[str] | None) -> tuple[dict[str, Any], str]:
+def load_run_config(
+    recording: Path, config: str | os.PathLike[str] | None
+) -> tuple[dict[str, Any], str]:
     """Read the TOML config (explicit path, else ``REC/gtkit.toml``, else empty)."""
     path = Path(config) if config is not None else recording / "gtkit.toml"
     if config is not None and not path.is_file():
@@ -103,14 +105,20 @@ def load_run_config(recording: Path, config: str | os.PathLike[str] | None) -> t
         raise ConfigError(f"{path}: invalid TOML ({exc})") from None
     unknown = sorted(set(data) - {*STAGES, "dataset", "train_tpe", "run"} - {"pair"})
     if unknown:
-        raise ConfigError(f"{path}: unknown table(s) {', '.join(unknown)} (known: calibrate, extract, dataset, train, train_tpe, evaluate, run)")
+        raise ConfigError(
+            f"{path}: unknown table(s) {', '.join(unknown)} (known: calibrate, extract, dataset, train, train_tpe, evaluate, run)"
+        )
     return data, str(path)
 
 
 def _plain(obj: Any) -> Any:
     """Dataclasses / tuples / paths -> TOML-friendly values (None dropped)."""
     if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return {f.name: _plain(getattr(obj, f.name)) for f in dataclasses.fields(obj) if getattr(obj, f.name) is not None}
+        return {
+            f.name: _plain(getattr(obj, f.name))
+            for f in dataclasses.fields(obj)
+            if getattr(obj, f.name) is not None
+        }
     if isinstance(obj, dict):
         return {str(k): _plain(v) for k, v in obj.items() if v is not None}
     if isinstance(obj, (list, tuple)):
@@ -139,7 +147,10 @@ class PipelineConfig:
         if name == "calibrate":
             return {"board": _plain(self.board), "options": _plain(self.calibrate)}
         if name == "train":
-            return {"dse": _plain(self.train), "tpe": _plain(self.train_tpe) if self.run.tpe else None}
+            return {
+                "dse": _plain(self.train),
+                "tpe": _plain(self.train_tpe) if self.run.tpe else None,
+            }
         return _plain(getattr(self, {"pair": "dataset"}.get(name, name)))
 
     def to_toml(self) -> str:
@@ -160,10 +171,11 @@ class PipelineConfig:
 def parse_config(recording: Path, data: dict[str, Any], source: str) -> PipelineConfig:
     """Turn the TOML tables into the stages' parameter objects, defaults filled in."""
     from .calibrate import CalibrateOptions, as_board, read_board_json
+    from .config import from_mapping
     from .dataset import DatasetConfig
     from .evaluate import EvalConfig
     from .extract import ExtractParams
-    from .model import TrainConfig, dataclass_from_dict
+    from .model import TrainConfig
 
     cal = dict(data.get("calibrate", {}))
     board_spec = cal.pop("board", None)
@@ -173,18 +185,27 @@ def parse_config(recording: Path, data: dict[str, Any], source: str) -> Pipeline
         board = read_board_json(recording / "calib" / "board.json")
     else:
         board = None
-    run_opts = dataclass_from_dict(RunOptions, data.get("run", {}), source=f"{source} [run]")
+    run_opts = from_mapping(RunOptions, data.get("run", {}), f"{source} [run]")
     threads = run_opts.threads or None
     cal.setdefault("threads", threads)
     calib_opts = CalibrateOptions.from_dict(cal, source=f"{source} [calibrate]")
-    extract = ExtractParams.from_dict(data.get("extract", {}), source=f"{source} [extract]") \
-        if hasattr(ExtractParams, "from_dict") else dataclass_from_dict(ExtractParams, data.get("extract", {}), f"{source} [extract]")
-    dataset = DatasetConfig.from_dict(data.get("dataset", data.get("pair", {})), f"{source} [dataset]")
-    train = dataclass_from_dict(TrainConfig, {"variant": "dse", **data.get("train", {})}, source=f"{source} [train]")
-    tpe_over = {**{k: v for k, v in data.get("train", {}).items()}, **data.get("train_tpe", {}), "variant": "tpe"}
-    train_tpe = dataclass_from_dict(TrainConfig, tpe_over, source=f"{source} [train_tpe]")
-    evaluate = dataclass_from_dict(EvalConfig, data.get("evaluate", {}), source=f"{source} [evaluate]")
-    return PipelineConfig(board, calib_opts, extract, dataset, train, train_tpe, evaluate, run_opts, source)
+    extract = ExtractParams.from_dict(data.get("extract", {}), source=f"{source} [extract]")
+    dataset = DatasetConfig.from_dict(
+        data.get("dataset", data.get("pair", {})), f"{source} [dataset]"
+    )
+    train = from_mapping(
+        TrainConfig, {"variant": "dse", **data.get("train", {})}, f"{source} [train]"
+    )
+    tpe_over = {
+        **{k: v for k, v in data.get("train", {}).items()},
+        **data.get("train_tpe", {}),
+        "variant": "tpe",
+    }
+    train_tpe = from_mapping(TrainConfig, tpe_over, f"{source} [train_tpe]")
+    evaluate = from_mapping(EvalConfig, data.get("evaluate", {}), f"{source} [evaluate]")
+    return PipelineConfig(
+        board, calib_opts, extract, dataset, train, train_tpe, evaluate, run_opts, source
+    )
 
 
 # -- fingerprints ---------------------------------------------------------------------------------
@@ -219,8 +240,11 @@ def tree_digest(folder: Path) -> str:
 def _fingerprint(stage: str, params: Any, inputs: dict[str, str]) -> str:
     from . import __version__
 
-    blob = json.dumps({"stage": stage, "gtkit": __version__, "params": params, "inputs": inputs},
-                      sort_keys=True, default=str)
+    blob = json.dumps(
+        {"stage": stage, "gtkit": __version__, "params": params, "inputs": inputs},
+        sort_keys=True,
+        default=str,
+    )
     return hashlib.sha256(blob.encode()).hexdigest()
 
 
@@ -249,7 +273,9 @@ def discover_runs(recording: Path) -> list[Path]:
     """Run folders of a recording: sub-folders holding a ``run.json``, sorted by name."""
     runs = sorted(p.parent for p in recording.glob("*/run.json"))
     if not runs:
-        raise InputError(f"{recording}: no run folders (expected <run>/run.json, see docs/formats.md)")
+        raise InputError(
+            f"{recording}: no run folders (expected <run>/run.json, see docs/formats.md)"
+        )
     return runs
 
 
@@ -268,9 +294,15 @@ def frames_complete(run: Path) -> bool:
 
 
 # -- the pipeline ---------------------------------------------------------------------------------
-def run(recording: str | os.PathLike[str] = "sample_data", results: str | os.PathLike[str] = "results", *,
-        config: str | os.PathLike[str] | None = None, force: tuple[str, ...] = (), progress: bool = True,
-        log: Callable[[str], None] | None = None) -> RunResult:
+def run(
+    recording: str | os.PathLike[str] = "sample_data",
+    results: str | os.PathLike[str] = "results",
+    *,
+    config: str | os.PathLike[str] | None = None,
+    force: tuple[str, ...] = (),
+    progress: bool = True,
+    log: Callable[[str], None] | None = None,
+) -> RunResult:
     """Run calibrate -> extract -> pair -> train -> evaluate on a recording folder.
 
     Args:
@@ -295,19 +327,35 @@ def run(recording: str | os.PathLike[str] = "sample_data", results: str | os.Pat
     cfg = parse_config(rec, data, source)
     unknown = sorted(set(force) - set(STAGES))
     if unknown:
-        raise ConfigError(f"unknown stage(s) to force: {', '.join(unknown)} (stages: {', '.join(STAGES)})")
+        raise ConfigError(
+            f"unknown stage(s) to force: {', '.join(unknown)} (stages: {', '.join(STAGES)})"
+        )
     if force:
-        cfg = dataclasses.replace(cfg, run=dataclasses.replace(cfg.run, force=tuple(cfg.run.force) + tuple(force)))
+        cfg = dataclasses.replace(
+            cfg, run=dataclasses.replace(cfg.run, force=tuple(cfg.run.force) + tuple(force))
+        )
     out.mkdir(parents=True, exist_ok=True)
     write_text_atomic(out / "gtkit.toml", cfg.to_toml())
     stamps = _Stamps(out, cfg.run.force)
     runs = discover_runs(rec)
     reports: list[StageReport] = []
-    bar = tqdm(total=len(STAGES), desc="gtkit run", unit="stage", disable=not progress, file=sys.stderr,
-               bar_format="{desc}: {n}/{total} stages |{bar}| {elapsed} {postfix}")
+    bar = tqdm(
+        total=len(STAGES),
+        desc="gtkit run",
+        unit="stage",
+        disable=not progress,
+        file=sys.stderr,
+        bar_format="{desc}: {n}/{total} stages |{bar}| {elapsed} {postfix}",
+    )
 
-    def stage(name: str, key: str, params: Any, inputs: dict[str, str], outputs: list[Path],
-              work: Callable[[], str]) -> StageReport:
+    def stage(
+        name: str,
+        key: str,
+        params: Any,
+        inputs: dict[str, str],
+        outputs: list[Path],
+        work: Callable[[], str],
+    ) -> StageReport:
         rep = StageReport(key, outputs=[str(o) for o in outputs])
         fp = _fingerprint(key, params, inputs)
         if stamps.fresh(key, fp, outputs):
@@ -328,7 +376,9 @@ def run(recording: str | os.PathLike[str] = "sample_data", results: str | os.Pat
     calib_dir = rec / "calib"
     stereo = out / "calib" / "stereo.yaml"
     if not (calib_dir / "left").is_dir():
-        raise InputError(f"{calib_dir}: no calibration images (expected calib/left and calib/right)")
+        raise InputError(
+            f"{calib_dir}: no calibration images (expected calib/left and calib/right)"
+        )
 
     def do_calibrate() -> str:
         from .calibrate import calibrate
@@ -336,7 +386,14 @@ def run(recording: str | os.PathLike[str] = "sample_data", results: str | os.Pat
         res = calibrate(calib_dir, board=cfg.board, out=stereo, options=cfg.calibrate)
         return f"rms left {res.rms_left:.3f} px, right {res.rms_right:.3f} px, stereo {res.rms_stereo:.3f} px, {len(res.used)} pairs"
 
-    stage("calibrate", "calibrate", cfg.section("calibrate"), {"calib": tree_digest(calib_dir)}, [stereo], do_calibrate)
+    stage(
+        "calibrate",
+        "calibrate",
+        cfg.section("calibrate"),
+        {"calib": tree_digest(calib_dir)},
+        [stereo],
+        do_calibrate,
+    )
     bar.update()
 
     # 2. extract every run that has frames
@@ -351,11 +408,19 @@ def run(recording: str | os.PathLike[str] = "sample_data", results: str | os.Pat
         def do_extract(frames: Path = frames, dest: Path = dest) -> str:
             from .extract import extract
 
-            s = extract(frames, dest, calib=stereo, params=cfg.extract, num_threads=cfg.run.threads or None)
+            s = extract(
+                frames, dest, calib=stereo, params=cfg.extract, num_threads=cfg.run.threads or None
+            )
             return getattr(s, "one_line", lambda: str(s))()
 
-        stage("extract", f"extract:{run_dir.name}", cfg.section("extract"),
-              {"frames": tree_digest(frames), "calib": file_digest(stereo)}, [dest], do_extract)
+        stage(
+            "extract",
+            f"extract:{run_dir.name}",
+            cfg.section("extract"),
+            {"frames": tree_digest(frames), "calib": file_digest(stereo)},
+            [dest],
+            do_extract,
+        )
     bar.update()
 
     # 3. pair: FBG + markers -> the training table
@@ -375,8 +440,14 @@ def run(recording: str | os.PathLike[str] = "sample_data", results: str | os.Pat
     def do_pair() -> str:
         from .dataset import build_dataset
 
-        res = build_dataset(rec, dataset, config=cfg.dataset, markers_dir=markers_dir, plot_dir=out / "plots",
-                            progress=progress)
+        res = build_dataset(
+            rec,
+            dataset,
+            config=cfg.dataset,
+            markers_dir=markers_dir,
+            plot_dir=out / "plots",
+            progress=progress,
+        )
         return getattr(res.summary, "one_line", lambda: f"{res.table.num_rows} paired frames")()
 
     stage("pair", "pair", cfg.section("pair"), pair_inputs, [dataset], do_pair)
@@ -403,7 +474,14 @@ def run(recording: str | os.PathLike[str] = "sample_data", results: str | os.Pat
             note += f"; TPE {tpe.history['epochs_run']} epochs, val RMSE {min(tpe.history['val_rmse_mm']):.3f} mm"
         return note
 
-    stage("train", "train", cfg.section("train"), {"dataset": file_digest(dataset)}, train_outputs, do_train)
+    stage(
+        "train",
+        "train",
+        cfg.section("train"),
+        {"dataset": file_digest(dataset)},
+        train_outputs,
+        do_train,
+    )
     bar.update()
 
     # 5. evaluate
@@ -417,12 +495,25 @@ def run(recording: str | os.PathLike[str] = "sample_data", results: str | os.Pat
     def do_evaluate() -> str:
         from .evaluate import evaluate
 
-        evaluate(dse_path, dataset, report_dir, tpe_model=tpe_path if cfg.run.tpe else None,
-                 baselines=baselines_path(dse_path), truth=truth, config=cfg.evaluate)
+        evaluate(
+            dse_path,
+            dataset,
+            report_dir,
+            tpe_model=tpe_path if cfg.run.tpe else None,
+            baselines=baselines_path(dse_path),
+            truth=truth,
+            config=cfg.evaluate,
+        )
         return f"report in {report_dir / 'index.md'}"
 
-    stage("evaluate", "evaluate", cfg.section("evaluate"), eval_inputs,
-          [report_dir / "metrics.json", report_dir / "index.md"], do_evaluate)
+    stage(
+        "evaluate",
+        "evaluate",
+        cfg.section("evaluate"),
+        eval_inputs,
+        [report_dir / "metrics.json", report_dir / "index.md"],
+        do_evaluate,
+    )
     bar.update()
     bar.close()
     rows = summary_rows(report_dir / "metrics.json")

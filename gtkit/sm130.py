@@ -63,9 +63,16 @@ def frame(payload: bytes) -> bytes:
     return f"{len(payload):0{LENGTH_DIGITS}d}".encode("ascii") + payload
 
 
-def encode_reply(peaks_nm: list[np.ndarray], timestamp_s: float, *, granularity: int = DEFAULT_GRANULARITY,
-                 serial: int = 130, start_nm: float = 1510.0, end_nm: float = 1590.0,
-                 buffer_fill: int = 0) -> bytes:
+def encode_reply(
+    peaks_nm: list[np.ndarray],
+    timestamp_s: float,
+    *,
+    granularity: int = DEFAULT_GRANULARITY,
+    serial: int = 130,
+    start_nm: float = 1510.0,
+    end_nm: float = 1590.0,
+    buffer_fill: int = 0,
+) -> bytes:
     """Encode one peaks reply (header + peaks), without the length prefix.
 
     Args:
@@ -74,7 +81,9 @@ def encode_reply(peaks_nm: list[np.ndarray], timestamp_s: float, *, granularity:
     """
     if len(peaks_nm) > 4:
         raise ValueError("the sm130 has at most 4 channels")
-    chans = [np.asarray(p, dtype=np.float64).reshape(-1) for p in peaks_nm] + [np.zeros(0)] * (4 - len(peaks_nm))
+    chans = [np.asarray(p, dtype=np.float64).reshape(-1) for p in peaks_nm] + [np.zeros(0)] * (
+        4 - len(peaks_nm)
+    )
     header = bytearray(HEADER_SIZE)
     struct.pack_into("<4H", header, 16, *(len(c) for c in chans))
     struct.pack_into("<I", header, 28, serial)
@@ -87,9 +96,13 @@ def encode_reply(peaks_nm: list[np.ndarray], timestamp_s: float, *, granularity:
     header[49] = 1
     struct.pack_into("<H", header, 50, HEADER_SIZE)
     struct.pack_into("<I", header, 72, granularity)
-    struct.pack_into("<II", header, 80, int(round(start_nm * granularity)), int(round(end_nm * granularity)))
+    struct.pack_into(
+        "<II", header, 80, int(round(start_nm * granularity)), int(round(end_nm * granularity))
+    )
     counts = np.concatenate(chans) * granularity
-    if counts.size and (not np.all(np.isfinite(counts)) or counts.min() < 0 or counts.max() >= 2**32):
+    if counts.size and (
+        not np.all(np.isfinite(counts)) or counts.min() < 0 or counts.max() >= 2**32
+    ):
         raise ValueError("peak wavelengths must be finite and within the uint32 range")
     body = np.round(counts).astype("<u4").tobytes()
     return bytes(header) + body
@@ -103,7 +116,9 @@ def parse_peaks(payload: bytes) -> PeakReply:
             not match the payload length.
     """
     if len(payload) < HEADER_SIZE:
-        raise ProtocolError(f"sm130 reply of {len(payload)} bytes is shorter than the {HEADER_SIZE}-byte header")
+        raise ProtocolError(
+            f"sm130 reply of {len(payload)} bytes is shorter than the {HEADER_SIZE}-byte header"
+        )
     counts = struct.unpack_from("<4H", payload, 16)
     (serial,) = struct.unpack_from("<I", payload, 28)
     usecs, secs = struct.unpack_from("<II", payload, 32)
@@ -117,11 +132,16 @@ def parse_peaks(payload: bytes) -> PeakReply:
         raise ProtocolError(f"sm130 header microseconds field {usecs} is out of range")
     n = sum(counts)
     if len(payload) != HEADER_SIZE + 4 * n:
-        raise ProtocolError(f"sm130 reply has {len(payload) - HEADER_SIZE} peak bytes, header announces {n} peaks ({4 * n} bytes)")
-    raw = np.frombuffer(payload, dtype="<u4", count=n, offset=HEADER_SIZE).astype(np.float64) / granularity
+        raise ProtocolError(
+            f"sm130 reply has {len(payload) - HEADER_SIZE} peak bytes, header announces {n} peaks ({4 * n} bytes)"
+        )
+    raw = (
+        np.frombuffer(payload, dtype="<u4", count=n, offset=HEADER_SIZE).astype(np.float64)
+        / granularity
+    )
     peaks, k = [], 0
     for c in counts:
-        peaks.append(raw[k:k + c])
+        peaks.append(raw[k : k + c])
         k += c
     return PeakReply(timestamp_s=secs + usecs * 1e-6, peaks_nm=peaks, serial=serial)
 

@@ -14,7 +14,9 @@ from gtkit.sim.rig import make_rig
 def test_save_load_round_trip_is_exact_and_opencv_readable(tmp_path):
     calib = make_rig(3).calib
     path = tmp_path / "stereo.yaml"
-    save_stereo(path, calib, {"rms_stereo": 0.21, "board": "9x6 squares 30 mm", "per_view_left": [0.1, 0.2]})
+    save_stereo(
+        path, calib, {"rms_stereo": 0.21, "board": "9x6 squares 30 mm", "per_view_left": [0.1, 0.2]}
+    )
     back = load_stereo(path)
     for name in ("K1", "D1", "K2", "D2", "R", "T"):
         np.testing.assert_array_equal(getattr(back, name), getattr(calib, name))
@@ -54,7 +56,9 @@ def test_missing_key_error_names_file_and_key(tmp_path):
     fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_WRITE)
     fs.write("image_width", 1024)
     fs.release()
-    with pytest.raises(CalibrationError, match=r"broken\.yaml: missing required key\(s\) image_height, K1"):
+    with pytest.raises(
+        CalibrationError, match=r"broken\.yaml: missing required key\(s\) image_height, K1"
+    ):
         load_stereo(path)
 
 
@@ -71,7 +75,9 @@ def test_projection_matches_pinhole_model_without_distortion():
     uv = calib.project(X, "left")
     np.testing.assert_allclose(uv, (X[:, :2] / X[:, 2:]) * 2000.0 + [500, 400], atol=1e-9)
     Xr = X @ R.T + calib.T
-    np.testing.assert_allclose(calib.project(X, "right"), (Xr[:, :2] / Xr[:, 2:]) * 2000.0 + [500, 400], atol=1e-9)
+    np.testing.assert_allclose(
+        calib.project(X, "right"), (Xr[:, :2] / Xr[:, 2:]) * 2000.0 + [500, 400], atol=1e-9
+    )
 
 
 def test_fundamental_matrix_satisfies_epipolar_constraint():
@@ -93,6 +99,8 @@ def test_bench_rig_puts_the_cdm_in_both_images():
     X = rig.bench_to_left(np.array([[x, y, 3.0] for x in (-25, 0, 25) for y in (0, 35)]))
     for which in ("left", "right"):
         uv = rig.calib.project(X, which)
-        assert np.all((uv[:, 0] > 20) & (uv[:, 0] < 1004) & (uv[:, 1] > 20) & (uv[:, 1] < 748)), which
+        assert np.all((uv[:, 0] > 20) & (uv[:, 0] < 1004) & (uv[:, 1] > 20) & (uv[:, 1] < 748)), (
+            which
+        )
     # The cameras are about 30 cm above the CDM's plane.
     assert 290 < np.linalg.norm(X.mean(axis=0)) < 320

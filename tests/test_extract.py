@@ -285,7 +285,9 @@ def test_long_glare_over_three_markers_is_rejected_not_wrong(tmp_path, rig):
     # A glint of 1-sigma 0.9 mm along the tube at 2.5x saturation whites out three neighbouring
     # markers: more than one outlier, so the paper's rule rejects the frame.
     long_glare = RenderStyle(glare_length_mm=0.9, glare_width_mm=0.45)
-    truth = write_recording(tmp_path / "g", rig, [0.5, -0.9], hard="glare", seed0=7, style=long_glare)
+    truth = write_recording(
+        tmp_path / "g", rig, [0.5, -0.9], hard="glare", seed0=7, style=long_glare
+    )
     save_stereo(tmp_path / "stereo.yaml", rig.calib)
     s = extract(
         tmp_path / "g",

@@ -39,15 +39,19 @@ def test_replay_estimates_every_sample_after_the_reference_window(model):
     assert stats.samples == len(recs) == n - n_ref
     assert [r["seq"] for r in recs] == list(range(n_ref, n))
     first = recs[0]
-    assert np.asarray(first["shape_mm"]).shape == (30, 2) and np.asarray(first["sigma_mm"]).shape == (30, 2)
+    assert np.asarray(first["shape_mm"]).shape == (30, 2) and np.asarray(
+        first["sigma_mm"]
+    ).shape == (30, 2)
     assert first["shape_mm"][0] == pytest.approx([0.0, 0.0], abs=0.05)  # marker 1 is the origin
     # The CDM is straight at the start of the log: the tip lies ~34 mm from the base.
     assert np.linalg.norm(first["shape_mm"][-1]) == pytest.approx(34.0, abs=1.5)
     # The simulated interrogator log itself lost a few samples (its packet-drop model): live
     # reports exactly those gaps.
-    dt = np.diff(src.t[n_ref - 1:])
+    dt = np.diff(src.t[n_ref - 1 :])
     assert stats.gaps == int(np.sum(dt > 1.5 * np.median(dt)))
-    assert stats.missing_samples == int(np.sum(np.round(dt[dt > 1.5 * np.median(dt)] / np.median(dt)) - 1))
+    assert stats.missing_samples == int(
+        np.sum(np.round(dt[dt > 1.5 * np.median(dt)] / np.median(dt)) - 1)
+    )
 
 
 def test_live_features_match_the_training_table(model, sample_results):
@@ -62,7 +66,9 @@ def test_live_features_match_the_training_table(model, sample_results):
     feats = proc.with_reference(ref).features(src.peaks)
     table = pq.read_table(out / "dataset.parquet")
     sel = np.asarray(table.column("run").to_pylist()) == "freespace_02"
-    col = {name: np.asarray(table.column(name))[sel] for name in table.column_names if name != "run"}
+    col = {
+        name: np.asarray(table.column(name))[sel] for name in table.column_names if name != "run"
+    }
     cols = [c for c in table.column_names if c.startswith("dl_")]
     # Nearest FBG sample of each paired frame: t_fbg = t + dt_fbg on the log's clock.
     t_fbg = col["t"] + col["dt_fbg"]
@@ -94,21 +100,42 @@ def test_sigma_warning_fires_for_inputs_far_outside_training(model, tmp_path):
     bad = data.copy()
     bad[300:, 4] += 100.0
     path = tmp_path / "fbg.csv"
-    np.savetxt(path, bad, delimiter=",", header="t,ch1_p1,ch1_p2,ch1_p3,ch1_p4,ch2_p1,ch2_p2,ch2_p3,ch2_p4",
-               comments="", fmt="%.6f")
+    np.savetxt(
+        path,
+        bad,
+        delimiter=",",
+        header="t,ch1_p1,ch1_p2,ch1_p3,ch1_p4,ch2_p1,ch2_p2,ch2_p3,ch2_p4",
+        comments="",
+        fmt="%.6f",
+    )
     buf = io.StringIO()
     run_live(est, ReplaySource(path, speed=0), reference_s=2.0, k=50, out=buf)
     recs = _lines(buf)
     normal = [r for r in recs if r["seq"] < 300]
     far = [r for r in recs if r["seq"] >= 300]
-    assert np.mean([r["sigma_max_mm"] for r in far]) > 3 * np.mean([r["sigma_max_mm"] for r in normal])
+    assert np.mean([r["sigma_max_mm"] for r in far]) > 3 * np.mean(
+        [r["sigma_max_mm"] for r in normal]
+    )
     assert all(r["warning"] for r in far)
     assert not any(r["warning"] for r in normal)  # the straight CDM at rest is well inside
 
 
 def test_cli_replays_a_log_to_json_lines(model, capsys, tmp_path):
     stats = tmp_path / "stats.json"
-    rc = main(["live", str(model), "--source", str(LOG), "--speed", "0", "--k", "10", "--stats", str(stats)])
+    rc = main(
+        [
+            "live",
+            str(model),
+            "--source",
+            str(LOG),
+            "--speed",
+            "0",
+            "--k",
+            "10",
+            "--stats",
+            str(stats),
+        ]
+    )
     assert rc == 0
     lines = capsys.readouterr().out.splitlines()
     assert len(lines) > 100 and json.loads(lines[0])["shape_mm"]

@@ -216,7 +216,7 @@ def test_config_from_toml_overrides_and_rejects_unknown_keys(tmp_path):
     cfg = TrainConfig.from_file(p)
     assert cfg.variant == "tpe" and cfg.hidden == (128, 64) and cfg.lr == 1.0
     p.write_text("learning_rate = 0.1\n")
-    with pytest.raises(ConfigError, match=r"train.toml: unknown key\(s\) \['learning_rate'\]"):
+    with pytest.raises(ConfigError, match=r"train.toml: unknown key 'learning_rate'"):
         TrainConfig.from_file(p)
 
 

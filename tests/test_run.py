@@ -13,11 +13,11 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
+from pathlib import Path
+
 from gtkit.cli import main
 from gtkit.errors import ConfigError
 from gtkit.run import STAGES, run
-
-from pathlib import Path
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
 
@@ -55,7 +55,9 @@ def test_config_used_is_saved_with_defaults_and_the_recordings_overrides(sample_
     assert used["calibrate"]["board"]["square_mm"] == 6.0  # from calib/board.json
 
 
-def test_second_run_does_no_work_and_a_changed_parameter_reruns_only_downstream(sample_results, tmp_path):
+def test_second_run_does_no_work_and_a_changed_parameter_reruns_only_downstream(
+    sample_results, tmp_path
+):
     out, _ = sample_results
     work = tmp_path / "results"
     shutil.copytree(out, work)
@@ -72,8 +74,10 @@ def test_second_run_does_no_work_and_a_changed_parameter_reruns_only_downstream(
     assert json.loads((work / "report" / "metrics.json").read_text())["models"]["k"] == 20
 
     cfg2 = tmp_path / "pairing.toml"
-    cfg2.write_text((SAMPLE / "gtkit.toml").read_text() + "\n[evaluate]\nk = 20\n"
-                    "[dataset.pairing]\ntolerance_s = 0.008\n")
+    cfg2.write_text(
+        (SAMPLE / "gtkit.toml").read_text() + "\n[evaluate]\nk = 20\n"
+        "[dataset.pairing]\ntolerance_s = 0.008\n"
+    )
     res = run(SAMPLE, work, config=cfg2, progress=False, log=lambda msg: None)
     status = _status(res)
     # A pairing parameter: the stages upstream of pairing skip, everything downstream reruns
@@ -98,7 +102,20 @@ def test_unknown_config_key_is_a_one_line_error(tmp_path, capsys):
     cfg.write_text("[train]\nepochz = 3\n")
     with pytest.raises(ConfigError, match=r"bad\.toml \[train\].*epochz"):
         run(SAMPLE, tmp_path / "r", config=cfg, progress=False)
-    assert main(["run", str(SAMPLE), "--out", str(tmp_path / "r"), "--config", str(cfg), "--no-progress"]) == 1
+    assert (
+        main(
+            [
+                "run",
+                str(SAMPLE),
+                "--out",
+                str(tmp_path / "r"),
+                "--config",
+                str(cfg),
+                "--no-progress",
+            ]
+        )
+        == 1
+    )
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "epochz" in err[0]
 

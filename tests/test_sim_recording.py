@@ -12,8 +12,8 @@ import pytest
 
 from gtkit.cli import main
 from gtkit.errors import ConfigError, InputError
-from gtkit.sim.recording import simulate
 from gtkit.sim.protocol import ProtocolParams
+from gtkit.sim.recording import simulate
 from gtkit.sim.rig import make_rig
 
 # A reduced sample: three bend runs plus the rendered clip, one calibration pair.

@@ -13,14 +13,17 @@ from gtkit.sm130 import HEADER_SIZE, ProtocolError, encode_reply, frame, parse_p
 
 
 def test_reply_round_trip_quantises_to_granularity():
-    peaks = [np.array([1530.1234567, 1545.5, 1560.25, 1575.0]), np.array([1531.0, 1546.0, 1561.0, 1576.0])]
+    peaks = [
+        np.array([1530.1234567, 1545.5, 1560.25, 1575.0]),
+        np.array([1531.0, 1546.0, 1561.0, 1576.0]),
+    ]
     payload = encode_reply(peaks, 1718000000.123456, granularity=20000, serial=42)
     assert len(payload) == HEADER_SIZE + 8 * 4
     reply = parse_peaks(payload)
     assert reply.serial == 42
     assert reply.timestamp_s == pytest.approx(1718000000.123456, abs=1e-6)
     assert [len(p) for p in reply.peaks_nm] == [4, 4, 0, 0]
-    for got, want in zip(reply.peaks_nm, peaks):
+    for got, want in zip(reply.peaks_nm, peaks, strict=False):
         np.testing.assert_allclose(got, want, atol=0.5 / 20000)
 
 
@@ -30,7 +33,7 @@ def test_header_fields_sit_at_the_documented_offsets():
     assert int.from_bytes(payload[72:76], "little") == 1000  # granularity
     assert int.from_bytes(payload[36:40], "little") == 12  # seconds
     assert int.from_bytes(payload[32:36], "little") == 500000  # microseconds
-    assert int.from_bytes(payload[HEADER_SIZE:HEADER_SIZE + 4], "little") == 1550000
+    assert int.from_bytes(payload[HEADER_SIZE : HEADER_SIZE + 4], "little") == 1550000
 
 
 @pytest.mark.parametrize(

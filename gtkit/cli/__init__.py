@@ -14,7 +14,17 @@ import sys
 from collections.abc import Sequence
 
 # Order is the pipeline order shown in --help.
-COMMANDS = ("simulate", "calibrate", "extract", "pair", "train", "evaluate", "run", "live", "inspect")
+COMMANDS = (
+    "simulate",
+    "calibrate",
+    "extract",
+    "pair",
+    "train",
+    "evaluate",
+    "run",
+    "live",
+    "inspect",
+)
 
 
 def build_parser() -> argparse.ArgumentParser:

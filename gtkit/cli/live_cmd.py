@@ -13,16 +13,39 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "replayed fbg.csv; one JSON object per sample on stdout (and optionally UDP).",
     )
     p.add_argument("model", help="trained model file (gtkit train)")
-    p.add_argument("--source", required=True,
-                   help="sm130://HOST[:PORT] for an interrogator (default port 1852), or an fbg.csv to replay")
-    p.add_argument("--speed", type=float, default=1.0, help="replay speed: 1 = the log's own rate, 0 = as fast as possible")
-    p.add_argument("--k", type=int, default=100, help="Monte-Carlo dropout passes per sample (default 100)")
-    p.add_argument("--reference-s", type=float, default=2.0,
-                   help="seconds at the start of the stream (CDM straight, at rest) averaged as the reference state")
+    p.add_argument(
+        "--source",
+        required=True,
+        help="sm130://HOST[:PORT] for an interrogator (default port 1852), or an fbg.csv to replay",
+    )
+    p.add_argument(
+        "--speed",
+        type=float,
+        default=1.0,
+        help="replay speed: 1 = the log's own rate, 0 = as fast as possible",
+    )
+    p.add_argument(
+        "--k", type=int, default=100, help="Monte-Carlo dropout passes per sample (default 100)"
+    )
+    p.add_argument(
+        "--reference-s",
+        type=float,
+        default=2.0,
+        help="seconds at the start of the stream (CDM straight, at rest) averaged as the reference state",
+    )
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
-    p.add_argument("--udp", default=None, metavar="HOST:PORT", help="also send each JSON object as a UDP datagram")
+    p.add_argument(
+        "--udp",
+        default=None,
+        metavar="HOST:PORT",
+        help="also send each JSON object as a UDP datagram",
+    )
     p.add_argument("--quiet", action="store_true", help="no JSON on stdout (stats only)")
-    p.add_argument("--stats", default=None, help="write the session's stats (latency percentiles...) to this JSON file")
+    p.add_argument(
+        "--stats",
+        default=None,
+        help="write the session's stats (latency percentiles...) to this JSON file",
+    )
     return p
 
 
@@ -37,13 +60,22 @@ def run(args: argparse.Namespace) -> int:
     est = ShapeEstimator.load(args.model)
     layout = processor_of(est).layout
     if args.source.startswith("sm130://"):
-        hostport = args.source[len("sm130://"):]
+        hostport = args.source[len("sm130://") :]
         host, _, port = hostport.partition(":")
-        source = Sm130Source(host or "127.0.0.1", int(port or 1852), fibres=layout.fibres, gratings=layout.gratings)
+        source = Sm130Source(
+            host or "127.0.0.1", int(port or 1852), fibres=layout.fibres, gratings=layout.gratings
+        )
     else:
         source = ReplaySource(args.source, layout.fibres, layout.gratings, speed=args.speed)
-    stats = run_live(est, source, reference_s=args.reference_s, k=args.k, out=None if args.quiet else sys.stdout,
-                     udp=args.udp, duration_s=args.duration)
+    stats = run_live(
+        est,
+        source,
+        reference_s=args.reference_s,
+        k=args.k,
+        out=None if args.quiet else sys.stdout,
+        udp=args.udp,
+        duration_s=args.duration,
+    )
     summary = stats.summary()
     print(json.dumps({"summary": summary}), file=sys.stderr)
     if args.stats:

@@ -12,11 +12,25 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         description="Run every stage on a recording folder, skipping stages whose inputs and "
         "parameters are unchanged since the last run.",
     )
-    p.add_argument("recording", nargs="?", default="sample_data", help="recording folder (default: sample_data)")
+    p.add_argument(
+        "recording",
+        nargs="?",
+        default="sample_data",
+        help="recording folder (default: sample_data)",
+    )
     p.add_argument("--out", default="results", help="results folder (default: results)")
-    p.add_argument("--config", default=None, help="TOML with all stage parameters (default: RECORDING/gtkit.toml)")
-    p.add_argument("--force", action="append", default=[], metavar="STAGE",
-                   help="rerun STAGE even if up to date (repeatable: calibrate, extract, pair, train, evaluate)")
+    p.add_argument(
+        "--config",
+        default=None,
+        help="TOML with all stage parameters (default: RECORDING/gtkit.toml)",
+    )
+    p.add_argument(
+        "--force",
+        action="append",
+        default=[],
+        metavar="STAGE",
+        help="rerun STAGE even if up to date (repeatable: calibrate, extract, pair, train, evaluate)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -24,10 +38,18 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     from gtkit.run import run as run_pipeline
 
-    res = run_pipeline(args.recording, args.out, config=args.config, force=tuple(args.force), progress=not args.no_progress)
+    res = run_pipeline(
+        args.recording,
+        args.out,
+        config=args.config,
+        force=tuple(args.force),
+        progress=not args.no_progress,
+    )
     ran = [s.name for s in res.stages if s.status == "ran"]
-    print(f"\ngtkit run: {len(ran)} of {len(res.stages)} stages ran ({', '.join(ran) or 'none: all up to date'}) "
-          f"in {res.seconds:.1f} s")
+    print(
+        f"\ngtkit run: {len(ran)} of {len(res.stages)} stages ran ({', '.join(ran) or 'none: all up to date'}) "
+        f"in {res.seconds:.1f} s"
+    )
     for row in res.table_rows:
         print(row)
     if res.report is not None:

@@ -32,9 +32,9 @@ from typing import Any
 
 import numpy as np
 
+from .. import config as _cfg
 from ..errors import ConfigError, InputError
 from ..io import write_json_atomic, write_parquet_atomic, write_text_atomic
-from . import config as _cfg
 from .fbg_model import FbgParams, measure
 from .mechanics import Cdm, MechanicsParams, Obstacle, ShapeTable, effective_cable, place_obstacle
 from .protocol import ProtocolParams, RunSpec, build_protocol, hard_case_of
@@ -188,8 +188,16 @@ def simulate(
         from .render import BoardSpec, render_calibration_set
 
         board = BoardSpec(cols=cfg.board_cols, rows=cfg.board_rows, square_mm=cfg.board_square_mm)
-        render_calibration_set(rig, out / "calib", n_calib, seed, board, progress=progress,
-                               image_format=fmt, jpeg_quality=cfg.calib_jpeg_quality)
+        render_calibration_set(
+            rig,
+            out / "calib",
+            n_calib,
+            seed,
+            board,
+            progress=progress,
+            image_format=fmt,
+            jpeg_quality=cfg.calib_jpeg_quality,
+        )
 
     dts: list[np.ndarray] = []
     summary = []
@@ -542,7 +550,6 @@ def _render_frames(
     quality: int,
     progress: bool,
 ) -> np.ndarray:
-    import cv2
     from tqdm import tqdm
 
     from .render import Scene, render_pair, write_image

@@ -1874,8 +1874,13 @@ def render_board_view(
     return _add_noise(img, _noise_sigma(img, style), noise_seed, 1.0)
 
 
-def write_image(path: str | os.PathLike[str], image: np.ndarray, *, jpeg_quality: int = 95,
-                png_compression: int = 6) -> None:
+def write_image(
+    path: str | os.PathLike[str],
+    image: np.ndarray,
+    *,
+    jpeg_quality: int = 95,
+    png_compression: int = 6,
+) -> None:
     """Write an 8-bit image (``(H, W)`` gray or ``(H, W, 3)`` BGR) atomically; the suffix
     (``.png`` or ``.jpg``) picks the format.
 
@@ -1887,8 +1892,12 @@ def write_image(path: str | os.PathLike[str], image: np.ndarray, *, jpeg_quality
 
     suffix = Path(path).suffix.lower()
     if suffix in (".jpg", ".jpeg"):
-        params = [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality),
-                  cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444]
+        params = [
+            cv2.IMWRITE_JPEG_QUALITY,
+            int(jpeg_quality),
+            cv2.IMWRITE_JPEG_SAMPLING_FACTOR,
+            cv2.IMWRITE_JPEG_SAMPLING_FACTOR_444,
+        ]
     elif suffix == ".png":
         params = [cv2.IMWRITE_PNG_COMPRESSION, int(png_compression)]
     else:

@@ -72,8 +72,13 @@ class BenchRig:
         return self.left_to_bench(c_left)
 
 
-def make_rig(seed: int = 0, *, focal_px: float | None = None, baseline_mm: float | None = None,
-             height_mm: float = 300.0) -> BenchRig:
+def make_rig(
+    seed: int = 0,
+    *,
+    focal_px: float | None = None,
+    baseline_mm: float | None = None,
+    height_mm: float = 300.0,
+) -> BenchRig:
     """Draw a realistic stereo bench.
 
     Args:
@@ -95,8 +100,15 @@ def make_rig(seed: int = 0, *, focal_px: float | None = None, baseline_mm: float
         K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
         # Mild barrel distortion of a 12-16 mm machine-vision lens; k3 = 0 as most 5-term
         # calibrations of such lenses end up.
-        D = np.array([rng.uniform(-0.16, -0.08), rng.uniform(0.05, 0.25),
-                      rng.normal(0.0, 2e-4), rng.normal(0.0, 2e-4), 0.0])
+        D = np.array(
+            [
+                rng.uniform(-0.16, -0.08),
+                rng.uniform(0.05, 0.25),
+                rng.normal(0.0, 2e-4),
+                rng.normal(0.0, 2e-4),
+                0.0,
+            ]
+        )
         return K, D
 
     K1, D1 = intrinsics()
@@ -121,11 +133,17 @@ def make_rig(seed: int = 0, *, focal_px: float | None = None, baseline_mm: float
 
     # Bench: cameras look down (rig z = down to the table). Bench x -> rig x, bench y -> rig -y
     # would mirror; keep right-handed: bench (x, y, z) -> rig (x, -y, -z) is a rotation by pi about x.
-    R_rig_bench = rotation("x", np.pi) @ rotation("z", rng.normal(0, 0.02)) @ \
-        rotation("x", rng.normal(0, 0.01)) @ rotation("y", rng.normal(0, 0.01))
+    R_rig_bench = (
+        rotation("x", np.pi)
+        @ rotation("z", rng.normal(0, 0.02))
+        @ rotation("x", rng.normal(0, 0.01))
+        @ rotation("y", rng.normal(0, 0.01))
+    )
     # Put the CDM's middle (s = 17.5 mm) on the rig axis at the working distance.
     mid_bench = np.array([0.0, 17.5, 0.0])
-    origin_rig = np.array([rng.normal(0, 1.0), rng.normal(0, 1.0), height_mm]) - R_rig_bench @ mid_bench
+    origin_rig = (
+        np.array([rng.normal(0, 1.0), rng.normal(0, 1.0), height_mm]) - R_rig_bench @ mid_bench
+    )
     bench_R = Rl.T @ R_rig_bench
     bench_t = Rl.T @ (origin_rig - Cl)
     return BenchRig(calib=calib, bench_R=bench_R, bench_t=bench_t)

@@ -70,11 +70,12 @@ class Sm130Emulator:
         self._thread: threading.Thread | None = None
 
     @classmethod
-    def from_fbg_csv(cls, path: str | Path, fibres: int = 2, gratings: int = 4, repeat: int = 1,
-                     **kwargs) -> Sm130Emulator:
+    def from_fbg_csv(
+        cls, path: str | Path, fibres: int = 2, gratings: int = 4, repeat: int = 1, **kwargs
+    ) -> Sm130Emulator:
         """Build from an ``fbg.csv`` (``t, ch1_p1..chF_pG``, nm), played ``repeat`` times over."""
         data = np.loadtxt(path, delimiter=",", skiprows=1, ndmin=2)
-        peaks = data[:, 1:1 + fibres * gratings].reshape(-1, fibres, gratings)
+        peaks = data[:, 1 : 1 + fibres * gratings].reshape(-1, fibres, gratings)
         return cls(peaks=np.concatenate([peaks] * max(1, int(repeat))), **kwargs)
 
     # -- lifecycle ----------------------------------------------------------------------------
@@ -117,8 +118,14 @@ class Sm130Emulator:
 
     def _reply_for(self, i: int) -> bytes:
         chans = [self.peaks[i, c] for c in range(self.peaks.shape[1])]
-        return frame(encode_reply(chans, self._stamp(i), granularity=self.granularity,
-                                  buffer_fill=min(255, self._acquired(time.time()) - i)))
+        return frame(
+            encode_reply(
+                chans,
+                self._stamp(i),
+                granularity=self.granularity,
+                buffer_fill=min(255, self._acquired(time.time()) - i),
+            )
+        )
 
     def _next_buffered(self) -> bytes | None:
         """Wait for and return the next buffered sample's reply; None when the run is over."""
@@ -147,7 +154,7 @@ class Sm130Emulator:
         while not self._stop.is_set():
             try:
                 conn, _ = self._sock.accept()
-            except (TimeoutError, socket.timeout):
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -167,7 +174,7 @@ class Sm130Emulator:
         while not self._stop.is_set():
             try:
                 chunk = conn.recv(4096)
-            except (TimeoutError, socket.timeout):
+            except TimeoutError:
                 continue
             except OSError:
                 return
@@ -199,7 +206,9 @@ class Sm130Emulator:
                     self._pending_corrupt.pop(0)
                     self.stats.corrupt_replies += 1
                     # A reply whose header announces more peaks than it carries.
-                    bad = bytearray(encode_reply([self.peaks[nxt, c] for c in range(self.peaks.shape[1])], 0.0))
+                    bad = bytearray(
+                        encode_reply([self.peaks[nxt, c] for c in range(self.peaks.shape[1])], 0.0)
+                    )
                     bad[16] = 200
                     conn.sendall(frame(bytes(bad)))
                     return True
@@ -210,7 +219,11 @@ class Sm130Emulator:
                 return True
             reply = self._next_buffered()
             if reply is None:
-                return False  # run over: hang up, as a powered-down instrument would
+                # Run over: stop listening first, then hang up, so a reconnecting client is
+                # refused (as by a switched-off instrument) instead of racing into the backlog.
+                if self._sock is not None:
+                    self._sock.close()
+                return False
             conn.sendall(reply)
             return True
         conn.sendall(frame(b"!Invalid command or argument"))
@@ -221,7 +234,9 @@ def main(argv: list[str] | None = None) -> int:
     """``python -m gtkit.sim.sm130_emulator fbg.csv [--port 1852] [--rate 100]``."""
     import argparse
 
-    ap = argparse.ArgumentParser(prog="python -m gtkit.sim.sm130_emulator", description=__doc__.splitlines()[0])
+    ap = argparse.ArgumentParser(
+        prog="python -m gtkit.sim.sm130_emulator", description=__doc__.splitlines()[0]
+    )
     ap.add_argument("fbg_csv", type=Path)
     ap.add_argument("--port", type=int, default=1852)
     ap.add_argument("--host", default="127.0.0.1")
@@ -230,10 +245,20 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--gratings", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=1, help="play the log this many times over")
     args = ap.parse_args(argv)
-    emu = Sm130Emulator.from_fbg_csv(args.fbg_csv, args.fibres, args.gratings, repeat=args.repeat,
-                                     host=args.host, port=args.port, rate_hz=args.rate)
+    emu = Sm130Emulator.from_fbg_csv(
+        args.fbg_csv,
+        args.fibres,
+        args.gratings,
+        repeat=args.repeat,
+        host=args.host,
+        port=args.port,
+        rate_hz=args.rate,
+    )
     with emu:
-        print(f"sm130 emulator on {args.host}:{emu.port}, {len(emu.peaks)} samples at {args.rate:g} Hz", flush=True)
+        print(
+            f"sm130 emulator on {args.host}:{emu.port}, {len(emu.peaks)} samples at {args.rate:g} Hz",
+            flush=True,
+        )
         try:
             while not emu.finished:
                 time.sleep(0.2)

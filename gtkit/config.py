@@ -1,9 +1,9 @@
-"""Parameter plumbing shared by the simulator's frozen dataclasses.
+"""Parameter plumbing shared by every stage's frozen dataclasses.
 
-Every model in :mod:`gtkit.sim` keeps its parameters in a frozen dataclass whose field defaults
-are the documented values (see ``docs/simulator.md``). :func:`override` builds a new instance
-from a mapping (a TOML table), rejecting unknown keys and wrong types with a one-line
-:class:`~gtkit.errors.ConfigError` that names the source.
+Each stage keeps its parameters in a frozen dataclass whose field defaults are the documented
+values. :func:`override` builds a new instance from a mapping (a TOML table), rejecting unknown
+keys and wrong types with a one-line :class:`~gtkit.errors.ConfigError` that names the source;
+:func:`from_mapping` does the same starting from the defaults; :func:`load_toml` reads a file.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import sys
 from pathlib import Path
 from typing import Any, TypeVar
 
-from ..errors import ConfigError
+from .errors import ConfigError
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -54,6 +54,24 @@ def override(instance: T, mapping: dict[str, Any] | None, source: str = "config"
     return dataclasses.replace(instance, **changes)
 
 
+def from_mapping(cls: type[T], data: Any, where: str = "config") -> T:
+    """The defaults of dataclass ``cls`` overridden by ``data`` (see :func:`override`).
+
+    Validation in ``__post_init__`` that raises ``TypeError``/``ValueError`` becomes a
+    :class:`ConfigError` naming ``where``.
+    """
+    if not isinstance(data, dict):
+        raise ConfigError(
+            f"{where}: expected a table for {cls.__name__}, got {type(data).__name__}"
+        )
+    try:
+        return override(cls(), data, where)
+    except ConfigError:
+        raise
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"{where}: {exc}") from None
+
+
 def _coerce(current: Any, value: Any, where: str) -> Any:
     if isinstance(current, bool):
         if not isinstance(value, bool):
@@ -75,6 +93,10 @@ def _coerce(current: Any, value: Any, where: str) -> Any:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
         return tuple(_freeze(v) for v in value)
+    if isinstance(current, dict):
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a table, got {value!r}")
+        return {k: _freeze(v) for k, v in value.items()}
     if current is None:
         return _freeze(value)
     raise ConfigError(f"{where}: cannot override a value of type {type(current).__name__}")
