@@ -51,7 +51,6 @@ _API = {
     "fit_baselines": "gtkit.baselines:fit_baselines",
     "load_baselines": "gtkit.baselines:load_baselines",
     "EvalConfig": "gtkit.evaluate:EvalConfig",
-    "evaluate": "gtkit.evaluate:evaluate",
     "ExtractParams": "gtkit.extract:ExtractParams",
     "ExtractSummary": "gtkit.extract:ExtractSummary",
     "PairAnalysis": "gtkit.extract:PairAnalysis",
