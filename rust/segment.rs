@@ -139,6 +139,76 @@ pub fn weight_map(img: &RgbImage, p: &Params) -> Vec<u16> {
 
 const BLOCK: usize = 16;
 
+/// Candidate flags of one row of packed RGB bytes: `flags[j] = 1` when byte `j` differs by at
+/// least `cmin` from byte `j + 1` or `j + 2`; returns whether any flag is set (`false` leaves
+/// `flags` unwritten: the row holds no candidate). A pixel's chroma
+/// (max - min of its channels) is the largest of its three pairwise channel differences, all
+/// among these pairs and flagged at its first two bytes, so a pixel with neither flag set has
+/// chroma < `cmin` and is no member; the pairs straddling two pixels can only add false hits,
+/// which the exact per-pixel test rejects. Plain byte arithmetic over shifted slices, which the
+/// compiler vectorises (with AVX2 where the CPU has it).
+fn flag_row(row: &[u8], cmin: u8, flags: &mut [u8]) -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { flag_row_avx2(row, cmin, flags) };
+        }
+    }
+    flag_row_generic(row, cmin, flags)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn flag_row_avx2(row: &[u8], cmin: u8, flags: &mut [u8]) -> bool {
+    flag_row_generic(row, cmin, flags)
+}
+
+#[inline(always)]
+fn flag_row_generic(row: &[u8], cmin: u8, flags: &mut [u8]) -> bool {
+    let n = row.len();
+    let flags = &mut flags[..n];
+    if n < 2 {
+        flags.fill(0);
+        return false;
+    }
+    // Most rows hold no candidate: find that out without writing, then flag (row now cached).
+    let mut m = row[n - 2].abs_diff(row[n - 1]);
+    for ((a, b), c) in row[..n - 2].iter().zip(&row[1..n - 1]).zip(&row[2..]) {
+        m = m.max(a.abs_diff(*b)).max(a.abs_diff(*c));
+    }
+    if m < cmin {
+        return false;
+    }
+    let mut any = 0u8;
+    for (((f, a), b), c) in flags[..n - 2]
+        .iter_mut()
+        .zip(&row[..n - 2])
+        .zip(&row[1..n - 1])
+        .zip(&row[2..])
+    {
+        let v = (a.abs_diff(*b).max(a.abs_diff(*c)) >= cmin) as u8;
+        *f = v;
+        any |= v;
+    }
+    let v = (row[n - 2].abs_diff(row[n - 1]) >= cmin) as u8;
+    flags[n - 2] = v;
+    flags[n - 1] = 0;
+    any |= v;
+    any != 0
+}
+
+/// Whether any flag of a block is set (eight bytes at a time).
+#[inline]
+fn any_flag(flags: &[u8]) -> bool {
+    let mut words = flags.chunks_exact(8);
+    let mut acc = 0u64;
+    for w in &mut words {
+        acc |= u64::from_ne_bytes(w.try_into().unwrap());
+    }
+    acc != 0 || words.remainder().iter().any(|&f| f != 0)
+}
+
 struct Run {
     y: u32,
     x0: u32,
@@ -249,27 +319,32 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
     let mut weights: Vec<u16> = Vec::new();
     let mut parent: Vec<u32> = Vec::new();
     let mut prev = 0..0usize;
+    let cmin = cl.chroma_min.clamp(1, 255) as u8;
+    let mut flags = vec![0u8; w * 3];
     for y in 0..h {
         let row = &img.data[y * w * 3..(y + 1) * w * 3];
         let cur_start = runs.len();
         let mut open = false;
-        // Nearly all pixels are grey: test blocks of 16 pixels branch-free for any pixel with
-        // enough chroma and classify pixel by pixel only inside such blocks (~3x faster).
-        let cmin = cl.chroma_min.clamp(0, 255) as u8;
+        // Nearly all pixels are grey: a branch-free bound on the chroma of every pixel of the
+        // row leaves only the pixels near a coloured one, in the few blocks of 16 pixels that
+        // hold any, to the exact per-pixel test (a member needs chroma >= chroma_min).
+        if !flag_row(row, cmin, &mut flags) {
+            prev = runs.len()..runs.len();
+            continue;
+        }
         for (b, block) in row.chunks(BLOCK * 3).enumerate() {
-            let mut hit = false;
-            for px in block.chunks_exact(3) {
-                let mx = px[0].max(px[1]).max(px[2]);
-                let mn = px[0].min(px[1]).min(px[2]);
-                hit |= mx - mn >= cmin;
-            }
-            if !hit {
+            let bf = &flags[b * BLOCK * 3..b * BLOCK * 3 + block.len()];
+            if !any_flag(bf) {
                 open = false;
                 continue;
             }
             for (k, px) in block.chunks_exact(3).enumerate() {
                 let x = b * BLOCK + k;
-                let wt = cl.weight(px[0], px[1], px[2]);
+                let wt = if bf[3 * k] | bf[3 * k + 1] != 0 {
+                    cl.weight(px[0], px[1], px[2])
+                } else {
+                    0
+                };
                 if wt > 0 {
                     if !open {
                         let id = runs.len() as u32;
@@ -672,6 +747,36 @@ pub(crate) mod tests {
 
     pub const RED: [u8; 3] = [200, 30, 35];
     pub const GREY: [u8; 3] = [110, 110, 110];
+
+    #[test]
+    fn row_flags_never_miss_a_pixel_of_enough_chroma() {
+        // Pseudo-random rows (xorshift) of every length up to 40 pixels and several thresholds.
+        let mut s = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            (s >> 24) as u8
+        };
+        for len in 0..40usize {
+            for cmin in [1u8, 12, 40, 90, 255] {
+                let row: Vec<u8> = (0..len * 3).map(|_| next() / 2 + 64).collect();
+                let mut flags = vec![7u8; len * 3];
+                let any = flag_row(&row, cmin, &mut flags);
+                assert!(!any || flags.iter().any(|&f| f != 0));
+                for k in 0..len {
+                    let px = &row[3 * k..3 * k + 3];
+                    let c = px.iter().max().unwrap() - px.iter().min().unwrap();
+                    if c >= cmin {
+                        assert!(
+                            any && flags[3 * k] | flags[3 * k + 1] != 0,
+                            "len {len} px {k}"
+                        );
+                    }
+                }
+            }
+        }
+    }
 
     #[test]
     fn centroid_of_disc_is_subpixel_accurate() {
