@@ -1,23 +1,26 @@
 //! Reading and decoding frames (PNG or JPEG, 8-bit colour) into packed RGB.
 
+use std::borrow::Cow;
 use std::io::Cursor;
 use std::path::Path;
 
 /// A decoded frame: packed `R, G, B` bytes, row-major, `height * width * 3` long.
 #[derive(Clone, Debug, PartialEq, Eq)]
-pub struct RgbImage {
+pub struct RgbImage<'a> {
     pub width: usize,
     pub height: usize,
-    pub data: Vec<u8>,
+    /// Owned when decoded here; borrowed when it is a caller's buffer (a numpy array), so
+    /// frames already in memory are processed without a copy.
+    pub data: Cow<'a, [u8]>,
 }
 
-impl RgbImage {
+impl RgbImage<'static> {
     /// Wrap packed RGB bytes; `None` when the length does not match `width * height * 3`.
     pub fn from_raw(width: usize, height: usize, data: Vec<u8>) -> Option<Self> {
         (data.len() == width * height * 3).then_some(Self {
             width,
             height,
-            data,
+            data: Cow::Owned(data),
         })
     }
 
@@ -30,8 +33,19 @@ impl RgbImage {
         Self {
             width,
             height,
-            data,
+            data: Cow::Owned(data),
         }
+    }
+}
+
+impl<'a> RgbImage<'a> {
+    /// Borrow packed RGB bytes; `None` when the length does not match `width * height * 3`.
+    pub fn borrowed(width: usize, height: usize, data: &'a [u8]) -> Option<Self> {
+        (data.len() == width * height * 3).then_some(Self {
+            width,
+            height,
+            data: Cow::Borrowed(data),
+        })
     }
 }
 
@@ -47,7 +61,7 @@ pub enum ReadFailure {
 /// Decode PNG or JPEG bytes (format sniffed from the magic bytes) to RGB8.
 ///
 /// Grey, RGBA and 16-bit images are converted; the caller decides whether a grey frame is usable.
-pub fn decode(bytes: &[u8]) -> Result<RgbImage, ReadFailure> {
+pub fn decode(bytes: &[u8]) -> Result<RgbImage<'static>, ReadFailure> {
     let reader = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| ReadFailure::Decode(e.to_string()))?;
@@ -68,12 +82,12 @@ pub fn decode(bytes: &[u8]) -> Result<RgbImage, ReadFailure> {
     Ok(RgbImage {
         width: w,
         height: h,
-        data: rgb,
+        data: Cow::Owned(rgb),
     })
 }
 
 /// Read and decode one frame file.
-pub fn read_image(path: &Path) -> Result<RgbImage, ReadFailure> {
+pub fn read_image(path: &Path) -> Result<RgbImage<'static>, ReadFailure> {
     let bytes =
         std::fs::read(path).map_err(|e| ReadFailure::Read(format!("{}: {e}", path.display())))?;
     decode(&bytes)
@@ -104,7 +118,7 @@ mod tests {
 
     fn png_bytes(img: &RgbImage) -> Vec<u8> {
         let mut out = Vec::new();
-        let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.clone())
+        let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.to_vec())
             .unwrap();
         buf.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
             .unwrap();
@@ -114,7 +128,7 @@ mod tests {
     #[test]
     fn png_round_trip_is_lossless() {
         let mut img = RgbImage::filled(17, 9, [10, 20, 30]);
-        img.data[3 * 40] = 250;
+        img.data.to_mut()[3 * 40] = 250;
         let back = decode(&png_bytes(&img)).unwrap();
         assert_eq!(back, img);
     }

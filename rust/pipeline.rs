@@ -627,7 +627,11 @@ mod tests {
             .collect()
     }
 
-    pub fn render(rig: &StereoRig, pts: &[Vec3], skip_left: &[usize]) -> (RgbImage, RgbImage) {
+    pub fn render(
+        rig: &StereoRig,
+        pts: &[Vec3],
+        skip_left: &[usize],
+    ) -> (RgbImage<'static>, RgbImage<'static>) {
         let mut l = RgbImage::filled(rig.width, rig.height, GREY);
         let mut r = RgbImage::filled(rig.width, rig.height, GREY);
         for (k, x) in pts.iter().enumerate() {

@@ -8,7 +8,10 @@
 
 use std::path::PathBuf;
 
-use numpy::{PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods};
+use numpy::{
+    PyArray1, PyArrayMethods, PyReadonlyArray1, PyReadonlyArray2, PyReadonlyArray3,
+    PyUntypedArrayMethods,
+};
 use pyo3::exceptions::{PyFileNotFoundError, PyOSError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyList};
@@ -26,7 +29,9 @@ impl From<Error> for PyErr {
                 PyFileNotFoundError::new_err(err.to_string())
             }
             Error::Io { .. } => PyOSError::new_err(err.to_string()),
-            Error::Decode { .. } | Error::InvalidArgument(_) => PyValueError::new_err(err.to_string()),
+            Error::Decode { .. } | Error::InvalidArgument(_) => {
+                PyValueError::new_err(err.to_string())
+            }
         }
     }
 }
@@ -34,7 +39,10 @@ impl From<Error> for PyErr {
 fn mat3(a: &PyReadonlyArray2<'_, f64>, name: &str) -> PyResult<Mat3> {
     let v = a.as_array();
     if v.shape() != [3, 3] {
-        return Err(PyValueError::new_err(format!("{name} must be (3, 3), got {:?}", v.shape())));
+        return Err(PyValueError::new_err(format!(
+            "{name} must be (3, 3), got {:?}",
+            v.shape()
+        )));
     }
     let mut m = [[0.0; 3]; 3];
     for i in 0..3 {
@@ -51,7 +59,9 @@ fn vec1(a: &PyReadonlyArray1<'_, f64>) -> Vec<f64> {
 
 fn rig_from(calib: &Bound<'_, PyDict>) -> PyResult<StereoRig> {
     let get = |k: &str| -> PyResult<Bound<'_, PyAny>> {
-        calib.get_item(k)?.ok_or_else(|| PyValueError::new_err(format!("calibration dict lacks {k}")))
+        calib
+            .get_item(k)?
+            .ok_or_else(|| PyValueError::new_err(format!("calibration dict lacks {k}")))
     };
     let k1: PyReadonlyArray2<f64> = get("K1")?.extract()?;
     let k2: PyReadonlyArray2<f64> = get("K2")?.extract()?;
@@ -61,13 +71,23 @@ fn rig_from(calib: &Bound<'_, PyDict>) -> PyResult<StereoRig> {
     let t: PyReadonlyArray1<f64> = get("T")?.extract()?;
     let t = vec1(&t);
     if t.len() != 3 {
-        return Err(PyValueError::new_err(format!("T must hold 3 values, got {}", t.len())));
+        return Err(PyValueError::new_err(format!(
+            "T must hold 3 values, got {}",
+            t.len()
+        )));
     }
     let w: usize = get("image_width")?.extract()?;
     let h: usize = get("image_height")?.extract()?;
     let left = Camera::new(&mat3(&k1, "K1")?, &vec1(&d1))?;
     let right = Camera::new(&mat3(&k2, "K2")?, &vec1(&d2))?;
-    Ok(StereoRig::new(left, right, mat3(&r, "R")?, [t[0], t[1], t[2]], w, h)?)
+    Ok(StereoRig::new(
+        left,
+        right,
+        mat3(&r, "R")?,
+        [t[0], t[1], t[2]],
+        w,
+        h,
+    )?)
 }
 
 fn params_from(params: Option<&Bound<'_, PyDict>>) -> PyResult<Params> {
@@ -77,33 +97,73 @@ fn params_from(params: Option<&Bound<'_, PyDict>>) -> PyResult<Params> {
             pairs.push((k.extract()?, v.extract()?));
         }
     }
-    Ok(Params::from_pairs(pairs.iter().map(|(k, v)| (k.as_str(), *v)))?)
+    Ok(Params::from_pairs(
+        pairs.iter().map(|(k, v)| (k.as_str(), *v)),
+    )?)
 }
 
 fn anchors_from(a: (f64, f64, f64, f64)) -> Anchors {
-    Anchors { left: [a.0, a.1], right: [a.2, a.3] }
+    Anchors {
+        left: [a.0, a.1],
+        right: [a.2, a.3],
+    }
 }
 
 fn points2(py: Python<'_>, pts: &[[f64; 2]]) -> PyResult<Py<PyAny>> {
     let flat: Vec<f64> = pts.iter().flatten().copied().collect();
-    Ok(PyArray1::from_vec(py, flat).reshape([pts.len(), 2])?.into_any().unbind())
+    Ok(PyArray1::from_vec(py, flat)
+        .reshape([pts.len(), 2])?
+        .into_any()
+        .unbind())
 }
 
 /// Results of a chunk as columns: frame-level and marker-level (`frame_index` into the chunk).
 fn columns<'py>(py: Python<'py>, results: &[FrameResult]) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
-    d.set_item("status", PyArray1::from_vec(py, results.iter().map(|r| r.status as u8).collect()))?;
-    d.set_item("reason", PyArray1::from_vec(py, results.iter().map(|r| r.reason as u8).collect()))?;
-    d.set_item("n_left", PyArray1::from_vec(py, results.iter().map(|r| r.n_left as i32).collect()))?;
-    d.set_item("n_right", PyArray1::from_vec(py, results.iter().map(|r| r.n_right as i32).collect()))?;
-    d.set_item("n_outliers", PyArray1::from_vec(py, results.iter().map(|r| r.n_outliers as i32).collect()))?;
-    d.set_item("max_reproj_err", PyArray1::from_vec(py, results.iter().map(|r| r.max_reproj_err).collect()))?;
-    d.set_item("detail", PyList::new(py, results.iter().map(|r| r.detail.as_str()))?)?;
-    let rows: Vec<(usize, usize, &pipeline::MarkerRow)> =
-        results.iter().enumerate().flat_map(|(i, r)| r.markers.iter().enumerate().map(move |(k, m)| (i, k, m))).collect();
-    let col = |f: &dyn Fn(&pipeline::MarkerRow) -> f64| PyArray1::from_vec(py, rows.iter().map(|(_, _, m)| f(m)).collect());
-    d.set_item("frame_index", PyArray1::from_vec(py, rows.iter().map(|(i, _, _)| *i as i64).collect()))?;
-    d.set_item("marker", PyArray1::from_vec(py, rows.iter().map(|(_, k, _)| *k as i32 + 1).collect()))?;
+    d.set_item(
+        "status",
+        PyArray1::from_vec(py, results.iter().map(|r| r.status as u8).collect()),
+    )?;
+    d.set_item(
+        "reason",
+        PyArray1::from_vec(py, results.iter().map(|r| r.reason as u8).collect()),
+    )?;
+    d.set_item(
+        "n_left",
+        PyArray1::from_vec(py, results.iter().map(|r| r.n_left as i32).collect()),
+    )?;
+    d.set_item(
+        "n_right",
+        PyArray1::from_vec(py, results.iter().map(|r| r.n_right as i32).collect()),
+    )?;
+    d.set_item(
+        "n_outliers",
+        PyArray1::from_vec(py, results.iter().map(|r| r.n_outliers as i32).collect()),
+    )?;
+    d.set_item(
+        "max_reproj_err",
+        PyArray1::from_vec(py, results.iter().map(|r| r.max_reproj_err).collect()),
+    )?;
+    d.set_item(
+        "detail",
+        PyList::new(py, results.iter().map(|r| r.detail.as_str()))?,
+    )?;
+    let rows: Vec<(usize, usize, &pipeline::MarkerRow)> = results
+        .iter()
+        .enumerate()
+        .flat_map(|(i, r)| r.markers.iter().enumerate().map(move |(k, m)| (i, k, m)))
+        .collect();
+    let col = |f: &dyn Fn(&pipeline::MarkerRow) -> f64| {
+        PyArray1::from_vec(py, rows.iter().map(|(_, _, m)| f(m)).collect())
+    };
+    d.set_item(
+        "frame_index",
+        PyArray1::from_vec(py, rows.iter().map(|(i, _, _)| *i as i64).collect()),
+    )?;
+    d.set_item(
+        "marker",
+        PyArray1::from_vec(py, rows.iter().map(|(_, k, _)| *k as i32 + 1).collect()),
+    )?;
     d.set_item("x", col(&|m| m.xyz[0]))?;
     d.set_item("y", col(&|m| m.xyz[1]))?;
     d.set_item("z", col(&|m| m.xyz[2]))?;
@@ -112,7 +172,13 @@ fn columns<'py>(py: Python<'py>, results: &[FrameResult]) -> PyResult<Bound<'py,
     d.set_item("u_right", col(&|m| m.uv_right[0]))?;
     d.set_item("v_right", col(&|m| m.uv_right[1]))?;
     d.set_item("reproj_err", col(&|m| m.reproj_err))?;
-    d.set_item("marker_status", PyArray1::from_vec(py, rows.iter().map(|(_, _, m)| m.substituted as u8).collect()))?;
+    d.set_item(
+        "marker_status",
+        PyArray1::from_vec(
+            py,
+            rows.iter().map(|(_, _, m)| m.substituted as u8).collect(),
+        ),
+    )?;
     Ok(d)
 }
 
@@ -165,7 +231,11 @@ fn extract_chunk<'py>(
     num_threads: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
     if left.len() != right.len() {
-        return Err(PyValueError::new_err(format!("left and right hold {} and {} paths", left.len(), right.len())));
+        return Err(PyValueError::new_err(format!(
+            "left and right hold {} and {} paths",
+            left.len(),
+            right.len()
+        )));
     }
     let rig = rig_from(calib)?;
     let p = params_from(params)?;
@@ -175,17 +245,19 @@ fn extract_chunk<'py>(
     columns(py, &results)
 }
 
-fn rgb_from(a: &PyReadonlyArray3<'_, u8>) -> PyResult<RgbImage> {
+fn rgb_from<'a>(a: &'a PyReadonlyArray3<'_, u8>) -> PyResult<RgbImage<'a>> {
     let s = a.shape();
     if s[2] != 3 {
-        return Err(PyValueError::new_err(format!("images must be (H, W, 3) RGB uint8, got {s:?}")));
+        return Err(PyValueError::new_err(format!(
+            "images must be (H, W, 3) RGB uint8, got {s:?}"
+        )));
     }
-    // A C-contiguous array is one memcpy; anything else is gathered element by element.
-    let data = match a.as_slice() {
-        Ok(v) => v.to_vec(),
-        Err(_) => a.as_array().iter().copied().collect(),
-    };
-    Ok(RgbImage::from_raw(s[1], s[0], data).unwrap())
+    // A C-contiguous array is borrowed in place (the borrow guard outlives the detached call);
+    // anything else is gathered element by element into an owned copy.
+    Ok(match a.as_slice() {
+        Ok(v) => RgbImage::borrowed(s[1], s[0], v).unwrap(),
+        Err(_) => RgbImage::from_raw(s[1], s[0], a.as_array().iter().copied().collect()).unwrap(),
+    })
 }
 
 /// Run the pipeline over decoded pairs ((H, W, 3) uint8 RGB arrays).
@@ -201,7 +273,9 @@ fn extract_images<'py>(
     num_threads: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
     if left.len() != right.len() {
-        return Err(PyValueError::new_err("left and right hold different numbers of images"));
+        return Err(PyValueError::new_err(
+            "left and right hold different numbers of images",
+        ));
     }
     let rig = rig_from(calib)?;
     let p = params_from(params)?;
@@ -261,7 +335,10 @@ fn analyze_pair_bytes<'py>(
     d.set_item("blobs_left", points2(py, &res.blobs_left)?)?;
     d.set_item("blobs_right", points2(py, &res.blobs_right)?)?;
     d.set_item("chain_left", PyArray1::from_vec(py, res.chain_left.clone()))?;
-    d.set_item("chain_right", PyArray1::from_vec(py, res.chain_right.clone()))?;
+    d.set_item(
+        "chain_right",
+        PyArray1::from_vec(py, res.chain_right.clone()),
+    )?;
     d.set_item("outliers", res.outliers.clone())?;
     Ok(d)
 }
@@ -270,7 +347,11 @@ fn analyze_pair_bytes<'py>(
 /// minor (px), split (bool), sorted by (v, u); plus too_many (bool) and n_components.
 #[pyfunction]
 #[pyo3(signature = (image, params=None))]
-fn segment_image<'py>(py: Python<'py>, image: PyReadonlyArray3<'py, u8>, params: Option<&Bound<'py, PyDict>>) -> PyResult<Bound<'py, PyDict>> {
+fn segment_image<'py>(
+    py: Python<'py>,
+    image: PyReadonlyArray3<'py, u8>,
+    params: Option<&Bound<'py, PyDict>>,
+) -> PyResult<Bound<'py, PyDict>> {
     let p = params_from(params)?;
     let img = rgb_from(&image)?;
     let seg = py.detach(|| crate::segment::segment(&img, &p));
@@ -278,11 +359,26 @@ fn segment_image<'py>(py: Python<'py>, image: PyReadonlyArray3<'py, u8>, params:
     let b = &seg.blobs;
     d.set_item("u", PyArray1::from_vec(py, b.iter().map(|x| x.u).collect()))?;
     d.set_item("v", PyArray1::from_vec(py, b.iter().map(|x| x.v).collect()))?;
-    d.set_item("area", PyArray1::from_vec(py, b.iter().map(|x| x.area).collect()))?;
-    d.set_item("weight", PyArray1::from_vec(py, b.iter().map(|x| x.weight).collect()))?;
-    d.set_item("major", PyArray1::from_vec(py, b.iter().map(|x| x.major).collect()))?;
-    d.set_item("minor", PyArray1::from_vec(py, b.iter().map(|x| x.minor).collect()))?;
-    d.set_item("split", PyArray1::from_vec(py, b.iter().map(|x| x.split).collect()))?;
+    d.set_item(
+        "area",
+        PyArray1::from_vec(py, b.iter().map(|x| x.area).collect()),
+    )?;
+    d.set_item(
+        "weight",
+        PyArray1::from_vec(py, b.iter().map(|x| x.weight).collect()),
+    )?;
+    d.set_item(
+        "major",
+        PyArray1::from_vec(py, b.iter().map(|x| x.major).collect()),
+    )?;
+    d.set_item(
+        "minor",
+        PyArray1::from_vec(py, b.iter().map(|x| x.minor).collect()),
+    )?;
+    d.set_item(
+        "split",
+        PyArray1::from_vec(py, b.iter().map(|x| x.split).collect()),
+    )?;
     d.set_item("too_many", seg.too_many)?;
     d.set_item("n_components", seg.n_components)?;
     Ok(d)
@@ -301,7 +397,10 @@ fn order_chain<'py>(
     let p = params_from(params)?;
     let v = points.as_array();
     if v.ncols() != 2 {
-        return Err(PyValueError::new_err(format!("points must be (B, 2), got {:?}", v.shape())));
+        return Err(PyValueError::new_err(format!(
+            "points must be (B, 2), got {:?}",
+            v.shape()
+        )));
     }
     let pts: Vec<[f64; 2]> = v.rows().into_iter().map(|r| [r[0], r[1]]).collect();
     let ch = py.detach(|| crate::chain::order_chain(&pts, [anchor.0, anchor.1], &p));
@@ -323,7 +422,11 @@ fn undistort_points<'py>(
     if v.ncols() != 2 {
         return Err(PyValueError::new_err("points must be (N, 2)"));
     }
-    let out: Vec<[f64; 2]> = v.rows().into_iter().map(|r| cam.undistort(r[0], r[1], iters.max(1))).collect();
+    let out: Vec<[f64; 2]> = v
+        .rows()
+        .into_iter()
+        .map(|r| cam.undistort(r[0], r[1], iters.max(1)))
+        .collect();
     points2(py, &out)
 }
 
@@ -348,7 +451,10 @@ fn project_points<'py>(
         .rows()
         .into_iter()
         .map(|x| {
-            let c = crate::stereo::add(&crate::stereo::matvec(&r, &[x[0], x[1], x[2]]), &[t[0], t[1], t[2]]);
+            let c = crate::stereo::add(
+                &crate::stereo::matvec(&r, &[x[0], x[1], x[2]]),
+                &[t[0], t[1], t[2]],
+            );
             cam.to_pixel(c[0] / c[2], c[1] / c[2])
         })
         .collect();
@@ -368,7 +474,10 @@ fn triangulate_points<'py>(
     let pm = |a: &PyReadonlyArray2<'py, f64>| -> PyResult<[[f64; 4]; 3]> {
         let v = a.as_array();
         if v.shape() != [3, 4] {
-            return Err(PyValueError::new_err(format!("projection matrices must be (3, 4), got {:?}", v.shape())));
+            return Err(PyValueError::new_err(format!(
+                "projection matrices must be (3, 4), got {:?}",
+                v.shape()
+            )));
         }
         let mut m = [[0.0; 4]; 3];
         for i in 0..3 {
@@ -388,7 +497,10 @@ fn triangulate_points<'py>(
         let x = triangulate_dlt(&p1, &p2, [r1[0], r1[1]], [r2[0], r2[1]]).unwrap_or([f64::NAN; 3]);
         flat.extend_from_slice(&x);
     }
-    Ok(PyArray1::from_vec(py, flat).reshape([a.nrows(), 3])?.into_any().unbind())
+    Ok(PyArray1::from_vec(py, flat)
+        .reshape([a.nrows(), 3])?
+        .into_any()
+        .unbind())
 }
 
 /// Decode PNG/JPEG bytes to an (H, W, 3) uint8 RGB array (ValueError when undecodable).
@@ -396,9 +508,14 @@ fn triangulate_points<'py>(
 fn decode_image<'py>(py: Python<'py>, data: &Bound<'py, PyBytes>) -> PyResult<Py<PyAny>> {
     let bytes = data.as_bytes().to_vec();
     let img = py.detach(|| decode(&bytes)).map_err(|e| match e {
-        ReadFailure::Read(m) | ReadFailure::Decode(m) => PyValueError::new_err(format!("cannot decode image: {m}")),
+        ReadFailure::Read(m) | ReadFailure::Decode(m) => {
+            PyValueError::new_err(format!("cannot decode image: {m}"))
+        }
     })?;
-    Ok(PyArray1::from_vec(py, img.data).reshape([img.height, img.width, 3])?.into_any().unbind())
+    Ok(PyArray1::from_vec(py, img.data.into_owned())
+        .reshape([img.height, img.width, 3])?
+        .into_any()
+        .unbind())
 }
 
 /// Read and decode every file in parallel and drop the pixels (decode-only timing); returns
@@ -408,7 +525,8 @@ fn decode_image<'py>(py: Python<'py>, data: &Bound<'py, PyBytes>) -> PyResult<Py
 fn decode_only(py: Python<'_>, paths: Vec<PathBuf>, num_threads: usize) -> PyResult<usize> {
     use rayon::prelude::*;
     let n = py.detach(|| -> crate::Result<usize> {
-        Ok(pipeline::pool(num_threads)?.install(|| paths.par_iter().filter(|p| read_image(p).is_ok()).count()))
+        Ok(pipeline::pool(num_threads)?
+            .install(|| paths.par_iter().filter(|p| read_image(p).is_ok()).count()))
     })?;
     Ok(n)
 }
@@ -423,7 +541,10 @@ fn image_size(path: PathBuf) -> PyResult<(usize, usize)> {
 // Please keep this section and its `m.add_class::<PyMcDropoutMlp>()` line when editing the file.
 
 /// `(mean (N, O), std (N, O))` float32 arrays.
-type MeanStd<'py> = (Bound<'py, numpy::PyArray2<f32>>, Bound<'py, numpy::PyArray2<f32>>);
+type MeanStd<'py> = (
+    Bound<'py, numpy::PyArray2<f32>>,
+    Bound<'py, numpy::PyArray2<f32>>,
+);
 
 /// A ReLU MLP for Monte-Carlo dropout inference (see `mc_dropout.rs`).
 #[pyclass(name = "McDropoutMlp", module = "gtkit._gtkit", frozen)]
@@ -436,11 +557,20 @@ impl PyMcDropoutMlp {
     /// `McDropoutMlp(weights, biases, p)`: Linear layers in order, `weights[i]` (out, in)
     /// float32, `biases[i]` (out,) float32, dropout probability `p` after each hidden layer.
     #[new]
-    fn new(weights: Vec<PyReadonlyArray2<'_, f32>>, biases: Vec<PyReadonlyArray1<'_, f32>>, p: f32) -> PyResult<Self> {
+    fn new(
+        weights: Vec<PyReadonlyArray2<'_, f32>>,
+        biases: Vec<PyReadonlyArray1<'_, f32>>,
+        p: f32,
+    ) -> PyResult<Self> {
         let dims = weights.iter().map(|w| w.as_array().dim()).collect();
-        let ws = weights.iter().map(|w| w.as_array().iter().copied().collect()).collect();
+        let ws = weights
+            .iter()
+            .map(|w| w.as_array().iter().copied().collect())
+            .collect();
         let bs = biases.iter().map(|b| b.as_array().to_vec()).collect();
-        Ok(PyMcDropoutMlp { inner: crate::mc_dropout::McDropoutMlp::new(ws, dims, bs, p)? })
+        Ok(PyMcDropoutMlp {
+            inner: crate::mc_dropout::McDropoutMlp::new(ws, dims, bs, p)?,
+        })
     }
 
     /// `run(x (N, F) float32, k, seed, num_threads) -> (mean (N, O), std (N, O))` float32;
@@ -464,7 +594,8 @@ impl PyMcDropoutMlp {
         let xs = x.as_slice()?;
         let (mean, std) = py.detach(|| self.inner.run(xs, k, seed, num_threads))?;
         let o = self.inner.n_out();
-        let to2 = |v: Vec<f32>| numpy::ndarray::Array2::from_shape_vec((n, o), v).expect("n * o values");
+        let to2 =
+            |v: Vec<f32>| numpy::ndarray::Array2::from_shape_vec((n, o), v).expect("n * o values");
         Ok((to2(mean).into_pyarray(py), to2(std).into_pyarray(py)))
     }
 

@@ -736,7 +736,7 @@ pub(crate) mod tests {
                 }
                 if cov > 0.0 {
                     let i = ((y * w + x) * 3) as usize;
-                    for (px, &fg) in img.data[i..i + 3].iter_mut().zip(rgb.iter()) {
+                    for (px, &fg) in img.data.to_mut()[i..i + 3].iter_mut().zip(rgb.iter()) {
                         let bg = *px as f64;
                         *px = (bg + cov * (fg as f64 - bg)).round() as u8;
                     }
@@ -829,7 +829,7 @@ pub(crate) mod tests {
         for y in 20..40 {
             for x in 62..70 {
                 let i = (y * 120 + x) * 3;
-                img.data[i..i + 3].copy_from_slice(&GREY);
+                img.data.to_mut()[i..i + 3].copy_from_slice(&GREY);
             }
         }
         let seg = segment(&img, &p);
@@ -881,7 +881,7 @@ pub(crate) mod tests {
         for x in 20..80 {
             for y in 60..62 {
                 let i = (y * 200 + x) * 3;
-                img.data[i..i + 3].copy_from_slice(&RED); // streak
+                img.data.to_mut()[i..i + 3].copy_from_slice(&RED); // streak
             }
         }
         let seg = segment(&img, &p);
