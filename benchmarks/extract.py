@@ -215,7 +215,9 @@ def main() -> None:
         progress=False,
     ).anchors
     a4 = (*a["left"], *a["right"])
-    ctx = mp.get_context("fork")
+    # spawn, not fork: the parent has live OpenCV/rayon worker threads (rendering, gtkit runs),
+    # and a forked child can deadlock on a lock one of them held.
+    ctx = mp.get_context("spawn")
 
     t_g, _ = timed(lambda: _gtkit.extract_chunk(lp, rp, cd, params.core_dict(), a4, 2))
     t_api, _ = timed(
