@@ -124,13 +124,15 @@ class EvalResult:
 
 
 def _predict_chunked(
-    est: Any, features: np.ndarray, cfg: EvalConfig, desc: str
+    est: Any, features: np.ndarray, cfg: EvalConfig, desc: str, progress: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
     from tqdm import tqdm
 
     shapes, sigmas = [], []
     starts = range(0, len(features), cfg.chunk)
-    for i, i0 in enumerate(tqdm(starts, desc=desc, unit="chunk", file=sys.stderr, leave=False)):
+    for i, i0 in enumerate(
+        tqdm(starts, desc=desc, unit="chunk", file=sys.stderr, leave=False, disable=not progress)
+    ):
         s, g = est.predict(
             features[i0 : i0 + cfg.chunk], k=cfg.k, seed=cfg.seed + i, backend=cfg.backend
         )
@@ -262,6 +264,7 @@ def evaluate(
     baselines: str | os.PathLike[str] | dict[str, Any] | None = None,
     truth: str | os.PathLike[str] | None = None,
     config: EvalConfig = EvalConfig(),
+    progress: bool = True,
 ) -> EvalResult:
     """Evaluate a trained model (and the baselines) on the test and OOD rows of a table.
 
@@ -277,6 +280,7 @@ def evaluate(
         truth: a simulator ``truth/`` folder; its ``<run>/frames.parquet`` ``in_contact`` shades
             the contact intervals in Fig. 6.
         config: :class:`EvalConfig`.
+        progress: show a progress bar over prediction chunks (stderr).
 
     Returns:
         :class:`EvalResult` (``metrics`` holds every table number).
@@ -328,10 +332,10 @@ def evaluate(
             s, g = base[kind].predict(data.features)
             preds[label] = Predictions(label, base[kind].markers, s, g)
     if dse is not None:
-        s, g = _predict_chunked(dse, data.features, config, "DNN (DSE) MC dropout")
+        s, g = _predict_chunked(dse, data.features, config, "DNN (DSE) MC dropout", progress)
         preds["DNN"] = Predictions("DNN", dse.markers, s, g)
     if tpe is not None:
-        s, g = _predict_chunked(tpe, data.features, config, "DNN (TPE) MC dropout")
+        s, g = _predict_chunked(tpe, data.features, config, "DNN (TPE) MC dropout", progress)
         preds["DNN-TPE"] = Predictions("DNN-TPE", tpe.markers, s, g)
 
     tip = table.n_markers

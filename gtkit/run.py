@@ -383,7 +383,8 @@ def run(
     def do_calibrate() -> str:
         from .calibrate import calibrate
 
-        res = calibrate(calib_dir, board=cfg.board, out=stereo, options=cfg.calibrate)
+        opts = dataclasses.replace(cfg.calibrate, progress=cfg.calibrate.progress and progress)
+        res = calibrate(calib_dir, board=cfg.board, out=stereo, options=opts)
         return f"rms left {res.rms_left:.3f} px, right {res.rms_right:.3f} px, stereo {res.rms_stereo:.3f} px, {len(res.used)} pairs"
 
     stage(
@@ -409,7 +410,12 @@ def run(
             from .extract import extract
 
             s = extract(
-                frames, dest, calib=stereo, params=cfg.extract, num_threads=cfg.run.threads or None
+                frames,
+                dest,
+                calib=stereo,
+                params=cfg.extract,
+                num_threads=cfg.run.threads or None,
+                progress=progress,
             )
             return getattr(s, "one_line", lambda: str(s))()
 
@@ -503,6 +509,7 @@ def run(
             baselines=baselines_path(dse_path),
             truth=truth,
             config=cfg.evaluate,
+            progress=progress,
         )
         return f"report in {report_dir / 'index.md'}"
 
