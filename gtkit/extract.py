@@ -32,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from .camera import StereoCalib, load_stereo
+from .config import from_mapping, load_toml
 from .errors import ConfigError, InputError
 from .io import atomic_path
 
@@ -165,36 +166,7 @@ class ExtractParams:
         present). Raises ConfigError naming ``source`` and the bad key."""
         if isinstance(values.get("extract"), dict):
             values = values["extract"]
-        fields = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - set(fields))
-        if unknown:
-            raise ConfigError(f"{source}: unknown extract parameter(s) {', '.join(unknown)}")
-        kwargs: dict[str, Any] = {}
-        for key, value in values.items():
-            default = getattr(cls, key)
-            try:
-                if key in ("base_left", "base_right"):
-                    kwargs[key] = None if value is None else tuple(float(v) for v in value)
-                elif isinstance(default, bool):
-                    if not isinstance(value, bool):
-                        raise ValueError
-                    kwargs[key] = value
-                elif isinstance(default, int):
-                    if isinstance(value, bool) or (
-                        isinstance(value, float) and not value.is_integer()
-                    ):
-                        raise ValueError
-                    kwargs[key] = int(value)
-                else:
-                    kwargs[key] = float(value)
-            except (TypeError, ValueError):
-                raise ConfigError(
-                    f"{source}: extract parameter {key} has a bad value {value!r}"
-                ) from None
-        try:
-            return cls(**kwargs)
-        except ConfigError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
+        return from_mapping(cls, dict(values), source)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> ExtractParams:
@@ -207,14 +179,7 @@ class ExtractParams:
         if p.suffix.lower() in (".yaml", ".yml"):
             data = _load_yaml(text, p)
         else:
-            try:
-                import tomllib
-            except ModuleNotFoundError:  # Python 3.10
-                import tomli as tomllib  # type: ignore[no-redef]
-            try:
-                data = tomllib.loads(text)
-            except tomllib.TOMLDecodeError as exc:
-                raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+            data = load_toml(p)
         if not isinstance(data, dict):
             raise ConfigError(f"{p}: expected a mapping of parameters")
         return cls.from_dict(data, source=str(p))

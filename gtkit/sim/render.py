@@ -39,6 +39,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import from_mapping, load_toml
 from ..errors import CalibrationError, ConfigError, InputError
 from ..io import atomic_path, write_json_atomic
 from .rig import TUBE_AXIS_HEIGHT_MM, BenchRig
@@ -172,32 +173,7 @@ class RenderStyle:
         Raises:
             ConfigError: an unknown key or a value of the wrong type (names ``source``).
         """
-        names = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - set(names))
-        if unknown:
-            raise ConfigError(f"{source}: unknown render parameter(s) {', '.join(unknown)}")
-        kwargs: dict[str, Any] = {}
-        for key, value in values.items():
-            default = getattr(cls, key)
-            try:
-                if isinstance(default, tuple):
-                    kwargs[key] = tuple(float(v) for v in value)
-                elif isinstance(default, bool):
-                    kwargs[key] = bool(value)
-                elif isinstance(default, int):
-                    if isinstance(value, float) and not value.is_integer():
-                        raise ValueError
-                    kwargs[key] = int(value)
-                else:
-                    kwargs[key] = float(value)
-            except (TypeError, ValueError):
-                raise ConfigError(
-                    f"{source}: render parameter {key} has a bad value {value!r}"
-                ) from None
-        try:
-            return cls(**kwargs)
-        except ConfigError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
+        return from_mapping(cls, dict(values), source)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str], table: str | None = "render") -> RenderStyle:
@@ -207,17 +183,8 @@ class RenderStyle:
         Raises:
             ConfigError: missing file, bad TOML, unknown keys or bad values.
         """
-        try:
-            import tomllib
-        except ModuleNotFoundError:  # Python 3.10
-            import tomli as tomllib  # type: ignore[no-redef]
         p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"{p}: render config file not found")
-        try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
-        except (tomllib.TOMLDecodeError, UnicodeDecodeError) as exc:
-            raise ConfigError(f"{p}: not valid TOML ({exc})") from None
+        data = load_toml(p)
         if table is not None and isinstance(data.get(table), dict):
             data = data[table]
         return cls.from_dict(data, source=str(p))
