@@ -546,7 +546,7 @@ def test_charuco_calibration_recovers_a_known_rig_from_partial_views(tmp_path):
 
 @pytest.fixture(scope="session")
 def sim_set(tmp_path_factory):
-    render = pytest.importorskip("gtkit.sim.render")
+    from gtkit.sim import render
     from gtkit.sim.rig import make_rig
 
     rig = make_rig(0)

@@ -513,8 +513,8 @@ def rendered(tmp_path_factory, rig):
     """Frames 000000 (clean), 000001 (marker 14 hidden), 000002 (left PNG truncated)."""
     import cv2
 
-    pytest.importorskip("gtkit.extract")  # the extraction engine (issue: extract)
-    render = pytest.importorskip("gtkit.sim.render")
+    from gtkit.sim import render
+
     root = tmp_path_factory.mktemp("frames")
     (root / "left").mkdir()
     (root / "right").mkdir()
