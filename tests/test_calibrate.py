@@ -26,7 +26,20 @@ from gtkit.calibrate import (
 from gtkit.camera import load_stereo
 from gtkit.errors import CalibrationError, ConfigError, InputError
 
-CALTECH = Path("/work/shared/data/stereo_caltech")
+SIM_PAIRS = 60  # = gtkit.sim.recording.SimConfig().calib_pairs
+
+# Real external images in shared/ beside the project root (CI lays a copy there).
+CALTECH = next(
+    (
+        p
+        for p in (
+            Path(__file__).resolve().parents[2] / "shared" / "data" / "stereo_caltech",
+            Path("/work/shared/data/stereo_caltech"),
+        )
+        if p.is_dir()
+    ),
+    Path(__file__).resolve().parents[2] / "shared" / "data" / "stereo_caltech",
+)
 BOARD = ChessboardSpec(9, 6, 30.0)
 QUIET = CalibrateOptions(progress=False, report=False)
 
@@ -551,7 +564,8 @@ def sim_set(tmp_path_factory):
 
     rig = make_rig(0)
     out = tmp_path_factory.mktemp("simcal")
-    render.render_calibration_set(rig, out, n_pairs=18, seed=0)
+    # The paper preset's calibration set: 60 pairs (see the principal-point test for why).
+    render.render_calibration_set(rig, out, n_pairs=SIM_PAIRS, seed=0, progress=False)
     return rig, out
 
 
@@ -569,7 +583,7 @@ def _angle_deg(Ra, Rb):
 def test_simulated_set_recovers_the_true_cameras(sim_result):
     rig, result = sim_result
     truth, est = rig.calib, result.calib
-    assert len(result.used) == 18 and not result.skipped
+    assert len(result.used) == SIM_PAIRS and not result.skipped
     for K, Kt in ((est.K1, truth.K1), (est.K2, truth.K2)):
         assert K[0, 0] == pytest.approx(Kt[0, 0], rel=2e-3)
         assert K[1, 1] == pytest.approx(Kt[1, 1], rel=2e-3)
@@ -590,11 +604,10 @@ def test_simulated_set_recovers_the_true_cameras(sim_result):
 
 def test_simulated_set_recovers_the_true_principal_points(sim_result):
     rig, result = sim_result
-    # The issue asks for 0.2 %; that is not reachable on this bench: with f ~ 2400 px the field
-    # of view is ~24 deg, and calibrating the same poses from *exact* projections plus 0.03 px
-    # corner noise scatters the principal point by 0.23-0.33 % (1 sigma) with 18 views and
-    # 0.14-0.25 % with 40 (docs/calibrate.md). 0.5 % (about 2.5 px) is ~2 sigma of that scatter:
-    # a biased detector or a wrong distortion model moves it by far more.
+    # With f ~ 2400 px the field of view is only ~24 deg, so the principal point is the least
+    # determined intrinsic: calibrating these poses from exact projections plus 0.03 px noise
+    # scatters it by 0.23-0.33 % (1 sigma) with 18 views, 0.14-0.25 % with 40 and <= 0.15 %
+    # with 60 (docs/calibrate.md) -- hence the simulator's 60-pair set.
     for K, Kt in ((result.calib.K1, rig.calib.K1), (result.calib.K2, rig.calib.K2)):
-        assert K[0, 2] == pytest.approx(Kt[0, 2], rel=5e-3)
-        assert K[1, 2] == pytest.approx(Kt[1, 2], rel=5e-3)
+        assert K[0, 2] == pytest.approx(Kt[0, 2], rel=2e-3)
+        assert K[1, 2] == pytest.approx(Kt[1, 2], rel=2e-3)

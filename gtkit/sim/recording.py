@@ -79,7 +79,9 @@ class SimConfig:
     top-level keys below overrides any of them.
 
     Attributes:
-        calib_pairs: chessboard stereo pairs in ``calib/`` (0: none) [issue: >= 15].
+        calib_pairs: chessboard stereo pairs in ``calib/`` (0: none) [issue: >= 15]. 60 because
+            the ~24 deg field of view leaves the principal point poorly determined: its scatter
+            is 0.23-0.33 % with 18 views and <= 0.15 % with 60 (docs/calibrate.md).
         calib_pairs_sample: the same for the ``sample`` preset.
         frame_format, frame_format_sample: ``png`` or ``jpg`` for camera frames and calibration
             images (docs/formats.md allows both). With realistic sensor noise a BGR frame is about
@@ -95,7 +97,7 @@ class SimConfig:
     timing: TimingParams = field(default_factory=TimingParams)
     protocol: ProtocolParams = field(default_factory=ProtocolParams)
     extraction: ExtractionNoiseParams = field(default_factory=ExtractionNoiseParams)
-    calib_pairs: int = 40
+    calib_pairs: int = 60
     calib_pairs_sample: int = 15
     frame_format: str = "png"
     frame_format_sample: str = "jpg"
