@@ -36,21 +36,29 @@ impl From<Error> for PyErr {
     }
 }
 
-fn mat3(a: &PyReadonlyArray2<'_, f64>, name: &str) -> PyResult<Mat3> {
+/// A fixed-size `R x C` matrix from a 2-D float array, or a ValueError naming `name`.
+fn fixed_mat<const R: usize, const C: usize>(
+    a: &PyReadonlyArray2<'_, f64>,
+    name: &str,
+) -> PyResult<[[f64; C]; R]> {
     let v = a.as_array();
-    if v.shape() != [3, 3] {
+    if v.shape() != [R, C] {
         return Err(PyValueError::new_err(format!(
-            "{name} must be (3, 3), got {:?}",
+            "{name} must be ({R}, {C}), got {:?}",
             v.shape()
         )));
     }
-    let mut m = [[0.0; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            m[i][j] = v[[i, j]];
+    let mut m = [[0.0; C]; R];
+    for (i, row) in m.iter_mut().enumerate() {
+        for (j, x) in row.iter_mut().enumerate() {
+            *x = v[[i, j]];
         }
     }
     Ok(m)
+}
+
+fn mat3(a: &PyReadonlyArray2<'_, f64>, name: &str) -> PyResult<Mat3> {
+    fixed_mat::<3, 3>(a, name)
 }
 
 fn vec1(a: &PyReadonlyArray1<'_, f64>) -> Vec<f64> {
@@ -471,23 +479,8 @@ fn triangulate_points<'py>(
     x1: PyReadonlyArray2<'py, f64>,
     x2: PyReadonlyArray2<'py, f64>,
 ) -> PyResult<Py<PyAny>> {
-    let pm = |a: &PyReadonlyArray2<'py, f64>| -> PyResult<[[f64; 4]; 3]> {
-        let v = a.as_array();
-        if v.shape() != [3, 4] {
-            return Err(PyValueError::new_err(format!(
-                "projection matrices must be (3, 4), got {:?}",
-                v.shape()
-            )));
-        }
-        let mut m = [[0.0; 4]; 3];
-        for i in 0..3 {
-            for j in 0..4 {
-                m[i][j] = v[[i, j]];
-            }
-        }
-        Ok(m)
-    };
-    let (p1, p2) = (pm(&p1)?, pm(&p2)?);
+    let p1 = fixed_mat::<3, 4>(&p1, "projection matrix P1")?;
+    let p2 = fixed_mat::<3, 4>(&p2, "projection matrix P2")?;
     let (a, b) = (x1.as_array(), x2.as_array());
     if a.ncols() != 2 || a.shape() != b.shape() {
         return Err(PyValueError::new_err("x1 and x2 must both be (N, 2)"));

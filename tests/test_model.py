@@ -18,7 +18,6 @@ from gtkit.errors import ConfigError, InputError
 from gtkit.model import (
     ShapeEstimator,
     TrainConfig,
-    _rust_kernel,
     conformal_quantile,
     feature_columns,
     load_table,
@@ -161,7 +160,8 @@ def test_conformal_quantile_is_the_finite_sample_rank():
     assert conformal_quantile(s, 0.99) == 19.0
 
 
-@pytest.mark.skipif(_rust_kernel() is None, reason="gtkit._gtkit built without McDropoutMlp")
+# No skip: the kernel is part of every build (a binding edit once dropped it silently), and
+# backend="rust" raises when it is missing.
 def test_rust_kernel_matches_torch_statistically(est, table):
     d = load_table(table)
     x = d.features[d.split == "test"][::40]
