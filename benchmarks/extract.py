@@ -139,6 +139,23 @@ def timed(fn, repeat: int = 3) -> tuple[float, object]:
     return best, out
 
 
+def interleaved(fns: dict[str, object], rounds: int = 5) -> tuple[dict[str, float], list[float]]:
+    """Best time (s) of each function over `rounds`, run alternately so that every round sees
+    the same machine state, and the per-round ratio of the first function to the second (a
+    shared VM's speed drifts by 10-30 % between minutes, which a far-apart pair of timings
+    would read as a ratio)."""
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(rounds):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    a, b = list(fns)[:2]
+    return {k: min(v) for k, v in times.items()}, [
+        x / y for x, y in zip(times[a], times[b], strict=True)
+    ]
+
+
 def peak_rss_mb(frames_dir: Path, calib: Path, n: int, out_dir: Path) -> tuple[float, float]:
     """Peak RSS (MiB) and wall time of a whole `gtkit extract` over n frames (symlinks)."""
     src = sorted((frames_dir / "left").glob("*.png"))
@@ -219,7 +236,13 @@ def main() -> None:
     # and a forked child can deadlock on a lock one of them held.
     ctx = mp.get_context("spawn")
 
-    t_g, _ = timed(lambda: _gtkit.extract_chunk(lp, rp, cd, params.core_dict(), a4, 2))
+    best, ratios = interleaved(
+        {
+            "e2e": lambda: _gtkit.extract_chunk(lp, rp, cd, params.core_dict(), a4, 2),
+            "decode": lambda: _gtkit.decode_only(lp + rp, 2),
+        }
+    )
+    t_g, t_g_dec = best["e2e"], best["decode"]
     t_api, _ = timed(
         lambda: extract(
             frames,
@@ -236,7 +259,6 @@ def main() -> None:
             lambda: pool.map(_cv_decode, list(zip(lp, rp, strict=True)), chunksize=8)
         )
     cv_ok = sum(r is not None for r in res)
-    t_g_dec, _ = timed(lambda: _gtkit.decode_only(lp + rp, 2))
 
     images = [(cv2.imread(x), cv2.imread(y)) for x, y in zip(lp, rp, strict=True)]
     rgb_l = [np.ascontiguousarray(i[0][:, :, ::-1]) for i in images]
@@ -255,7 +277,10 @@ def main() -> None:
         print(f"{label:<28}{n / tg:>15.1f}{n / tc:>16.1f}{tc / tg:>7.1f}x")
     print(
         f"gtkit end to end / gtkit decode only: {t_g / t_g_dec:.2f}x the decode time "
-        f"(full gtkit.extract with Parquet output: {n / t_api:.1f} pairs/s)"
+        f"(best of 5 interleaved rounds each; per-round ratios median {np.median(ratios):.2f}, "
+        f"range {min(ratios):.2f}-{max(ratios):.2f})\n"
+        f"full gtkit.extract (anchor search, Parquet parts and merge): {n / t_api:.1f} pairs/s, "
+        f"{t_api / t_g_dec:.2f}x the decode time"
     )
     print(f"OpenCV baseline complete frames: {cv_ok}/{n} (no chain, outlier or epipolar handling)")
 

@@ -25,6 +25,7 @@ import shutil
 import sys
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -37,6 +38,9 @@ from .errors import ConfigError, InputError
 from .io import atomic_path
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
+
+#: ``(frame name, left image path or None, right image path or None)``.
+Pair = tuple[str, str | None, str | None]
 FORMAT_VERSION = 1  # bump when the part-file layout or the columns change
 
 
@@ -338,21 +342,26 @@ def _natural_key(name: str) -> tuple[Any, ...]:
     return tuple(int(t) if t.isdigit() else t for t in re.split(r"(\d+)", name))
 
 
-def _list_side(folder: Path) -> dict[str, Path]:
-    out: dict[str, Path] = {}
-    for p in folder.iterdir():
-        if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES and not p.name.startswith("."):
-            if p.stem in out:
-                raise InputError(
-                    f"{folder}: frame {p.stem!r} exists twice ({out[p.stem].name}, {p.name})"
-                )
-            out[p.stem] = p
+def _list_side(folder: Path) -> dict[str, str]:
+    # Plain strings from scandir, not Path objects: a 100 k-frame listing stays a few MiB
+    # (Path objects cost ~1.7 KiB per frame pair, the only memory that grew with the run).
+    out: dict[str, str] = {}
+    with os.scandir(folder) as it:
+        for e in it:
+            stem, ext = os.path.splitext(e.name)
+            if ext.lower() in IMAGE_SUFFIXES and not e.name.startswith(".") and e.is_file():
+                if stem in out:
+                    raise InputError(
+                        f"{folder}: frame {stem!r} exists twice "
+                        f"({os.path.basename(out[stem])}, {e.name})"
+                    )
+                out[stem] = os.path.join(folder, e.name)
     return out
 
 
-def list_pairs(frames_dir: str | os.PathLike[str]) -> list[tuple[str, Path | None, Path | None]]:
+def list_pairs(frames_dir: str | os.PathLike[str]) -> list[Pair]:
     """``(frame, left path or None, right path or None)`` for every frame in ``left/`` or
-    ``right/`` (PNG/JPEG), in natural order of the frame names.
+    ``right/`` (PNG/JPEG), in natural order of the frame names; paths are strings.
 
     Raises:
         InputError: the folder or its ``left/`` / ``right/`` is missing, or holds no frames.
@@ -415,9 +424,7 @@ def _resolve_calib(calib: StereoCalib | str | os.PathLike[str]) -> tuple[StereoC
     return load_stereo(calib), str(calib)
 
 
-def _check_sizes(
-    pairs: list[tuple[str, Path | None, Path | None]], calib: StereoCalib, calib_name: str
-) -> None:
+def _check_sizes(pairs: list[Pair], calib: StereoCalib, calib_name: str) -> None:
     """The first readable pair must match the calibration's image size (a whole recording at
     the wrong size is an input error, not thousands of rejections)."""
     from . import _gtkit
@@ -438,12 +445,12 @@ def _check_sizes(
         return
 
 
-def _complete(pairs: list[tuple[str, Path | None, Path | None]]) -> list[tuple[str, Path, Path]]:
+def _complete(pairs: list[Pair]) -> list[tuple[str, str, str]]:
     return [(n, lp, rp) for n, lp, rp in pairs if lp is not None and rp is not None]
 
 
 def _anchors(
-    pairs: list[tuple[str, Path | None, Path | None]],
+    pairs: list[Pair],
     calib_d: dict[str, Any],
     params: ExtractParams,
     threads: int,
@@ -574,7 +581,7 @@ def _chunk_tables(
     return markers, frames_t
 
 
-def _fingerprint(base: dict[str, Any], chunk: list[tuple[str, Path | None, Path | None]]) -> str:
+def _fingerprint(base: dict[str, Any], chunk: list[Pair]) -> str:
     h = hashlib.sha256(json.dumps(base, sort_keys=True).encode())
     for name, lp, rp in chunk:
         h.update(name.encode() + b"\0")
@@ -583,7 +590,7 @@ def _fingerprint(base: dict[str, Any], chunk: list[tuple[str, Path | None, Path 
                 h.update(b"-\0")
             else:
                 try:
-                    st = p.stat()
+                    st = os.stat(p)
                     h.update(f"{p}|{st.st_size}|{st.st_mtime_ns}\0".encode())
                 except OSError:
                     h.update(f"{p}|unreadable\0".encode())
@@ -733,30 +740,44 @@ def extract(
         dynamic_ncols=True,
         smoothing=0.1,
     )
-    try:
-        for ci, chunk in enumerate(chunks):
-            fp = _fingerprint(base, chunk)
-            mpath = work / f"chunk_{ci:06d}.{fp}.markers.parquet"
-            fpath = work / f"chunk_{ci:06d}.{fp}.frames.parquet"
-            if resume and mpath.is_file() and fpath.is_file():
-                reused += 1
-            else:
-                cols = _gtkit.extract_chunk(
-                    [None if lp is None else str(lp) for _, lp, _ in chunk],
-                    [None if rp is None else str(rp) for _, _, rp in chunk],
-                    calib_d,
-                    core,
-                    a4,
-                    threads,
-                )
+
+    def run_chunk(chunk: list[Pair]) -> dict[str, Any]:
+        return _gtkit.extract_chunk(
+            [None if lp is None else str(lp) for _, lp, _ in chunk],
+            [None if rp is None else str(rp) for _, _, rp in chunk],
+            calib_d,
+            core,
+            a4,
+            threads,
+        )
+
+    todo = []
+    for ci, chunk in enumerate(chunks):
+        fp = _fingerprint(base, chunk)
+        mpath = work / f"chunk_{ci:06d}.{fp}.markers.parquet"
+        fpath = work / f"chunk_{ci:06d}.{fp}.frames.parquet"
+        part_files.append((mpath, fpath))
+        if resume and mpath.is_file() and fpath.is_file():
+            reused += 1
+            bar.update(len(chunk))
+        else:
+            todo.append((chunk, mpath, fpath))
+    # The next chunk runs in the Rust core (GIL released) while this thread turns the previous
+    # one into Parquet parts, so the cores do not idle between chunks. Parts are still written
+    # in order, each complete before the next, so a crash leaves only whole parts behind.
+    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="gtkit-extract") as ex:
+        try:
+            pending = ex.submit(run_chunk, todo[0][0]) if todo else None
+            for i, (chunk, mpath, fpath) in enumerate(todo):
+                cols = pending.result()
+                pending = ex.submit(run_chunk, todo[i + 1][0]) if i + 1 < len(todo) else None
                 names = [n for n, _, _ in chunk]
                 m_t, f_t = _chunk_tables(cols, names, [stamps.get(n) for n in names])
                 _write_part(mpath, m_t)
                 _write_part(fpath, f_t)  # written last: its presence marks a complete chunk
-            part_files.append((mpath, fpath))
-            bar.update(len(chunk))
-    finally:
-        bar.close()
+                bar.update(len(chunk))
+        finally:
+            bar.close()
 
     meta = {
         b"gtkit.version": __version__.encode(),
@@ -840,7 +861,7 @@ def analyze_pair(
             except InputError:
                 anchors = {}
         if not anchors and lp is not None and rp is not None and lp.is_file() and rp.is_file():
-            anchors, _, _ = _anchors([(frame, lp, rp)], calib_d, p, 1)
+            anchors, _, _ = _anchors([(frame, str(lp), str(rp))], calib_d, p, 1)
     lb = lp.read_bytes() if lp is not None and lp.is_file() else None
     rb = rp.read_bytes() if rp is not None and rp.is_file() else None
     res = _gtkit.analyze_pair_bytes(lb, rb, calib_d, p.core_dict(), _anchor_tuple(anchors))

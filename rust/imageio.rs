@@ -4,6 +4,8 @@ use std::borrow::Cow;
 use std::io::Cursor;
 use std::path::Path;
 
+use image::ImageDecoder;
+
 /// A decoded frame: packed `R, G, B` bytes, row-major, `height * width * 3` long.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct RgbImage<'a> {
@@ -58,10 +60,16 @@ pub enum ReadFailure {
     Decode(String),
 }
 
-/// Decode PNG or JPEG bytes (format sniffed from the magic bytes) to RGB8.
+/// Largest decoded frame accepted, bytes: a corrupt or hostile header cannot make us allocate
+/// more than this (the `image` crate's own default allocation limit).
+pub const MAX_DECODED_BYTES: u64 = 512 * 1024 * 1024;
+
+/// Decode PNG or JPEG bytes (format sniffed from the magic bytes) to RGB8 in `pixels`, reusing
+/// its allocation; returns `(width, height)` px.
 ///
 /// Grey, RGBA and 16-bit images are converted; the caller decides whether a grey frame is usable.
-pub fn decode(bytes: &[u8]) -> Result<RgbImage<'static>, ReadFailure> {
+pub fn decode_into(bytes: &[u8], pixels: &mut Vec<u8>) -> Result<(usize, usize), ReadFailure> {
+    let err = |e: image::ImageError| ReadFailure::Decode(e.to_string());
     let reader = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| ReadFailure::Decode(e.to_string()))?;
@@ -71,26 +79,90 @@ pub fn decode(bytes: &[u8]) -> Result<RgbImage<'static>, ReadFailure> {
     ) {
         return Err(ReadFailure::Decode("not a PNG or JPEG file".into()));
     }
-    let img = reader
-        .decode()
-        .map_err(|e| ReadFailure::Decode(e.to_string()))?;
-    let (w, h) = (img.width() as usize, img.height() as usize);
-    let rgb = match img {
-        image::DynamicImage::ImageRgb8(buf) => buf.into_raw(),
-        other => other.into_rgb8().into_raw(),
-    };
+    let decoder = reader.into_decoder().map_err(err)?;
+    let (w, h) = decoder.dimensions();
+    let (w, h) = (w as usize, h as usize);
+    if decoder.total_bytes() > MAX_DECODED_BYTES {
+        return Err(ReadFailure::Decode(format!(
+            "{w}x{h} image is larger than {} MiB decoded",
+            MAX_DECODED_BYTES >> 20
+        )));
+    }
+    if decoder.color_type() == image::ColorType::Rgb8 {
+        // `resize` only writes bytes beyond the current length: a reused buffer of the right
+        // size is neither zeroed nor reallocated, and the decoder overwrites every byte.
+        pixels.resize(w * h * 3, 0);
+        decoder.read_image(pixels).map_err(err)?;
+    } else {
+        let rgb = image::DynamicImage::from_decoder(decoder)
+            .map_err(err)?
+            .into_rgb8();
+        pixels.clear();
+        pixels.extend_from_slice(rgb.as_raw());
+    }
+    Ok((w, h))
+}
+
+/// Decode PNG or JPEG bytes to a freshly allocated RGB8 image (see [`decode_into`]).
+pub fn decode(bytes: &[u8]) -> Result<RgbImage<'static>, ReadFailure> {
+    let mut pixels = Vec::new();
+    let (width, height) = decode_into(bytes, &mut pixels)?;
     Ok(RgbImage {
-        width: w,
-        height: h,
-        data: Cow::Owned(rgb),
+        width,
+        height,
+        data: Cow::Owned(pixels),
     })
 }
 
-/// Read and decode one frame file.
+/// Read and decode one frame file into a freshly allocated image.
 pub fn read_image(path: &Path) -> Result<RgbImage<'static>, ReadFailure> {
-    let bytes =
-        std::fs::read(path).map_err(|e| ReadFailure::Read(format!("{}: {e}", path.display())))?;
-    decode(&bytes)
+    let mut buf = FrameBuffer::default();
+    buf.read(path)?;
+    let FrameBuffer {
+        pixels,
+        width,
+        height,
+        ..
+    } = buf;
+    Ok(RgbImage {
+        width,
+        height,
+        data: Cow::Owned(pixels),
+    })
+}
+
+/// Buffers for reading frames one after another on one thread: the file's bytes and the decoded
+/// pixels, reused from frame to frame.
+///
+/// Why: a fresh multi-megabyte buffer per frame is mapped, page-faulted, zeroed and unmapped
+/// every time (with a TLB shootdown on the other cores at each unmap); with perf on 2 threads
+/// that churn cost about as much as all the marker processing after decoding.
+#[derive(Debug, Default)]
+pub struct FrameBuffer {
+    file: Vec<u8>,
+    pixels: Vec<u8>,
+    width: usize,
+    height: usize,
+}
+
+impl FrameBuffer {
+    /// Read and decode one frame file; the image borrows this buffer until the next read.
+    pub fn read(&mut self, path: &Path) -> Result<RgbImage<'_>, ReadFailure> {
+        use std::io::Read;
+        let read_err = |e: std::io::Error| ReadFailure::Read(format!("{}: {e}", path.display()));
+        self.file.clear();
+        std::fs::File::open(path)
+            .and_then(|mut f| f.read_to_end(&mut self.file))
+            .map_err(read_err)?;
+        let (w, h) = decode_into(&self.file, &mut self.pixels)?;
+        self.width = w;
+        self.height = h;
+        Ok(RgbImage {
+            width: w,
+            height: h,
+            data: Cow::Borrowed(&self.pixels),
+        })
+    }
 }
 
 /// `(width, height)` px from the file header only (no full decode).
@@ -145,6 +217,45 @@ mod tests {
             Err(ReadFailure::Decode(_))
         ));
         assert!(matches!(decode(&[]), Err(ReadFailure::Decode(_))));
+    }
+
+    #[test]
+    fn a_reused_buffer_decodes_each_frame_exactly_whatever_came_before() {
+        let dir = std::env::temp_dir().join(format!("gtkit-fb-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let mut big = RgbImage::filled(40, 30, [200, 10, 10]);
+        big.data.to_mut()[7] = 99;
+        let small = RgbImage::filled(8, 6, [1, 2, 3]);
+        let (pb, ps) = (dir.join("big.png"), dir.join("small.png"));
+        std::fs::write(&pb, png_bytes(&big)).unwrap();
+        std::fs::write(&ps, png_bytes(&small)).unwrap();
+        let mut buf = FrameBuffer::default();
+        assert_eq!(buf.read(&pb).unwrap(), big);
+        assert_eq!(buf.read(&ps).unwrap(), small);
+        assert_eq!(buf.read(&pb).unwrap(), big);
+        // A failed read leaves no stale image to be mistaken for this frame.
+        std::fs::write(&ps, &png_bytes(&small)[..20]).unwrap();
+        assert!(matches!(buf.read(&ps), Err(ReadFailure::Decode(_))));
+        assert_eq!(buf.read(&pb).unwrap(), big);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn grey_and_rgba_pngs_are_converted_to_rgb() {
+        let mut out = Vec::new();
+        image::GrayImage::from_raw(3, 2, vec![0, 50, 100, 150, 200, 250])
+            .unwrap()
+            .write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+            .unwrap();
+        let img = decode(&out).unwrap();
+        assert_eq!((img.width, img.height), (3, 2));
+        assert_eq!(&img.data[3..6], &[50, 50, 50]);
+        let mut out = Vec::new();
+        image::RgbaImage::from_raw(1, 1, vec![9, 8, 7, 6])
+            .unwrap()
+            .write_to(&mut Cursor::new(&mut out), image::ImageFormat::Png)
+            .unwrap();
+        assert_eq!(&decode(&out).unwrap().data[..], &[9, 8, 7]);
     }
 
     #[test]

@@ -14,7 +14,7 @@ use rayon::prelude::*;
 use crate::chain::{find_ends, order_chain};
 use crate::curve::{continuity_flags, predict};
 use crate::error::{Error, Result};
-use crate::imageio::{decode, read_image, ReadFailure, RgbImage};
+use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
 use crate::params::Params;
 use crate::segment::{median, segment};
 use crate::stereo::{StereoRig, Vec3};
@@ -313,10 +313,12 @@ fn with_path(f: ReadFailure, path: &Path) -> ReadFailure {
     }
 }
 
-/// Process one pair given as paths (`None` = that image is missing).
+/// Process one pair given as paths (`None` = that image is missing), decoding into `buffers`
+/// (left, right), which are reused from pair to pair on one thread.
 pub fn process_paths(
     left: Option<&Path>,
     right: Option<&Path>,
+    buffers: &mut [FrameBuffer; 2],
     rig: &StereoRig,
     anchors: &Anchors,
     p: &Params,
@@ -327,11 +329,12 @@ pub fn process_paths(
     let Some(rp) = right else {
         return FrameResult::rejected(Reason::MissingRightImage, String::new());
     };
-    let l = match read_image(lp) {
+    let [lb, rb] = buffers;
+    let l = match lb.read(lp) {
         Ok(i) => i,
         Err(f) => return failure(Reason::None, with_path(f, lp)),
     };
-    let r = match read_image(rp) {
+    let r = match rb.read(rp) {
         Ok(i) => i,
         Err(f) => return failure(Reason::None, with_path(f, rp)),
     };
@@ -368,7 +371,9 @@ pub fn run_paths(
     Ok(pool(threads)?.install(|| {
         pairs
             .par_iter()
-            .map(|(l, r)| process_paths(l.as_deref(), r.as_deref(), rig, anchors, p))
+            .map_init(<[FrameBuffer; 2]>::default, |buffers, (l, r)| {
+                process_paths(l.as_deref(), r.as_deref(), buffers, rig, anchors, p)
+            })
             .collect()
     }))
 }
@@ -452,9 +457,9 @@ pub fn estimate_anchors(
     let per_frame: Vec<Option<FrameEnds>> = pool(threads)?.install(|| {
         pairs
             .par_iter()
-            .map(|(l, r)| {
-                let li = read_image(l).ok()?;
-                let ri = read_image(r).ok()?;
+            .map_init(<[FrameBuffer; 2]>::default, |[lb, rb], (l, r)| {
+                let li = lb.read(l).ok()?;
+                let ri = rb.read(r).ok()?;
                 frame_ends(&li, &ri, p)
             })
             .collect()
@@ -742,6 +747,7 @@ mod tests {
         let missing = process_paths(
             Some(Path::new("/nonexistent/a.png")),
             Some(Path::new("/nonexistent/b.png")),
+            &mut Default::default(),
             &rig,
             &a,
             &p,

@@ -17,7 +17,7 @@ use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyList};
 
 use crate::error::Error;
-use crate::imageio::{decode, read_image, ReadFailure, RgbImage};
+use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
 use crate::params::Params;
 use crate::pipeline::{self, Anchors, FrameResult, FrameStatus, Reason};
 use crate::stereo::{triangulate_dlt, Camera, Mat3, StereoRig};
@@ -518,8 +518,13 @@ fn decode_image<'py>(py: Python<'py>, data: &Bound<'py, PyBytes>) -> PyResult<Py
 fn decode_only(py: Python<'_>, paths: Vec<PathBuf>, num_threads: usize) -> PyResult<usize> {
     use rayon::prelude::*;
     let n = py.detach(|| -> crate::Result<usize> {
-        Ok(pipeline::pool(num_threads)?
-            .install(|| paths.par_iter().filter(|p| read_image(p).is_ok()).count()))
+        Ok(pipeline::pool(num_threads)?.install(|| {
+            paths
+                .par_iter()
+                .map_init(FrameBuffer::default, |buf, p| buf.read(p).is_ok())
+                .filter(|&ok| ok)
+                .count()
+        }))
     })?;
     Ok(n)
 }
