@@ -61,8 +61,10 @@ class ExtractParams:
         area_min_px, area_max_px: absolute blob area limits, px.
         area_rel_min, area_rel_max: blob area limits relative to the image's median marker area.
         elong_max: largest principal-axis ratio of a single marker blob.
-        partial_area_ratio: a blob below this fraction of the median area is a partly hidden
-            marker; its centre is a circle of the median radius fitted to its visible rim.
+        partial_area_ratio: a blob below this fraction of the median area may be a partly
+            hidden marker; a blurred disc (the markers' fitted radius and blur) cut by a straight
+            edge is fitted to its chroma, and its centre is used when that model explains the
+            pixels clearly better than a whole disc.
         split_area_ratio, split_elong_min: a blob this many times the median area and this
             elongated is split into two touching markers.
         max_blobs: more candidate blobs than this rejects the frame (``too_many_blobs``).

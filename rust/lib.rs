@@ -7,6 +7,7 @@
 
 pub mod chain;
 pub mod curve;
+pub mod discfit;
 pub mod error;
 pub mod imageio;
 pub mod mc_dropout; // MC-dropout kernel (shape-network engineer)

@@ -120,9 +120,10 @@ define_params! {
     area_rel_max: f64 = 3.2,
     /// Largest ratio of principal standard deviations of a kept single blob.
     elong_max: f64 = 3.0,
-    /// A blob smaller than this fraction of the median marker area is taken as a partly hidden
-    /// marker (occluded edge, glare): its centre comes from a circle of the median marker radius
-    /// fitted to its visible rim instead of its centroid (0 disables).
+    /// A blob smaller than this fraction of the median marker area may be a partly hidden
+    /// marker (occluded edge, glare): a blurred disc of the markers' fitted radius and blur, cut
+    /// by a straight edge, is fitted to its chroma, and its centre replaces the centroid when
+    /// it explains the pixels clearly better than a whole disc (`discfit`; 0 disables).
     partial_area_ratio: f64 = 0.88,
     /// A blob at least this multiple of the median area and elongated is split into two markers.
     split_area_ratio: f64 = 1.55,

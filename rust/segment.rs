@@ -5,6 +5,7 @@
 //! Pixel coordinates follow the gtkit convention: `(u, v)` = (column, row) with the origin at the
 //! centre of the top-left pixel, so pixel `(x, y)` is the point `(x, y)`.
 
+use crate::discfit::{fit_disc_shape, occlusion_aware_centre, DiscShape, Sample};
 use crate::imageio::RgbImage;
 use crate::params::Params;
 
@@ -439,12 +440,19 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
     let median_area = median(&mut compact).unwrap_or(0.0);
     // Radius of a whole marker's half-coverage edge: sum of chroma / peak chroma is its
     // coverage-weighted area (pi r^2), taken over the blobs of about the median size.
-    let mut radii: Vec<f64> = candidates
+    let whole: Vec<&Acc> = candidates
         .iter()
+        .copied()
         .filter(|a| (a.n - median_area).abs() <= 0.12 * median_area && a.maxw > 0)
+        .collect();
+    let mut radii: Vec<f64> = whole
+        .iter()
         .map(|a| (a.sw / a.maxw as f64 / std::f64::consts::PI).sqrt())
         .collect();
     let disc_radius = median(&mut radii).unwrap_or(0.0);
+    // Radius and blur of the marker discs, fitted on whole markers: measured only when this
+    // image holds a partly hidden one (most frames do not).
+    let mut shape: Option<Option<DiscShape>> = None;
 
     let mut blobs = Vec::new();
     for a in candidates {
@@ -475,10 +483,14 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
             b.weight = wsum;
         }
         if a.n < p.partial_area_ratio * median_area && disc_radius > 0.0 {
-            if let Some((u, v)) = rim_circle(img, &cl, a, &runs, &next_run, disc_radius, [b.u, b.v])
-            {
-                b.u = u;
-                b.v = v;
+            let sh = *shape
+                .get_or_insert_with(|| disc_shape(img, &cl, &whole, &runs, &next_run, disc_radius));
+            if let Some(sh) = sh {
+                let samples = disc_samples(img, &cl, a, &runs, &next_run, DISC_PATCH_GROW);
+                if let Some([u, v]) = occlusion_aware_centre(&samples, sh, [b.u, b.v]) {
+                    b.u = u;
+                    b.v = v;
+                }
             }
         }
         blobs.push(b);
@@ -536,109 +548,82 @@ fn rim_centroid(
     (sw > 0.0).then(|| (su / sw, sv / sw, sw))
 }
 
-/// Centre of a partly hidden disc of known radius: a circle fitted by Gauss-Newton to the
-/// component's rim, dropping rim points well inside the circle, which belong to the occluding
-/// edge rather than to the disc (a trimmed least-squares fit, cf. Rousseeuw's least trimmed
-/// squares). Rim points are sub-pixel: along each member -> non-member pixel step, the place
-/// where the chroma crosses half the blob's peak (the edge of an anti-aliased disc).
-fn rim_circle(
+/// Pixels beyond a component's bounding box that a disc fit looks at, px: the blurred edge
+/// (about 3 blur widths) and the place where a hidden part would be.
+const DISC_PATCH_GROW: usize = 3;
+
+/// Hue-gated chroma samples over the component's bounding box grown by `grow` px, without the
+/// member pixels of any other component (a neighbouring marker must not enter the fit).
+fn disc_samples(
     img: &RgbImage,
     cl: &Classifier,
     a: &Acc,
     runs: &[Run],
     next_run: &[u32],
-    radius: f64,
-    start: [f64; 2],
-) -> Option<(f64, f64)> {
-    let mut px: Vec<(i64, i64)> = Vec::new();
+    grow: usize,
+) -> Vec<Sample> {
+    let mut spans: Vec<(usize, usize, usize)> = Vec::new();
     let mut r = a.first_run;
     while r != u32::MAX {
         let run = &runs[r as usize];
-        for x in run.x0..=run.x1 {
-            px.push((x as i64, run.y as i64));
-        }
+        spans.push((run.y as usize, run.x0 as usize, run.x1 as usize));
         r = next_run[r as usize];
     }
-    let (x0, y0) = (
-        px.iter().map(|p| p.0).min()? - 1,
-        px.iter().map(|p| p.1).min()? - 1,
-    );
-    let (w, h) = (
-        (px.iter().map(|p| p.0).max()? - x0 + 2) as usize,
-        (px.iter().map(|p| p.1).max()? - y0 + 2) as usize,
-    );
-    let mut mask = vec![false; w * h];
-    for &(x, y) in &px {
-        mask[(y - y0) as usize * w + (x - x0) as usize] = true;
-    }
-    let member = |x: i64, y: i64| {
-        let (i, j) = (x - x0, y - y0);
-        i >= 0
-            && j >= 0
-            && (i as usize) < w
-            && (j as usize) < h
-            && mask[j as usize * w + i as usize]
+    let (Some(xmin), Some(xmax)) = (
+        spans.iter().map(|s| s.1).min(),
+        spans.iter().map(|s| s.2).max(),
+    ) else {
+        return Vec::new();
     };
-    let chroma = |x: i64, y: i64| -> f64 {
-        if x < 0 || y < 0 || x as usize >= img.width || y as usize >= img.height {
-            return 0.0;
-        }
-        let i = (y as usize * img.width + x as usize) * 3;
-        cl.gated_chroma(img.data[i], img.data[i + 1], img.data[i + 2])
-    };
-    let half = 0.5 * a.maxw as f64;
-    let mut pts: Vec<[f64; 2]> = Vec::new();
-    for &(x, y) in &px {
-        for (dx, dy) in [(1i64, 0i64), (-1, 0), (0, 1), (0, -1)] {
-            if !member(x + dx, y + dy) {
-                let (c1, c0) = (chroma(x, y), chroma(x + dx, y + dy));
-                let t = if c1 > c0 {
-                    ((c1 - half) / (c1 - c0)).clamp(-0.5, 1.0)
-                } else {
-                    0.5
-                };
-                pts.push([x as f64 + t * dx as f64, y as f64 + t * dy as f64]);
-            }
-        }
+    let (ymin, ymax) = (spans[0].0, spans[spans.len() - 1].0);
+    let x0 = xmin.saturating_sub(grow);
+    let x1 = (xmax + grow).min(img.width - 1);
+    let y0 = ymin.saturating_sub(grow);
+    let y1 = (ymax + grow).min(img.height - 1);
+    let bw = x1 - x0 + 1;
+    let mut own = vec![false; bw * (y1 - y0 + 1)];
+    for &(y, s, e) in &spans {
+        own[(y - y0) * bw + s - x0..=(y - y0) * bw + e - x0].fill(true);
     }
-    if pts.len() < 8 {
-        return None;
-    }
-    let mut c = start;
-    for _ in 0..20 {
-        let (mut jtj, mut jtr) = ([[0.0f64; 2]; 2], [0.0f64; 2]);
-        let mut used = 0;
-        for q in &pts {
-            let (dx, dy) = (q[0] - c[0], q[1] - c[1]);
-            let d = (dx * dx + dy * dy).sqrt();
-            if d < 1e-9 || d < radius - 0.6 {
+    let mut out = Vec::with_capacity(own.len());
+    for y in y0..=y1 {
+        for x in x0..=x1 {
+            let i = (y * img.width + x) * 3;
+            let (rr, gg, bb) = (img.data[i], img.data[i + 1], img.data[i + 2]);
+            if !own[(y - y0) * bw + x - x0] && cl.weight(rr, gg, bb) > 0 {
                 continue;
             }
-            used += 1;
-            let res = d - radius;
-            let j = [-dx / d, -dy / d];
-            for i in 0..2 {
-                jtr[i] += j[i] * res;
-                for k in 0..2 {
-                    jtj[i][k] += j[i] * j[k];
-                }
-            }
-        }
-        let det = jtj[0][0] * jtj[1][1] - jtj[0][1] * jtj[1][0];
-        if used < 6 || det.abs() < 1e-9 {
-            return None;
-        }
-        let step = [
-            (jtj[1][1] * jtr[0] - jtj[0][1] * jtr[1]) / det,
-            (jtj[0][0] * jtr[1] - jtj[1][0] * jtr[0]) / det,
-        ];
-        c = [c[0] - step[0], c[1] - step[1]];
-        if step[0].abs() + step[1].abs() < 1e-7 {
-            break;
+            out.push(Sample {
+                x: x as f64,
+                y: y as f64,
+                g: cl.gated_chroma(rr, gg, bb),
+            });
         }
     }
-    // A fit that wandered off the blob is not a marker centre.
-    ((c[0] - start[0]).hypot(c[1] - start[1]) <= radius).then_some((c[0], c[1]))
+    out
+}
+
+/// Median radius and blur of up to seven whole markers' fitted discs.
+fn disc_shape(
+    img: &RgbImage,
+    cl: &Classifier,
+    whole: &[&Acc],
+    runs: &[Run],
+    next_run: &[u32],
+    radius0: f64,
+) -> Option<DiscShape> {
+    let (mut radii, mut blurs) = (Vec::new(), Vec::new());
+    for a in whole.iter().take(7) {
+        let samples = disc_samples(img, cl, a, runs, next_run, DISC_PATCH_GROW);
+        if let Some((sh, _)) = fit_disc_shape(&samples, [a.swx / a.sw, a.swy / a.sw], radius0) {
+            radii.push(sh.radius);
+            blurs.push(sh.blur);
+        }
+    }
+    Some(DiscShape {
+        radius: median(&mut radii)?,
+        blur: median(&mut blurs)?,
+    })
 }
 
 /// Split a component into two by weighted 2-means of its pixels' projections on the major axis
