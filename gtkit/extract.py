@@ -65,6 +65,8 @@ class ExtractParams:
             hidden marker; a blurred disc (the markers' fitted radius and blur) cut by a straight
             edge is fitted to its chroma, and its centre is used when that model explains the
             pixels clearly better than a whole disc.
+        partial_elong_min: a blob below the median area and this elongated (major / minor) is
+            tried the same way (a disc cut near its edge loses little area but elongates).
         split_area_ratio, split_elong_min: a blob this many times the median area and this
             elongated is split into two touching markers.
         max_blobs: more candidate blobs than this rejects the frame (``too_many_blobs``).
@@ -106,6 +108,7 @@ class ExtractParams:
     split_area_ratio: float = 1.55
     split_elong_min: float = 1.35
     partial_area_ratio: float = 0.88
+    partial_elong_min: float = 1.15
     max_blobs: int = 2000
     spacing_px: float = 0.0
     search_radius: float = 0.45

@@ -51,23 +51,34 @@ fn sig(z: f64) -> f64 {
     1.0 / (1.0 + (-z).exp())
 }
 
-/// Levenberg-Marquardt on `N` parameters; `eval` gives a sample's residual and its gradient.
-/// Returns the parameters and the final cost, or `None` when the normal equations are singular
-/// from the start (too few samples).
-fn levenberg_marquardt<const N: usize>(
+/// Levenberg-Marquardt on `N` parameters. `resid(q)` and `eval(q)` prepare, once per parameter
+/// vector, a function of one sample giving its residual (`resid`) or its residual and gradient
+/// (`eval`). Stops when a step moves no parameter by more than 1e-5 or the cost by a relative
+/// 1e-9, or after `max_iter` steps. Returns the parameters and the final cost, or `None` when
+/// the normal equations are singular (too few samples).
+fn levenberg_marquardt<const N: usize, R, E>(
     mut q: [f64; N],
     samples: &[Sample],
-    eval: impl Fn(&[f64; N], &Sample) -> (f64, [f64; N]),
+    resid: impl Fn(&[f64; N]) -> R,
+    eval: impl Fn(&[f64; N]) -> E,
     max_iter: usize,
-) -> Option<([f64; N], f64)> {
-    let cost_of = |q: &[f64; N]| samples.iter().map(|s| eval(q, s).0.powi(2)).sum::<f64>();
+) -> Option<([f64; N], f64)>
+where
+    R: Fn(&Sample) -> f64,
+    E: Fn(&Sample) -> (f64, [f64; N]),
+{
+    let cost_of = |q: &[f64; N]| {
+        let f = resid(q);
+        samples.iter().map(|s| f(s).powi(2)).sum::<f64>()
+    };
     let mut cost = cost_of(&q);
     let mut lambda = 1e-3;
     for _ in 0..max_iter {
         let mut jtj = [[0.0f64; N]; N];
         let mut jtr = [0.0f64; N];
+        let f = eval(&q);
         for s in samples {
-            let (r, j) = eval(&q, s);
+            let (r, j) = f(s);
             for a in 0..N {
                 jtr[a] += j[a] * r;
                 for b in 0..=a {
@@ -81,7 +92,7 @@ fn levenberg_marquardt<const N: usize>(
             }
         }
         let mut improved = false;
-        for _ in 0..10 {
+        for _ in 0..8 {
             let mut m = jtj;
             for (a, row) in m.iter_mut().enumerate() {
                 row[a] += lambda * jtj[a][a].max(1e-12);
@@ -98,7 +109,7 @@ fn levenberg_marquardt<const N: usize>(
                 cost = c;
                 lambda = (lambda / 3.0).max(1e-9);
                 improved = true;
-                if rel < 1e-10 {
+                if rel < 1e-9 || step.iter().all(|d| d.abs() < 1e-5) {
                     return Some((q, cost));
                 }
                 break;
@@ -137,11 +148,12 @@ fn solve<const N: usize>(mut m: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; 
     x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
-/// `(sig(a), d sig(a) / d c, d sig(a) / d R, d sig(a) / d s)` of the disc factor at a sample.
+/// The disc factor `sig((R - d) / s)` at a sample and its derivatives by the centre, `R` and
+/// `s`: `(value, [d/dcx, d/dcy], d/dR, d/ds)`.
 #[inline]
 fn disc_factor(cx: f64, cy: f64, r: f64, s: f64, p: &Sample) -> (f64, [f64; 2], f64, f64) {
     let (dx, dy) = (p.x - cx, p.y - cy);
-    let d = dx.hypot(dy).max(1e-9);
+    let d = (dx * dx + dy * dy).sqrt().max(1e-9);
     let a = (r - d) / s;
     let sa = sig(a);
     let ds = sa * (1.0 - sa);
@@ -153,6 +165,16 @@ fn disc_factor(cx: f64, cy: f64, r: f64, s: f64, p: &Sample) -> (f64, [f64; 2], 
     )
 }
 
+#[inline]
+fn disc_value(cx: f64, cy: f64, r: f64, s: f64, p: &Sample) -> f64 {
+    let (dx, dy) = (p.x - cx, p.y - cy);
+    sig((r - (dx * dx + dy * dy).sqrt()) / s)
+}
+
+fn peak_of(samples: &[Sample]) -> f64 {
+    samples.iter().map(|s| s.g).fold(0.0, f64::max)
+}
+
 /// Fit an unoccluded disc with free radius and blur, starting from centre `start`, radius
 /// `radius0` and blur 0.6 px: the shape of the markers, measured on one that is fully visible.
 pub fn fit_disc_shape(
@@ -160,17 +182,24 @@ pub fn fit_disc_shape(
     start: [f64; 2],
     radius0: f64,
 ) -> Option<(DiscShape, DiscFit)> {
-    let peak0 = samples.iter().map(|s| s.g).fold(0.0, f64::max);
+    let peak0 = peak_of(samples);
     if samples.len() < 8 || peak0 <= 0.0 || radius0 <= 0.0 {
         return None;
     }
-    let eval = |q: &[f64; 5], p: &Sample| {
-        let (cx, cy, a, r, s) = (q[0], q[1], q[2], q[3], q[4].max(0.05));
-        let (sa, dc, dr, dsb) = disc_factor(cx, cy, r, s, p);
-        (a * sa - p.g, [a * dc[0], a * dc[1], sa, a * dr, a * dsb])
+    let resid = |q: &[f64; 5]| {
+        let q = *q;
+        move |p: &Sample| q[2] * disc_value(q[0], q[1], q[3], q[4].max(0.05), p) - p.g
     };
-    let (q, cost) =
-        levenberg_marquardt([start[0], start[1], peak0, radius0, 0.6], samples, eval, 60)?;
+    let eval = |q: &[f64; 5]| {
+        let q = *q;
+        move |p: &Sample| {
+            let (sa, dc, dr, dsb) = disc_factor(q[0], q[1], q[3], q[4].max(0.05), p);
+            let a = q[2];
+            (a * sa - p.g, [a * dc[0], a * dc[1], sa, a * dr, a * dsb])
+        }
+    };
+    let q0 = [start[0], start[1], peak0, radius0, 0.6];
+    let (q, cost) = levenberg_marquardt(q0, samples, resid, eval, 60)?;
     let ok = q[3] > 0.5 && q[3] < 3.0 * radius0 && q[4] > 0.05 && q[4] < q[3] && q[2] > 0.0;
     ok.then_some((
         DiscShape {
@@ -188,16 +217,23 @@ pub fn fit_disc_shape(
 
 /// Fit a disc of known shape, unoccluded.
 pub fn fit_disc(samples: &[Sample], shape: DiscShape, start: [f64; 2]) -> Option<DiscFit> {
-    let peak0 = samples.iter().map(|s| s.g).fold(0.0, f64::max);
+    let peak0 = peak_of(samples);
     if samples.len() < 6 || peak0 <= 0.0 {
         return None;
     }
     let (r, s) = (shape.radius, shape.blur);
-    let eval = |q: &[f64; 3], p: &Sample| {
-        let (sa, dc, _, _) = disc_factor(q[0], q[1], r, s, p);
-        (q[2] * sa - p.g, [q[2] * dc[0], q[2] * dc[1], sa])
+    let resid = |q: &[f64; 3]| {
+        let q = *q;
+        move |p: &Sample| q[2] * disc_value(q[0], q[1], r, s, p) - p.g
     };
-    let (q, cost) = levenberg_marquardt([start[0], start[1], peak0], samples, eval, 40)?;
+    let eval = |q: &[f64; 3]| {
+        let q = *q;
+        move |p: &Sample| {
+            let (sa, dc, _, _) = disc_factor(q[0], q[1], r, s, p);
+            (q[2] * sa - p.g, [q[2] * dc[0], q[2] * dc[1], sa])
+        }
+    };
+    let (q, cost) = levenberg_marquardt([start[0], start[1], peak0], samples, resid, eval, 40)?;
     (q[2] > 0.0).then_some(DiscFit {
         u: q[0],
         v: q[1],
@@ -214,43 +250,58 @@ pub fn fit_occluded_disc(
     shape: DiscShape,
     start: [f64; 2],
 ) -> Option<(DiscFit, f64)> {
-    let peak0 = samples.iter().map(|s| s.g).fold(0.0, f64::max);
+    let peak0 = peak_of(samples);
     if samples.len() < 8 || peak0 <= 0.0 {
         return None;
     }
     let (r, s) = (shape.radius, shape.blur);
-    let eval = |q: &[f64; 5], p: &Sample| {
-        let (cx, cy, a, th, h) = (q[0], q[1], q[2], q[3], q[4]);
-        let (sa, dc, _, _) = disc_factor(cx, cy, r, s, p);
-        let (nx, ny) = (th.cos(), th.sin());
-        let (dx, dy) = (p.x - cx, p.y - cy);
-        let b = (h - (dx * nx + dy * ny)) / s;
-        let sb = sig(b);
-        let db = sb * (1.0 - sb) / s;
-        (
-            a * sa * sb - p.g,
-            [
-                a * (dc[0] * sb + sa * db * nx),
-                a * (dc[1] * sb + sa * db * ny),
-                sa * sb,
-                a * sa * db * (dx * ny - dy * nx),
-                a * sa * db,
-            ],
-        )
+    let resid = |q: &[f64; 5]| {
+        let (q, nx, ny) = (*q, q[3].cos(), q[3].sin());
+        move |p: &Sample| {
+            let b = (q[4] - ((p.x - q[0]) * nx + (p.y - q[1]) * ny)) / s;
+            q[2] * disc_value(q[0], q[1], r, s, p) * sig(b) - p.g
+        }
     };
+    let eval = |q: &[f64; 5]| {
+        let (q, nx, ny) = (*q, q[3].cos(), q[3].sin());
+        move |p: &Sample| {
+            let (cx, cy, a, h) = (q[0], q[1], q[2], q[4]);
+            let (sa, dc, _, _) = disc_factor(cx, cy, r, s, p);
+            let (dx, dy) = (p.x - cx, p.y - cy);
+            let sb = sig((h - (dx * nx + dy * ny)) / s);
+            let db = sb * (1.0 - sb) / s;
+            (
+                a * sa * sb - p.g,
+                [
+                    a * (dc[0] * sb + sa * db * nx),
+                    a * (dc[1] * sb + sa * db * ny),
+                    sa * sb,
+                    a * sa * db * (dx * ny - dy * nx),
+                    a * sa * db,
+                ],
+            )
+        }
+    };
+    // A few steps from each of eight edge directions, then the two best to convergence.
+    let mut starts: Vec<([f64; 5], f64)> = (0..8)
+        .filter_map(|k| {
+            let th = k as f64 * std::f64::consts::FRAC_PI_4;
+            // The centroid of a partly hidden disc lies on the visible side: start half a
+            // pixel towards the edge.
+            let q0 = [
+                start[0] + 0.5 * th.cos(),
+                start[1] + 0.5 * th.sin(),
+                peak0,
+                th,
+                0.5 * r,
+            ];
+            levenberg_marquardt(q0, samples, resid, eval, 4)
+        })
+        .collect();
+    starts.sort_by(|a, b| a.1.total_cmp(&b.1));
     let mut best: Option<([f64; 5], f64)> = None;
-    for k in 0..8 {
-        let th = k as f64 * std::f64::consts::FRAC_PI_4;
-        // The centroid of a partly hidden disc lies on the visible side: start half a pixel
-        // towards the edge.
-        let q0 = [
-            start[0] + 0.5 * th.cos(),
-            start[1] + 0.5 * th.sin(),
-            peak0,
-            th,
-            0.5 * r,
-        ];
-        if let Some((q, c)) = levenberg_marquardt(q0, samples, eval, 40) {
+    for (q0, _) in starts.into_iter().take(2) {
+        if let Some((q, c)) = levenberg_marquardt(q0, samples, resid, eval, 40) {
             if q[2] > 0.0 && best.is_none_or(|b| c < b.1) {
                 best = Some((q, c));
             }

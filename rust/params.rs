@@ -125,6 +125,10 @@ define_params! {
     /// by a straight edge, is fitted to its chroma, and its centre replaces the centroid when
     /// it explains the pixels clearly better than a whole disc (`discfit`; 0 disables).
     partial_area_ratio: f64 = 0.88,
+    /// A blob below the median area and more elongated than this (major / minor std) is also
+    /// tried as a partly hidden marker: a disc cut near its edge loses little area but turns
+    /// into a segment (whole markers measured at most 1.19 on the simulator's frames).
+    partial_elong_min: f64 = 1.15,
     /// A blob at least this multiple of the median area and elongated is split into two markers.
     split_area_ratio: f64 = 1.55,
     /// Minimum elongation (major / minor std) for a split.

@@ -266,8 +266,9 @@ def test_hard_cases_keep_frames_substitute_accurately_and_never_misorder(hard, t
         xyz, t = read_xyz(out)
         frames = np.array([int(f) for f in t.column("frame").to_pylist()])
         err = np.linalg.norm(xyz - truth[frames, np.asarray(t.column("marker")) - 1], axis=1)
-        # Wrong order would put a marker a spacing (1.18 mm) from its truth.
-        assert err.max() < 0.5, (case, err.max())
+        # Wrong order would put a marker a spacing (1.18 mm) from its truth; a partly hidden
+        # or glared marker's centroid alone would be 0.2-0.5 px off (about 0.1-0.3 mm).
+        assert err.max() < 0.15, (case, err.max())
         sub = np.asarray(t.column("status").to_pylist()) == "substituted"
         assert np.all(err[sub] <= 0.3), (case, err[sub])
         if case in ("glare", "hidden"):
@@ -277,8 +278,8 @@ def test_hard_cases_keep_frames_substitute_accurately_and_never_misorder(hard, t
         kept += s.n_ok + s.n_substituted
         total += s.n_frames
     # The issue asks for >= 97 % kept over a large hard-case set (benchmarks/extract.py reports
-    # it); over this 20-frame sample at most one frame may be lost.
-    assert kept >= total - 1, (kept, total)
+    # it); each of these frames has exactly one bad marker, so none may be lost.
+    assert kept == total, (kept, total)
 
 
 def test_long_glare_over_three_markers_is_rejected_not_wrong(tmp_path, rig):
