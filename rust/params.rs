@@ -128,6 +128,7 @@ define_params! {
     /// A blob below the median area and more elongated than this (major / minor std) is also
     /// tried as a partly hidden marker: a disc cut near its edge loses little area but turns
     /// into a segment (whole markers measured at most 1.19 on the simulator's frames).
+    /// `partial_area_ratio = 0` disables both tests.
     partial_elong_min: f64 = 1.15,
     /// A blob at least this multiple of the median area and elongated is split into two markers.
     split_area_ratio: f64 = 1.55,

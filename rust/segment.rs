@@ -482,8 +482,9 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
             b.v = v;
             b.weight = wsum;
         }
-        let partial = a.n < p.partial_area_ratio * median_area
-            || (a.n < median_area && elong > p.partial_elong_min);
+        let partial = p.partial_area_ratio > 0.0
+            && (a.n < p.partial_area_ratio * median_area
+                || (a.n < median_area && elong > p.partial_elong_min));
         if partial && disc_radius > 0.0 {
             let sh = *shape
                 .get_or_insert_with(|| disc_shape(img, &cl, &whole, &runs, &next_run, disc_radius));
