@@ -64,6 +64,8 @@ class InspectParams:
         dpi: resolution of the PNGs, dots per inch (default 130).
         png_renderer: ``"matplotlib"`` (default: legend, axes in mm, byte-stable, needs no GPU)
             or ``"open3d"`` (Filament offscreen renderer; needs a Vulkan driver when headless).
+        open3d_timeout_s: the open3d renderer runs in a child process, killed after this many
+            seconds, s (default 60): Filament on a software Vulkan driver can hang.
         roi_margin_px: margin of the zoomed overlay panels around the markers, px (40).
         epipolar_samples: points per epipolar curve; the curve is bent by lens distortion
             (default 120).
@@ -76,6 +78,7 @@ class InspectParams:
     plane_min_aspect: float = 0.01
     dpi: int = 130
     png_renderer: str = "matplotlib"
+    open3d_timeout_s: float = 60.0
     roi_margin_px: float = 40.0
     epipolar_samples: int = 120
     label_fontsize: float = 6.0
@@ -85,7 +88,13 @@ class InspectParams:
             raise ConfigError(
                 f"png_renderer must be 'matplotlib' or 'open3d', got {self.png_renderer!r}"
             )
-        for name in ("frustum_depth_mm", "max_frames", "dpi", "epipolar_samples"):
+        for name in (
+            "frustum_depth_mm",
+            "max_frames",
+            "dpi",
+            "epipolar_samples",
+            "open3d_timeout_s",
+        ):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"{name} must be > 0, got {getattr(self, name)!r}")
         if self.epipolar_samples < 2:
@@ -693,7 +702,7 @@ def inspect_markers(
         title=title,
     )
     if params.png_renderer == "open3d":
-        _render_open3d(o3d, png, pc, line_set, plane, params)
+        _render_open3d(png, points_ply, lines_ply, plane_ply if plane is not None else None, params)
     else:
         _render_matplotlib(png, scene, params)
 
@@ -1043,19 +1052,56 @@ def _save_fig(fig: Any, png: Path) -> None:
         fig.savefig(tmp, format="png", metadata={"Software": None})
 
 
+_OPEN3D_MISSING = (
+    "open3d offscreen rendering is not available here ({}); headless it needs a Vulkan driver "
+    "(Debian: apt-get install libvulkan1 mesa-vulkan-drivers), or set png_renderer = 'matplotlib'"
+)
+
+
 def _render_open3d(
-    o3d: Any, png: Path, pc: Any, line_set: Any, plane: BendingPlane | None, params: InspectParams
+    png: Path, points_ply: Path, lines_ply: Path, plane_ply: Path | None, params: InspectParams
 ) -> None:
-    """Render the scene with open3d's Filament offscreen renderer (no text, no legend)."""
+    """Render the written ``.ply`` files with open3d's Filament offscreen renderer (no text, no
+    legend) in a child process.
+
+    Why a child: on a software Vulkan driver (Mesa's llvmpipe) Filament can hang for good in
+    ``BeginFrame`` (seen on this project's machine, once in several runs); a child can be killed
+    after ``params.open3d_timeout_s``, a hung call in this process could not.
+    """
+    import subprocess
+
+    code = (
+        "import sys; from gtkit.inspect import _render_open3d_child as r; "
+        "sys.exit(r(*sys.argv[1:]))"
+    )
+    args = [sys.executable, "-c", code, str(png), str(points_ply), str(lines_ply)]
+    args.append(str(plane_ply) if plane_ply is not None else "")
+    try:
+        res = subprocess.run(args, capture_output=True, text=True, timeout=params.open3d_timeout_s)
+    except subprocess.TimeoutExpired:
+        raise GtkitError(
+            f"{png}: open3d offscreen rendering did not finish within "
+            f"{params.open3d_timeout_s:g} s (Filament on a software Vulkan driver can hang); "
+            "set png_renderer = 'matplotlib'"
+        ) from None
+    if res.returncode != 0:
+        lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
+        raise GtkitError(lines[-1] if lines else f"{png}: open3d rendering failed")
+
+
+def _render_open3d_child(png: str, points_ply: str, lines_ply: str, plane_ply: str) -> int:
+    """Body of the child process of :func:`_render_open3d`; 0 on success, else 2 with a
+    one-line message on stderr."""
+    import open3d as o3d
+
     R = o3d.visualization.rendering
     try:
         renderer = R.OffscreenRenderer(1280, 900)
     except RuntimeError as exc:
-        raise GtkitError(
-            f"open3d offscreen rendering is not available here ({exc}); headless it needs a "
-            "Vulkan driver (Debian: apt-get install libvulkan1 mesa-vulkan-drivers), or set "
-            "png_renderer = 'matplotlib'"
-        ) from None
+        print(_OPEN3D_MISSING.format(exc), file=sys.stderr)
+        return 2
+    pc = o3d.io.read_point_cloud(points_ply)
+    line_set = o3d.io.read_line_set(lines_ply)
     renderer.scene.set_background([1.0, 1.0, 1.0, 1.0])
     renderer.scene.view.set_post_processing(False)
     pm = R.MaterialRecord()
@@ -1066,21 +1112,23 @@ def _render_open3d(
     lm.shader = "unlitLine"
     lm.line_width = 2.0
     renderer.scene.add_geometry("lines", line_set, lm)
-    if plane is not None:
+    if plane_ply:
         tm = R.MaterialRecord()
         tm.shader = "defaultLitTransparency"
         tm.base_color = [*COLOUR_PLANE, 0.25]
-        renderer.scene.add_geometry("plane", _plane_mesh(o3d, plane), tm)
-    pts = np.asarray(pc.point.positions.numpy()) if len(pc.point.positions) else np.zeros((1, 3))
+        renderer.scene.add_geometry("plane", o3d.io.read_triangle_mesh(plane_ply), tm)
+    pts = np.asarray(pc.points) if len(pc.points) else np.zeros((1, 3))
     centre = pts.mean(axis=0)
     extent = max(float(np.ptp(pts, axis=0).max()), 10.0)
     # Look from behind the left camera's side (camera frame: -z toward the cameras, -y up).
     eye = centre + np.array([0.0, -0.8, -1.6]) * extent * 1.6
     renderer.setup_camera(40.0, centre, eye, [0.0, -1.0, 0.0])
     img = renderer.render_to_image()
-    with atomic_path(png) as tmp:
+    with atomic_path(Path(png)) as tmp:
         if not o3d.io.write_image(str(tmp), img):
-            raise GtkitError(f"{png}: open3d could not write the image")
+            print(f"{png}: open3d could not write the image", file=sys.stderr)
+            return 2
+    return 0
 
 
 def _show_window(o3d: Any, pc: Any, line_set: Any, plane: BendingPlane | None, title: str) -> None:

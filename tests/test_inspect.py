@@ -339,6 +339,19 @@ def test_open3d_offscreen_renderer_makes_a_png_or_says_what_is_missing(recording
     assert (img.min(axis=2) < 200).sum() > 200
 
 
+def test_a_hung_open3d_renderer_is_killed_with_a_one_line_error(recording, tmp_path):
+    # Filament on a software Vulkan driver can hang for good; the renderer runs in a child
+    # process killed after open3d_timeout_s (here too short for it even to start).
+    params = gi.InspectParams(png_renderer="open3d", open3d_timeout_s=0.01)
+    with pytest.raises(GtkitError, match=r"view\.png: open3d offscreen rendering did not finish"):
+        gi.inspect_markers(
+            recording.markers, frames=slice(0, 4), out_dir=tmp_path, show=False, params=params
+        )
+    assert (tmp_path / "points.ply").is_file() and not (tmp_path / "view.png").exists()
+    with pytest.raises(ConfigError, match="open3d_timeout_s"):
+        gi.InspectParams(open3d_timeout_s=0)
+
+
 # ------------------------------------------------------------------------------ open3d missing
 
 
