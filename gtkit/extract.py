@@ -107,7 +107,7 @@ class ExtractParams:
     elong_max: float = 3.0
     split_area_ratio: float = 1.55
     split_elong_min: float = 1.35
-    partial_area_ratio: float = 0.88
+    partial_area_ratio: float = 0.93
     partial_elong_min: float = 1.15
     max_blobs: int = 2000
     spacing_px: float = 0.0

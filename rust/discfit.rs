@@ -327,6 +327,17 @@ pub fn occlusion_aware_centre(
     shape: DiscShape,
     start: [f64; 2],
 ) -> Option<[f64; 2]> {
+    // Only the pixels a disc around `start` can explain: the faint rims of neighbouring
+    // markers (below membership, so still in the patch) would add the same unexplained
+    // residual to both models and blunt the comparison. The centroid is at most a radius off,
+    // so this window still holds the hidden side.
+    let reach = shape.radius + 4.0 * shape.blur + 0.5;
+    let near_start: Vec<Sample> = samples
+        .iter()
+        .copied()
+        .filter(|p| (p.x - start[0]).hypot(p.y - start[1]) <= reach)
+        .collect();
+    let samples = &near_start[..];
     let plain = fit_disc(samples, shape, start)?;
     let (occ, h) = fit_occluded_disc(samples, shape, start)?;
     let r = shape.radius;

@@ -123,8 +123,9 @@ define_params! {
     /// A blob smaller than this fraction of the median marker area may be a partly hidden
     /// marker (occluded edge, glare): a blurred disc of the markers' fitted radius and blur, cut
     /// by a straight edge, is fitted to its chroma, and its centre replaces the centroid when
-    /// it explains the pixels clearly better than a whole disc (`discfit`; 0 disables).
-    partial_area_ratio: f64 = 0.88,
+    /// it explains the pixels clearly better than a whole disc (`discfit`; 0 disables). Whole
+    /// markers on the simulator's frames measure 0.94 of the median area at the 1st percentile.
+    partial_area_ratio: f64 = 0.93,
     /// A blob below the median area and more elongated than this (major / minor std) is also
     /// tried as a partly hidden marker: a disc cut near its edge loses little area but turns
     /// into a segment (whole markers measured at most 1.19 on the simulator's frames).
