@@ -10,12 +10,14 @@ The same rendered frames (gtkit.sim.render, cached under --cache) go through
 printed side by side as pairs/s and their ratio: end to end on PNG files, after decoding (the
 frames pre-decoded in memory on both sides), and decode only. Then the peak RSS of whole
 `gtkit.extract` runs over 1 k and 10 k frames (the same files listed repeatedly through
-symlinks), and the accuracy against the simulator's truth (clean sweep and hard cases).
+symlinks), and the accuracy against the simulator's truth (clean sweep, hard cases, and
+frames where the obstacle cylinder's silhouette cuts markers in one view).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import multiprocessing as mp
 import os
 import subprocess
@@ -28,15 +30,43 @@ import cv2
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from test_extract import calib_dict, write_recording  # noqa: E402  (scene builder shared with the tests)
+from test_extract import (  # noqa: E402  (scene builder shared with the tests)
+    calib_dict,
+    cc_scene,
+    write_recording,
+)
 
 from gtkit import _gtkit  # noqa: E402
 from gtkit.camera import load_stereo, save_stereo  # noqa: E402
 from gtkit.extract import ExtractParams, extract  # noqa: E402
-from gtkit.sim.render import RenderStyle  # noqa: E402
+from gtkit.sim.render import RenderStyle, render_pair  # noqa: E402
 from gtkit.sim.rig import make_rig  # noqa: E402
 
 N = 30
+
+
+def write_obstacle_recording(root: Path, rig, n: int, seed: int = 3) -> np.ndarray:
+    """n pairs with the obstacle cylinder standing just beside the tip region, where its
+    silhouette cuts markers in one view (the constrained-environment case); frames where more
+    than one marker centre is hidden are re-drawn. Returns the truth (n, N, 3) mm."""
+    (root / "left").mkdir(parents=True, exist_ok=True)
+    (root / "right").mkdir(parents=True, exist_ok=True)
+    rng = np.random.default_rng(seed)
+    truth: list[np.ndarray] = []
+    while len(truth) < n:
+        a = rng.uniform(-1.3, 1.3)
+        sc = cc_scene(a)
+        side = 1.0 if a >= 0 else -1.0
+        cxy = sc.markers[-8, :2] + np.array([side * rng.uniform(11.5, 14.0), rng.uniform(-4, 4)])
+        sc = dataclasses.replace(sc, obstacle_xy=cxy)
+        left, right, vis = render_pair(rig, sc, seed=500 + len(truth))
+        if (~vis).sum() > 1:
+            continue
+        name = f"{len(truth):06d}.png"
+        cv2.imwrite(str(root / "left" / name), left)
+        cv2.imwrite(str(root / "right" / name), right)
+        truth.append(rig.bench_to_left(sc.markers))
+    return np.array(truth)
 
 
 def ensure_frames(cache: Path, pairs: int, hard: int) -> None:
@@ -61,6 +91,11 @@ def ensure_frames(cache: Path, pairs: int, hard: int) -> None:
             np.save(
                 d / "truth.npy", write_recording(d, rig, angles, hard=case, seed0=1000 * (j + 1))
             )
+        if case == "noise" and hard:
+            d2 = cache / f"obstacle{hard}"
+            if not (d2 / "truth.npy").is_file():
+                print(f"rendering {hard} obstacle pairs into {d2} (once) ...", file=sys.stderr)
+                np.save(d2 / "truth.npy", write_obstacle_recording(d2, rig, hard))
         if case == "glare" and hard:
             d1 = cache / f"glarelong{hard}"
             if not (d1 / "truth.npy").is_file():
@@ -296,7 +331,7 @@ def main() -> None:
     tmp = Path(tempfile.mkdtemp())
     print(accuracy(frames, calib_path, tmp, "clean"))
     if args.hard:
-        for case in ("glare", "hidden", "distractor", "noise", "glarelong"):
+        for case in ("glare", "hidden", "distractor", "noise", "obstacle", "glarelong"):
             print(accuracy(cache / f"{case}{args.hard}", calib_path, tmp, case))
 
 
