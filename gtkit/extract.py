@@ -17,6 +17,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import hashlib
+import heapq
 import json
 import math
 import os
@@ -609,30 +610,50 @@ def _write_part(path: Path, table: Any) -> None:
         pq.write_table(table, tmp, compression="zstd")
 
 
-def _worth_looking(frames_tables: list[Any], limit: int = 5) -> list[tuple[str, str]]:
-    import pyarrow as pa
+class _FrameTally:
+    """Frame counts by status and reason, and the frames worth a look, gathered chunk by chunk
+    from the frame tables so that memory stays flat in the number of frames."""
 
-    if not frames_tables:
-        return []
-    t = pa.concat_tables(frames_tables)
-    frame = t.column("frame").to_pylist()
-    status = t.column("status").to_pylist()
-    reason = t.column("reason").to_pylist()
-    nout = t.column("n_outliers").to_numpy()
-    err = t.column("max_reproj_err").to_numpy(zero_copy_only=False)
-    out: list[tuple[str, str]] = []
-    rej = [i for i, s in enumerate(status) if s == "rejected"]
-    out += [(frame[i], f"rejected: {reason[i]}") for i in rej[:limit]]
-    if len(rej) > limit:
-        out.append(("...", f"{len(rej) - limit} more rejected frames"))
-    sub = [i for i, s in enumerate(status) if s == "substituted"]
-    out += [(frame[i], f"substituted ({nout[i]} outlier)") for i in sub[:limit]]
-    if len(sub) > limit:
-        out.append(("...", f"{len(sub) - limit} more substituted frames"))
-    finite = np.flatnonzero(np.isfinite(err))
-    for i in finite[np.argsort(-err[finite], kind="stable")][:3]:
-        out.append((frame[i], f"max reprojection error {err[i]:.3f} px"))
-    return out
+    def __init__(self, limit: int = 5, top: int = 3) -> None:
+        self.limit, self.top = limit, top
+        self.status: Counter[str] = Counter()
+        self.reasons: Counter[str] = Counter()
+        self.rejected: list[tuple[str, str]] = []
+        self.substituted: list[tuple[str, str]] = []
+        self.worst: list[tuple[float, int, str]] = []  # (-max reprojection error, order, frame)
+        self.seen = 0
+
+    def add(self, ft: Any) -> None:
+        """Count one chunk's frame table (columns frame, status, reason, n_outliers,
+        max_reproj_err)."""
+        frame = ft.column("frame").to_pylist()
+        status = ft.column("status").to_pylist()
+        reason = ft.column("reason").to_pylist()
+        nout = ft.column("n_outliers").to_numpy()
+        err = ft.column("max_reproj_err").to_numpy(zero_copy_only=False)
+        self.status.update(status)
+        self.reasons.update(r for r in reason if r)
+        for i, st in enumerate(status):
+            if st == "rejected" and len(self.rejected) < self.limit:
+                self.rejected.append((frame[i], f"rejected: {reason[i]}"))
+            elif st == "substituted" and len(self.substituted) < self.limit:
+                self.substituted.append((frame[i], f"substituted ({nout[i]} outlier)"))
+        cand = [(-float(e), self.seen + i, frame[i]) for i, e in enumerate(err) if np.isfinite(e)]
+        self.worst = heapq.nsmallest(self.top, self.worst + cand)
+        self.seen += len(frame)
+
+    def worth_looking(self) -> list[tuple[str, str]]:
+        """``(frame, why)``: the first rejected and substituted frames (with how many more),
+        then the highest reprojection errors."""
+        out = list(self.rejected)
+        if self.status["rejected"] > self.limit:
+            out.append(("...", f"{self.status['rejected'] - self.limit} more rejected frames"))
+        out += self.substituted
+        if self.status["substituted"] > self.limit:
+            n = self.status["substituted"] - self.limit
+            out.append(("...", f"{n} more substituted frames"))
+        out += [(f, f"max reprojection error {-e:.3f} px") for e, _, f in self.worst]
+        return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -791,7 +812,7 @@ def extract(
             {k: list(v) for k, v in anchors.items()}, sort_keys=True
         ).encode(),
     }
-    frames_tables = []
+    tally = _FrameTally()
     with atomic_path(out_path) as tmp_m, atomic_path(frames_out) as tmp_f:
         mw = pq.ParquetWriter(tmp_m, markers_schema().with_metadata(meta), compression="zstd")
         fw = pq.ParquetWriter(tmp_f, frames_schema().with_metadata(meta), compression="zstd")
@@ -801,19 +822,13 @@ def extract(
                 mw.write_table(pq.read_table(mpath).replace_schema_metadata(meta))
                 ft = pq.read_table(fpath).replace_schema_metadata(meta)
                 fw.write_table(ft)
-                frames_tables.append(
-                    ft.select(["frame", "status", "reason", "n_outliers", "max_reproj_err"])
-                )
+                tally.add(ft)
         finally:
             mw.close()
             fw.close()
     shutil.rmtree(work, ignore_errors=True)
 
-    status = Counter()
-    reasons: Counter[str] = Counter()
-    for ft in frames_tables:
-        status.update(ft.column("status").to_pylist())
-        reasons.update(r for r in ft.column("reason").to_pylist() if r)
+    status, reasons = tally.status, tally.reasons
     elapsed = time.perf_counter() - t0
     return ExtractSummary(
         markers_path=out_path,
@@ -830,7 +845,7 @@ def extract(
         anchors=anchors,
         anchor_source=anchor_source,
         anchor_ambiguous=ambiguous,
-        worth_looking=_worth_looking(frames_tables),
+        worth_looking=tally.worth_looking(),
     )
 
 
