@@ -350,7 +350,7 @@ def _natural_key(name: str) -> tuple[Any, ...]:
 
 def _list_side(folder: Path) -> dict[str, str]:
     # Plain strings from scandir, not Path objects: a 100 k-frame listing stays a few MiB
-    # (Path objects cost ~1.7 KiB per frame pair, the only memory that grew with the run).
+    # (Path objects cost ~1.7 KiB per frame pair).
     out: dict[str, str] = {}
     with os.scandir(folder) as it:
         for e in it:
