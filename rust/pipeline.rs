@@ -274,6 +274,32 @@ fn failure(side_missing: Reason, f: ReadFailure) -> FrameResult {
     }
 }
 
+/// The shared frame path: a missing image is a rejection; otherwise both are loaded (left
+/// first) and processed. A load failure carries its own message.
+fn process_loaded<'a, 'b>(
+    left: Option<impl FnOnce() -> std::result::Result<RgbImage<'a>, ReadFailure>>,
+    right: Option<impl FnOnce() -> std::result::Result<RgbImage<'b>, ReadFailure>>,
+    rig: &StereoRig,
+    anchors: &Anchors,
+    p: &Params,
+) -> FrameResult {
+    let Some(load_left) = left else {
+        return FrameResult::rejected(Reason::MissingLeftImage, String::new());
+    };
+    let Some(load_right) = right else {
+        return FrameResult::rejected(Reason::MissingRightImage, String::new());
+    };
+    let l = match load_left() {
+        Ok(i) => i,
+        Err(f) => return failure(Reason::None, f),
+    };
+    let r = match load_right() {
+        Ok(i) => i,
+        Err(f) => return failure(Reason::None, f),
+    };
+    process_images(&l, &r, rig, anchors, p)
+}
+
 /// Process one pair given as encoded bytes (`None` = that image is missing).
 pub fn process_bytes(
     left: Option<&[u8]>,
@@ -282,21 +308,13 @@ pub fn process_bytes(
     anchors: &Anchors,
     p: &Params,
 ) -> FrameResult {
-    let Some(lb) = left else {
-        return FrameResult::rejected(Reason::MissingLeftImage, String::new());
-    };
-    let Some(rb) = right else {
-        return FrameResult::rejected(Reason::MissingRightImage, String::new());
-    };
-    let l = match decode(lb) {
-        Ok(i) => i,
-        Err(f) => return failure(Reason::None, prefix(f, "left")),
-    };
-    let r = match decode(rb) {
-        Ok(i) => i,
-        Err(f) => return failure(Reason::None, prefix(f, "right")),
-    };
-    process_images(&l, &r, rig, anchors, p)
+    process_loaded(
+        left.map(|b| move || decode(b).map_err(|f| prefix(f, "left"))),
+        right.map(|b| move || decode(b).map_err(|f| prefix(f, "right"))),
+        rig,
+        anchors,
+        p,
+    )
 }
 
 fn prefix(f: ReadFailure, what: &str) -> ReadFailure {
@@ -313,6 +331,14 @@ fn with_path(f: ReadFailure, path: &Path) -> ReadFailure {
     }
 }
 
+/// A deferred read of `path` into `buffer`; the image borrows the buffer.
+fn read_into<'a>(
+    buffer: &'a mut FrameBuffer,
+    path: &'a Path,
+) -> impl FnOnce() -> std::result::Result<RgbImage<'a>, ReadFailure> + 'a {
+    move || buffer.read(path).map_err(|f| with_path(f, path))
+}
+
 /// Process one pair given as paths (`None` = that image is missing), decoding into `buffers`
 /// (left, right), which are reused from pair to pair on one thread.
 pub fn process_paths(
@@ -323,22 +349,14 @@ pub fn process_paths(
     anchors: &Anchors,
     p: &Params,
 ) -> FrameResult {
-    let Some(lp) = left else {
-        return FrameResult::rejected(Reason::MissingLeftImage, String::new());
-    };
-    let Some(rp) = right else {
-        return FrameResult::rejected(Reason::MissingRightImage, String::new());
-    };
     let [lb, rb] = buffers;
-    let l = match lb.read(lp) {
-        Ok(i) => i,
-        Err(f) => return failure(Reason::None, with_path(f, lp)),
-    };
-    let r = match rb.read(rp) {
-        Ok(i) => i,
-        Err(f) => return failure(Reason::None, with_path(f, rp)),
-    };
-    process_images(&l, &r, rig, anchors, p)
+    process_loaded(
+        left.map(|lp| read_into(lb, lp)),
+        right.map(|rp| read_into(rb, rp)),
+        rig,
+        anchors,
+        p,
+    )
 }
 
 /// A rayon pool of exactly `threads` workers (0 = one per core), private to this call.
