@@ -248,6 +248,7 @@ class ExtractSummary:
         anchor_ambiguous: the estimated base could not be told from the tip (no motion).
         worth_looking: ``(frame, why)`` frames to inspect: rejected, substituted, highest
             reprojection error.
+        calib_path: the calibration used (a path; ``<StereoCalib>`` when given as an object).
     """
 
     markers_path: Path
@@ -265,6 +266,7 @@ class ExtractSummary:
     anchor_source: str
     anchor_ambiguous: bool
     worth_looking: list[tuple[str, str]] = field(default_factory=list)
+    calib_path: str = ""
 
     def format(self) -> str:
         """Human-readable multi-line summary."""
@@ -424,7 +426,68 @@ def _calib_dict(calib: StereoCalib) -> dict[str, Any]:
     }
 
 
-def _resolve_calib(calib: StereoCalib | str | os.PathLike[str]) -> tuple[StereoCalib, str]:
+def calibration_candidates(frames_dir: str | os.PathLike[str]) -> list[Path]:
+    """Where :func:`find_calibration` looks for ``stereo.yaml``, in order (duplicates removed).
+
+    1. ``./stereo.yaml``: where ``gtkit calibrate`` writes by default;
+    2. ``FRAMES/../stereo.yaml``: beside the run (``REC/<run>/stereo.yaml``);
+    3. ``FRAMES/../../stereo.yaml``: the recording folder (``gtkit calibrate calib/`` run there);
+    4. ``FRAMES/../../calib/stereo.yaml``: the recording's ``calib/`` folder;
+    5. ``FRAMES/../../results/calib/stereo.yaml``: ``gtkit run . --out results`` run in it;
+    6. ``./results/calib/stereo.yaml``: ``gtkit run REC`` (default ``--out results``) run here.
+
+    Paths are spelled from the current directory and ``frames_dir`` as given (``..`` folded,
+    symlinks not resolved), so an error message reads like the command line. A simulator's
+    ``truth/stereo.yaml`` is never used: it is the answer, not a measurement.
+    """
+    frames = os.fspath(frames_dir)
+    spelled = [
+        os.path.join(".", "stereo.yaml"),
+        os.path.join(frames, "..", "stereo.yaml"),
+        os.path.join(frames, "..", "..", "stereo.yaml"),
+        os.path.join(frames, "..", "..", "calib", "stereo.yaml"),
+        os.path.join(frames, "..", "..", "results", "calib", "stereo.yaml"),
+        os.path.join(".", "results", "calib", "stereo.yaml"),
+    ]
+    out: list[Path] = []
+    seen: set[str] = set()
+    for c in spelled:
+        key = os.path.abspath(c)
+        if key in seen:
+            continue
+        seen.add(key)
+        out.append(Path(os.path.normpath(c)))
+    return out
+
+
+def _spell(path: Path) -> str:
+    s = str(path)
+    return s if os.path.isabs(s) or s.startswith("..") else os.path.join(".", s)
+
+
+def find_calibration(frames_dir: str | os.PathLike[str]) -> Path:
+    """The ``stereo.yaml`` for ``frames_dir`` when none is given: the first of
+    :func:`calibration_candidates` that exists.
+
+    Raises:
+        InputError: none exists; the one-line message lists every place looked at.
+    """
+    cands = calibration_candidates(frames_dir)
+    for c in cands:
+        if c.is_file():
+            return c
+    looked = ", ".join(_spell(c) for c in cands)
+    raise InputError(
+        f"{frames_dir}: no calibration given and no stereo.yaml found (looked at, in order: "
+        f"{looked}); run `gtkit calibrate DIR --square MM` or pass --calib FILE"
+    )
+
+
+def _resolve_calib(
+    calib: StereoCalib | str | os.PathLike[str] | None, frames_dir: str | os.PathLike[str] = "."
+) -> tuple[StereoCalib, str]:
+    if calib is None:
+        calib = find_calibration(frames_dir)
     if isinstance(calib, StereoCalib):
         return calib, "<StereoCalib>"
     return load_stereo(calib), str(calib)
@@ -694,7 +757,7 @@ def extract(
     frames_dir: str | os.PathLike[str],
     out: str | os.PathLike[str],
     *,
-    calib: StereoCalib | str | os.PathLike[str],
+    calib: StereoCalib | str | os.PathLike[str] | None = None,
     params: ExtractParams | dict[str, Any] | str | os.PathLike[str] | None = None,
     num_threads: int | None = None,
     resume: bool = True,
@@ -707,7 +770,9 @@ def extract(
             optionally ``timestamps.csv`` (``frame,t``, s).
         out: ``markers.parquet`` path; the frame table goes beside it
             (:func:`frames_path_for`).
-        calib: a :class:`~gtkit.camera.StereoCalib` or a ``stereo.yaml`` path.
+        calib: a :class:`~gtkit.camera.StereoCalib` or a ``stereo.yaml`` path; None looks for
+            one (:func:`find_calibration`: ``./stereo.yaml``, then the recording's own); the
+            file used is ``summary.calib_path``.
         params: :class:`ExtractParams`, a dict of overrides, or a TOML/YAML file.
         num_threads: worker threads of the Rust core (default: the usable CPU cores).
         resume: reuse the part files of an interrupted run whose inputs and parameters match.
@@ -727,7 +792,7 @@ def extract(
     t0 = time.perf_counter()
     p = _params(params)
     threads = _threads(num_threads)
-    cal, cal_name = _resolve_calib(calib)
+    cal, cal_name = _resolve_calib(calib, frames_dir)
     calib_d = _calib_dict(cal)
     root = Path(frames_dir)
     pairs = list_pairs(root)
@@ -846,6 +911,7 @@ def extract(
         anchor_source=anchor_source,
         anchor_ambiguous=ambiguous,
         worth_looking=tally.worth_looking(),
+        calib_path=cal_name,
     )
 
 

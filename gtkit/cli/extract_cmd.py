@@ -19,7 +19,12 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="folder with left/ and right/ (and optional timestamps.csv)",
     )
     p.add_argument(
-        "--calib", required=True, help="stereo.yaml (OpenCV FileStorage) from gtkit calibrate"
+        "--calib",
+        default=None,
+        help="stereo.yaml (OpenCV FileStorage) from gtkit calibrate; default: the first of "
+        "./stereo.yaml, FRAMES/../stereo.yaml, FRAMES/../../stereo.yaml, "
+        "FRAMES/../../calib/stereo.yaml, FRAMES/../../results/calib/stereo.yaml, "
+        "./results/calib/stereo.yaml",
     )
     p.add_argument(
         "--out", default="markers.parquet", help="output markers table (default: %(default)s)"
@@ -41,15 +46,19 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from gtkit.extract import ExtractParams, extract
+    from gtkit.extract import ExtractParams, extract, find_calibration
 
     params = ExtractParams.from_file(args.params) if args.params else ExtractParams()
     if args.markers is not None:
         params = dataclasses.replace(params, n_markers=args.markers)
+    calib = args.calib
+    if calib is None:
+        calib = find_calibration(args.frames)
+        print(f"calibration: {calib} (found; --calib not given)", flush=True)
     summary = extract(
         args.frames,
         args.out,
-        calib=args.calib,
+        calib=calib,
         params=params,
         num_threads=args.threads,
         resume=not args.no_resume,
