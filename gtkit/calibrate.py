@@ -419,6 +419,7 @@ class CalibrationResult:
         yaml_path: where the YAML was written (None if ``out`` was None).
         report_files: report files written (markdown and PNGs).
         timings_s: seconds spent per stage (``detect``, ``calibrate``, ``report``).
+        board_estimate: how the board size was detected (None when given or from board.json).
     """
 
     calib: StereoCalib
@@ -434,6 +435,7 @@ class CalibrationResult:
     yaml_path: Path | None = None
     report_files: list[Path] = field(default_factory=list)
     timings_s: dict[str, float] = field(default_factory=dict)
+    board_estimate: BoardSizeEstimate | None = None
 
     @property
     def used(self) -> list[ViewResult]:
@@ -782,6 +784,309 @@ def _detect_one(
 
 
 # --------------------------------------------------------------------------------------------
+# Board size detection (no --board, no board.json)
+# --------------------------------------------------------------------------------------------
+
+_RING_SAMPLES = 32
+_RING_RADII = (0.2, 0.3)  # x the local corner spacing: inside the four squares, clear of edges
+
+
+def _ring_harmonics(gray: np.ndarray, pts: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+    """``(n, 2)``: odd and second-harmonic amplitudes of the intensity on rings around points.
+
+    An inner chessboard corner (an X-junction) is point-symmetric: the ring profile repeats
+    every 180°, so its odd harmonics vanish whatever the perspective, and its second harmonic
+    carries the full square contrast. The corner of a square against the board's white margin
+    (an L-junction, which a grower such as ``findChessboardCornersSB`` with ``CALIB_CB_LARGER``
+    takes for one more row) has odd harmonics ~1.4x its second, which is half the contrast.
+
+    Args:
+        gray: ``(H, W)`` float32 image.
+        pts: ``(n, 2)`` px; spacing: ``(n,)`` px, the corner spacing there (sets the radii).
+    """
+    import cv2
+
+    th = 2.0 * np.pi * np.arange(_RING_SAMPLES) / _RING_SAMPLES
+    prof = np.zeros((len(pts), _RING_SAMPLES), np.float32)
+    for f in _RING_RADII:
+        r = f * spacing[:, None]
+        mx = (pts[:, :1] + r * np.cos(th)).astype(np.float32)
+        my = (pts[:, 1:2] + r * np.sin(th)).astype(np.float32)
+        prof += cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+    spec = np.abs(np.fft.rfft(prof, axis=1)) * (2.0 / _RING_SAMPLES)
+    odd = np.hypot(spec[:, 1], spec[:, 3])
+    return np.c_[odd, spec[:, 2]]
+
+
+def _x_junctions(gray: np.ndarray, pts: np.ndarray, spacing: np.ndarray, ref: float) -> np.ndarray:
+    # Point-symmetric (odd < half the 2nd harmonic) and with at least half the contrast of the
+    # board's own corners (ref): an L-junction fails the first, plain margin or table the second.
+    h = _ring_harmonics(gray, pts, spacing)
+    return (h[:, 0] < 0.5 * h[:, 1]) & (h[:, 1] > 0.5 * ref)
+
+
+def _grid_spacing(grid: np.ndarray) -> np.ndarray:
+    """``(R, C)`` px: mean distance of each corner to its grid neighbours."""
+    dx = np.linalg.norm(np.diff(grid, axis=1), axis=2)
+    dy = np.linalg.norm(np.diff(grid, axis=0), axis=2)
+    s = np.zeros(grid.shape[:2])
+    n = np.zeros(grid.shape[:2])
+    s[:, :-1] += dx
+    s[:, 1:] += dx
+    s[:-1] += dy
+    s[1:] += dy
+    n[:, :-1] += 1
+    n[:, 1:] += 1
+    n[:-1] += 1
+    n[1:] += 1
+    return s / n
+
+
+def _next_row(grid: np.ndarray) -> np.ndarray:
+    """``(C, 2)`` px: the row after the last one, from a homography of the last three rows
+    (local, so lens distortion over the whole board does not bend the prediction)."""
+    import cv2
+
+    rows, cols, _ = grid.shape
+    k = min(3, rows)
+    jj, ii = np.meshgrid(
+        np.arange(cols, dtype=np.float64), np.arange(rows - k, rows, dtype=np.float64)
+    )
+    src = np.c_[jj.ravel(), ii.ravel()]
+    H, _ = cv2.findHomography(src, grid[rows - k :].reshape(-1, 2), 0)
+    new = np.c_[np.arange(cols, dtype=np.float64), np.full(cols, float(rows)), np.ones(cols)]
+    p = new @ H.T
+    return p[:, :2] / p[:, 2:]
+
+
+# The four sides of a grid as rotations that bring each to the bottom: (to_bottom, back).
+_SIDES = {
+    "bottom": (lambda g: g, lambda g: g),
+    "top": (lambda g: g[::-1], lambda g: g[::-1]),
+    "right": (lambda g: np.swapaxes(g, 0, 1), lambda g: np.swapaxes(g, 0, 1)),
+    "left": (lambda g: np.swapaxes(g, 0, 1)[::-1], lambda g: np.swapaxes(g[::-1], 0, 1)),
+}
+
+
+def measure_board(gray: np.ndarray, max_side: int = 1280) -> tuple[tuple[int, int] | None, str]:
+    """The inner-corner count of the one chessboard in a view, from the corner structure.
+
+    ``findChessboardCornersSB`` with ``CALIB_CB_LARGER`` grows a grid of corners from a 4x4
+    seed (on a copy downscaled to at most ``max_side`` px, else at full size); it may stop
+    short or take the squares' outer corners against the white margin for one more row. The
+    grid is then corrected side by side: a border line whose points are mostly not
+    X-junctions (:func:`_ring_harmonics`) is dropped, and the line beyond a side, predicted
+    by a local homography, is added while nearly all its points are X-junctions. A line that
+    would leave the image means the board may be cut: the view is not measured.
+
+    Args:
+        gray: ``(H, W)`` uint8.
+    Returns:
+        ``((cols, rows) with cols >= rows, "")``, or ``(None, why)``.
+    """
+    import cv2
+
+    h, w = gray.shape[:2]
+    scale = min(1.0, max_side / max(h, w))
+    flags = cv2.CALIB_CB_LARGER | cv2.CALIB_CB_NORMALIZE_IMAGE
+    found = False
+    for s in dict.fromkeys((scale, 1.0)):
+        img = gray if s == 1.0 else cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
+        found, corners, meta = cv2.findChessboardCornersSBWithMeta(img, (4, 4), flags)
+        if found and meta is not None and corners is not None:
+            break
+    if not found:
+        return None, "no chessboard found"
+    rows, cols = meta.shape[:2]
+    grid = corners.reshape(rows, cols, 2).astype(np.float64)
+    g32 = img.astype(np.float32)
+    ih, iw = img.shape[:2]
+    h0 = _ring_harmonics(g32, grid.reshape(-1, 2), _grid_spacing(grid).ravel())
+    sym = h0[:, 0] < 0.5 * h0[:, 1]
+    if sym.sum() < 4:
+        return None, "no chessboard corners found"
+    ref = float(np.median(h0[sym, 1]))
+
+    def is_x(line: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+        return _x_junctions(g32, line, spacing, ref)
+
+    # Drop border lines of the grown grid that are not inner corners (hysteresis: < 50 % X).
+    for _ in range(rows + cols):
+        dropped = False
+        for to_b, back in _SIDES.values():
+            g = to_b(grid)
+            if g.shape[0] > 3 and g.shape[1] >= 3:
+                sp = _grid_spacing(g)[-1]
+                if is_x(g[-1], sp).mean() < 0.5:
+                    grid = back(g[:-1])
+                    dropped = True
+        if not dropped:
+            break
+    if min(grid.shape[:2]) < 3:
+        return None, "chessboard too small to measure"
+    # Grow while the next line is inner corners (>= 80 % X), stop at the margin.
+    for _ in range(64):
+        grown = False
+        for side, (to_b, back) in _SIDES.items():
+            g = to_b(grid)
+            nxt = _next_row(g)
+            sp = np.linalg.norm(nxt - g[-1], axis=1)
+            pad = max(_RING_RADII) * sp + 2.0
+            inside = (
+                (nxt[:, 0] - pad >= 0)
+                & (nxt[:, 1] - pad >= 0)
+                & (nxt[:, 0] + pad <= iw - 1)
+                & (nxt[:, 1] + pad <= ih - 1)
+            )
+            ok = is_x(nxt, sp)
+            if not inside.all():
+                if ok[inside].mean() >= 0.5 if inside.any() else False:
+                    return None, f"chessboard cut by the image border ({side})"
+                continue
+            if ok.mean() >= 0.8:
+                grid = back(np.concatenate([g, nxt[None]], axis=0))
+                grown = True
+        if not grown:
+            break
+    r, c = grid.shape[:2]
+    return (max(r, c), min(r, c)), ""
+
+
+def _contained(small: tuple[int, int], big: tuple[int, int]) -> bool:
+    return small[0] <= big[0] and small[1] <= big[1]
+
+
+@dataclass
+class BoardSizeEstimate:
+    """The chessboard size found in the calibration images (:func:`detect_board_size`).
+
+    Attributes:
+        board: the board, ``cols >= rows`` inner corners, with the given square size (mm).
+        views_agreeing: probed views that measured exactly this size.
+        views_partial: probed views that measured a part of it (a smaller grid: the growth
+            stopped early); they do not contradict it.
+        views_measured: probed views with any measurement.
+        pairs_probed: pairs probed (an even spread of at most ``probe`` pairs).
+        views: probed view (``left/001.png``) -> its ``(cols, rows)``, or why there is none.
+        pairs_confirmed: set by :func:`calibrate`: pairs in which the corner detector then
+            found this board in both views (None before).
+    """
+
+    board: ChessboardSpec
+    views_agreeing: int
+    views_partial: int
+    views_measured: int
+    pairs_probed: int
+    views: dict[str, tuple[int, int] | str]
+    pairs_confirmed: int | None = None
+
+    def format(self) -> str:
+        b = self.board
+        text = (
+            f"chessboard {b.cols}x{b.rows} inner corners detected ({b.square_mm:g} mm squares, "
+            f"given): {self.views_agreeing} of {self.views_measured} measured views in "
+            f"{self.pairs_probed} probed pairs agree"
+        )
+        if self.views_partial:
+            text += f", {self.views_partial} saw part of it"
+        if self.pairs_confirmed is not None:
+            text += f"; found in both views of {self.pairs_confirmed} pairs"
+        return text
+
+
+def detect_board_size(
+    directory: str | os.PathLike[str],
+    square_mm: float,
+    *,
+    probe: int = 12,
+    threads: int | None = None,
+) -> BoardSizeEstimate:
+    """Find a plain chessboard's inner-corner count from the images themselves, as MATLAB's
+    Stereo Camera Calibrator does, so only the square size has to be given.
+
+    Each view of an even spread of at most ``probe`` pairs is measured (:func:`measure_board`).
+    The size measured most often wins. A view measuring a grid that fits inside it saw part of
+    the board and does not count against it; views measuring a grid that does not fit (larger
+    along a side) contradict it, and more than a fifth of them (or a tie) is refused. Sizes are
+    unordered: a 9x6 board turned by 90° in a view is still 9x6.
+
+    Args:
+        directory: the calibration folder (``left/``, ``right/``).
+        square_mm: side of one square, mm (the images cannot tell the scale).
+    Returns:
+        The :class:`BoardSizeEstimate`.
+    Raises:
+        CalibrationError: no view measured, or the views disagree (the message lists the
+            sizes and views, and asks for ``--board COLSxROWS``).
+    """
+    import cv2
+    from collections import Counter
+
+    root = Path(directory)
+    ChessboardSpec(3, 3, square_mm)  # a bad square size fails before any image is read
+    pairs, _ = pair_images(root)
+    if not pairs:
+        raise InputError(f"{root}: no image pairs to detect the board size from")
+    n = max(1, min(int(probe), len(pairs)))
+    idx = np.unique(np.round(np.linspace(0, len(pairs) - 1, n)).astype(int))
+    picks = [pairs[i] for i in idx]
+    views = [
+        (f"{side}/{p.name}", p) for _, lp, rp in picks for side, p in (("left", lp), ("right", rp))
+    ]
+
+    def one(path: Path) -> tuple[tuple[int, int] | None, str]:
+        gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if gray is None or gray.size == 0:
+            return None, "unreadable image"
+        return measure_board(gray)
+
+    old = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with ThreadPoolExecutor(max_workers=threads or os.cpu_count() or 1) as pool:
+            measured = list(pool.map(one, [p for _, p in views]))
+    finally:
+        cv2.setNumThreads(old)
+    per_view: dict[str, tuple[int, int] | str] = {
+        name: (size if size is not None else why)
+        for (name, _), (size, why) in zip(views, measured, strict=True)
+    }
+    sizes = [v for v in per_view.values() if isinstance(v, tuple)]
+    if not sizes:
+        why = sorted({v for v in per_view.values() if isinstance(v, str)})
+        raise CalibrationError(
+            f"{root}: could not measure the chessboard in any of {len(views)} probed views "
+            f"({'; '.join(why)}); give its inner corners with --board COLSxROWS"
+        )
+    # Most views first, then the larger grid (deterministic on ties of count and area).
+    tally = sorted(Counter(sizes).items(), key=lambda kv: (-kv[1], -kv[0][0] * kv[0][1], kv[0]))
+    best, votes = tally[0]
+    against = {sz: k for sz, k in tally[1:] if not _contained(sz, best)}
+    tie = any(k == votes for k in against.values())
+    if tie or sum(against.values()) > len(sizes) // 5:
+        parts = []
+        for size, k in tally:
+            names = [nm for nm, v in per_view.items() if v == size]
+            parts.append(
+                f"{size[0]}x{size[1]} in {k} ({', '.join(names[:3])}{', ...' if k > 3 else ''})"
+            )
+        raise CalibrationError(
+            f"{root}: the views disagree on the chessboard's inner-corner count: "
+            f"{'; '.join(parts)} of {len(sizes)} measured views; give it with --board COLSxROWS "
+            "(and check that every image shows the same, whole board)"
+        )
+    partial = sum(k for sz, k in tally[1:] if _contained(sz, best))
+    return BoardSizeEstimate(
+        board=ChessboardSpec(best[0], best[1], square_mm),
+        views_agreeing=votes,
+        views_partial=partial,
+        views_measured=len(sizes),
+        pairs_probed=len(picks),
+        views=per_view,
+    )
+
+
+# --------------------------------------------------------------------------------------------
 # Robust rejection
 # --------------------------------------------------------------------------------------------
 
@@ -899,6 +1204,7 @@ def calibrate(
     directory: str | os.PathLike[str],
     *,
     board: Any = None,
+    square_mm: float | None = None,
     out: str | os.PathLike[str] | None = None,
     options: CalibrateOptions | Mapping[str, Any] | None = None,
 ) -> CalibrationResult:
@@ -906,15 +1212,21 @@ def calibrate(
 
     Args:
         directory: folder with ``left/`` and ``right/`` images (PNG/JPEG, colour or grayscale).
-        board: the board (see :func:`as_board`); None reads ``directory/board.json``.
+        board: the board (see :func:`as_board`); None reads ``directory/board.json``, and
+            without one detects a plain chessboard's inner-corner count from the images
+            (:func:`detect_board_size`; ``result.board_estimate`` says what agreed).
+        square_mm: side of one square, mm: needed when the board is detected (the images
+            cannot tell the scale); with a ``board.json`` it overrides the file's.
         out: path of the ``stereo.yaml`` to write (the report goes beside it), or None to only
             return the result.
         options: :class:`CalibrateOptions` or a dict of overrides.
     Returns:
         The :class:`CalibrationResult`.
     Raises:
-        InputError: missing folders, no images, mixed image sizes (the message names the files).
-        CalibrationError: fewer usable pairs than ``options.min_pairs``, or OpenCV fails.
+        InputError: missing folders, no images, mixed image sizes (the message names the files),
+            no board, no board.json and no square size.
+        CalibrationError: fewer usable pairs than ``options.min_pairs``, OpenCV fails, or the
+            views disagree on the detected board size.
     """
     import cv2
 
@@ -924,16 +1236,35 @@ def calibrate(
         if isinstance(options, CalibrateOptions)
         else CalibrateOptions.from_dict(options or {})
     )
-    if board is None:
-        if not (root / "board.json").is_file():
-            raise InputError(
-                f"{root}: no board given and no board.json in the folder (use --board COLSxROWS --square MM)"
-            )
+    estimate: BoardSizeEstimate | None = None
+    if board is None and (root / "board.json").is_file():
         spec = read_board_json(root / "board.json")
+        if square_mm is not None:
+            spec = replace(spec, square_mm=float(square_mm))
+        source = "board.json"
+    elif board is None:
+        if square_mm is None:
+            raise InputError(
+                f"{root}: no board given and no board.json in the folder: the square size is "
+                "required, it sets the scale (use --square MM; the inner-corner count is then "
+                "detected from the images, or give it with --board COLSxROWS)"
+            )
+        if not root.is_dir():
+            raise InputError(f"{root}: calibration folder not found")
+        t_size = time.perf_counter()
+        estimate = detect_board_size(root, float(square_mm), threads=opts.threads)
+        board_size_s = time.perf_counter() - t_size
+        spec = estimate.board
+        source = "detected"
     else:
         spec = as_board(board)
+        if square_mm is not None and float(square_mm) != spec.square_mm:
+            raise ConfigError(
+                f"square size given twice: {square_mm:g} mm and {spec.square_mm:g} mm in the board"
+            )
+        source = "given"
 
-    timings: dict[str, float] = {}
+    timings: dict[str, float] = {} if estimate is None else {"board_size": board_size_s}
     t0 = time.perf_counter()
     pairs, skipped = pair_images(root)
     old_threads = cv2.getNumThreads()
@@ -947,11 +1278,17 @@ def calibrate(
         t1 = time.perf_counter()
         size, work, more_skipped = _collect(pairs, detections, spec, opts, root)
         skipped = sorted(skipped + more_skipped, key=lambda s: _sort_key(s.name))
+        if estimate is not None:
+            estimate.pairs_confirmed = len(work)
         result = _solve(work, size, spec, opts, root, skipped)
         timings["calibrate"] = time.perf_counter() - t1
     finally:
         cv2.setNumThreads(old_threads)
     result.timings_s = timings
+    result.board_estimate = estimate
+    result.calib.extras["board_source"] = (
+        f"detected: {estimate.format()}" if estimate is not None else source
+    )
     if out is not None:
         _write(result, Path(out))
     return result

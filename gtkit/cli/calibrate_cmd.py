@@ -20,9 +20,14 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--board",
         metavar="COLSxROWS",
         help="chessboard inner corners, e.g. 9x6 (with --charuco: squares, e.g. 7x5); "
-        "default: DIR/board.json",
+        "default: DIR/board.json, else detected from the images (needs --square)",
     )
-    p.add_argument("--square", type=float, metavar="MM", help="square side, mm")
+    p.add_argument(
+        "--square",
+        type=float,
+        metavar="MM",
+        help="square side, mm (required without board.json: it sets the scale)",
+    )
     p.add_argument(
         "--charuco",
         metavar="DICT",
@@ -58,10 +63,16 @@ def _parse_board(args: argparse.Namespace):  # -> BoardLike
     from gtkit.calibrate import CharucoSpec, ChessboardSpec
     from gtkit.errors import ConfigError
 
-    if args.board is None and args.square is None and args.charuco is None:
-        return None  # calibrate() reads DIR/board.json
-    if args.board is None or args.square is None:
-        raise ConfigError("--board COLSxROWS and --square MM go together")
+    if args.board is None and args.charuco is None:
+        return None  # calibrate(): DIR/board.json, else the size detected (needs --square)
+    if args.board is None:
+        raise ConfigError(
+            "--charuco needs --board SQUARESxSQUARES (ChArUco sizes are not detected)"
+        )
+    if args.square is None:
+        raise ConfigError(
+            "--board needs --square MM: the square size is required, it sets the scale (mm)"
+        )
     try:
         a, b = (int(x) for x in args.board.lower().split("x"))
     except ValueError:
@@ -96,8 +107,17 @@ def run(args: argparse.Namespace) -> int:
     if args.quiet:
         overrides["progress"] = False
     opts = replace(opts, **overrides)
-    result = calibrate(args.dir, board=_parse_board(args), out=args.out, options=opts)
+    board = _parse_board(args)
+    result = calibrate(
+        args.dir,
+        board=board,
+        square_mm=args.square if board is None else None,
+        out=args.out,
+        options=opts,
+    )
     c = result.calib
+    if result.board_estimate is not None:
+        print(result.board_estimate.format())
     print(
         f"{len(result.used)} pairs used, {len(result.rejected)} rejected, {len(result.skipped)} skipped; "
         f"RMS left {result.rms_left:.3f} px, right {result.rms_right:.3f} px, "
