@@ -1019,8 +1019,9 @@ def detect_board_size(
         CalibrationError: no view measured, or the views disagree (the message lists the
             sizes and views, and asks for ``--board COLSxROWS``).
     """
-    import cv2
     from collections import Counter
+
+    import cv2
 
     root = Path(directory)
     ChessboardSpec(3, 3, square_mm)  # a bad square size fails before any image is read
