@@ -792,13 +792,16 @@ _RING_RADII = (0.2, 0.3)  # x the local corner spacing: inside the four squares,
 
 
 def _ring_harmonics(gray: np.ndarray, pts: np.ndarray, spacing: np.ndarray) -> np.ndarray:
-    """``(n, 2)``: odd and second-harmonic amplitudes of the intensity on rings around points.
+    """``(n, 3)``: odd and second-harmonic amplitudes of the intensity on rings around points,
+    and the second harmonic's phase (rad).
 
     An inner chessboard corner (an X-junction) is point-symmetric: the ring profile repeats
     every 180°, so its odd harmonics vanish whatever the perspective, and its second harmonic
     carries the full square contrast. The corner of a square against the board's white margin
     (an L-junction, which a grower such as ``findChessboardCornersSB`` with ``CALIB_CB_LARGER``
     takes for one more row) has odd harmonics ~1.4x its second, which is half the contrast.
+    Neighbouring inner corners have their dark squares swapped: second-harmonic phases
+    differ by ~180°.
 
     Args:
         gray: ``(H, W)`` float32 image.
@@ -813,9 +816,9 @@ def _ring_harmonics(gray: np.ndarray, pts: np.ndarray, spacing: np.ndarray) -> n
         mx = (pts[:, :1] + r * np.cos(th)).astype(np.float32)
         my = (pts[:, 1:2] + r * np.sin(th)).astype(np.float32)
         prof += cv2.remap(gray, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
-    spec = np.abs(np.fft.rfft(prof, axis=1)) * (2.0 / _RING_SAMPLES)
-    odd = np.hypot(spec[:, 1], spec[:, 3])
-    return np.c_[odd, spec[:, 2]]
+    spec = np.fft.rfft(prof, axis=1) * (2.0 / _RING_SAMPLES)
+    mag = np.abs(spec)
+    return np.c_[np.hypot(mag[:, 1], mag[:, 3]), mag[:, 2], np.angle(spec[:, 2])]
 
 
 def _x_junctions(gray: np.ndarray, pts: np.ndarray, spacing: np.ndarray, ref: float) -> np.ndarray:
@@ -859,6 +862,30 @@ def _next_row(grid: np.ndarray) -> np.ndarray:
     return p[:, :2] / p[:, 2:]
 
 
+def _densify(grid: np.ndarray, phase: np.ndarray) -> np.ndarray:
+    """Insert the skipped corners of a grid grown with a step of two squares along an axis.
+
+    On a real chessboard the second-harmonic phase flips from each corner to the next; a grid
+    whose neighbours keep the same phase along an axis stepped over every other corner (the
+    grower can lock onto that sub-lattice, itself made of X-junctions). The midpoints of
+    consecutive lines are then added along that axis.
+    """
+    for axis in (0, 1):
+        if grid.shape[axis] < 2:
+            continue
+        agree = np.cos(np.diff(phase, axis=axis)).mean()
+        if agree > 0:
+            g = np.moveaxis(grid, axis, 0)
+            ph = np.moveaxis(phase, axis, 0)
+            mids = 0.5 * (g[:-1] + g[1:])
+            out = np.empty((2 * g.shape[0] - 1,) + g.shape[1:])
+            out[0::2], out[1::2] = g, mids
+            outp = np.empty((2 * g.shape[0] - 1,) + g.shape[1:2])
+            outp[0::2], outp[1::2] = ph, ph[:-1] + np.pi
+            grid, phase = np.moveaxis(out, 0, axis), np.moveaxis(outp, 0, axis)
+    return grid
+
+
 # The four sides of a grid as rotations that bring each to the bottom: (to_bottom, back).
 _SIDES = {
     "bottom": (lambda g: g, lambda g: g),
@@ -868,7 +895,7 @@ _SIDES = {
 }
 
 
-def measure_board(gray: np.ndarray, max_side: int = 1280) -> tuple[tuple[int, int] | None, str]:
+def measure_board(gray: np.ndarray, max_side: int = 800) -> tuple[tuple[int, int] | None, str]:
     """The inner-corner count of the one chessboard in a view, from the corner structure.
 
     ``findChessboardCornersSB`` with ``CALIB_CB_LARGER`` grows a grid of corners from a 4x4
@@ -890,9 +917,11 @@ def measure_board(gray: np.ndarray, max_side: int = 1280) -> tuple[tuple[int, in
     scale = min(1.0, max_side / max(h, w))
     flags = cv2.CALIB_CB_LARGER | cv2.CALIB_CB_NORMALIZE_IMAGE
     found = False
-    for s in dict.fromkeys((scale, 1.0)):
+    # A 4x4 seed is found far more reliably than a 3x3 one (which also locks onto clutter);
+    # 3x3 only for boards smaller than that.
+    for s, seed in dict.fromkeys(((scale, (4, 4)), (1.0, (4, 4)), (1.0, (3, 3)))):
         img = gray if s == 1.0 else cv2.resize(gray, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)
-        found, corners, meta = cv2.findChessboardCornersSBWithMeta(img, (4, 4), flags)
+        found, corners, meta = cv2.findChessboardCornersSBWithMeta(img, seed, flags)
         if found and meta is not None and corners is not None:
             break
     if not found:
@@ -906,6 +935,7 @@ def measure_board(gray: np.ndarray, max_side: int = 1280) -> tuple[tuple[int, in
     if sym.sum() < 4:
         return None, "no chessboard corners found"
     ref = float(np.median(h0[sym, 1]))
+    grid = _densify(grid, h0[:, 2].reshape(rows, cols))
 
     def is_x(line: np.ndarray, spacing: np.ndarray) -> np.ndarray:
         return _x_junctions(g32, line, spacing, ref)

@@ -463,6 +463,61 @@ def test_cli_extract_prints_summary_and_fails_cleanly(clean, tmp_path, capsys):
     assert rc == 1 and "nope.yaml" in err and "\n" not in err
 
 
+def test_calibration_is_looked_up_in_the_documented_order(tmp_path, monkeypatch):
+    from gtkit.extract import calibration_candidates, find_calibration
+
+    rec = tmp_path / "rec"
+    (rec / "run_01" / "frames").mkdir(parents=True)
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    frames = "../rec/run_01/frames"
+    order = [
+        "./stereo.yaml",
+        "../rec/run_01/stereo.yaml",
+        "../rec/stereo.yaml",
+        "../rec/calib/stereo.yaml",
+        "../rec/results/calib/stereo.yaml",
+        "./results/calib/stereo.yaml",
+    ]
+    assert [str(c) for c in calibration_candidates(frames)] == [str(Path(o)) for o in order]
+    with pytest.raises(InputError) as exc:
+        find_calibration(frames)
+    msg = str(exc.value)
+    assert "\n" not in msg and "--calib" in msg and "gtkit calibrate" in msg
+    assert msg.index("./stereo.yaml") < msg.index("../rec/stereo.yaml") < msg.index("./results")
+    # Every candidate, created from the last to the first: the earliest existing one wins.
+    for o in reversed(order):
+        Path(o).parent.mkdir(parents=True, exist_ok=True)
+        Path(o).write_text("%YAML:1.0\n")
+        assert find_calibration(frames) == Path(o)
+    # The frames folder's own run: the simulator's truth is never taken for a calibration.
+    (rec / "truth").mkdir()
+    (rec / "truth" / "stereo.yaml").write_text("%YAML:1.0\n")
+    assert all("truth" not in str(c) for c in calibration_candidates(frames))
+
+
+def test_cli_extract_without_calib_uses_the_recordings_own_and_names_it(
+    clean, tmp_path, monkeypatch, capsys
+):
+    from gtkit.cli import main
+
+    root, _ = clean
+    run = tmp_path / "rec" / "run_01"
+    run.mkdir(parents=True)
+    shutil.copytree(root / "frames", run / "frames")
+    shutil.copy(root / "stereo.yaml", tmp_path / "rec" / "stereo.yaml")
+    monkeypatch.chdir(run)
+    assert main(["extract", "frames/", "--out", "markers.parquet", "--quiet"]) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out[0] == f"calibration: {Path('../stereo.yaml')} (found; --calib not given)"
+    assert pq.read_table("markers.frames.parquet").num_rows == 10
+    (tmp_path / "rec" / "stereo.yaml").unlink()
+    assert main(["extract", "frames/", "--out", "markers.parquet", "--quiet"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "no stereo.yaml found" in err and "../stereo.yaml" in err
+
+
 # --- fuzzing the Rust entry points -------------------------------------------------------------
 
 
