@@ -18,6 +18,8 @@ from gtkit.calibrate import (
     as_board,
     calibrate,
     detect_board,
+    detect_board_size,
+    measure_board,
     orient_chessboard,
     pair_images,
     robust_threshold,
@@ -611,3 +613,118 @@ def test_simulated_set_recovers_the_true_principal_points(sim_result):
     for K, Kt in ((result.calib.K1, rig.calib.K1), (result.calib.K2, rig.calib.K2)):
         assert K[0, 2] == pytest.approx(Kt[0, 2], rel=2e-3)
         assert K[1, 2] == pytest.approx(Kt[1, 2], rel=2e-3)
+
+
+# ---------------------------------------------------------------- board size detection
+
+
+def test_board_size_is_detected_on_the_real_pairs_and_calibrates_as_if_given(caltech, tmp_path):
+    given, _ = caltech
+    out = tmp_path / "stereo.yaml"
+    result = calibrate(
+        CALTECH, square_mm=30.0, out=out, options=CalibrateOptions(progress=False, report=False)
+    )
+    est = result.board_estimate
+    assert result.board == ChessboardSpec(9, 6, 30.0)
+    # 12 of the 14 pairs probed; every probed view measures 9x6 (none only part of it), and
+    # the corner detector then finds that board in both views of all 14 pairs.
+    assert (est.pairs_probed, est.views_measured, est.views_agreeing) == (12, 24, 24)
+    assert est.pairs_confirmed == 14
+    assert "9x6 inner corners detected" in est.format()
+    for name in ("K1", "D1", "K2", "D2", "R", "T"):
+        assert np.array_equal(getattr(result.calib, name), getattr(given.calib, name)), name
+    assert load_stereo(out).extras["board_source"].startswith("detected: chessboard 9x6")
+
+
+@pytest.mark.parametrize(
+    "path",
+    [
+        # the grower takes the squares' outer corners against the margin for a 7th row
+        Path(__file__).resolve().parents[1] / "sample_data" / "calib" / "left" / "003.jpg",
+        # ... misses the first column and adds an outer row (an 8x7 grid)
+        Path(__file__).resolve().parents[1] / "sample_data" / "calib" / "left" / "005.jpg",
+        # ... locks onto every other row of corners (real image)
+        CALTECH / "right" / "right11.jpg",
+    ],
+    ids=["outer_row", "shifted", "every_other_row"],
+)
+def test_a_wrongly_grown_corner_grid_is_corrected_to_the_inner_corners(path):
+    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    flags = cv2.CALIB_CB_LARGER | cv2.CALIB_CB_NORMALIZE_IMAGE
+    _, _, meta = cv2.findChessboardCornersSBWithMeta(gray, (4, 4), flags)
+    assert sorted(meta.shape) != [6, 9]  # what OpenCV's grower alone says
+    assert measure_board(gray) == ((9, 6), "")
+
+
+def _board_image(cols: int, rows: int, px: int = 36, margin: int = 30) -> np.ndarray:
+    """A printed chessboard: (cols+1) x (rows+1) squares, top-left dark, a white margin."""
+    img = np.full(((rows + 1) * px + 2 * margin, (cols + 1) * px + 2 * margin), 235, np.uint8)
+    for r in range(rows + 1):
+        for c in range(cols + 1):
+            if (r + c) % 2 == 0:
+                y, x = margin + r * px, margin + c * px
+                img[y : y + px, x : x + px] = 25
+    return img
+
+
+def _board_views(cols: int, rows: int, n: int, seed: int) -> list[np.ndarray]:
+    board = _board_image(cols, rows)
+    mm_per_px = 0.25
+    K = np.array([[800.0, 0, 400], [0, 800.0, 300], [0, 0, 1]])
+    rng = np.random.default_rng(seed)
+    poses = []
+    for _ in range(n):
+        R = cv2.Rodrigues(rng.uniform(-0.35, 0.35, 3))[0]
+        centre = np.array(board.shape[::-1]) * mm_per_px / 2
+        t = np.r_[rng.uniform(-30, 30, 2), rng.uniform(260, 320)] - R[:, :2] @ centre
+        poses.append((R, t))
+    return _render_views(board, mm_per_px, K, poses)
+
+
+@pytest.mark.parametrize("cols,rows", [(7, 5), (11, 8), (6, 6), (4, 3)])
+def test_other_board_sizes_are_measured(cols, rows):
+    for view in _board_views(cols, rows, 3, seed=cols * rows):
+        assert measure_board(view) == ((cols, rows), "")
+
+
+def _write_set(folder: Path, views: list[np.ndarray], start: int = 0) -> None:
+    for side in ("left", "right"):
+        (folder / side).mkdir(parents=True, exist_ok=True)
+    for i, v in enumerate(views):
+        # The same view for both cameras: the size vote only needs what each view shows.
+        for side in ("left", "right"):
+            cv2.imwrite(str(folder / side / f"{start + i:03d}.png"), v)
+
+
+def test_views_that_disagree_on_the_board_size_are_refused(tmp_path):
+    d = tmp_path / "mixed"
+    _write_set(d, _board_views(7, 5, 3, seed=1))
+    _write_set(d, _board_views(10, 4, 3, seed=2), start=3)
+    with pytest.raises(CalibrationError) as exc:
+        detect_board_size(d, 20.0)
+    msg = str(exc.value)
+    assert "disagree" in msg and "7x5 in 6" in msg and "10x4 in 6" in msg and "--board" in msg
+    # A minority measuring a grid that fits inside the board (as when a hand or the image
+    # border hides a column) does not contradict it.
+    ok = tmp_path / "partial"
+    _write_set(ok, _board_views(7, 5, 4, seed=3))
+    _write_set(ok, _board_views(6, 5, 1, seed=4), start=4)
+    est = detect_board_size(ok, 20.0)
+    assert (est.board.cols, est.board.rows, est.board.square_mm) == (7, 5, 20.0)
+    assert (est.views_agreeing, est.views_partial, est.pairs_probed) == (8, 2, 5)
+
+
+def test_cli_detects_the_board_when_only_the_square_is_given(tmp_path, capsys):
+    from gtkit.cli import main
+
+    d = link_dir(CALTECH, tmp_path / "set", list(range(1, 9)))
+    out = tmp_path / "cli.yaml"
+    assert main(["calibrate", str(d), "--out", str(out), "--quiet", "--no-report"]) == 1
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "square size is required" in err and "--square MM" in err
+    assert main(["calibrate", str(d), "--board", "9x6", "--out", str(out), "--quiet"]) == 1
+    assert "--board needs --square MM" in capsys.readouterr().err
+    assert main(["calibrate", str(d), "--square", "30", "--out", str(out), "--quiet"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[0].startswith("chessboard 9x6 inner corners detected (30 mm squares, given)")
+    assert "found in both views of 8 pairs" in lines[0] and "8 pairs used" in lines[1]
