@@ -895,7 +895,7 @@ _SIDES = {
 }
 
 
-def measure_board(gray: np.ndarray, max_side: int = 800) -> tuple[tuple[int, int] | None, str]:
+def measure_board(gray: np.ndarray, max_side: int = 1280) -> tuple[tuple[int, int] | None, str]:
     """The inner-corner count of the one chessboard in a view, from the corner structure.
 
     ``findChessboardCornersSB`` with ``CALIB_CB_LARGER`` grows a grid of corners from a 4x4
@@ -903,13 +903,16 @@ def measure_board(gray: np.ndarray, max_side: int = 800) -> tuple[tuple[int, int
     short or take the squares' outer corners against the white margin for one more row. The
     grid is then corrected side by side: a border line whose points are mostly not
     X-junctions (:func:`_ring_harmonics`) is dropped, and the line beyond a side, predicted
-    by a local homography, is added while nearly all its points are X-junctions. A line that
-    would leave the image means the board may be cut: the view is not measured.
+    by a local homography, is added while nearly all its points are X-junctions. A next line
+    partly off the image with inner corners on the part in view means the board is cut (no
+    measurement); one wholly off the image (the board's margin runs out of the view) leaves that
+    side open: the size is then a lower bound, said in the note.
 
     Args:
         gray: ``(H, W)`` uint8.
     Returns:
-        ``((cols, rows) with cols >= rows, "")``, or ``(None, why)``.
+        ``((cols, rows) with cols >= rows, note)``, note "" when every side was seen to end,
+        else ``"at the image border (top, ...)"``; or ``(None, why)``.
     """
     import cv2
 
@@ -955,9 +958,10 @@ def measure_board(gray: np.ndarray, max_side: int = 800) -> tuple[tuple[int, int
     if min(grid.shape[:2]) < 3:
         return None, "chessboard too small to measure"
     # Grow while the next line is inner corners (>= 80 % X), stop at the margin.
+    open_sides: set[str] = set()
     for _ in range(64):
         grown = False
-        for side, (to_b, back) in _SIDES.items():
+        for to_b, back in _SIDES.values():
             g = to_b(grid)
             nxt = _next_row(g)
             sp = np.linalg.norm(nxt - g[-1], axis=1)
@@ -970,8 +974,18 @@ def measure_board(gray: np.ndarray, max_side: int = 800) -> tuple[tuple[int, int
             )
             ok = is_x(nxt, sp)
             if not inside.all():
-                if ok[inside].mean() >= 0.5 if inside.any() else False:
-                    return None, f"chessboard cut by the image border ({side})"
+                # Part of the next line is off the image: inner corners on the part still in
+                # view mean the board goes on (cut); none in view leaves the side open.
+                edges = {
+                    "left": nxt[:, 0] - pad < 0,
+                    "top": nxt[:, 1] - pad < 0,
+                    "right": nxt[:, 0] + pad > iw - 1,
+                    "bottom": nxt[:, 1] + pad > ih - 1,
+                }
+                where = ", ".join(e for e, out in edges.items() if out.any())
+                if inside.any() and ok[inside].mean() >= 0.5:
+                    return None, f"chessboard cut by the image border ({where})"
+                open_sides.update(e for e, out in edges.items() if out.any())
                 continue
             if ok.mean() >= 0.8:
                 grid = back(np.concatenate([g, nxt[None]], axis=0))
@@ -979,7 +993,13 @@ def measure_board(gray: np.ndarray, max_side: int = 800) -> tuple[tuple[int, int
         if not grown:
             break
     r, c = grid.shape[:2]
-    return (max(r, c), min(r, c)), ""
+    order = ("left", "top", "right", "bottom")
+    note = (
+        f"at the image border ({', '.join(e for e in order if e in open_sides)})"
+        if open_sides
+        else ""
+    )
+    return (max(r, c), min(r, c)), note
 
 
 def _contained(small: tuple[int, int], big: tuple[int, int]) -> bool:
@@ -993,11 +1013,14 @@ class BoardSizeEstimate:
     Attributes:
         board: the board, ``cols >= rows`` inner corners, with the given square size (mm).
         views_agreeing: probed views that measured exactly this size.
-        views_partial: probed views that measured a part of it (a smaller grid: the growth
-            stopped early); they do not contradict it.
+        views_partial: probed views that measured a part of it (a smaller grid); they do not
+            contradict it.
         views_measured: probed views with any measurement.
         pairs_probed: pairs probed (an even spread of at most ``probe`` pairs).
-        views: probed view (``left/001.png``) -> its ``(cols, rows)``, or why there is none.
+        lower_bound: no view saw all four sides of the board end inside the image, so the
+            board could be larger.
+        views: probed view (``left/001.png``) -> what it measured (``"9x6"``, ``"9x6, at the
+            image border (top)"``) or why nothing.
         pairs_confirmed: set by :func:`calibrate`: pairs in which the corner detector then
             found this board in both views (None before).
     """
@@ -1007,7 +1030,8 @@ class BoardSizeEstimate:
     views_partial: int
     views_measured: int
     pairs_probed: int
-    views: dict[str, tuple[int, int] | str]
+    lower_bound: bool
+    views: dict[str, str]
     pairs_confirmed: int | None = None
 
     def format(self) -> str:
@@ -1019,6 +1043,8 @@ class BoardSizeEstimate:
         )
         if self.views_partial:
             text += f", {self.views_partial} saw part of it"
+        if self.lower_bound:
+            text += " (every view runs into the image border: a lower bound, check it)"
         if self.pairs_confirmed is not None:
             text += f"; found in both views of {self.pairs_confirmed} pairs"
         return text
@@ -1035,10 +1061,11 @@ def detect_board_size(
     Stereo Camera Calibrator does, so only the square size has to be given.
 
     Each view of an even spread of at most ``probe`` pairs is measured (:func:`measure_board`).
-    The size measured most often wins. A view measuring a grid that fits inside it saw part of
-    the board and does not count against it; views measuring a grid that does not fit (larger
-    along a side) contradict it, and more than a fifth of them (or a tie) is refused. Sizes are
-    unordered: a 9x6 board turned by 90° in a view is still 9x6.
+    The size measured most often by views that saw the board end on all four sides wins (by
+    the views at the image border only when there are no others). A view measuring a grid that
+    fits inside it saw part of the board and does not count against it; a view that saw a grid
+    not fitting inside it contradicts it. More than a fifth of the views contradicting it, or a
+    tie, is refused. Sizes are unordered: a 9x6 board turned by 90° in a view is still 9x6.
 
     Args:
         directory: the calibration folder (``left/``, ``right/``).
@@ -1078,42 +1105,53 @@ def detect_board_size(
             measured = list(pool.map(one, [p for _, p in views]))
     finally:
         cv2.setNumThreads(old)
-    per_view: dict[str, tuple[int, int] | str] = {
-        name: (size if size is not None else why)
-        for (name, _), (size, why) in zip(views, measured, strict=True)
-    }
-    sizes = [v for v in per_view.values() if isinstance(v, tuple)]
-    if not sizes:
-        why = sorted({v for v in per_view.values() if isinstance(v, str)})
+    text: dict[str, str] = {}
+    closed: list[tuple[str, tuple[int, int]]] = []
+    bounded: list[tuple[str, tuple[int, int]]] = []
+    for (name, _), (size, note) in zip(views, measured, strict=True):
+        if size is None:
+            text[name] = note
+            continue
+        text[name] = f"{size[0]}x{size[1]}" + (f", {note}" if note else "")
+        (bounded if note else closed).append((name, size))
+    if not closed and not bounded:
+        why = sorted(set(text.values()))
         raise CalibrationError(
             f"{root}: could not measure the chessboard in any of {len(views)} probed views "
             f"({'; '.join(why)}); give its inner corners with --board COLSxROWS"
         )
+    voters = closed or bounded
     # Most views first, then the larger grid (deterministic on ties of count and area).
-    tally = sorted(Counter(sizes).items(), key=lambda kv: (-kv[1], -kv[0][0] * kv[0][1], kv[0]))
-    best, votes = tally[0]
-    against = {sz: k for sz, k in tally[1:] if not _contained(sz, best)}
-    tie = any(k == votes for k in against.values())
-    if tie or sum(against.values()) > len(sizes) // 5:
+    tally = sorted(
+        Counter(sz for _, sz in voters).items(),
+        key=lambda kv: (-kv[1], -kv[0][0] * kv[0][1], kv[0]),
+    )
+    best, _ = tally[0]
+    everyone = closed + bounded
+    agree = [nm for nm, sz in everyone if sz == best]
+    partial = [nm for nm, sz in everyone if sz != best and _contained(sz, best)]
+    against = [(nm, sz) for nm, sz in everyone if not _contained(sz, best)]
+    tie = len(tally) > 1 and tally[1][1] == tally[0][1] and not _contained(tally[1][0], best)
+    if tie or len(against) > len(everyone) // 5:
         parts = []
-        for size, k in tally:
-            names = [nm for nm, v in per_view.items() if v == size]
+        for size, k in Counter(sz for _, sz in everyone).most_common():
+            names = [nm for nm, sz in everyone if sz == size]
             parts.append(
                 f"{size[0]}x{size[1]} in {k} ({', '.join(names[:3])}{', ...' if k > 3 else ''})"
             )
         raise CalibrationError(
             f"{root}: the views disagree on the chessboard's inner-corner count: "
-            f"{'; '.join(parts)} of {len(sizes)} measured views; give it with --board COLSxROWS "
-            "(and check that every image shows the same, whole board)"
+            f"{'; '.join(parts)} of {len(everyone)} measured views; give it with --board "
+            "COLSxROWS (and check that every image shows the same, whole board)"
         )
-    partial = sum(k for sz, k in tally[1:] if _contained(sz, best))
     return BoardSizeEstimate(
         board=ChessboardSpec(best[0], best[1], square_mm),
-        views_agreeing=votes,
-        views_partial=partial,
-        views_measured=len(sizes),
+        views_agreeing=len(agree),
+        views_partial=len(partial),
+        views_measured=len(everyone),
         pairs_probed=len(picks),
-        views=per_view,
+        lower_bound=not closed,
+        views=text,
     )
 
 

@@ -653,7 +653,7 @@ def test_a_wrongly_grown_corner_grid_is_corrected_to_the_inner_corners(path):
     flags = cv2.CALIB_CB_LARGER | cv2.CALIB_CB_NORMALIZE_IMAGE
     _, _, meta = cv2.findChessboardCornersSBWithMeta(gray, (4, 4), flags)
     assert sorted(meta.shape) != [6, 9]  # what OpenCV's grower alone says
-    assert measure_board(gray) == ((9, 6), "")
+    assert measure_board(gray)[0] == (9, 6)
 
 
 def _board_image(cols: int, rows: int, px: int = 36, margin: int = 30) -> np.ndarray:
@@ -685,6 +685,23 @@ def _board_views(cols: int, rows: int, n: int, seed: int) -> list[np.ndarray]:
 def test_other_board_sizes_are_measured(cols, rows):
     for view in _board_views(cols, rows, 3, seed=cols * rows):
         assert measure_board(view) == ((cols, rows), "")
+
+
+@pytest.mark.parametrize("shift_mm", [105, 115, 120, 140])
+def test_a_board_cut_by_the_image_border_is_never_measured_as_whole(shift_mm):
+    board = _board_image(9, 6)
+    K = np.array([[800.0, 0, 400], [0, 800.0, 300], [0, 0, 1]])
+    R = cv2.Rodrigues(np.array([0.1, -0.1, 0.05]))[0]
+    t = np.r_[shift_mm, 0, 280] - R[:, :2] @ (np.array(board.shape[::-1]) * 0.25 / 2)
+    size, note = measure_board(_render_views(board, 0.25, K, [(R, t)])[0])
+    # Either no measurement, or a grid that fits in the board flagged as a lower bound.
+    assert "image border" in note
+    assert size is None or (size[0] <= 9 and size[1] <= 6 and size != (9, 6))
+
+
+def test_real_views_whose_board_fills_the_image_are_flagged_as_lower_bounds():
+    gray = cv2.imread(str(CALTECH / "left" / "left02.jpg"), cv2.IMREAD_GRAYSCALE)
+    assert measure_board(gray) == ((9, 6), "at the image border (top)")
 
 
 def _write_set(folder: Path, views: list[np.ndarray], start: int = 0) -> None:
