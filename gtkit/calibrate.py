@@ -1054,7 +1054,7 @@ def detect_board_size(
     directory: str | os.PathLike[str],
     square_mm: float,
     *,
-    probe: int = 12,
+    probe: int = 8,
     threads: int | None = None,
 ) -> BoardSizeEstimate:
     """Find a plain chessboard's inner-corner count from the images themselves, as MATLAB's

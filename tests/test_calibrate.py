@@ -626,9 +626,10 @@ def test_board_size_is_detected_on_the_real_pairs_and_calibrates_as_if_given(cal
     )
     est = result.board_estimate
     assert result.board == ChessboardSpec(9, 6, 30.0)
-    # 12 of the 14 pairs probed; every probed view measures 9x6 (none only part of it), and
+    # 8 of the 14 pairs probed; every probed view measures 9x6 (none only part of it), and
     # the corner detector then finds that board in both views of all 14 pairs.
-    assert (est.pairs_probed, est.views_measured, est.views_agreeing) == (12, 24, 24)
+    assert (est.pairs_probed, est.views_measured, est.views_agreeing) == (8, 16, 16)
+    assert est.views_partial == 0 and not est.lower_bound
     assert est.pairs_confirmed == 14
     assert "9x6 inner corners detected" in est.format()
     for name in ("K1", "D1", "K2", "D2", "R", "T"):
