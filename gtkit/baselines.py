@@ -12,7 +12,9 @@ same tip prediction as a tip-only (TPE) fit.
 Interface as :class:`gtkit.model.ShapeEstimator`: ``predict(features) -> (shape (N, M, 2) mm,
 sigma (N, M, 2) mm)`` where sigma is zero (a point estimate). Saved as one JSON file per model
 set (floats written with ``repr``, so a load reproduces predictions exactly), by default beside
-the network: ``model.pt`` -> ``model.baselines.json``.
+the network: ``model.pt`` -> ``model.baselines.json``. The file also holds the model-based
+reconstruction (:mod:`gtkit.model_based`, key ``"model"``), fitted by
+:func:`fit_table_baselines` because it needs the table's FBG layout.
 """
 
 from __future__ import annotations
@@ -219,21 +221,31 @@ def fit_baselines(
 
 
 def fit_table_baselines(
-    table: Any, config: BaselineConfig = BaselineConfig()
-) -> dict[str, RegressionBaseline]:
-    """Fit both baselines on the ``train`` rows of a training table (path or ``pyarrow.Table``),
-    the same rows the network trains on; rows with a missing feature or marker are left out."""
+    table: Any,
+    config: BaselineConfig = BaselineConfig(),
+    model_config: Any = None,
+) -> dict[str, Any]:
+    """Fit both baselines and the model-based reconstruction (key ``"model"``, a
+    :class:`gtkit.model_based.ModelBasedEstimator` with ``model_config`` or its defaults) on the
+    ``train`` rows of a training table (path, ``pyarrow.Table`` or ``TableData``), the same rows
+    the network trains on; rows with a missing feature or marker are left out."""
     from .model import load_table
+    from .model_based import ModelBasedConfig, ModelBasedEstimator
 
     data = load_table(table)
     tr = data.subset(data.split == "train")
     ok = np.isfinite(tr.features).all(axis=1) & np.isfinite(tr.shapes).all(axis=(1, 2))
     tr = tr.subset(ok)
-    return fit_baselines(tr.features, tr.shapes, feature_names=tr.feature_names, config=config)
+    models: dict[str, Any] = dict(
+        fit_baselines(tr.features, tr.shapes, feature_names=tr.feature_names, config=config)
+    )
+    models["model"] = ModelBasedEstimator.fit(data, model_config or ModelBasedConfig())
+    return models
 
 
-def save_baselines(path: str | os.PathLike[str], models: dict[str, RegressionBaseline]) -> Path:
-    """Write ``{kind: model}`` as one JSON file (atomically)."""
+def save_baselines(path: str | os.PathLike[str], models: dict[str, Any]) -> Path:
+    """Write ``{kind: model}`` (regression baselines and/or the model-based estimator) as one
+    JSON file (atomically)."""
     write_json_atomic(
         path,
         {
@@ -245,7 +257,7 @@ def save_baselines(path: str | os.PathLike[str], models: dict[str, RegressionBas
     return Path(path)
 
 
-def load_baselines(path: str | os.PathLike[str]) -> dict[str, RegressionBaseline]:
+def load_baselines(path: str | os.PathLike[str]) -> dict[str, Any]:
     """Read a file written by :func:`save_baselines`; :class:`InputError` names the file."""
     p = Path(path)
     try:
@@ -256,7 +268,17 @@ def load_baselines(path: str | os.PathLike[str]) -> dict[str, RegressionBaseline
         raise InputError(f"{p}: not a JSON baselines file ({exc})") from exc
     if not isinstance(d, dict) or d.get("format") != BASELINES_FORMAT:
         raise InputError(f"{p}: not a gtkit baselines file (format tag missing)")
+    from .model_based import KIND as MODEL_KIND
+    from .model_based import ModelBasedEstimator
+
     try:
-        return {k: RegressionBaseline.from_dict(v) for k, v in d["models"].items()}
-    except (KeyError, TypeError, ValueError) as exc:
+        return {
+            k: (
+                ModelBasedEstimator.from_dict(v)
+                if v.get("kind") == MODEL_KIND
+                else RegressionBaseline.from_dict(v)
+            )
+            for k, v in d["models"].items()
+        }
+    except (KeyError, TypeError, ValueError, AttributeError, ConfigError) as exc:
         raise InputError(f"{p}: malformed baselines entry ({exc})") from exc

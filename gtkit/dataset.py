@@ -71,6 +71,7 @@ META_PROCESSOR = "gtkit.fbg_processor"
 META_CONFIG = "gtkit.dataset_config"
 META_REFERENCES = "gtkit.fbg_references"
 META_SUMMARY = "gtkit.dataset_summary"
+META_NOISE = "gtkit.fbg_reference_noise"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -646,6 +647,7 @@ def build_dataset(
     summaries: list[RunSummary] = []
     prepared: list[_RunData] = []
     references: dict[str, list[list[float]]] = {}
+    noise: dict[str, dict[str, Any]] = {}
     n_markers: int | None = None
     proc_template: FbgProcessor | None = None
 
@@ -686,6 +688,8 @@ def build_dataset(
             raise InputError(f"{mpath}: {k} markers, earlier runs have {n_markers}")
         prepared.append(data)
         references[name] = data.processor.reference.tolist()
+        if data.ref_cov is not None:
+            noise[name] = {"n": data.ref_n, "cov": data.ref_cov.tolist(), "split": split}
         proc_template = proc_template or data.processor
     bar.close()
 
@@ -737,6 +741,7 @@ def build_dataset(
         META_CONFIG: json.dumps(config.to_dict(), sort_keys=True),
         META_REFERENCES: json.dumps(references, sort_keys=True),
         META_SUMMARY: json.dumps(summary.to_dict(), sort_keys=True),
+        META_NOISE: json.dumps(noise, sort_keys=True),
     }
     table = pa.table(cols).replace_schema_metadata(metadata)
     if out is not None:
@@ -757,20 +762,33 @@ class _RunData:
     markers: MarkerFrames
     shapes: np.ndarray  # (N, K, 2) mm, the table's frame
     in_plane: np.ndarray  # (N, K, 2) mm, bending plane, for the tip angle
+    # covariance (F*G, F*G) of the features over the reference window (the sensor's noise at
+    # rest, after mode correction) and its sample count; None with a reference file
+    ref_cov: np.ndarray | None = None
+    ref_n: int = 0
 
 
 def _prepare_run(run_dir: Path, mpath: Path, config: DatasetConfig, summ: RunSummary) -> _RunData:
     """Read and validate one run: FBG features on its own reference, markers and shapes."""
     log = read_fbg_csv(run_dir / "fbg.csv", config.layout, config.checks)
     summ.fbg = log.report.to_dict()
+    win: tuple[float, float] | None = None
     if config.reference.file or config.reference.window_s:
         ref = reference_state(log, config.reference)
         summ.reference_window_s = list(config.reference.window_s) or None
+        if not config.reference.file and config.reference.window_s:
+            win = (float(config.reference.window_s[0]), float(config.reference.window_s[1]))
     else:
         win = detect_quiet_start(log, config.reference)
         ref = reference_state(log, config.reference, window_s=win)
         summ.reference_window_s = [float(win[0]), float(win[1])]
     proc = FbgProcessor(ref, config.layout, config.features)
+    ref_cov, ref_n = None, 0
+    if win is not None:
+        at_rest = log.valid & (log.t >= win[0]) & (log.t <= win[1])
+        if at_rest.sum() >= 3:
+            ref_n = int(at_rest.sum())
+            ref_cov = np.atleast_2d(np.cov(proc.features(log.peaks[at_rest]), rowvar=False))
 
     mk = read_markers(mpath, run_dir / "frames" / "timestamps.csv")
     summ.n_frames = int(mk.frames.size + mk.n_incomplete)
@@ -783,7 +801,9 @@ def _prepare_run(run_dir: Path, mpath: Path, config: DatasetConfig, summ: RunSum
     rel = mk.points - mk.points[:, :1]
     in_plane = rel @ plane.axes.T
     shapes = in_plane if config.plane else rel[..., :2]
-    return _RunData(summ, log, proc, proc.features(log.peaks), mk, shapes, in_plane)
+    return _RunData(
+        summ, log, proc, proc.features(log.peaks), mk, shapes, in_plane, ref_cov, ref_n
+    )
 
 
 def _clock_offsets(
@@ -944,10 +964,10 @@ def read_dataset(path: str | os.PathLike[str]) -> Any:
 
 def dataset_metadata(table: Any) -> dict[str, Any]:
     """The table's gtkit metadata, decoded: keys ``fbg_processor``, ``dataset_config``,
-    ``fbg_references``, ``dataset_summary`` (each absent if missing)."""
+    ``fbg_references``, ``dataset_summary``, ``fbg_reference_noise`` (each absent if missing)."""
     meta = table.schema.metadata or {}
     out = {}
-    for key in (META_PROCESSOR, META_CONFIG, META_REFERENCES, META_SUMMARY):
+    for key in (META_PROCESSOR, META_CONFIG, META_REFERENCES, META_SUMMARY, META_NOISE):
         raw = meta.get(key.encode())
         if raw is not None:
             out[key.split(".", 1)[1]] = json.loads(raw)

@@ -285,7 +285,7 @@ def evaluate(
     Returns:
         :class:`EvalResult` (``metrics`` holds every table number).
     """
-    from .baselines import baselines_path, fit_baselines, load_baselines
+    from .baselines import baselines_path, fit_table_baselines, load_baselines
 
     models: list[ShapeEstimator] = []
     for m in (model, tpe_model):
@@ -317,7 +317,7 @@ def evaluate(
                 raise InputError(
                     f"{table.source}: no baselines file and no train rows to fit them on"
                 )
-            base = fit_baselines(tr.features, tr.shapes, feature_names=tr.feature_names)
+            base = fit_table_baselines(table)
     elif isinstance(baselines, dict):
         base = baselines
     else:
@@ -327,7 +327,7 @@ def evaluate(
     if len(data.t) == 0:
         raise InputError(f"{table.source}: no test or ood rows to evaluate")
     preds: dict[str, Predictions] = {}
-    for kind, label in (("linear", "Lin"), ("poly2", "Poly")):
+    for kind, label in (("linear", "Lin"), ("poly2", "Poly"), ("model", "Model")):
         if kind in base:
             s, g = base[kind].predict(data.features)
             preds[label] = Predictions(label, base[kind].markers, s, g)
@@ -365,6 +365,12 @@ def evaluate(
         "table_I_tip": tables["tip"],
         "table_II_shape": tables["shape"],
         "uncertainty": _uncertainty(dnn, main, data, config),
+        # the model-based sigma (FBG noise through the model), conformally scaled on train rows
+        **(
+            {"uncertainty_model": _uncertainty(base["model"], preds["Model"], data, config)}
+            if "Model" in preds
+            else {}
+        ),
         "paper_dnn": PAPER_DNN,
         "models": {
             "dnn_variant": dnn.variant,

@@ -94,7 +94,13 @@ class FbgLayout:
         columns: explicit peak column names, fibre-major (``F*G`` names); overrides ``peak_pattern``.
         bragg_nm: nominal Bragg wavelengths λ_B (nm), either G values (same on every fibre) or F*G
             values fibre-major; empty = take the bands from the log's own start.
-        spacing_mm: distance between neighbouring gratings along the CDM (mm), for plots/docs.
+        spacing_mm: distance between neighbouring gratings along the CDM (mm).
+        first_grating_mm: arc length of grating 1's centre from the base (marker 1), mm. The
+            paper does not state it; 5.0 is the simulator's estimate (``shared/rig-model.md``
+            [E]): set it (or ``positions_mm``) for a real rig. Used by the model-based
+            reconstruction (:mod:`gtkit.model_based`).
+        positions_mm: explicit arc lengths of the G grating centres from the base, mm;
+            overrides ``first_grating_mm`` and ``spacing_mm`` (unequal spacing).
     """
 
     fibres: int = 2
@@ -104,8 +110,17 @@ class FbgLayout:
     columns: tuple[str, ...] = ()
     bragg_nm: tuple[float, ...] = ()
     spacing_mm: float = 8.0
+    first_grating_mm: float = 5.0
+    positions_mm: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        if self.positions_mm and (
+            len(self.positions_mm) != self.gratings or np.any(np.diff(self.positions_mm) <= 0)
+        ):
+            raise ConfigError(
+                f"FbgLayout: positions_mm needs {self.gratings} increasing values, "
+                f"got {list(self.positions_mm)}"
+            )
         if int(self.fibres) < 1 or int(self.gratings) < 1:
             raise ConfigError(
                 f"FbgLayout: fibres and gratings must be >= 1, got {self.fibres}, {self.gratings}"
@@ -142,6 +157,12 @@ class FbgLayout:
     def feature_columns(self) -> list[str]:
         """``dl_ch{c}_p{g}`` feature names, fibre-major (the training table's feature columns)."""
         return ["dl_" + n for n in self.canonical_names()]
+
+    def grating_positions(self) -> np.ndarray:
+        """``(G,)`` arc lengths of the grating centres from the base, mm."""
+        if self.positions_mm:
+            return np.asarray(self.positions_mm, dtype=np.float64)
+        return self.first_grating_mm + self.spacing_mm * np.arange(self.gratings)
 
     def bragg(self) -> np.ndarray | None:
         """Nominal λ_B as ``(F, G)`` nm, or None when not configured."""

@@ -32,6 +32,7 @@ COLOURS = {
     "DNN-TPE": "tab:cyan",
     "Lin": "tab:orange",
     "Poly": "tab:green",
+    "Model": "tab:red",
 }
 
 
@@ -92,7 +93,7 @@ def fig_shapes(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
         for row_ax, zoom in ((axes[0, c], False), (axes[1, c], True)):
             ax = row_ax
             ax.plot(gt[:, 0], gt[:, 1], "o-", color=COLOURS["truth"], ms=3, lw=1, label="truth")
-            for label in ("Lin", "Poly"):
+            for label in ("Lin", "Poly", "Model"):
                 if label in preds:
                     s = preds[label].shape[r]
                     ax.plot(s[:, 0], s[:, 1], ".--", color=COLOURS[label], ms=3, lw=1, label=label)
@@ -284,7 +285,9 @@ def _fmt(v: Any) -> str:
 
 def _table_md(table: dict[str, Any], which: str) -> str:
     methods = [
-        m for m in ("Lin", "Poly", "DNN", "DNN-DSE") if any(m in row for row in table.values())
+        m
+        for m in ("Lin", "Poly", "Model", "DNN", "DNN-DSE")
+        if any(m in row for row in table.values())
     ]
     head = "| experiment | n | " + " | ".join(f"{m} median | {m} max" for m in methods)
     head += " | paper DNN median | paper DNN max |"
@@ -351,8 +354,10 @@ def write_report(result: EvalResult, out: Path, cfg: EvalConfig) -> Path:
         "coverage (markers) | coverage (pooled ω) | large errors | missed large errors | confident & wrong | warnings |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
-    for name in ("test", "ood", "all"):
-        s = u[name]
+    rows = [(name, u[name]) for name in ("test", "ood", "all")]
+    if "uncertainty_model" in metrics:
+        rows += [(f"Model: {n}", metrics["uncertainty_model"][n]) for n in ("test", "ood", "all")]
+    for name, s in rows:
         md.append(
             f"| {name} | {s['n_samples']} | {_fmt(s['mean_sigma_mm'])} | {_fmt(s['mean_error_mm'])} | "
             f"{_fmt(s['spearman_sample'])} | {_fmt(s['spearman_marker'])} | {_fmt(s['coverage_markers'])} | "
@@ -361,6 +366,14 @@ def write_report(result: EvalResult, out: Path, cfg: EvalConfig) -> Path:
             f"{_fmt(s['rate_confident_and_wrong'])} | {_fmt(s['warning_rate'])} |"
         )
     md += ["", f"AUROC of σ, OOD vs test: {_fmt(u['auroc_ood_vs_test'])}", ""]
+    if "uncertainty_model" in metrics:
+        um = metrics["uncertainty_model"]
+        md += [
+            "Model rows: the model-based σ is the FBG noise propagated through the model, "
+            f"scaled by conformal ω on the training rows (pooled ω = {um['omega']:.1f}); its "
+            f"AUROC, OOD vs test: {_fmt(um['auroc_ood_vs_test'])}.",
+            "",
+        ]
     captions = {
         "fig5": f"Fig. 5: shapes at bending stages, run {run5}",
         "fig6": f"Fig. 6: tracking, run {run6}",
@@ -402,7 +415,9 @@ def table_rows(metrics: dict[str, Any]) -> list[str]:
         table = metrics.get(key) or {}
         if not table:
             continue
-        methods = [m for m in ("Lin", "Poly", "DNN") if any(m in row for row in table.values())]
+        methods = [
+            m for m in ("Lin", "Poly", "Model", "DNN") if any(m in row for row in table.values())
+        ]
         lines.append(f"{title} (median / max, mm):")
         lines.append(f"  {'experiment':<22}" + "".join(f"{m:>16}" for m in methods))
         order = [
