@@ -51,8 +51,13 @@ from .config import as_dict, from_mapping
 from .errors import ConfigError, InputError
 
 KIND = "model"
+_CHUNK = 4096
 INTERPOLATIONS = ("linear", "spline", "constant")
 EXTRAPOLATIONS = ("hold", "linear")
+# window_mm = 0: the calibration target's window is chosen among these fractions of the
+# grating spacing (by the shape RMS on the training rows, with the profile)
+WINDOW_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+_SINGLE_WINDOW_MM = 3.0
 _FEATURE = re.compile(r"^dl_ch(\d+)_p(\d+)$")
 
 
@@ -66,7 +71,8 @@ class ModelBasedConfig:
         interpolation: ``"auto"``, ``"linear"``, ``"spline"`` (natural cubic) or ``"constant"``.
         extrapolation: ``"auto"``, ``"hold"`` or ``"linear"`` (base and tip side of the gratings).
         window_mm: length over which the markers' mean curvature is the fitted calibration's
-            target (mm); about a grating's length and at least two marker spacings.
+            target (mm); 0 (default) = chosen with the profile, among ``WINDOW_FRACTIONS`` of
+            the grating spacing, by the shape RMS on the training rows.
         photoelastic: p_e (0.21-0.22 for silica fibre: Micron Optics os1100 data, SMF-28
             coefficients; ``shared/rig-model.md`` [S]).
         fibre_offset_mm: effective offset delta of the fibres from the neutral axis (mm); 0.1 is
@@ -89,7 +95,7 @@ class ModelBasedConfig:
     calibration: str = "fitted"
     interpolation: str = "auto"
     extrapolation: str = "auto"
-    window_mm: float = 3.0
+    window_mm: float = 0.0
     photoelastic: float = 0.215
     fibre_offset_mm: float = 0.1
     fibre_sides: tuple[float, ...] = ()
@@ -97,11 +103,11 @@ class ModelBasedConfig:
     bragg_nm: tuple[float, ...] = ()
     base_offset_mm: float = 0.0
     ridge: float = 1e-8
-    gauss_points: int = 4
+    gauss_points: int = 3
     coverage: float = 0.95
     interval_mode: str = "per_marker"
     sigma_quantile: float = 0.99
-    select_rows: int = 20000
+    select_rows: int = 10000
 
     def __post_init__(self) -> None:
         if self.calibration not in ("fitted", "physical"):
@@ -116,7 +122,7 @@ class ModelBasedConfig:
             raise ConfigError(
                 f"model_based.extrapolation must be auto or one of {EXTRAPOLATIONS}, got {self.extrapolation!r}"
             )
-        if self.window_mm <= 0 or self.fibre_offset_mm <= 0 or not 0 <= self.photoelastic < 1:
+        if self.window_mm < 0 or self.fibre_offset_mm <= 0 or not 0 <= self.photoelastic < 1:
             raise ConfigError(
                 "model_based: window_mm, fibre_offset_mm > 0 and 0 <= photoelastic < 1"
             )
@@ -209,18 +215,17 @@ def quadrature(breaks: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 @dataclass
 class _Integrator:
-    """Precomputed linear map from grating curvatures to the tangent angle at quadrature nodes.
+    """Precomputed linear maps: grating curvatures -> tangent angle at the quadrature nodes ->
+    marker positions.
 
-    ``theta (N, Q) = phi0 + kappa (N, G) @ C.T``; the position of marker k is the sum of
-    ``w * e^{i theta}`` over the nodes between marker 1 and it: intervals ``ends[k]`` of the
-    ``n`` node groups, cumulatively summed.
+    ``theta (N, Q) = phi0 + kappa (N, G) @ C.T`` (exact: C holds the integrals of the cardinal
+    functions), then ``x = cos(theta) @ W`` and ``y = sin(theta) @ W`` with ``W[q, k]`` the
+    weight of node q when it lies between marker 1 and marker k (else 0): ``(N, M)`` mm
+    relative to marker 1. Only the nodes from marker 1 to the tip are kept.
     """
 
-    C: np.ndarray  # (Q, G)
-    weights: np.ndarray  # (Q,)
-    n_per: int
-    start: int  # interval index where marker 1 sits (0 when it is at the base)
-    ends: np.ndarray  # (M,) cumulative-sum indices (interval count up to marker k)
+    C: np.ndarray  # (Q, G) rad per (1/mm)
+    W: np.ndarray  # (Q, M) mm
 
     @classmethod
     def build(
@@ -233,24 +238,20 @@ class _Integrator:
         n_gauss: int,
     ) -> _Integrator:
         s_m = base_offset + np.asarray(marker_s, dtype=np.float64)
-        lo, hi = 0.0, float(s_m[-1])
-        cuts = np.concatenate([[lo], s_m, [v for v in positions if lo < v < hi], [hi]])
+        lo, hi = float(s_m[0]), float(s_m[-1])
+        cuts = np.concatenate([s_m, [v for v in positions if lo < v < hi]])
         breaks = np.unique(np.round(cuts, 12))
         nodes, weights = quadrature(breaks, n_gauss)
-        basis = basis_ppoly(positions, lo, hi, interpolation, extrapolation)
+        basis = basis_ppoly(
+            positions, 0.0, max(hi, float(positions[-1])), interpolation, extrapolation
+        )
         big_c = basis.antiderivative()(nodes)  # (Q, G): integral_0^s B_g
-        idx = np.searchsorted(breaks, np.round(s_m, 12))  # break index of each marker
-        return cls(big_c, weights, n_gauss, int(idx[0]), idx.astype(np.int64))
+        w = np.where(nodes[:, None] < s_m[None, :], weights[:, None], 0.0)
+        return cls(np.ascontiguousarray(big_c), w)
 
     def positions_xy(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Marker x, y ``(N, M)`` mm relative to marker 1 from the node angles ``(N, Q)``."""
-        return self._at_markers(np.cos(theta)), self._at_markers(np.sin(theta))
-
-    def _at_markers(self, f: np.ndarray) -> np.ndarray:
-        n = f.shape[0]
-        per = (f * self.weights).reshape(n, -1, self.n_per).sum(axis=2)
-        cum = np.concatenate([np.zeros((n, 1)), np.cumsum(per, axis=1)], axis=1)
-        return cum[:, self.ends] - cum[:, self.start : self.start + 1]
+        return np.cos(theta) @ self.W, np.sin(theta) @ self.W
 
 
 # --------------------------------------------------------------------------------------------
@@ -485,48 +486,56 @@ class ModelBasedEstimator:
         nf, ng, index = _feature_grid(list(feature_names))
         positions = _positions(config, layout or {}, ng, source)
         marker_s, mid_s, theta = marker_geometry(y, config.base_offset_mm)
-        target = marker_curvature(theta, mid_s, positions, config.window_mm)  # (N, G)
-
-        gain = np.zeros((ng, nf * ng))
-        offset = np.zeros(ng)
-        if config.calibration == "fitted":
-            for g in range(ng):
-                cols = index[:, g]
-                coef = _lstsq_affine(x[:, cols], target[:, g], config.ridge)
-                offset[g] = coef[0]
-                gain[g, cols] = coef[1:]
+        if config.window_mm > 0:
+            windows = [float(config.window_mm)]
         else:
+            spacing = float(np.median(np.diff(positions))) if ng > 1 else _SINGLE_WINDOW_MM
+            windows = [f * spacing for f in WINDOW_FRACTIONS]
+        if config.calibration == "physical":
             a = _physical_sensitivity(config, layout or {}, reference_nm, unit, nf, ng, source)
-            for g in range(ng):
-                gain[g, index[:, g]] = a[:, g] / np.sum(a[:, g] ** 2)
-            # the table's frame may be mirrored against the fibres' sense of bending
-            k = x @ gain.T
-            if float(np.sum(k * target)) < 0:
-                gain = -gain
-        kappa = x @ gain.T + offset
+            windows = windows[-1:]  # the window only decides the sign here
 
         sel = np.arange(0, len(x), max(1, math.ceil(len(x) / config.select_rows)))
+        z_sel = y[sel, :, 0] + 1j * y[sel, :, 1]
         interps = INTERPOLATIONS if config.interpolation == "auto" else (config.interpolation,)
         extraps = EXTRAPOLATIONS if config.extrapolation == "auto" else (config.extrapolation,)
+        integs = {
+            (ip, ex): _Integrator.build(
+                positions, marker_s, config.base_offset_mm, ip, ex, config.gauss_points
+            )
+            for ip in interps
+            for ex in (extraps if ip != "constant" else ("hold",))
+        }
         scores: dict[str, float] = {}
-        best: tuple[float, str, str] | None = None
-        for ip in interps:
-            for ex in extraps if ip != "constant" else ("hold",):
-                integ = _Integrator.build(
-                    positions, marker_s, config.base_offset_mm, ip, ex, config.gauss_points
-                )
-                phi = _procrustes(integ, kappa[sel], y[sel])
-                xs, ys = integ.positions_xy(phi + kappa[sel] @ integ.C.T)
-                rms = float(np.sqrt(np.mean((xs - y[sel, :, 0]) ** 2 + (ys - y[sel, :, 1]) ** 2)))
-                scores[f"{ip}/{ex}"] = rms
+        best: tuple[float, float, str, str, float, np.ndarray, np.ndarray] | None = None
+        for w in windows:
+            target = marker_curvature(theta, mid_s, positions, w)  # (N, G)
+            gain = np.zeros((ng, nf * ng))
+            offset = np.zeros(ng)
+            if config.calibration == "fitted":
+                for g in range(ng):
+                    cols = index[:, g]
+                    coef = _lstsq_affine(x[:, cols], target[:, g], config.ridge)
+                    offset[g] = coef[0]
+                    gain[g, cols] = coef[1:]
+            else:
+                for g in range(ng):
+                    gain[g, index[:, g]] = a[:, g] / np.sum(a[:, g] ** 2)
+                # the table's frame may be mirrored against the fibres' sense of bending
+                if float(np.sum((x @ gain.T) * target)) < 0:
+                    gain = -gain
+            kappa_sel = x[sel] @ gain.T + offset
+            for (ip, ex), integ in integs.items():
+                phi, zm = _procrustes(integ, kappa_sel, y[sel])
+                rms = float(np.sqrt(np.mean(np.abs(zm - z_sel) ** 2)))
+                name = f"{ip}/{ex}" + (f"/w{w:g}" if config.calibration == "fitted" else "")
+                scores[name] = rms
                 if best is None or rms < best[0]:
-                    best = (rms, ip, ex)
+                    best = (rms, w, ip, ex, phi, gain, offset)
         assert best is not None
-        _, interp, extrap = best
-        integ = _Integrator.build(
-            positions, marker_s, config.base_offset_mm, interp, extrap, config.gauss_points
-        )
-        phi0 = _procrustes(integ, kappa, y)
+        _, window, interp, extrap, phi0, gain, offset = best
+        kappa = x @ gain.T + offset
+        target = marker_curvature(theta, mid_s, positions, window)
 
         if feature_cov is not None:
             kappa_cov = gain @ feature_cov @ gain.T
@@ -549,8 +558,9 @@ class ModelBasedEstimator:
             kappa_cov=kappa_cov,
             noise_source=source_noise,
         )
-        shape, sigma = est.predict(x)
-        sc = conformal_scores(shape - y, sigma)
+        # the calibration of sigma and the diagnostics on the same strided rows
+        shape, sigma = est.predict(x[sel])
+        sc = conformal_scores(shape - y[sel], sigma)
         est.omega = conformal_quantile(sc, config.coverage)
         est.omega_markers = np.array(
             [conformal_quantile(sc[:, m], config.coverage) for m in range(sc.shape[1])]
@@ -560,7 +570,9 @@ class ModelBasedEstimator:
         est.info = {
             "n_train": int(len(x)),
             "auto_rms_mm": scores,
-            "train_rms_mm": float(np.sqrt(np.mean(np.sum((shape - y) ** 2, axis=-1)))),
+            "n_select": int(len(sel)),
+            "window_mm": window,
+            "train_rms_mm": float(np.sqrt(np.mean(np.sum((shape - y[sel]) ** 2, axis=-1)))),
             "kappa_resid_rms_per_mm": [float(v) for v in np.sqrt(np.mean(resid**2, axis=0))],
             "kappa_noise_sd_per_mm": [float(v) for v in np.sqrt(np.diag(kappa_cov))],
         }
@@ -586,18 +598,20 @@ class ModelBasedEstimator:
                 f"features must be (N, {len(self.feature_names)}) nm, got shape {np.shape(features)}"
             )
         integ = self._integ
-        theta = self.phi0 + self.curvature(f) @ integ.C.T  # (N, Q)
-        c, s = np.cos(theta), np.sin(theta)
-        x, y = integ._at_markers(c), integ._at_markers(s)
-        var_x = np.zeros_like(x)
-        var_y = np.zeros_like(y)
-        # d x_k / d kappa = -sum w sin(theta) C, d y_k / d kappa = sum w cos(theta) C
-        for j in range(self._cl.shape[1]):
-            col = self._cl[:, j]
-            if not col.any():
-                continue
-            var_x += integ._at_markers(s * col) ** 2
-            var_y += integ._at_markers(c * col) ** 2
+        n = f.shape[0]
+        x, y = np.empty((n, self.n_markers)), np.empty((n, self.n_markers))
+        var_x, var_y = np.empty_like(x), np.empty_like(y)
+        for i0 in range(0, n, _CHUNK):  # bounds the (chunk, G, Q) temporaries
+            sl = slice(i0, min(i0 + _CHUNK, n))
+            theta = self.phi0 + self.curvature(f[sl]) @ integ.C.T  # (n, Q)
+            c, s = np.cos(theta), np.sin(theta)
+            x[sl], y[sl] = c @ integ.W, s @ integ.W
+            # d x_k / d kappa = -sin(theta) C @ W, d y_k / d kappa = cos(theta) C @ W, each
+            # taken along the noise's principal axes (columns of _cl), then summed in squares
+            jx = (s[:, None, :] * self._cl.T[None]) @ integ.W  # (n, G, M)
+            var_x[sl] = np.einsum("ngm,ngm->nm", jx, jx)
+            jy = (c[:, None, :] * self._cl.T[None]) @ integ.W
+            var_y[sl] = np.einsum("ngm,ngm->nm", jy, jy)
         shape = np.stack([x, y], axis=-1)
         sigma = np.stack([np.sqrt(var_x), np.sqrt(var_y)], axis=-1)
         if single:
@@ -751,15 +765,18 @@ def _lstsq_affine(x: np.ndarray, y: np.ndarray, ridge: float) -> np.ndarray:
     return np.concatenate([[coef[0] - float(mid @ b)], b])
 
 
-def _procrustes(integ: _Integrator, kappa: np.ndarray, shapes: np.ndarray) -> float:
-    """Least-squares base angle: the rotation about the base that best maps the model's
-    shapes (with phi0 = 0) onto the rows' shapes (the model shape rotates rigidly with phi0)."""
+def _procrustes(
+    integ: _Integrator, kappa: np.ndarray, shapes: np.ndarray
+) -> tuple[float, np.ndarray]:
+    """Least-squares base angle: the rotation about the base that best maps the model's shapes
+    (with phi0 = 0) onto the rows' shapes, ``arg sum conj(z_model) z_rows``; a rotation about
+    the base rotates ``r(s) - r(marker 1)`` too, so this holds with marker 1 off the base.
+    Returns ``(phi0, the rotated model shapes as complex (N, M))``."""
     xs, ys = integ.positions_xy(kappa @ integ.C.T)
-    # a rotation about the base rotates r(s) - r(marker 1) too, so this holds with marker 1
-    # off the base as well
     zm = xs + 1j * ys
     zt = shapes[..., 0] + 1j * shapes[..., 1]
-    return float(np.angle(np.sum(np.conj(zm) * zt)))
+    phi = float(np.angle(np.sum(np.conj(zm) * zt)))
+    return phi, zm * np.exp(1j * phi)
 
 
 def _row_scatter(kappa: np.ndarray, runs: np.ndarray | None, t: np.ndarray | None) -> np.ndarray:
