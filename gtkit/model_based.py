@@ -51,7 +51,9 @@ from .config import as_dict, from_mapping
 from .errors import ConfigError, InputError
 
 KIND = "model"
-_CHUNK = 4096
+# rows per block: small products stay below OpenBLAS's threading threshold (multithreaded
+# small GEMMs stall on a shared machine: measured 5x slower at 1024 rows, load 13 on 2 cores)
+_CHUNK = 64
 INTERPOLATIONS = ("linear", "spline", "constant")
 EXTRAPOLATIONS = ("hold", "linear")
 # window_mm = 0: the calibration target's window is chosen among these fractions of the
@@ -103,11 +105,11 @@ class ModelBasedConfig:
     bragg_nm: tuple[float, ...] = ()
     base_offset_mm: float = 0.0
     ridge: float = 1e-8
-    gauss_points: int = 3
+    gauss_points: int = 2
     coverage: float = 0.95
     interval_mode: str = "per_marker"
     sigma_quantile: float = 0.99
-    select_rows: int = 10000
+    select_rows: int = 5000
 
     def __post_init__(self) -> None:
         if self.calibration not in ("fitted", "physical"):
@@ -226,6 +228,9 @@ class _Integrator:
 
     C: np.ndarray  # (Q, G) rad per (1/mm)
     W: np.ndarray  # (Q, M) mm
+    basis: Any  # the cardinal functions B_g (PPoly), for the Jacobian
+    s_m: np.ndarray  # (M,) marker arc lengths from the base, mm
+    breaks: np.ndarray  # integration intervals, mm
 
     @classmethod
     def build(
@@ -247,11 +252,36 @@ class _Integrator:
         )
         big_c = basis.antiderivative()(nodes)  # (Q, G): integral_0^s B_g
         w = np.where(nodes[:, None] < s_m[None, :], weights[:, None], 0.0)
-        return cls(np.ascontiguousarray(big_c), w)
+        return cls(np.ascontiguousarray(big_c), w, basis, s_m, breaks)
 
-    def positions_xy(self, theta: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Marker x, y ``(N, M)`` mm relative to marker 1 from the node angles ``(N, Q)``."""
-        return np.cos(theta) @ self.W, np.sin(theta) @ self.W
+    def jacobian_maps(self, axes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The linearisation along curvature directions ``axes (G, J)`` (the noise's principal
+        axes). A curvature change at u rotates the curve beyond u about r(u), so
+
+            d r_k / d a_j = i (r_k A[k, j] - integral_{marker 1}^{s_k} b_j(u) r(u) du),
+
+        ``b_j = B @ axes[:, j]``, ``A[k, j] = integral_0^{s_k} b_j``; with r(u) linear between
+        the markers the integral is ``sum_l r_l V[l, (j, k)]``. Returns ``A (M, J)`` and
+        ``V (M, J*M)``, so the Jacobian of all markers costs one ``(N, M) @ (M, J*M)`` product.
+        """
+        s_m, m = self.s_m, self.s_m.size
+        a = self.basis.antiderivative()(s_m) @ axes  # (M, J)
+        u, wu = quadrature(self.breaks, 5)  # exact for the degree-4 integrands b_j * hat_l
+        b = self.basis(u) @ axes  # (U, J)
+        hat = np.stack([np.interp(u, s_m, row) for row in np.eye(m)], axis=1)  # (U, M)
+        below = u[:, None] < s_m[None, :]  # (U, M): u before marker k
+        v = np.einsum("u,uj,ul,uk->ljk", wu, b, hat, below.astype(np.float64))
+        return a, v.reshape(m, -1)
+
+    def positions_xy(self, kappa: np.ndarray, phi0: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+        """Marker x, y ``(N, M)`` mm relative to marker 1 from grating curvatures ``(N, G)``."""
+        n, m = kappa.shape[0], self.W.shape[1]
+        x, y = np.empty((n, m)), np.empty((n, m))
+        for i0 in range(0, n, _CHUNK):
+            theta = phi0 + kappa[i0 : i0 + _CHUNK] @ self.C.T
+            x[i0 : i0 + _CHUNK] = np.cos(theta) @ self.W
+            y[i0 : i0 + _CHUNK] = np.sin(theta) @ self.W
+        return x, y
 
 
 # --------------------------------------------------------------------------------------------
@@ -414,9 +444,18 @@ class ModelBasedEstimator:
             extrapolation,
             config.gauss_points,
         )
-        # sigma_r^2 = sum_j (J L_j)^2 with Sigma_kappa = L L^T: G passes instead of G^2
+        # sigma_r^2 = sum_j (J L_j)^2 with Sigma_kappa = L L^T (L: principal axes x sd)
         w, v = np.linalg.eigh(0.5 * (self.kappa_cov + self.kappa_cov.T))
-        self._cl = self._integ.C @ (v * np.sqrt(np.clip(w, 0.0, None)))  # (Q, G)
+        keep = w > 1e-30 * max(float(w.max()), 1e-300)
+        axes = v[:, keep] * np.sqrt(w[keep])
+        a, v = self._integ.jacobian_maps(axes)
+        m, nj = a.shape
+        # D = r * A - r @ V as one product: fold the diagonal term into V. float32: sigma is
+        # needed to a few digits, and it halves the memory traffic of the largest product
+        diag = np.zeros((m, nj, m))
+        diag[np.arange(m), :, np.arange(m)] = a
+        self._jac = np.ascontiguousarray((diag.reshape(m, -1) - v).astype(np.float32))
+        self._nj = nj
 
     @property
     def n_markers(self) -> int:
@@ -597,21 +636,21 @@ class ModelBasedEstimator:
             raise InputError(
                 f"features must be (N, {len(self.feature_names)}) nm, got shape {np.shape(features)}"
             )
-        integ = self._integ
+        integ, m, nj = self._integ, self.n_markers, self._nj
         n = f.shape[0]
-        x, y = np.empty((n, self.n_markers)), np.empty((n, self.n_markers))
-        var_x, var_y = np.empty_like(x), np.empty_like(y)
-        for i0 in range(0, n, _CHUNK):  # bounds the (chunk, G, Q) temporaries
+        x, y = np.empty((n, m)), np.empty((n, m))
+        var_x, var_y = np.zeros_like(x), np.zeros_like(y)
+        for i0 in range(0, n, _CHUNK):  # bounds the temporaries (cache-sized)
             sl = slice(i0, min(i0 + _CHUNK, n))
             theta = self.phi0 + self.curvature(f[sl]) @ integ.C.T  # (n, Q)
-            c, s = np.cos(theta), np.sin(theta)
-            x[sl], y[sl] = c @ integ.W, s @ integ.W
-            # d x_k / d kappa = -sin(theta) C @ W, d y_k / d kappa = cos(theta) C @ W, each
-            # taken along the noise's principal axes (columns of _cl), then summed in squares
-            jx = (s[:, None, :] * self._cl.T[None]) @ integ.W  # (n, G, M)
-            var_x[sl] = np.einsum("ngm,ngm->nm", jx, jx)
-            jy = (c[:, None, :] * self._cl.T[None]) @ integ.W
-            var_y[sl] = np.einsum("ngm,ngm->nm", jy, jy)
+            xs, ys = np.cos(theta) @ integ.W, np.sin(theta) @ integ.W
+            x[sl], y[sl] = xs, ys
+            if nj:
+                # d r / d a_j = i D_j with D_j = r @ jac_j (see __init__): J_x = -Im D, J_y = Re D
+                dx = (xs.astype(np.float32) @ self._jac).reshape(-1, nj, m)
+                dy = (ys.astype(np.float32) @ self._jac).reshape(-1, nj, m)
+                var_x[sl] = np.einsum("njm,njm->nm", dy, dy)
+                var_y[sl] = np.einsum("njm,njm->nm", dx, dx)
         shape = np.stack([x, y], axis=-1)
         sigma = np.stack([np.sqrt(var_x), np.sqrt(var_y)], axis=-1)
         if single:
@@ -772,7 +811,7 @@ def _procrustes(
     (with phi0 = 0) onto the rows' shapes, ``arg sum conj(z_model) z_rows``; a rotation about
     the base rotates ``r(s) - r(marker 1)`` too, so this holds with marker 1 off the base.
     Returns ``(phi0, the rotated model shapes as complex (N, M))``."""
-    xs, ys = integ.positions_xy(kappa @ integ.C.T)
+    xs, ys = integ.positions_xy(kappa)
     zm = xs + 1j * ys
     zt = shapes[..., 0] + 1j * shapes[..., 1]
     phi = float(np.angle(np.sum(np.conj(zm) * zt)))

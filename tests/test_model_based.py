@@ -185,7 +185,9 @@ def test_sigma_is_the_fbg_noise_propagated_through_the_model():
     emp = draws.std(axis=0)
     tip = sigma[0, -1]
     assert tip.max() > 0.005  # mm: a visible effect, so the comparison means something
-    np.testing.assert_allclose(emp[1:], sigma[0, 1:], rtol=0.03)  # 20 k draws: 0.5 % sd of sd
+    # 20 k draws: 0.5 % sd of an sd; the Jacobian takes the curve as straight between markers,
+    # which matters only for the sub-micrometre sigma components next to the base
+    np.testing.assert_allclose(emp[1:], sigma[0, 1:], rtol=0.03, atol=1e-3 * tip.max())
     assert np.all(sigma[0, 0] == 0)  # marker 1 is the origin
 
 
