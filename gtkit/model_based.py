@@ -92,6 +92,9 @@ class ModelBasedConfig:
         coverage, interval_mode, sigma_quantile: split-conformal calibration of sigma on the
             training rows, as :class:`gtkit.model.TrainConfig`.
         select_rows: at most this many training rows (evenly strided) for the ``auto`` choice.
+        refine_iterations: Gauss-Newton steps that refine each grating's gain and offset (and
+            the base angle) on the marker positions of those rows instead of the curvature at
+            the grating (0 = off: the classical curvature-only calibration). Fitted only.
     """
 
     calibration: str = "fitted"
@@ -110,6 +113,7 @@ class ModelBasedConfig:
     interval_mode: str = "per_marker"
     sigma_quantile: float = 0.99
     select_rows: int = 5000
+    refine_iterations: int = 3
 
     def __post_init__(self) -> None:
         if self.calibration not in ("fitted", "physical"):
@@ -573,6 +577,12 @@ class ModelBasedEstimator:
                     best = (rms, w, ip, ex, phi, gain, offset)
         assert best is not None
         _, window, interp, extrap, phi0, gain, offset = best
+        if config.refine_iterations > 0 and config.calibration == "fitted":
+            integ = integs[(interp, extrap)]
+            gain, offset, phi0, hist = _refine_on_shapes(
+                integ, x[sel], y[sel], gain, offset, phi0, config.refine_iterations
+            )
+            scores["refined"] = hist[-1]
         kappa = x @ gain.T + offset
         target = marker_curvature(theta, mid_s, positions, window)
 
@@ -816,6 +826,48 @@ def _procrustes(
     zt = shapes[..., 0] + 1j * shapes[..., 1]
     phi = float(np.angle(np.sum(np.conj(zm) * zt)))
     return phi, zm * np.exp(1j * phi)
+
+
+def _refine_on_shapes(
+    integ: _Integrator,
+    x: np.ndarray,
+    shapes: np.ndarray,
+    gain: np.ndarray,
+    offset: np.ndarray,
+    phi0: float,
+    iterations: int,
+) -> tuple[np.ndarray, np.ndarray, float, list[float]]:
+    """Gauss-Newton on ``kappa_g = alpha_g + beta_g kappa0_g`` (kappa0: the curvature-target
+    calibration) and phi0, minimising the marker position error; returns the refined gain,
+    offset, phi0 and the RMS (mm) after each step."""
+    ng = gain.shape[0]
+    k0 = x @ gain.T + offset  # (N, G)
+    a, v = integ.jacobian_maps(np.eye(ng))
+    m = a.shape[0]
+    diag = np.zeros((m, ng, m))
+    diag[np.arange(m), :, np.arange(m)] = a
+    jac = diag.reshape(m, -1) - v
+    zt = shapes[..., 0] + 1j * shapes[..., 1]
+    alpha, beta, phi = np.zeros(ng), np.ones(ng), float(phi0)
+    hist = []
+    for _ in range(iterations):
+        kap = alpha + beta * k0
+        xs, ys = integ.positions_xy(kap, phi)
+        z = xs + 1j * ys
+        res = (z - zt).ravel()
+        hist.append(float(np.sqrt(np.mean(np.abs(res) ** 2))))
+        d = 1j * (z @ jac).reshape(-1, ng, m).transpose(0, 2, 1)  # (N, M, G): d r / d kappa_g
+        cols = [d[..., g].ravel() for g in range(ng)]
+        cols += [(d[..., g] * k0[:, g : g + 1]).ravel() for g in range(ng)]
+        cols.append((1j * z).ravel())
+        jm = np.stack(cols, axis=1)
+        step, *_ = np.linalg.lstsq(
+            np.concatenate([jm.real, jm.imag]), -np.concatenate([res.real, res.imag]), rcond=None
+        )
+        alpha, beta, phi = alpha + step[:ng], beta + step[ng : 2 * ng], phi + float(step[-1])
+    xs, ys = integ.positions_xy(alpha + beta * k0, phi)
+    hist.append(float(np.sqrt(np.mean(np.abs(xs + 1j * ys - zt) ** 2))))
+    return gain * beta[:, None], alpha + beta * offset, phi, hist
 
 
 def _row_scatter(kappa: np.ndarray, runs: np.ndarray | None, t: np.ndarray | None) -> np.ndarray:

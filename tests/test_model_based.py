@@ -214,8 +214,8 @@ def test_without_reference_noise_the_row_scatter_is_used():
     np.testing.assert_allclose(np.sqrt(np.diag(est.kappa_cov)), want, rtol=0.1)
 
 
-def test_auto_choice_prefers_the_profile_that_matches_the_data():
-    # curvature rising linearly along the length: linear extrapolation is right, hold is not
+def rising_rows():
+    """Rows whose curvature rises linearly along the length (as a tapering tube's does)."""
     s_fine = np.linspace(0.0, 34.8, 3481)
     rows_x, rows_y = [], []
     for amp in np.linspace(-1.0, 1.0, 41):
@@ -227,11 +227,32 @@ def test_auto_choice_prefers_the_profile_that_matches_the_data():
         zm = np.interp(S_MARK, s_fine, z.real) + 1j * np.interp(S_MARK, s_fine, z.imag)
         rows_y.append(np.stack([zm.real, zm.imag], -1))
         rows_x.append(strain_features(amp * (0.01 + 0.001 * GRATINGS))[0])
-    est = ModelBasedEstimator.fit_arrays(
-        np.array(rows_x), np.array(rows_y), feature_names=NAMES, config=physical()
-    )
+    return np.array(rows_x), np.array(rows_y)
+
+
+def test_auto_choice_prefers_the_profile_that_matches_the_data():
+    # curvature rising linearly along the length: linear extrapolation is right, hold is not
+    est = ModelBasedEstimator.fit_arrays(*rising_rows(), feature_names=NAMES, config=physical())
     assert (est.interpolation, est.extrapolation) in {("linear", "linear"), ("spline", "linear")}
     assert est.info["auto_rms_mm"]["constant/hold"] > 10 * est.info["train_rms_mm"]
+
+
+def test_shape_refinement_lowers_the_error_of_a_mismatched_profile():
+    # held ends cannot follow the rising curvature; refining each grating's gain and offset on
+    # the marker positions compensates part of it, which the curvature-only fit cannot
+    x, y = rising_rows()
+    cfg = ModelBasedConfig(
+        positions_mm=tuple(GRATINGS), interpolation="linear", extrapolation="hold"
+    )
+    classic = ModelBasedEstimator.fit_arrays(
+        x,
+        y,
+        feature_names=NAMES,
+        config=ModelBasedConfig(**{**cfg.to_dict(), "refine_iterations": 0}),
+    )
+    refined = ModelBasedEstimator.fit_arrays(x, y, feature_names=NAMES, config=cfg)
+    assert refined.info["train_rms_mm"] < 0.7 * classic.info["train_rms_mm"]
+    assert np.isclose(refined.info["auto_rms_mm"]["refined"], refined.info["train_rms_mm"])
 
 
 def test_save_load_round_trip_is_exact_and_kinds_are_dispatched(tmp_path):
