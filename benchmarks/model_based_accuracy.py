@@ -74,6 +74,36 @@ def main() -> None:
             f"ood {u['ood']['spearman_sample']:.3f}; coverage test {u['test']['coverage_markers']:.3f} "
             f"ood {u['ood']['coverage_markers']:.3f}; AUROC ood/test {u['auroc_ood_vs_test']:.3f}"
         )
+    # the classical curvature-only calibration, and every model in and out of contact
+    import numpy as np
+
+    from gtkit.evaluate import experiment_groups
+    from gtkit.model_based import ModelBasedConfig, ModelBasedEstimator
+
+    data = res.data
+    classic = ModelBasedEstimator.fit(table, ModelBasedConfig(refine_iterations=0))
+    shapes = {k: p.shape for k, p in res.predictions.items()}
+    shapes["Model-curv"] = classic.predict(data.features)[0]
+    print("Model-curv (refine_iterations = 0): shape / tip median / max (mm)")
+    for g, mask, ood in experiment_groups(data):
+        e = np.linalg.norm(shapes["Model-curv"][mask] - data.shapes[mask], axis=-1)
+        print(
+            f"  {g + (' (OOD)' if ood else ''):<22} {np.median(e):.3f} / {e.max():.3f}   "
+            f"tip {np.median(e[:, -1]):.3f} / {e[:, -1].max():.3f}"
+        )
+    if res.contact:
+        touch = np.zeros(len(data.t), dtype=bool)
+        for run, flags in res.contact.items():
+            touch[data.run == run] = flags
+        obst = data.experiment != "freespace"
+        print("obstacle runs, median shape / tip error (mm): in contact | not in contact")
+        for k, sh in shapes.items():
+            e = np.linalg.norm(sh - data.shapes, axis=-1)
+            a, b = obst & touch, obst & ~touch
+            print(
+                f"  {k:<11} {np.median(e[a]):.3f} / {np.median(e[a, -1]):.3f}  |  "
+                f"{np.median(e[b]):.3f} / {np.median(e[b, -1]):.3f}   (n = {a.sum()} | {b.sum()})"
+            )
     out = args.work / f"summary_s{args.seed}.json"
     out.write_text(json.dumps({"tables": table_rows(res.metrics), "model": m.info}, indent=1))
 
