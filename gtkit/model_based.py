@@ -540,7 +540,11 @@ class ModelBasedEstimator:
 
         sel = np.arange(0, len(x), max(1, math.ceil(len(x) / config.select_rows)))
         z_sel = y[sel, :, 0] + 1j * y[sel, :, 1]
-        interps = INTERPOLATIONS if config.interpolation == "auto" else (config.interpolation,)
+        # auto: linear and spline only; a constant profile is what linear/hold gives for equal
+        # grating values, so "constant" is only ever an explicit choice
+        interps = (
+            ("linear", "spline") if config.interpolation == "auto" else (config.interpolation,)
+        )
         extraps = EXTRAPOLATIONS if config.extrapolation == "auto" else (config.extrapolation,)
         integs = {
             (ip, ex): _Integrator.build(
@@ -579,8 +583,10 @@ class ModelBasedEstimator:
         _, window, interp, extrap, phi0, gain, offset = best
         if config.refine_iterations > 0 and config.calibration == "fitted":
             integ = integs[(interp, extrap)]
+            # 2G + 1 numbers: 2000 rows x M markers determine them amply
+            sub = sel[:: max(1, math.ceil(len(sel) / 2000))]
             gain, offset, phi0, hist = _refine_on_shapes(
-                integ, x[sel], y[sel], gain, offset, phi0, config.refine_iterations
+                integ, x[sub], y[sub], gain, offset, phi0, config.refine_iterations
             )
             scores["refined"] = hist[-1]
         kappa = x @ gain.T + offset
@@ -861,9 +867,11 @@ def _refine_on_shapes(
         cols += [(d[..., g] * k0[:, g : g + 1]).ravel() for g in range(ng)]
         cols.append((1j * z).ravel())
         jm = np.stack(cols, axis=1)
-        step, *_ = np.linalg.lstsq(
-            np.concatenate([jm.real, jm.imag]), -np.concatenate([res.real, res.imag]), rcond=None
-        )
+        # normal equations: 2G + 1 unknowns of comparable scale (mm per unit), so squaring the
+        # condition number is harmless, and a 9 x 9 solve avoids a threaded QR of 2NM rows
+        jtj = (jm.conj().T @ jm).real
+        jtr = (jm.conj().T @ res).real
+        step = np.linalg.solve(jtj + 1e-12 * np.trace(jtj) * np.eye(len(jtj)), -jtr)
         alpha, beta, phi = alpha + step[:ng], beta + step[ng : 2 * ng], phi + float(step[-1])
     xs, ys = integ.positions_xy(alpha + beta * k0, phi)
     hist.append(float(np.sqrt(np.mean(np.abs(xs + 1j * ys - zt) ** 2))))

@@ -234,7 +234,7 @@ def test_auto_choice_prefers_the_profile_that_matches_the_data():
     # curvature rising linearly along the length: linear extrapolation is right, hold is not
     est = ModelBasedEstimator.fit_arrays(*rising_rows(), feature_names=NAMES, config=physical())
     assert (est.interpolation, est.extrapolation) in {("linear", "linear"), ("spline", "linear")}
-    assert est.info["auto_rms_mm"]["constant/hold"] > 10 * est.info["train_rms_mm"]
+    assert est.info["auto_rms_mm"]["linear/hold"] > 10 * est.info["train_rms_mm"]
 
 
 def test_shape_refinement_lowers_the_error_of_a_mismatched_profile():
