@@ -801,9 +801,7 @@ def _prepare_run(run_dir: Path, mpath: Path, config: DatasetConfig, summ: RunSum
     rel = mk.points - mk.points[:, :1]
     in_plane = rel @ plane.axes.T
     shapes = in_plane if config.plane else rel[..., :2]
-    return _RunData(
-        summ, log, proc, proc.features(log.peaks), mk, shapes, in_plane, ref_cov, ref_n
-    )
+    return _RunData(summ, log, proc, proc.features(log.peaks), mk, shapes, in_plane, ref_cov, ref_n)
 
 
 def _clock_offsets(
