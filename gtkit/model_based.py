@@ -7,7 +7,8 @@ integration from the clamped base (equations, assumptions and failure modes in
 1. **Curvature per grating.** ``calibration = "fitted"`` (default): per grating g an affine map
    ``kappa_g = b_g0 + sum_c b_cg dl_cg`` of that grating's F mode-corrected shifts, fitted by
    least squares on the training rows against the mean curvature the markers show over a
-   ``window_mm`` window centred at the grating's arc length. ``"physical"``: Eq. 1 inverted,
+   ``window_mm`` window centred at the grating's arc length, then (``refine_iterations``)
+   each grating's gain and offset refined by Gauss-Newton on the marker positions. ``"physical"``: Eq. 1 inverted,
    ``kappa_g = dl_g / (lambda_B,g (1 - p_e) delta)`` (least squares over the fibres, fibre
    ``c`` on side ``s_c``), with the rig parameters p_e and delta. The fitted map is the
    default because the effective fibre offset of a real sensing unit is unknown (0.005-0.1 mm
@@ -17,19 +18,20 @@ integration from the clamped base (equations, assumptions and failure modes in
    functions (``linear``), the natural-cubic-spline cardinal functions (``spline``) or ``1/G``
    (``constant``: one curvature, the least-squares fit of the G values). Below the first and
    beyond the last grating the profile is held at the end value (``hold``) or continued with the
-   end slope (``linear``). ``"auto"`` (default) picks the combination with the lowest shape
-   RMS on the training rows (seven numbers per grating at most are fitted, so training rows are
-   as good as held-out rows for this choice).
+   end slope (``linear``). ``"auto"`` (default) picks the combination (and the calibration
+   window) with the lowest shape RMS on the training rows (2G + 1 numbers are fitted per
+   candidate, so training rows are as good as held-out rows for this choice).
 3. **Integration.** ``theta(s) = phi0 + integral_0^s kappa``, ``r(s) = integral e^{i theta}``:
    ``theta`` is integrated exactly (piecewise polynomials), ``r`` by Gauss-Legendre quadrature on
    the intervals between markers and gratings (so the integrand is smooth on each), sampled at
    the markers' arc lengths (medians over the training rows of the arc lengths between markers),
    relative to marker 1. The base tangent ``phi0`` is the least-squares rotation about the base
-   (Procrustes) over all training rows and markers.
+   (Procrustes) over the training rows and markers.
 4. **Uncertainty.** The FBG noise covariance (the reference-state scatter of the training runs,
    stored by ``gtkit pair`` as ``gtkit.fbg_reference_noise``; without it, the scatter of the
    table's own rows about a locally quadratic signal) propagated through the linearised model:
-   ``Sigma_r = J Sigma_kappa J^T`` with ``J = d r / d kappa`` per sample. Per-marker sigma
+   ``Sigma_r = J Sigma_kappa J^T`` with ``J = d r / d kappa`` per sample (a curvature change
+   at u rotates the curve beyond u about r(u)). Per-marker sigma
    ``(N, M, 2)`` mm, calibrated like the network's by split-conformal multipliers on training
    rows.
 
