@@ -8,10 +8,11 @@ import argparse
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "train",
-        help="train the shape network (and the Lin/Poly baselines) on a training table",
+        help="train the shape network (and the Lin/Poly/Model baselines) on a training table",
         description=(
             "Train the MC-dropout shape network on the 'train' rows of DATASET and save it as one "
-            "file; the linear and quadratic baselines are fitted on the same rows and saved "
+            "file; the linear and quadratic baselines and the model-based reconstruction are "
+            "fitted on the same rows and saved "
             "beside it as OUT-stem.baselines.json (model.pt -> model.baselines.json)."
         ),
     )
@@ -64,7 +65,7 @@ def run(args: argparse.Namespace) -> int:
     )
     if not args.no_baselines:
         path = save_baselines(baselines_path(args.out), fit_table_baselines(table))
-        print(f"baselines (linear, poly2) -> {path}", file=sys.stderr)
+        print(f"baselines (linear, poly2, model) -> {path}", file=sys.stderr)
     if args.export:
         est.export_torchscript(args.export)
         print(f"TorchScript -> {args.export}", file=sys.stderr)
