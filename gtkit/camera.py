@@ -130,18 +130,40 @@ def load_stereo(path: str | os.PathLike[str]) -> StereoCalib:
     if not p.is_file():
         raise CalibrationError(f"{p}: calibration file not found")
     try:
-        fs = cv2.FileStorage(str(p), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
-    except cv2.error as exc:
+        head = p.read_bytes()
+    except OSError as exc:
+        raise CalibrationError(f"{p}: cannot read ({exc.strerror or exc})") from None
+    if not head.strip():
+        raise CalibrationError(f"{p}: empty file, expected OpenCV FileStorage YAML")
+    if b"\x00" in head:
+        raise CalibrationError(f"{p}: binary data, expected OpenCV FileStorage YAML")
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as exc:
         raise CalibrationError(
-            f"{p}: not an OpenCV FileStorage YAML file ({exc.msg.strip() if hasattr(exc, 'msg') else exc})"
+            f"{p}: not UTF-8 text (byte {exc.start}), expected OpenCV FileStorage YAML"
+        ) from None
+    # OpenCV's Python binding turns a parse failure into a SystemError whose cause is the
+    # cv2.error; either way the file is not usable, and the parser's own words help.
+    try:
+        fs = cv2.FileStorage(_cv_path(p), cv2.FILE_STORAGE_READ | cv2.FILE_STORAGE_FORMAT_YAML)
+    except (cv2.error, SystemError) as exc:
+        raise CalibrationError(
+            f"{p}: not an OpenCV FileStorage YAML file ({_cv_message(exc)})"
         ) from None
     if not fs.isOpened():
         raise CalibrationError(f"{p}: not an OpenCV FileStorage YAML file")
     try:
         values: dict[str, Any] = {}
         root = fs.root()
+        if not root.isMap():
+            raise CalibrationError(
+                f"{p}: not an OpenCV FileStorage YAML file (top level is not a map of keys)"
+            )
         for key in root.keys():
             values[key] = _read_node(fs.getNode(key))
+    except (cv2.error, SystemError) as exc:
+        raise CalibrationError(f"{p}: unreadable FileStorage node ({_cv_message(exc)})") from None
     finally:
         fs.release()
     missing = [k for k in REQUIRED_KEYS if values.get(k) is None]
@@ -160,6 +182,37 @@ def load_stereo(path: str | os.PathLike[str]) -> StereoCalib:
         )
     except CalibrationError as exc:
         raise CalibrationError(f"{p}: {exc}") from None
+
+
+def _cv_message(exc: BaseException) -> str:
+    """The first line of OpenCV's own message, from a cv2.error or the SystemError wrapping one."""
+    inner = exc.__cause__ or exc.__context__ or exc
+    msg = getattr(inner, "msg", None) or str(inner)
+    import re
+
+    lines = [ln.strip() for ln in str(msg).splitlines() if ln.strip()]
+    text = lines[-1] if lines else type(inner).__name__
+    # "OpenCV(5.1.0) /path/persistence_yml.cpp:871: error: (-212:Parsing error) parse in ..."
+    m = re.search(r"error: \([^)]*\)\s*(.*)", text)
+    return m.group(1) if m else text
+
+
+def _cv_path(p: str | os.PathLike[str]) -> str:
+    """``p`` as a str OpenCV can take: its binding encodes str as UTF-8 and crashes on the lone
+    surrogates Python uses for non-UTF-8 bytes in file names."""
+    s = os.fspath(p)
+    try:
+        s.encode("utf-8")
+    except UnicodeEncodeError:
+        raise CalibrationError(
+            f"{_visible(s)}: path is not valid UTF-8, which OpenCV cannot open; rename it"
+        ) from None
+    return s
+
+
+def _visible(s: str) -> str:
+    """``s`` with bytes that are not UTF-8 (lone surrogates) shown as ``\\xNN`` escapes."""
+    return os.fsencode(s).decode("utf-8", "backslashreplace") if isinstance(s, str) else str(s)
 
 
 def _read_node(node: Any) -> Any:
@@ -200,7 +253,7 @@ def save_stereo(
     merged.setdefault("E", calib.essential())
     merged.setdefault("F", calib.fundamental())
     with atomic_path(path) as tmp:
-        fs = cv2.FileStorage(str(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
+        fs = cv2.FileStorage(_cv_path(tmp), cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_FORMAT_YAML)
         fs.write("image_width", int(calib.image_size[0]))
         fs.write("image_height", int(calib.image_size[1]))
         fs.write("K1", calib.K1)
@@ -227,12 +280,13 @@ def _write_node(fs: Any, key: str, value: Any) -> None:
     elif isinstance(value, (float, np.floating)):
         fs.write(key, float(value))
     elif isinstance(value, str):
-        fs.write(key, value)
+        fs.write(key, _visible(value))
     elif isinstance(value, (list, tuple)):
         if all(isinstance(v, str) for v in value):
             fs.startWriteStruct(key, cv2_seq())
             for v in value:
-                fs.write("", v)
+                # A file name that is not UTF-8 (lone surrogates) would crash OpenCV's binding.
+                fs.write("", _visible(v))
             fs.endWriteStruct()
         else:
             fs.write(key, np.asarray(value, dtype=np.float64).reshape(-1, 1))

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from gtkit.cli import main
-from gtkit.live import ReplaySource, Sm130Source, processor_of, run_live
+from gtkit.errors import InputError
+from gtkit.live import LiveStats, ReplaySource, Sm130Source, processor_of, run_live
 from gtkit.model import ShapeEstimator
 from gtkit.sim.sm130_emulator import Sm130Emulator
 
@@ -83,22 +84,36 @@ def test_stream_survives_disconnect_and_corrupt_reply_without_losing_samples(mod
     est = ShapeEstimator.load(model)
     peaks = np.loadtxt(LOG, delimiter=",", skiprows=1)[:500, 1:].reshape(-1, 2, 4)
     buf = io.StringIO()
+    stats = LiveStats()
+    logged: list[str] = []
     with Sm130Emulator(peaks, rate_hz=250.0, disconnect_at=(300,), corrupt_at=(350,)) as emu:
-        src = Sm130Source(port=emu.port, reconnect_timeout_s=1.0, expected_period_s=1 / 250.0)
-        stats = run_live(est, src, reference_s=0.5, k=20, out=buf)
+        src = Sm130Source(
+            port=emu.port, reconnect_timeout_s=1.0, expected_period_s=1 / 250.0, log=logged.append
+        )
+        # The emulator stops listening after its last sample: to the client that is a link
+        # lost for good, which ends the session with an error (and the counts kept).
+        with pytest.raises(InputError, match=r"link lost .* not back within 1 s"):
+            run_live(est, src, reference_s=0.5, k=20, out=buf, stats=stats)
     recs = _lines(buf)
     seqs = [r["seq"] for r in recs]
     assert seqs == list(range(seqs[0], 500)) and stats.missing_samples == 0 and stats.gaps == 0
-    assert src.stats.reconnects == 1 and src.stats.malformed == 1
+    # Two reconnect attempts, each logged once: after the drop at 300 (it succeeds) and after
+    # the end of the run (refused until the timeout).
+    assert src.stats.reconnects == 2 and src.stats.malformed == 1
+    assert [m.endswith(f"(attempt {i})") for i, m in enumerate(logged, 1)] == [True, True]
+    assert stats.exit == "error" and "link lost" in stats.summary()["error"]
     assert stats.summary()["latency_ms"]["p99"] > 0
 
 
 def test_sigma_warning_fires_for_inputs_far_outside_training(model, tmp_path):
     est = ShapeEstimator.load(model)
     data = np.loadtxt(LOG, delimiter=",", skiprows=1)[:400]
-    # After the 2 s reference, fibre 1 grating 4 jumps by 100 nm (12x a full bend's shift).
+    # After the 2 s reference, fibre 1 shifts by +7 nm and fibre 2 by -7 nm (a differential
+    # strain 10x a full bend's), yet every peak stays inside its band (half the 15 nm grating
+    # gap, spacings unchanged): valid samples, far outside training.
     bad = data.copy()
-    bad[300:, 4] += 100.0
+    bad[300:, 1:5] += 7.0
+    bad[300:, 5:9] -= 7.0
     path = tmp_path / "fbg.csv"
     np.savetxt(
         path,
