@@ -577,7 +577,7 @@ def run_live(
     except KeyboardInterrupt:
         stats.exit = "interrupted"
         raise
-    except BaseException as exc:
+    except Exception as exc:
         stats.exit = "error"
         stats.error = str(exc)
         raise

@@ -161,3 +161,169 @@ def test_unreachable_interrogator_is_a_one_line_error(model, capsys):
     rc = main(["live", str(model), "--source", "sm130://127.0.0.1:1", "--k", "10"])
     assert rc == 1
     assert "127.0.0.1:1" in capsys.readouterr().err
+
+
+# --- faults: issue 13 (a peer that is no sm130, a link lost for good, NaN rows, Ctrl-C, bad logs)
+
+
+def _write_log(path: Path, data: np.ndarray) -> Path:
+    header = "t,ch1_p1,ch1_p2,ch1_p3,ch1_p4,ch2_p1,ch2_p2,ch2_p3,ch2_p4"
+    np.savetxt(path, data, delimiter=",", header=header, comments="", fmt="%.6f")
+    return path
+
+
+@pytest.mark.parametrize("peer", ["mute", "http"])
+def test_peer_that_is_not_an_sm130_trips_the_watchdog_with_stats_written(
+    model, capsys, tmp_path, peer
+):
+    import time
+
+    peaks = np.loadtxt(LOG, delimiter=",", skiprows=1)[:50, 1:].reshape(-1, 2, 4)
+    stats = tmp_path / "stats.json"
+    t0 = time.time()
+    with Sm130Emulator(peaks, peer=peer) as emu:
+        rc = main(
+            ["live", str(model), "--source", f"sm130://127.0.0.1:{emu.port}", "--k", "5"]
+            + ["--watchdog", "1.5", "--stats", str(stats)]
+        )
+    assert time.time() - t0 < 8.0  # before: looped forever, silently
+    assert rc == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "no valid sample for 1.5 s" in err[-1] and f"127.0.0.1:{emu.port}" in err[-1]
+    summary = json.loads(stats.read_text())
+    assert summary["exit"] == "error" and summary["samples"] == 0
+    if peer == "http":
+        assert summary["malformed"] >= 1 and summary["reconnects"] >= 1
+
+
+def test_duration_holds_even_when_the_peer_never_answers(model, capsys, tmp_path):
+    import time
+
+    peaks = np.loadtxt(LOG, delimiter=",", skiprows=1)[:50, 1:].reshape(-1, 2, 4)
+    stats = tmp_path / "stats.json"
+    t0 = time.time()
+    with Sm130Emulator(peaks, peer="mute") as emu:
+        rc = main(
+            ["live", str(model), "--source", f"sm130://127.0.0.1:{emu.port}", "--k", "5"]
+            + ["--watchdog", "0", "--duration", "1", "--stats", str(stats)]
+        )
+    assert rc == 0 and time.time() - t0 < 4.0
+    assert json.loads(stats.read_text())["exit"] == "duration"
+
+
+def test_link_lost_for_good_is_a_one_line_error_and_each_reconnect_is_logged(
+    model, capsys, tmp_path
+):
+    peaks = np.loadtxt(LOG, delimiter=",", skiprows=1)[:400, 1:].reshape(-1, 2, 4)
+    stats = tmp_path / "stats.json"
+    with Sm130Emulator(peaks, rate_hz=400.0, disconnect_at=(300,)) as emu:
+        rc = main(
+            ["live", str(model), "--source", f"sm130://127.0.0.1:{emu.port}", "--k", "5"]
+            + ["--reference-s", "0.3", "--reconnect-timeout", "0.5", "--stats", str(stats)]
+        )
+    assert rc == 1  # before: exit 0 with only a summary
+    cap = capsys.readouterr()
+    err = cap.err.strip().splitlines()
+    assert [ln for ln in err if "reconnecting" in ln] == [
+        ln for ln in err if ln.endswith(("(attempt 1)", "(attempt 2)"))
+    ]
+    assert sum("reconnecting" in ln for ln in err) == 2
+    assert "link lost" in err[-1] and "not back within 0.5 s" in err[-1]
+    summary = json.loads(stats.read_text())
+    assert summary["exit"] == "error" and summary["samples"] == len(cap.out.splitlines()) > 0
+
+
+def test_nan_rows_are_never_estimated_but_emitted_as_flagged_gaps_and_counted(model, tmp_path):
+    data = np.loadtxt(LOG, delimiter=",", skiprows=1)[:500]
+    data[300:320, 1:] = np.nan  # all peaks lost for 20 samples
+    data[400, 3] = np.nan  # one peak lost
+    est = ShapeEstimator.load(model)
+    buf = io.StringIO()
+    stats = run_live(
+        est, ReplaySource(_write_log(tmp_path / "fbg.csv", data), speed=0), k=10, out=buf
+    )
+    recs = {r["seq"]: r for r in _lines(buf)}
+    flagged = sorted(s for s, r in recs.items() if r.get("gap"))
+    assert flagged == [*range(300, 320), 400]
+    assert all(recs[s]["shape_mm"] is None and recs[s]["warning"] for s in flagged)
+    assert all(recs[s]["reason"] == "nan_peak" for s in flagged)
+    assert stats.invalid == {"nan_peak": 21}
+    log_gaps = int(np.sum(np.diff(data[:, 0]) > 1.5 * np.median(np.diff(data[:, 0]))))
+    assert stats.gaps == 2 + log_gaps
+    assert stats.samples == sum(not r.get("gap") for r in recs.values())
+
+
+def test_out_of_band_peaks_are_flagged_not_estimated(model, tmp_path):
+    data = np.loadtxt(LOG, delimiter=",", skiprows=1)[:400]
+    data[300:, 4] += 100.0  # a grating far outside its band (a swapped or foreign peak)
+    est = ShapeEstimator.load(model)
+    buf = io.StringIO()
+    stats = run_live(
+        est, ReplaySource(_write_log(tmp_path / "fbg.csv", data), speed=0), k=10, out=buf
+    )
+    recs = _lines(buf)
+    assert all(r["gap"] and r["reason"] == "out_of_band" for r in recs if r["seq"] >= 300)
+    assert stats.invalid == {"out_of_band": 100}
+
+
+def test_nan_in_the_reference_window_is_skipped_and_all_nan_log_names_the_file(
+    model, capsys, tmp_path
+):
+    data = np.loadtxt(LOG, delimiter=",", skiprows=1)[:500]
+    data[:50, 1:] = np.nan
+    path = _write_log(tmp_path / "fbg.csv", data)
+    rc = main(["live", str(model), "--source", str(path), "--speed", "0", "--k", "5"])
+    assert rc == 0
+    recs = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert [r["seq"] for r in recs if r.get("gap")] == list(range(50))
+    data[:, 1:] = np.nan
+    _write_log(path, data)
+    rc = main(["live", str(model), "--source", str(path), "--speed", "0", "--k", "5"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1 and str(path) in err[0]
+
+
+def test_empty_log_is_one_line_naming_the_file_without_a_warning(model, tmp_path):
+    import subprocess
+    import sys
+
+    path = tmp_path / "empty.csv"
+    path.write_text("")
+    proc = subprocess.run(
+        [sys.executable, "-m", "gtkit", "live", str(model), "--source", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1 and len(err) == 1, proc.stderr
+    assert str(path) in err[0] and "Warning" not in proc.stderr
+
+
+def test_ctrl_c_exits_130_and_still_writes_the_stats(model, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    stats = tmp_path / "stats.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gtkit", "live", str(model), "--source", str(LOG)]
+        + ["--speed", "1", "--k", "5", "--reference-s", "0.5", "--stats", str(stats)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])},
+    )
+    try:
+        assert proc.stdout is not None
+        proc.stdout.readline()  # the first estimate: the session is running
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "interrupted" in err
+    summary = json.loads(stats.read_text())
+    assert summary["exit"] == "interrupted" and summary["samples"] > 0

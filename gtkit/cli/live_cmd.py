@@ -33,7 +33,26 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default=2.0,
         help="seconds at the start of the stream (CDM straight, at rest) averaged as the reference state",
     )
-    p.add_argument("--duration", type=float, default=None, help="stop after this many seconds")
+    p.add_argument(
+        "--duration",
+        type=float,
+        default=None,
+        help="stop after this many seconds of wall-clock time, whatever the source does",
+    )
+    p.add_argument(
+        "--watchdog",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="fail (exit 1) when no valid sample arrived for this many seconds (default 5; 0 = never)",
+    )
+    p.add_argument(
+        "--reconnect-timeout",
+        type=float,
+        default=5.0,
+        metavar="S",
+        help="sm130: give up when a dropped link is not back within this many seconds (default 5)",
+    )
     p.add_argument(
         "--udp",
         default=None,
@@ -51,33 +70,69 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 def run(args: argparse.Namespace) -> int:
     import json
+    import signal
     import sys
 
+    from gtkit.errors import InputError
     from gtkit.io import write_json_atomic
-    from gtkit.live import ReplaySource, Sm130Source, processor_of, run_live
+    from gtkit.live import LiveStats, ReplaySource, Sm130Source, processor_of, run_live
     from gtkit.model import ShapeEstimator
 
-    est = ShapeEstimator.load(args.model)
-    layout = processor_of(est).layout
-    if args.source.startswith("sm130://"):
-        hostport = args.source[len("sm130://") :]
-        host, _, port = hostport.partition(":")
-        source = Sm130Source(
-            host or "127.0.0.1", int(port or 1852), fibres=layout.fibres, gratings=layout.gratings
+    def log(msg: str) -> None:
+        print(f"gtkit live: {msg}", file=sys.stderr, flush=True)
+
+    stats = LiveStats()
+
+    def terminated(signum: int, frame: object) -> None:
+        stats.exit = "terminated"
+        raise SystemExit(128 + signum)
+
+    try:
+        old_term = signal.signal(signal.SIGTERM, terminated)
+    except ValueError:  # not the main thread (an embedding application): leave its handler
+        old_term = None
+    try:
+        est = ShapeEstimator.load(args.model)
+        layout = processor_of(est).layout
+        if args.source.startswith("sm130://"):
+            hostport = args.source[len("sm130://") :]
+            host, _, port = hostport.partition(":")
+            if port and not port.isdigit():
+                raise InputError(f"--source {args.source}: port {port!r} is not a number")
+            source = Sm130Source(
+                host or "127.0.0.1",
+                int(port or 1852),
+                fibres=layout.fibres,
+                gratings=layout.gratings,
+                reconnect_timeout_s=args.reconnect_timeout,
+                log=log,
+            )
+        else:
+            source = ReplaySource(args.source, speed=args.speed, layout=layout)
+        run_live(
+            est,
+            source,
+            reference_s=args.reference_s,
+            k=args.k,
+            out=None if args.quiet else sys.stdout,
+            udp=args.udp,
+            duration_s=args.duration,
+            watchdog_s=args.watchdog if args.watchdog and args.watchdog > 0 else None,
+            stats=stats,
         )
-    else:
-        source = ReplaySource(args.source, layout.fibres, layout.gratings, speed=args.speed)
-    stats = run_live(
-        est,
-        source,
-        reference_s=args.reference_s,
-        k=args.k,
-        out=None if args.quiet else sys.stdout,
-        udp=args.udp,
-        duration_s=args.duration,
-    )
-    summary = stats.summary()
-    print(json.dumps({"summary": summary}), file=sys.stderr)
-    if args.stats:
-        write_json_atomic(args.stats, summary)
+    except KeyboardInterrupt:
+        stats.exit = "interrupted"
+        raise
+    except Exception as exc:
+        if stats.exit == "running":
+            stats.exit, stats.error = "error", str(exc)
+        raise
+    finally:
+        if old_term is not None:
+            signal.signal(signal.SIGTERM, old_term)
+        # Stats on every exit path: normal end, --duration, an error, Ctrl-C, SIGTERM.
+        if args.stats:
+            write_json_atomic(args.stats, stats.summary())
+    # On a failure stderr keeps to the one-line error; the summary is for a session that ran.
+    print(json.dumps({"summary": stats.summary()}), file=sys.stderr)
     return 0

@@ -12,6 +12,9 @@ Faults for testing clients: ``disconnect_at`` (sample indices before which the s
 connection: the buffer survives, so a client that reconnects loses nothing) and ``corrupt_at``
 (sample indices before which one malformed reply is sent in place of a good one; the sample is
 not consumed, so a client that skips the malformed reply and asks again loses nothing).
+``peer`` makes it something that is not a working sm130, for testing a client's watchdog:
+``"mute"`` accepts and reads commands but never answers; ``"http"`` answers every line like a
+web server (``HTTP/1.1 400 Bad Request``) and hangs up.
 """
 
 from __future__ import annotations
@@ -53,12 +56,15 @@ class Sm130Emulator:
     buffer_size: int = 2000
     disconnect_at: tuple[int, ...] = ()
     corrupt_at: tuple[int, ...] = ()
+    peer: str = "sm130"
     stats: EmulatorStats = field(default_factory=EmulatorStats)
 
     def __post_init__(self) -> None:
         p = np.asarray(self.peaks, dtype=np.float64)
         if p.ndim != 3 or p.shape[1] > 4:
             raise ValueError(f"peaks must be (M, F<=4, G), got {p.shape}")
+        if self.peer not in ("sm130", "mute", "http"):
+            raise ValueError(f"peer must be 'sm130', 'mute' or 'http', got {self.peer!r}")
         self.peaks = p
         self._next = 0
         self._pending_disconnect = sorted(set(self.disconnect_at))
@@ -192,6 +198,11 @@ class Sm130Emulator:
 
     def _answer(self, conn: socket.socket, cmd: str) -> bool:
         """Answer one command; False means the connection is to be dropped."""
+        if self.peer == "mute":
+            return True
+        if self.peer == "http":
+            conn.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
+            return False
         if cmd == "#IDN?":
             conn.sendall(frame(b"Micron Optics sm130 (gtkit emulator)"))
             return True
