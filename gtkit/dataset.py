@@ -20,6 +20,7 @@ per-run references (``gtkit.fbg_references``) and the summary (``gtkit.dataset_s
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import os
 import sys
@@ -31,7 +32,7 @@ from typing import Any
 import numpy as np
 
 from .config import from_mapping, load_toml
-from .errors import ConfigError, InputError
+from .errors import ConfigError, InputError, text_of_file
 from .fbg import (
     FbgCheckParams,
     FbgFlag,
@@ -333,7 +334,7 @@ def read_markers(
     try:
         tab = pq.read_table(p)
     except Exception as exc:  # pyarrow raises several types for a corrupt file
-        raise InputError(f"{p}: not a Parquet file ({exc})") from None
+        raise InputError(f"{p}: not a Parquet file ({_first_line(exc)})") from None
     missing = [c for c in _MARKER_COLUMNS if c not in tab.column_names]
     if missing:
         raise InputError(f"{p}: missing column(s) {', '.join(missing)}")
@@ -360,7 +361,10 @@ def read_markers(
     n_rejected, reasons, rejected_names = 0, {}, set()
     fpath = p.with_name(p.name.replace(".parquet", ".frames.parquet"))
     if fpath.is_file():
-        ft = pq.read_table(fpath, columns=["frame", "status", "reason"])
+        try:
+            ft = pq.read_table(fpath, columns=["frame", "status", "reason"])
+        except Exception as exc:  # corrupt file or missing columns: pyarrow raises several types
+            raise InputError(f"{fpath}: not a gtkit frame table ({_first_line(exc)})") from None
         fst = np.asarray(ft.column("status").to_pylist(), dtype=object)
         rej = fst == "rejected"
         n_rejected = int(rej.sum())
@@ -419,12 +423,12 @@ def _read_timestamps(path: Path) -> dict[str, float]:
     import csv
 
     out: dict[str, float] = {}
-    with path.open(newline="", encoding="utf-8") as fh:
-        for rec in csv.DictReader(fh):
-            try:
-                out[str(rec["frame"])] = float(rec["t"])
-            except (KeyError, ValueError):
-                raise InputError(f"{path}: expected header 'frame,t' and numeric t") from None
+    text = text_of_file(path, "timestamps file")
+    for rec in csv.DictReader(io.StringIO(text, newline="")):
+        try:
+            out[str(rec["frame"])] = float(rec["t"])
+        except (KeyError, TypeError, ValueError):
+            raise InputError(f"{path}: expected header 'frame,t' and numeric t") from None
     return out
 
 
@@ -595,11 +599,21 @@ def _discover_runs(recording: Path) -> list[Path]:
     return runs
 
 
+def _first_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    return lines[0] if lines else type(exc).__name__
+
+
 def _read_run_json(path: Path) -> dict[str, Any]:
+    text = text_of_file(path, "run.json")
     try:
-        meta = json.loads(path.read_text(encoding="utf-8"))
+        meta = json.loads(text)
     except json.JSONDecodeError as exc:
         raise InputError(f"{path}: invalid JSON ({exc})") from None
+    except RecursionError:
+        raise InputError(f"{path}: invalid JSON (nested too deeply)") from None
+    if not isinstance(meta, dict):
+        raise InputError(f"{path}: expected a JSON object, got {type(meta).__name__}")
     for key in ("experiment", "split"):
         if key not in meta:
             raise InputError(f"{path}: missing key {key!r}")
@@ -923,7 +937,10 @@ def read_dataset(path: str | os.PathLike[str]) -> Any:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: training table not found")
-    table = pq.read_table(p)
+    try:
+        table = pq.read_table(p)
+    except Exception as exc:  # pyarrow raises several types for a corrupt file
+        raise InputError(f"{p}: not a Parquet file ({_first_line(exc)})") from None
     need = [
         "run",
         "experiment",

@@ -18,6 +18,7 @@ import csv
 import dataclasses
 import hashlib
 import heapq
+import io
 import json
 import math
 import os
@@ -35,7 +36,7 @@ import numpy as np
 
 from .camera import StereoCalib, load_stereo
 from .config import from_mapping, load_toml
-from .errors import ConfigError, InputError
+from .errors import ConfigError, InputError, visible
 from .io import atomic_path
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -355,6 +356,9 @@ def _list_side(folder: Path) -> dict[str, str]:
     with os.scandir(folder) as it:
         for e in it:
             stem, ext = os.path.splitext(e.name)
+            # A name that is not UTF-8 (lone surrogates) cannot go into Parquet: the frame id
+            # shows its bytes as \xNN escapes; the path keeps the real name for reading.
+            stem = os.fsencode(stem).decode("utf-8", "backslashreplace")
             if ext.lower() in IMAGE_SUFFIXES and not e.name.startswith(".") and e.is_file():
                 if stem in out:
                     raise InputError(
@@ -390,23 +394,32 @@ def list_pairs(frames_dir: str | os.PathLike[str]) -> list[Pair]:
 
 
 def read_timestamps(path: Path) -> dict[str, float]:
-    """``frame -> t`` (s) from a ``frame,t`` CSV. Raises InputError naming the file and line."""
+    """``frame -> t`` (s) from a ``frame,t`` CSV (UTF-8, a byte-order mark allowed).
+
+    Raises:
+        InputError: naming the file (and line): unreadable, binary or not UTF-8, a wrong
+            header, a row without a time, a time that is not a finite number.
+    """
+    from .errors import text_of_file
+
     out: dict[str, float] = {}
-    with path.open(newline="", encoding="utf-8") as fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None or [h.strip() for h in header[:2]] != ["frame", "t"]:
-            raise InputError(f"{path}: expected the header 'frame,t', got {header!r}")
-        for lineno, row in enumerate(reader, 2):
-            if not row or not "".join(row).strip():
-                continue
-            if len(row) < 2:
-                raise InputError(f"{path}:{lineno}: expected 'frame,t'")
-            try:
-                t = float(row[1])
-            except ValueError:
-                raise InputError(f"{path}:{lineno}: bad time {row[1]!r}") from None
-            out[row[0].strip()] = t
+    text = text_of_file(path, "timestamps file")
+    reader = csv.reader(io.StringIO(text, newline=""))
+    header = next(reader, None)
+    if header is None or [h.strip() for h in header[:2]] != ["frame", "t"]:
+        raise InputError(f"{path}: expected the header 'frame,t', got {visible(header)}")
+    for lineno, row in enumerate(reader, 2):
+        if not row or not "".join(row).strip():
+            continue
+        if len(row) < 2:
+            raise InputError(f"{path}:{lineno}: expected 'frame,t'")
+        try:
+            t = float(row[1])
+        except ValueError:
+            raise InputError(f"{path}:{lineno}: bad time {visible(row[1])}") from None
+        if not math.isfinite(t):
+            raise InputError(f"{path}:{lineno}: time {row[1].strip()!r} is not a finite number")
+        out[row[0].strip()] = t
     return out
 
 
@@ -590,16 +603,17 @@ def _chunk_tables(
 def _fingerprint(base: dict[str, Any], chunk: list[Pair]) -> str:
     h = hashlib.sha256(json.dumps(base, sort_keys=True).encode())
     for name, lp, rp in chunk:
-        h.update(name.encode() + b"\0")
+        # os.fsencode: a file name that is not UTF-8 arrives with lone surrogates.
+        h.update(os.fsencode(name) + b"\0")
         for p in (lp, rp):
             if p is None:
                 h.update(b"-\0")
             else:
                 try:
                     st = os.stat(p)
-                    h.update(f"{p}|{st.st_size}|{st.st_mtime_ns}\0".encode())
+                    h.update(os.fsencode(p) + f"|{st.st_size}|{st.st_mtime_ns}\0".encode())
                 except OSError:
-                    h.update(f"{p}|unreadable\0".encode())
+                    h.update(os.fsencode(p) + b"|unreadable\0")
     return h.hexdigest()[:20]
 
 

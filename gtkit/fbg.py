@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from .config import from_mapping
-from .errors import ConfigError, InputError
+from .errors import ConfigError, InputError, visible
 from .io import write_json_atomic
 
 if sys.version_info >= (3, 11):
@@ -378,15 +378,28 @@ def read_fbg_csv(
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: FBG log not found")
-    with p.open("r", encoding="utf-8", errors="replace") as fh:
-        header = [h.strip() for h in fh.readline().strip().split(",")]
+    with p.open("rb") as fh:
+        first = fh.readline(1 << 16)
+    if not first.strip():
+        raise InputError(f"{p}: empty file, expected an FBG log with a header line")
+    if b"\x00" in first:
+        raise InputError(f"{p}: binary data (NUL bytes), expected a CSV FBG log")
+    try:
+        # utf-8-sig: spreadsheet programs often start a CSV with a byte-order mark.
+        line = first.decode("utf-8-sig")
+    except UnicodeDecodeError as exc:
+        raise InputError(
+            f"{p}: header is not UTF-8 text (invalid byte 0x{first[exc.start]:02x} at offset {exc.start})"
+        ) from None
+    header = [h.strip() for h in line.strip().split(",")]
     cols = layout.peak_columns()
     wanted = [layout.time_column, *cols]
     missing = [c for c in wanted if c not in header]
     if missing:
         raise InputError(
             f"{p}: missing column(s) {', '.join(missing)} "
-            f"(layout: {layout.fibres} fibres x {layout.gratings} gratings; header has {', '.join(header)})"
+            f"(layout: {layout.fibres} fibres x {layout.gratings} gratings; "
+            f"header has {', '.join(visible(h) for h in header)})"
         )
     try:
         table = pacsv.read_csv(
