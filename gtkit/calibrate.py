@@ -960,7 +960,7 @@ def calibrate(
 def _detect_all(
     pairs: list[tuple[str, Path, Path]], spec: BoardLike, opts: CalibrateOptions, root: Path
 ) -> list[tuple[Any, Any]]:
-    from tqdm import tqdm
+    from .progress import tqdm
 
     paths = [p for _, lp, rp in pairs for p in (lp, rp)]
     n_threads = opts.threads or os.cpu_count() or 1

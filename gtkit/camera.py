@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from .errors import CalibrationError
+from .errors import CalibrationError, visible
 from .io import atomic_path
 
 REQUIRED_KEYS = ("image_width", "image_height", "K1", "D1", "K2", "D2", "R", "T")
@@ -66,7 +66,21 @@ class StereoCalib:
         if t.size != 3:
             raise CalibrationError(f"T must hold 3 values, got {t.size}")
         object.__setattr__(self, "T", t)
-        w, h = (int(v) for v in self.image_size)
+        for name in ("K1", "D1", "K2", "D2", "R", "T"):
+            if not np.all(np.isfinite(getattr(self, name))):
+                raise CalibrationError(f"{name} holds NaN or infinite values")
+        for name in ("K1", "K2"):
+            K = getattr(self, name)
+            if not (K[0, 0] > 0 and K[1, 1] > 0 and abs(K[2, 2] - 1.0) < 1e-9):
+                raise CalibrationError(
+                    f"{name} is not a camera matrix (need fx, fy > 0 and K[2, 2] = 1)"
+                )
+        try:
+            w, h = (int(v) for v in self.image_size)
+        except (TypeError, ValueError, OverflowError):
+            raise CalibrationError(f"image size {self.image_size!r} is not two integers") from None
+        if not (0 < w <= 100_000 and 0 < h <= 100_000):
+            raise CalibrationError(f"image size {w}x{h} px is not plausible")
         object.__setattr__(self, "image_size", (w, h))
 
     @property
@@ -169,6 +183,18 @@ def load_stereo(path: str | os.PathLike[str]) -> StereoCalib:
     missing = [k for k in REQUIRED_KEYS if values.get(k) is None]
     if missing:
         raise CalibrationError(f"{p}: missing required key(s) {', '.join(missing)}")
+    for key in ("image_width", "image_height"):
+        v = values[key]
+        if isinstance(v, float) and v.is_integer() and abs(v) < 1e9:
+            v = int(v)
+        if not isinstance(v, int) or isinstance(v, bool):
+            raise CalibrationError(f"{p}: {key} must be an integer, got {visible(v)}")
+        values[key] = v
+    for key in ("K1", "D1", "K2", "D2", "R", "T"):
+        if not isinstance(values[key], np.ndarray):
+            raise CalibrationError(
+                f"{p}: {key} must be an !!opencv-matrix, got {type(values[key]).__name__}"
+            )
     try:
         return StereoCalib(
             image_size=(int(values["image_width"]), int(values["image_height"])),

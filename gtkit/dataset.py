@@ -652,7 +652,8 @@ def build_dataset(
         ConfigError: invalid configuration.
     """
     import pyarrow as pa
-    from tqdm import tqdm
+
+    from .progress import tqdm
 
     rec = Path(recording)
     run_dirs = _discover_runs(rec)

@@ -126,7 +126,7 @@ class EvalResult:
 def _predict_chunked(
     est: Any, features: np.ndarray, cfg: EvalConfig, desc: str, progress: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
-    from tqdm import tqdm
+    from .progress import tqdm
 
     shapes, sigmas = [], []
     starts = range(0, len(features), cfg.chunk)

@@ -734,9 +734,9 @@ def extract(
             ConfigError: bad parameters.
     """
     import pyarrow.parquet as pq
-    from tqdm import tqdm
 
     from . import __version__, _gtkit
+    from .progress import tqdm
 
     t0 = time.perf_counter()
     p = _params(params)

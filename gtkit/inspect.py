@@ -316,8 +316,16 @@ def read_frames_table(path: str | os.PathLike[str]) -> list[FrameInfo]:
     return out
 
 
-def worth_inspecting(frames_path: str | os.PathLike[str], *, top: int = 5) -> dict[str, list[str]]:
+def worth_inspecting(
+    frames_path: str | os.PathLike[str],
+    *,
+    top: int = 5,
+    frames: slice | Sequence[str | int] | None = None,
+) -> dict[str, list[str]]:
     """The frames a person should look at first, from ``markers.frames.parquet``.
+
+    Args:
+        frames: only among these (a ``--frames`` selection, see :func:`select_frames`).
 
     Returns:
         ``{"rejected": [...], "substituted": [...], "highest_reproj_err": [...]}``: every
@@ -325,6 +333,9 @@ def worth_inspecting(frames_path: str | os.PathLike[str], *, top: int = 5) -> di
         the largest ``max_reproj_err`` (px), largest first.
     """
     info = read_frames_table(frames_path)
+    if frames is not None:
+        chosen = set(select_frames([i.frame for i in info], frames))
+        info = [i for i in info if i.frame in chosen]
     scored = [(i.max_reproj_err, k) for k, i in enumerate(info) if i.status != "rejected"]
     scored = [(e, k) for e, k in scored if np.isfinite(e)]
     scored.sort(key=lambda ek: (-ek[0], ek[1]))
@@ -635,7 +646,7 @@ def inspect_markers(
         else:
             last_good = f
 
-    from tqdm import tqdm
+    from .progress import tqdm
 
     colours = _frame_colours(len(good))
     pts_l: list[np.ndarray] = []
@@ -1279,7 +1290,10 @@ def find_pair(frames_dir: str | os.PathLike[str], frame_id: str | int) -> tuple[
     root = Path(frames_dir)
     left_dir, right_dir = root / "left", root / "right"
     if not left_dir.is_dir():
-        raise InputError(f"{root}: no left/ folder of frames")
+        raise InputError(
+            f"{root}: no left/ folder of frames (pass the folder holding left/ and right/ "
+            "with --frames-dir DIR)"
+        )
     want = str(frame_id)
     candidates = sorted(p for p in left_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
     match = [p for p in candidates if p.stem == want]

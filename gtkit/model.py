@@ -911,7 +911,8 @@ def train(
         threshold calibrated on the held-out calibration groups.
     """
     import torch
-    from tqdm import tqdm
+
+    from .progress import tqdm
 
     data = load_table(table)
     bad = _rows_with_bad_values(data)

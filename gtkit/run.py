@@ -42,7 +42,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError, InputError
-from .io import write_json_atomic, write_text_atomic
+from .io import write_bytes_atomic, write_json_atomic, write_text_atomic
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -156,8 +156,11 @@ class PipelineConfig:
     def to_toml(self) -> str:
         import tomli_w
 
+        # TOML has no null: a board that is neither configured nor in calib/board.json is
+        # left out (the calibrate stage then says what to do).
+        board = {} if self.board is None else {"board": _plain(self.board)}
         doc = {
-            "calibrate": {"board": _plain(self.board), **_plain(self.calibrate)},
+            "calibrate": {**board, **_plain(self.calibrate)},
             "extract": _plain(self.extract),
             "dataset": _plain(self.dataset),
             "train": _plain(self.train),
@@ -302,6 +305,7 @@ def run(
     force: tuple[str, ...] = (),
     progress: bool = True,
     log: Callable[[str], None] | None = None,
+    calib: str | os.PathLike[str] | None = None,
 ) -> RunResult:
     """Run calibrate -> extract -> pair -> train -> evaluate on a recording folder.
 
@@ -312,10 +316,13 @@ def run(
         force: stages to rerun even when up to date (added to ``[run] force``).
         progress: show the stage progress bar (stderr).
         log: where one-line stage messages go (default: stderr).
+        calib: an existing ``stereo.yaml`` to use instead of calibrating from ``REC/calib/``
+            (e.g. a simulated recording's ``truth/stereo.yaml``); copied to
+            ``RESULTS/calib/stereo.yaml``.
     Returns:
         :class:`RunResult`.
     """
-    from tqdm import tqdm
+    from .progress import draws_bars, tqdm
 
     t_start = time.perf_counter()
     rec = Path(recording)
@@ -339,11 +346,12 @@ def run(
     stamps = _Stamps(out, cfg.run.force)
     runs = discover_runs(rec)
     reports: list[StageReport] = []
+    # In a log (stderr not a terminal) the one line per stage from `say` is the progress.
     bar = tqdm(
         total=len(STAGES),
         desc="gtkit run",
         unit="stage",
-        disable=not progress,
+        disable=not progress or not draws_bars(sys.stderr),
         file=sys.stderr,
         bar_format="{desc}: {n}/{total} stages |{bar}| {elapsed} {postfix}",
     )
@@ -375,26 +383,52 @@ def run(
     # 1. calibrate
     calib_dir = rec / "calib"
     stereo = out / "calib" / "stereo.yaml"
-    if not (calib_dir / "left").is_dir():
-        raise InputError(
-            f"{calib_dir}: no calibration images (expected calib/left and calib/right)"
+    if calib is not None:
+        from .camera import load_stereo
+
+        given = Path(calib)
+        load_stereo(given)  # a one-line error now rather than in extract
+
+        def do_copy() -> str:
+            write_bytes_atomic(stereo, given.read_bytes())
+            return f"given: {given}"
+
+        stage(
+            "calibrate",
+            "calibrate",
+            {"given": str(given)},
+            {"calib": file_digest(given)},
+            [stereo],
+            do_copy,
         )
+    else:
+        if not (calib_dir / "left").is_dir() or not (calib_dir / "right").is_dir():
+            hint = (
+                f" or pass --calib {rec / 'truth' / 'stereo.yaml'} (this simulated recording's"
+                " true cameras)"
+                if (rec / "truth" / "stereo.yaml").is_file()
+                else " or pass --calib stereo.yaml (an existing calibration)"
+            )
+            raise InputError(
+                f"{calib_dir}: no calibration images (expected calib/left and calib/right "
+                f"chessboard pairs): record them there{hint}"
+            )
 
-    def do_calibrate() -> str:
-        from .calibrate import calibrate
+        def do_calibrate() -> str:
+            from .calibrate import calibrate
 
-        opts = dataclasses.replace(cfg.calibrate, progress=cfg.calibrate.progress and progress)
-        res = calibrate(calib_dir, board=cfg.board, out=stereo, options=opts)
-        return f"rms left {res.rms_left:.3f} px, right {res.rms_right:.3f} px, stereo {res.rms_stereo:.3f} px, {len(res.used)} pairs"
+            opts = dataclasses.replace(cfg.calibrate, progress=cfg.calibrate.progress and progress)
+            res = calibrate(calib_dir, board=cfg.board, out=stereo, options=opts)
+            return f"rms left {res.rms_left:.3f} px, right {res.rms_right:.3f} px, stereo {res.rms_stereo:.3f} px, {len(res.used)} pairs"
 
-    stage(
-        "calibrate",
-        "calibrate",
-        cfg.section("calibrate"),
-        {"calib": tree_digest(calib_dir)},
-        [stereo],
-        do_calibrate,
-    )
+        stage(
+            "calibrate",
+            "calibrate",
+            cfg.section("calibrate"),
+            {"calib": tree_digest(calib_dir)},
+            [stereo],
+            do_calibrate,
+        )
     bar.update()
 
     # 2. extract every run that has frames

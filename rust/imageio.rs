@@ -73,11 +73,12 @@ pub fn decode_into(bytes: &[u8], pixels: &mut Vec<u8>) -> Result<(usize, usize),
     let reader = image::ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| ReadFailure::Decode(e.to_string()))?;
-    if !matches!(
-        reader.format(),
-        Some(image::ImageFormat::Png) | Some(image::ImageFormat::Jpeg)
-    ) {
-        return Err(ReadFailure::Decode("not a PNG or JPEG file".into()));
+    match reader.format() {
+        // The JPEG decoder pads a truncated scan with grey and decodes it as "ok": check the
+        // marker structure first, so a cut or corrupt file is a decode failure, not a frame.
+        Some(image::ImageFormat::Jpeg) => check_jpeg_structure(bytes)?,
+        Some(image::ImageFormat::Png) => {}
+        _ => return Err(ReadFailure::Decode("not a PNG or JPEG file".into())),
     }
     let decoder = reader.into_decoder().map_err(err)?;
     let (w, h) = decoder.dimensions();
@@ -101,6 +102,86 @@ pub fn decode_into(bytes: &[u8], pixels: &mut Vec<u8>) -> Result<(usize, usize),
         pixels.extend_from_slice(rgb.as_raw());
     }
     Ok((w, h))
+}
+
+/// Walk a JPEG's marker segments (ITU-T T.81 B.1): SOI, header segments with their lengths,
+/// each scan's entropy-coded data up to the next marker, and EOI.
+///
+/// Fails on a file cut short (a segment running past the end, or no EOI after the last scan:
+/// the decoders fill the missing rows silently), a scan-less file, or a reserved marker code
+/// inside the data (a corrupt byte where `0xFF` must be followed by `0x00`, `RSTn` or a
+/// marker). Bytes after EOI are allowed (some cameras append data there).
+pub fn check_jpeg_structure(bytes: &[u8]) -> Result<(), ReadFailure> {
+    let n = bytes.len();
+    let bad = |what: String| Err(ReadFailure::Decode(format!("corrupt JPEG: {what}")));
+    let truncated = |at: usize| {
+        Err(ReadFailure::Decode(format!(
+            "truncated JPEG: the data ends at byte {n} with no end-of-image marker \
+             (cut short near byte {at})"
+        )))
+    };
+    if n < 4 || bytes[0] != 0xFF || bytes[1] != 0xD8 {
+        return bad("no start-of-image marker".into());
+    }
+    let mut i = 2;
+    let mut scans = 0usize;
+    loop {
+        // Fill bytes (0xFF 0xFF ...) may precede a marker.
+        while i < n && bytes[i] == 0xFF && i + 1 < n && bytes[i + 1] == 0xFF {
+            i += 1;
+        }
+        if i + 1 >= n {
+            return truncated(i);
+        }
+        if bytes[i] != 0xFF {
+            return bad(format!("expected a marker at byte {i}, found 0x{:02x}", bytes[i]));
+        }
+        let code = bytes[i + 1];
+        i += 2;
+        match code {
+            0xD9 => {
+                return if scans == 0 {
+                    bad("end-of-image before any scan".into())
+                } else {
+                    Ok(())
+                };
+            }
+            0xD0..=0xD7 | 0x01 => continue, // RSTn, TEM: no length
+            0x02..=0xBF | 0x00 | 0xD8 => {
+                return bad(format!("reserved marker 0xff{code:02x} at byte {}", i - 2));
+            }
+            _ => {}
+        }
+        if i + 2 > n {
+            return truncated(i);
+        }
+        let len = u16::from_be_bytes([bytes[i], bytes[i + 1]]) as usize;
+        if len < 2 {
+            return bad(format!("segment length {len} at byte {i}"));
+        }
+        if i + len > n {
+            return truncated(n);
+        }
+        i += len;
+        if code == 0xDA {
+            scans += 1;
+            // Entropy-coded data: 0xFF is followed by 0x00 (a stuffed byte) or RSTn inside it;
+            // anything else ends the scan.
+            loop {
+                match bytes[i..].iter().position(|&b| b == 0xFF) {
+                    None => return truncated(n),
+                    Some(k) => i += k,
+                }
+                if i + 1 >= n {
+                    return truncated(n);
+                }
+                match bytes[i + 1] {
+                    0x00 | 0xD0..=0xD7 | 0xFF => i += 2,
+                    _ => break,
+                }
+            }
+        }
+    }
 }
 
 /// Decode PNG or JPEG bytes to a freshly allocated RGB8 image (see [`decode_into`]).
@@ -217,6 +298,59 @@ mod tests {
             Err(ReadFailure::Decode(_))
         ));
         assert!(matches!(decode(&[]), Err(ReadFailure::Decode(_))));
+    }
+
+    fn jpeg_bytes(img: &RgbImage) -> Vec<u8> {
+        let mut out = Vec::new();
+        let buf = image::RgbImage::from_raw(img.width as u32, img.height as u32, img.data.to_vec())
+            .unwrap();
+        buf.write_to(&mut Cursor::new(&mut out), image::ImageFormat::Jpeg)
+            .unwrap();
+        out
+    }
+
+    fn textured(w: usize, h: usize) -> RgbImage<'static> {
+        let data = (0..w * h * 3)
+            .map(|i| ((i * 7919) % 251) as u8)
+            .collect::<Vec<_>>();
+        RgbImage::from_raw(w, h, data).unwrap()
+    }
+
+    #[test]
+    fn a_jpeg_cut_anywhere_is_a_decode_failure_not_a_grey_padded_frame() {
+        let bytes = jpeg_bytes(&textured(96, 64));
+        assert!(decode(&bytes).is_ok());
+        // Before: from about 75 % of its bytes on, the decoder padded the rest and said "ok".
+        for pct in [10, 30, 50, 75, 90, 95, 99] {
+            let cut = &bytes[..bytes.len() * pct / 100];
+            match decode(cut) {
+                Err(ReadFailure::Decode(m)) => assert!(m.contains("truncated JPEG"), "{pct}%: {m}"),
+                other => panic!("{pct}%: {other:?}"),
+            }
+        }
+        // Everything but the end-of-image marker.
+        assert!(matches!(
+            decode(&bytes[..bytes.len() - 2]),
+            Err(ReadFailure::Decode(_))
+        ));
+    }
+
+    #[test]
+    fn jpeg_with_bytes_after_its_end_marker_still_decodes() {
+        let mut bytes = jpeg_bytes(&textured(32, 16));
+        bytes.extend_from_slice(b"camera trailer");
+        assert!(decode(&bytes).is_ok());
+    }
+
+    #[test]
+    fn jpeg_with_a_reserved_marker_in_its_header_is_corrupt() {
+        let mut bytes = jpeg_bytes(&textured(32, 16));
+        // Replace the first segment's marker (APP0/DQT right after SOI) with a reserved code.
+        bytes[3] = 0x05;
+        match decode(&bytes) {
+            Err(ReadFailure::Decode(m)) => assert!(m.contains("corrupt JPEG"), "{m}"),
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]

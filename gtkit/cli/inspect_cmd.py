@@ -105,7 +105,7 @@ def run(args: argparse.Namespace) -> int:
         )
     ft = gi.frames_table_path(args.markers)
     if ft.is_file():
-        worth = gi.worth_inspecting(ft)
+        worth = gi.worth_inspecting(ft, frames=frames)
         for key, names in worth.items():
             if names:
                 shown = ", ".join(names[:8]) + (f" (+{len(names) - 8})" if len(names) > 8 else "")

@@ -31,6 +31,13 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         metavar="STAGE",
         help="rerun STAGE even if up to date (repeatable: calibrate, extract, pair, train, evaluate)",
     )
+    p.add_argument(
+        "--calib",
+        default=None,
+        metavar="STEREO_YAML",
+        help="use this stereo calibration instead of calibrating from RECORDING/calib/ "
+        "(e.g. RECORDING/truth/stereo.yaml of a simulated recording)",
+    )
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
     return p
 
@@ -44,6 +51,7 @@ def run(args: argparse.Namespace) -> int:
         config=args.config,
         force=tuple(args.force),
         progress=not args.no_progress,
+        calib=args.calib,
     )
     ran = [s.name for s in res.stages if s.status == "ran"]
     print(

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+from pathlib import Path
 
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
@@ -37,9 +38,32 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     return p
 
 
+def summary_line(out: Path, seconds: float) -> str:
+    """What a simulated recording holds: runs, frames (rendered), FBG samples, calibration
+    pairs, size on disk (MB) and the time it took (s)."""
+    import json
+
+    rec = json.loads((out / "truth" / "recording.json").read_text(encoding="utf-8"))
+    runs = rec.get("runs", [])
+    frames = sum(int(r.get("n_frames", 0)) for r in runs)
+    rendered = sum(int(r.get("frames_rendered", 0)) for r in runs)
+    samples = sum(int(r.get("n_fbg", 0)) for r in runs)
+    calib = out / "calib" / "left"
+    n_calib = sum(1 for _ in calib.iterdir()) if calib.is_dir() else 0
+    size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
+    return (
+        f"wrote {out}: {len(runs)} runs, {frames} camera frames ({rendered} rendered as images), "
+        f"{samples} FBG samples, {n_calib} calibration pairs, {size / 1e6:.1f} MB "
+        f"in {seconds:.1f} s"
+    )
+
+
 def run(args: argparse.Namespace) -> int:
+    import time
+
     from gtkit.sim.recording import simulate
 
+    t0 = time.perf_counter()
     out = simulate(
         args.out,
         preset=args.preset,
@@ -48,5 +72,5 @@ def run(args: argparse.Namespace) -> int:
         config=args.config,
         progress=not args.no_progress,
     )
-    print(out)
+    print(summary_line(Path(out), time.perf_counter() - t0))
     return 0

@@ -160,7 +160,7 @@ def simulate(
     if cfg.fbg.centres_mm[-1] + cfg.fbg.grating_length_mm / 2 > cfg.mechanics.length_mm:
         raise ConfigError("fbg: the last grating extends beyond the CDM's tip")
     obstacles = _obstacles(cdm, cfg, seed)
-    from tqdm import tqdm
+    from ..progress import tqdm
 
     needed = sorted({(r.tendon, r.experiment) for r in runs})
     tables: dict[tuple[str, str], ShapeTable] = {}
@@ -186,7 +186,9 @@ def simulate(
     fmt = cfg.frame_format if preset == "paper" else cfg.frame_format_sample
     if fmt not in ("png", "jpg"):
         raise ConfigError(f"frame_format must be 'png' or 'jpg', got {fmt!r}")
-    if n_calib > 0 and render_mode != "none":
+    # Chessboards whatever ``render`` says: without them `gtkit run` cannot calibrate, and
+    # ``render`` is about the runs' camera frames.
+    if n_calib > 0:
         from .render import BoardSpec, render_calibration_set
 
         board = BoardSpec(cols=cfg.board_cols, rows=cfg.board_rows, square_mm=cfg.board_square_mm)
@@ -552,8 +554,7 @@ def _render_frames(
     quality: int,
     progress: bool,
 ) -> np.ndarray:
-    from tqdm import tqdm
-
+    from ..progress import tqdm
     from .render import Scene, render_pair, write_image
 
     s_dense = np.linspace(0.0, cdm.params.length_mm, DENSE_POINTS)

@@ -1913,7 +1913,7 @@ def render_calibration_set(
     """
     import sys
 
-    from tqdm import tqdm
+    from ..progress import tqdm
 
     if n_pairs < 1:
         raise ConfigError(f"n_pairs must be >= 1, got {n_pairs}")
