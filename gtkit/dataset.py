@@ -364,7 +364,7 @@ def read_markers(
         try:
             ft = pq.read_table(fpath, columns=["frame", "status", "reason"])
         except Exception as exc:  # corrupt file or missing columns: pyarrow raises several types
-            raise InputError(f"{fpath}: not a gtkit frame table ({_first_line(exc)})") from None
+            raise InputError(f"{fpath}: not a Parquet frame table ({_first_line(exc)})") from None
         fst = np.asarray(ft.column("status").to_pylist(), dtype=object)
         rej = fst == "rejected"
         n_rejected = int(rej.sum())
@@ -600,8 +600,12 @@ def _discover_runs(recording: Path) -> list[Path]:
 
 
 def _first_line(exc: BaseException) -> str:
+    """pyarrow's message, first line, without its repeat of the path."""
+    import re
+
     lines = str(exc).strip().splitlines()
-    return lines[0] if lines else type(exc).__name__
+    line = lines[0] if lines else type(exc).__name__
+    return re.sub(r"Could not open Parquet input source '.*?': ", "", line)
 
 
 def _read_run_json(path: Path) -> dict[str, Any]:

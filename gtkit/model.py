@@ -733,8 +733,15 @@ class ShapeEstimator:
             raise InputError(f"{p}: model file not found")
         try:
             d = torch.load(p, map_location="cpu", weights_only=True)
-        except (RuntimeError, pickle.UnpicklingError, zipfile.BadZipFile, EOFError) as exc:
-            raise InputError(f"{p}: not a gtkit model file ({exc.__class__.__name__})") from exc
+        except (
+            RuntimeError,
+            pickle.UnpicklingError,
+            zipfile.BadZipFile,
+            EOFError,
+            OSError,  # a truncated zip: torch's reader seeks past the end
+            ValueError,
+        ) as exc:
+            raise InputError(f"{p}: not a gtkit model file ({exc.__class__.__name__})") from None
         if not isinstance(d, dict) or d.get("format") != MODEL_FORMAT:
             raise InputError(f"{p}: not a gtkit model file (format tag missing)")
         if d.get("version") != MODEL_FORMAT_VERSION:

@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from .errors import ConfigError, InputError
+from .errors import ConfigError, InputError, text_of_file
 from .io import write_bytes_atomic, write_json_atomic, write_text_atomic
 
 if sys.version_info >= (3, 11):
@@ -100,7 +100,7 @@ def load_run_config(
     if not path.is_file():
         return {}, "defaults"
     try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
+        data = tomllib.loads(text_of_file(path, "config file"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML ({exc})") from None
     unknown = sorted(set(data) - {*STAGES, "dataset", "train_tpe", "run"} - {"pair"})

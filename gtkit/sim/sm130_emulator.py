@@ -201,7 +201,9 @@ class Sm130Emulator:
         if self.peer == "mute":
             return True
         if self.peer == "http":
-            conn.sendall(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\nConnection: close\r\n\r\n")
+            conn.sendall(
+                b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\nConnection: close\r\n\r\n"
+            )
             return False
         if cmd == "#IDN?":
             conn.sendall(frame(b"Micron Optics sm130 (gtkit emulator)"))
