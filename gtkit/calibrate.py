@@ -37,7 +37,7 @@ from typing import Any
 
 import numpy as np
 
-from .camera import StereoCalib, save_stereo
+from .camera import StereoCalib, imread, save_stereo
 from .errors import CalibrationError, ConfigError, InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
@@ -774,7 +774,7 @@ def _detect_one(
 ) -> tuple[tuple[int, int] | None, Detection | None, str]:
     import cv2
 
-    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    gray = imread(path, cv2.IMREAD_GRAYSCALE)
     if gray is None or gray.size == 0:
         return None, None, "unreadable_image"
     det = detect_board(gray, board, options)

@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from .camera import imread
 from .io import atomic_path, write_text_atomic
 
 if TYPE_CHECKING:
@@ -274,7 +275,7 @@ def _plot_rectified(result: CalibrationResult, path: Path) -> dict[str, Any]:
     R1, R2, P1, P2 = (c.extras[k] for k in ("R1", "R2", "P1", "P2"))
     imgs = []
     for img_path, K, D, Rr, P in ((v.left, c.K1, c.D1, R1, P1), (v.right, c.K2, c.D2, R2, P2)):
-        gray = cv2.imread(str(img_path), cv2.IMREAD_GRAYSCALE)
+        gray = imread(img_path, cv2.IMREAD_GRAYSCALE)
         m1, m2 = cv2.initUndistortRectifyMap(K, D, Rr, P, c.image_size, cv2.CV_32FC1)
         imgs.append(cv2.remap(gray, m1, m2, cv2.INTER_LINEAR))
     _, left, right = result.corners[v.name]

@@ -331,3 +331,21 @@ def cv2_seq() -> int:
     import cv2
 
     return cv2.FILE_NODE_SEQ
+
+
+def imread(path: str | os.PathLike[str], flags: int | None = None) -> np.ndarray | None:
+    """``cv2.imread`` for any file name: the bytes are read by Python and decoded by OpenCV.
+
+    OpenCV's binding encodes a ``str`` path as UTF-8 and crashes (SIGSEGV) on the lone
+    surrogates Python uses for file names that are not UTF-8. Returns ``None`` where
+    ``cv2.imread`` would (unreadable or undecodable file).
+    """
+    import cv2
+
+    try:
+        data = np.fromfile(os.fspath(path), dtype=np.uint8)
+    except OSError:
+        return None
+    if data.size == 0:
+        return None
+    return cv2.imdecode(data, cv2.IMREAD_COLOR if flags is None else flags)

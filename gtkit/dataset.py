@@ -364,7 +364,7 @@ def read_markers(
         try:
             ft = pq.read_table(fpath, columns=["frame", "status", "reason"])
         except Exception as exc:  # corrupt file or missing columns: pyarrow raises several types
-            raise InputError(f"{fpath}: not a Parquet frame table ({_first_line(exc)})") from None
+            raise InputError(f"{fpath}: not a Parquet file ({_first_line(exc)})") from None
         fst = np.asarray(ft.column("status").to_pylist(), dtype=object)
         rej = fst == "rejected"
         n_rejected = int(rej.sum())

@@ -1399,7 +1399,9 @@ def _read_image(path: Path) -> np.ndarray | None:
 
     if not path.is_file():
         return None
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    from .camera import imread
+
+    img = imread(path, cv2.IMREAD_COLOR)
     return img
 
 

@@ -316,11 +316,12 @@ def test_bad_run_json_is_one_line_error(case, recording, tmp_path):
     assert_nothing_written(out)
 
 
+NOT_PARQUET = "not a (readable )?Parquet file"
 PARQUET_CASES = [
-    Case("empty", b"", "not a Parquet file"),
-    Case("binary", BINARY, "not a Parquet file"),
-    Case("truncated", lambda g: g[: len(g) // 2], "not a Parquet file"),
-    Case("csv_renamed", b"frame,marker,x,y,z\n0,1,0,0,0\n", "not a Parquet file"),
+    Case("empty", b"", NOT_PARQUET),
+    Case("binary", BINARY, NOT_PARQUET),
+    Case("truncated", lambda g: g[: len(g) // 2], NOT_PARQUET),
+    Case("csv_renamed", b"frame,marker,x,y,z\n0,1,0,0,0\n", NOT_PARQUET),
 ]
 
 
@@ -352,7 +353,7 @@ def _wrong_columns_parquet(_: bytes) -> bytes:
 
 @pytest.mark.parametrize(
     "case",
-    [*PARQUET_CASES, Case("wrong_columns", _wrong_columns_parquet, "not a gtkit training table")],
+    [*PARQUET_CASES, Case("wrong_columns", _wrong_columns_parquet, r"lacks column\(s\) \['run'")],
     ids=lambda c: c.id,
 )
 def test_bad_training_table_is_one_line_error(case, sample_results, tmp_path):
@@ -375,11 +376,11 @@ def _foreign_torch_file(_: bytes) -> bytes:
     return buf.getvalue()
 
 
+# Each case imports torch in a fresh process (seconds): three variants cover the readers'
+# paths (nothing to unpickle, a zip cut short, a valid torch file of something else).
 MODEL_CASES = [
     Case("empty", b"", "not a gtkit model file"),
-    Case("binary", BINARY, "not a gtkit model file"),
     Case("truncated", lambda g: g[: len(g) // 2], "not a gtkit model file"),
-    Case("json", b'{"format": "gtkit"}', "not a gtkit model file"),
     Case("foreign_torch", _foreign_torch_file, "not a gtkit model file"),
 ]
 
