@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from .camera import StereoCalib, imread, save_stereo
+from .camera import _visible as visible_name
 from .errors import CalibrationError, ConfigError, InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
@@ -524,6 +525,13 @@ def pair_images(
                 side, (key, p) = ("left", lk) if lk else ("right", rk)  # type: ignore[misc]
                 skipped.append(SkippedView(key, "missing_partner", (f"{side}/{p.name}",)))
     pairs.sort(key=lambda t: _sort_key(t[0]))
+    # View names go into stereo.yaml, the report and its figures: a file name that is not
+    # UTF-8 is shown with \xNN escapes (its lone surrogates crash OpenCV and matplotlib).
+    pairs = [(visible_name(n), lp, rp) for n, lp, rp in pairs]
+    skipped = [
+        SkippedView(visible_name(s.name), s.reason, tuple(visible_name(f) for f in s.files))
+        for s in skipped
+    ]
     return pairs, skipped
 
 

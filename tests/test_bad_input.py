@@ -575,4 +575,4 @@ def test_calibration_image_with_non_utf8_name_calibrates(tmp_path):
     fs = cv2.FileStorage(str(out), cv2.FILE_STORAGE_READ)
     assert fs.getNode("K1").mat().shape == (3, 3)
     fs.release()
-    assert "0\\xe90" in out.read_text(encoding="utf-8")
+    assert re.search(r'"0\\+xe90"', out.read_text(encoding="utf-8"))  # the name, visible
