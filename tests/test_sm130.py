@@ -7,6 +7,7 @@ import socket
 import numpy as np
 import pytest
 
+from gtkit.errors import InputError
 from gtkit.live import Sm130Source
 from gtkit.sim.sm130_emulator import Sm130Emulator
 from gtkit.sm130 import HEADER_SIZE, ProtocolError, encode_reply, frame, parse_peaks, read_reply
@@ -65,16 +66,26 @@ def _peaks(n: int) -> np.ndarray:
     return base[None] + 0.001 * np.arange(n)[:, None, None]
 
 
+def _drain(src: Sm130Source) -> list:
+    """Every sample until the emulator, its run over, stops listening: to the client a link
+    lost for good, which ends iteration with an error."""
+    got = []
+    with pytest.raises(InputError, match="link lost .* not back within"):
+        for s in src:
+            got.append(s)
+    return got
+
+
 def test_client_gets_every_sample_in_order_despite_disconnect_and_corrupt_reply():
     peaks = _peaks(60)
     with Sm130Emulator(peaks, rate_hz=400.0, disconnect_at=(20,), corrupt_at=(35,)) as emu:
         src = Sm130Source(port=emu.port, reconnect_timeout_s=1.0)
-        got = list(src)
+        got = _drain(src)
     assert len(got) == 60
     np.testing.assert_allclose(np.stack([s.peaks for s in got]), peaks, atol=1e-4)
     stamps = np.array([s.t for s in got])
     np.testing.assert_allclose(np.diff(stamps), 1 / 400.0, atol=2e-6)
-    assert src.stats.reconnects == 1
+    assert src.stats.reconnects == 2  # after the drop (back at once), after the end (refused)
     assert src.stats.malformed == 1
     assert emu.stats.disconnects == 1 and emu.stats.corrupt_replies == 1
     assert emu.stats.overflowed == 0
@@ -84,6 +95,6 @@ def test_wrong_peak_count_is_counted_and_skipped():
     peaks = _peaks(10)
     with Sm130Emulator(peaks, rate_hz=500.0) as emu:
         src = Sm130Source(port=emu.port, gratings=3, reconnect_timeout_s=0.5)
-        got = list(src)
+        got = _drain(src)
     assert got == []
     assert src.stats.wrong_peak_count == 10
