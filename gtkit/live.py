@@ -16,6 +16,13 @@ robot controller in any language can read them::
 
 ``warning`` is true when the largest per-coordinate sigma exceeds the model's calibrated
 threshold (:attr:`ShapeEstimator.sigma_threshold_mm`), i.e. the estimate should not be trusted.
+A sample with NaN or absent peaks, or a peak outside its band, is never estimated: it is
+written as a gap record ``{"seq", "t", "gap": true, "reason": "nan_peak" | "out_of_band",
+"shape_mm": null, "sigma_mm": null, "sigma_max_mm": null, "warning": true}``.
+
+A session ends when the source ends, after ``duration_s``, or with an :class:`InputError` when
+the watchdog sees no valid sample for ``watchdog_s`` or a dropped link stays down; the
+:class:`LiveStats` passed in are filled on every path (docs/reliability.md).
 """
 
 from __future__ import annotations

@@ -134,7 +134,10 @@ pub fn check_jpeg_structure(bytes: &[u8]) -> Result<(), ReadFailure> {
             return truncated(i);
         }
         if bytes[i] != 0xFF {
-            return bad(format!("expected a marker at byte {i}, found 0x{:02x}", bytes[i]));
+            return bad(format!(
+                "expected a marker at byte {i}, found 0x{:02x}",
+                bytes[i]
+            ));
         }
         let code = bytes[i + 1];
         i += 2;
