@@ -540,8 +540,8 @@ def run_live(
                 except GtkitError as exc:
                     raise InputError(f"{name}: cannot take the reference: {exc}") from None
                 batch = [s for s in batch if s.t - t_first > reference_s]
-                if not batch:
-                    continue
+            if not batch:  # every sample of this batch was a flagged gap
+                continue
             c0 = time.perf_counter()
             peaks = np.stack([s.peaks for s in batch])
             feats = processor.features(peaks)

@@ -414,7 +414,8 @@ def test_command_runs_without_a_display(recording, tmp_path):
     assert proc.returncode == 0, proc.stderr
     for name in ("points.ply", "lines.ply", "plane.ply", "view.png", "summary.json"):
         assert (out / name).is_file(), name
-    assert "worth a look (rejected): 000005, 000009" in proc.stderr
+    # Only among the selected frames 2-7 (000009, rejected too, is outside --frames 2:8).
+    assert "worth a look (rejected): 000005\n" in proc.stderr
     n = len(o3d.io.read_point_cloud(str(out / "points.ply")).points)
     assert n == 5 * 30  # frames 2..7 without the rejected frame 5
 
