@@ -37,7 +37,8 @@ from typing import Any
 
 import numpy as np
 
-from .camera import StereoCalib, save_stereo
+from .camera import StereoCalib, imread, save_stereo
+from .camera import _visible as visible_name
 from .errors import CalibrationError, ConfigError, InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
@@ -526,6 +527,13 @@ def pair_images(
                 side, (key, p) = ("left", lk) if lk else ("right", rk)  # type: ignore[misc]
                 skipped.append(SkippedView(key, "missing_partner", (f"{side}/{p.name}",)))
     pairs.sort(key=lambda t: _sort_key(t[0]))
+    # View names go into stereo.yaml, the report and its figures: a file name that is not
+    # UTF-8 is shown with \xNN escapes (its lone surrogates crash OpenCV and matplotlib).
+    pairs = [(visible_name(n), lp, rp) for n, lp, rp in pairs]
+    skipped = [
+        SkippedView(visible_name(s.name), s.reason, tuple(visible_name(f) for f in s.files))
+        for s in skipped
+    ]
     return pairs, skipped
 
 
@@ -776,7 +784,7 @@ def _detect_one(
 ) -> tuple[tuple[int, int] | None, Detection | None, str]:
     import cv2
 
-    gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+    gray = imread(path, cv2.IMREAD_GRAYSCALE)
     if gray is None or gray.size == 0:
         return None, None, "unreadable_image"
     det = detect_board(gray, board, options)
@@ -1366,7 +1374,7 @@ def calibrate(
 def _detect_all(
     pairs: list[tuple[str, Path, Path]], spec: BoardLike, opts: CalibrateOptions, root: Path
 ) -> list[tuple[Any, Any]]:
-    from tqdm import tqdm
+    from .progress import tqdm
 
     paths = [p for _, lp, rp in pairs for p in (lp, rp)]
     n_threads = opts.threads or os.cpu_count() or 1

@@ -10,7 +10,8 @@ import numpy as np
 import pytest
 
 from gtkit.cli import main
-from gtkit.live import ReplaySource, Sm130Source, processor_of, run_live
+from gtkit.errors import InputError
+from gtkit.live import LiveStats, ReplaySource, Sm130Source, processor_of, run_live
 from gtkit.model import ShapeEstimator
 from gtkit.sim.sm130_emulator import Sm130Emulator
 
@@ -83,22 +84,36 @@ def test_stream_survives_disconnect_and_corrupt_reply_without_losing_samples(mod
     est = ShapeEstimator.load(model)
     peaks = np.loadtxt(LOG, delimiter=",", skiprows=1)[:500, 1:].reshape(-1, 2, 4)
     buf = io.StringIO()
+    stats = LiveStats()
+    logged: list[str] = []
     with Sm130Emulator(peaks, rate_hz=250.0, disconnect_at=(300,), corrupt_at=(350,)) as emu:
-        src = Sm130Source(port=emu.port, reconnect_timeout_s=1.0, expected_period_s=1 / 250.0)
-        stats = run_live(est, src, reference_s=0.5, k=20, out=buf)
+        src = Sm130Source(
+            port=emu.port, reconnect_timeout_s=1.0, expected_period_s=1 / 250.0, log=logged.append
+        )
+        # The emulator stops listening after its last sample: to the client that is a link
+        # lost for good, which ends the session with an error (and the counts kept).
+        with pytest.raises(InputError, match=r"link lost .* not back within 1 s"):
+            run_live(est, src, reference_s=0.5, k=20, out=buf, stats=stats)
     recs = _lines(buf)
     seqs = [r["seq"] for r in recs]
     assert seqs == list(range(seqs[0], 500)) and stats.missing_samples == 0 and stats.gaps == 0
-    assert src.stats.reconnects == 1 and src.stats.malformed == 1
+    # Two reconnect attempts, each logged once: after the drop at 300 (it succeeds) and after
+    # the end of the run (refused until the timeout).
+    assert src.stats.reconnects == 2 and src.stats.malformed == 1
+    assert [m.endswith(f"(attempt {i})") for i, m in enumerate(logged, 1)] == [True, True]
+    assert stats.exit == "error" and "link lost" in stats.summary()["error"]
     assert stats.summary()["latency_ms"]["p99"] > 0
 
 
 def test_sigma_warning_fires_for_inputs_far_outside_training(model, tmp_path):
     est = ShapeEstimator.load(model)
     data = np.loadtxt(LOG, delimiter=",", skiprows=1)[:400]
-    # After the 2 s reference, fibre 1 grating 4 jumps by 100 nm (12x a full bend's shift).
+    # After the 2 s reference, fibre 1 shifts by +7 nm and fibre 2 by -7 nm (a differential
+    # strain 10x a full bend's), yet every peak stays inside its band (half the 15 nm grating
+    # gap, spacings unchanged): valid samples, far outside training.
     bad = data.copy()
-    bad[300:, 4] += 100.0
+    bad[300:, 1:5] += 7.0
+    bad[300:, 5:9] -= 7.0
     path = tmp_path / "fbg.csv"
     np.savetxt(
         path,
@@ -146,3 +161,169 @@ def test_unreachable_interrogator_is_a_one_line_error(model, capsys):
     rc = main(["live", str(model), "--source", "sm130://127.0.0.1:1", "--k", "10"])
     assert rc == 1
     assert "127.0.0.1:1" in capsys.readouterr().err
+
+
+# --- faults: issue 13 (a peer that is no sm130, a link lost for good, NaN rows, Ctrl-C, bad logs)
+
+
+def _write_log(path: Path, data: np.ndarray) -> Path:
+    header = "t,ch1_p1,ch1_p2,ch1_p3,ch1_p4,ch2_p1,ch2_p2,ch2_p3,ch2_p4"
+    np.savetxt(path, data, delimiter=",", header=header, comments="", fmt="%.6f")
+    return path
+
+
+@pytest.mark.parametrize("peer", ["mute", "http"])
+def test_peer_that_is_not_an_sm130_trips_the_watchdog_with_stats_written(
+    model, capsys, tmp_path, peer
+):
+    import time
+
+    peaks = np.loadtxt(LOG, delimiter=",", skiprows=1)[:50, 1:].reshape(-1, 2, 4)
+    stats = tmp_path / "stats.json"
+    t0 = time.time()
+    with Sm130Emulator(peaks, peer=peer) as emu:
+        rc = main(
+            ["live", str(model), "--source", f"sm130://127.0.0.1:{emu.port}", "--k", "5"]
+            + ["--watchdog", "1.5", "--stats", str(stats)]
+        )
+    assert time.time() - t0 < 8.0  # before: looped forever, silently
+    assert rc == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "no valid sample for 1.5 s" in err[-1] and f"127.0.0.1:{emu.port}" in err[-1]
+    summary = json.loads(stats.read_text())
+    assert summary["exit"] == "error" and summary["samples"] == 0
+    if peer == "http":
+        assert summary["malformed"] >= 1 and summary["reconnects"] >= 1
+
+
+def test_duration_holds_even_when_the_peer_never_answers(model, capsys, tmp_path):
+    import time
+
+    peaks = np.loadtxt(LOG, delimiter=",", skiprows=1)[:50, 1:].reshape(-1, 2, 4)
+    stats = tmp_path / "stats.json"
+    t0 = time.time()
+    with Sm130Emulator(peaks, peer="mute") as emu:
+        rc = main(
+            ["live", str(model), "--source", f"sm130://127.0.0.1:{emu.port}", "--k", "5"]
+            + ["--watchdog", "0", "--duration", "1", "--stats", str(stats)]
+        )
+    assert rc == 0 and time.time() - t0 < 4.0
+    assert json.loads(stats.read_text())["exit"] == "duration"
+
+
+def test_link_lost_for_good_is_a_one_line_error_and_each_reconnect_is_logged(
+    model, capsys, tmp_path
+):
+    peaks = np.loadtxt(LOG, delimiter=",", skiprows=1)[:400, 1:].reshape(-1, 2, 4)
+    stats = tmp_path / "stats.json"
+    with Sm130Emulator(peaks, rate_hz=400.0, disconnect_at=(300,)) as emu:
+        rc = main(
+            ["live", str(model), "--source", f"sm130://127.0.0.1:{emu.port}", "--k", "5"]
+            + ["--reference-s", "0.3", "--reconnect-timeout", "0.5", "--stats", str(stats)]
+        )
+    assert rc == 1  # before: exit 0 with only a summary
+    cap = capsys.readouterr()
+    err = cap.err.strip().splitlines()
+    assert [ln for ln in err if "reconnecting" in ln] == [
+        ln for ln in err if ln.endswith(("(attempt 1)", "(attempt 2)"))
+    ]
+    assert sum("reconnecting" in ln for ln in err) == 2
+    assert "link lost" in err[-1] and "not back within 0.5 s" in err[-1]
+    summary = json.loads(stats.read_text())
+    assert summary["exit"] == "error" and summary["samples"] == len(cap.out.splitlines()) > 0
+
+
+def test_nan_rows_are_never_estimated_but_emitted_as_flagged_gaps_and_counted(model, tmp_path):
+    data = np.loadtxt(LOG, delimiter=",", skiprows=1)[:500]
+    data[300:320, 1:] = np.nan  # all peaks lost for 20 samples
+    data[400, 3] = np.nan  # one peak lost
+    est = ShapeEstimator.load(model)
+    buf = io.StringIO()
+    stats = run_live(
+        est, ReplaySource(_write_log(tmp_path / "fbg.csv", data), speed=0), k=10, out=buf
+    )
+    recs = {r["seq"]: r for r in _lines(buf)}
+    flagged = sorted(s for s, r in recs.items() if r.get("gap"))
+    assert flagged == [*range(300, 320), 400]
+    assert all(recs[s]["shape_mm"] is None and recs[s]["warning"] for s in flagged)
+    assert all(recs[s]["reason"] == "nan_peak" for s in flagged)
+    assert stats.invalid == {"nan_peak": 21}
+    log_gaps = int(np.sum(np.diff(data[:, 0]) > 1.5 * np.median(np.diff(data[:, 0]))))
+    assert stats.gaps == 2 + log_gaps
+    assert stats.samples == sum(not r.get("gap") for r in recs.values())
+
+
+def test_out_of_band_peaks_are_flagged_not_estimated(model, tmp_path):
+    data = np.loadtxt(LOG, delimiter=",", skiprows=1)[:400]
+    data[300:, 4] += 100.0  # a grating far outside its band (a swapped or foreign peak)
+    est = ShapeEstimator.load(model)
+    buf = io.StringIO()
+    stats = run_live(
+        est, ReplaySource(_write_log(tmp_path / "fbg.csv", data), speed=0), k=10, out=buf
+    )
+    recs = _lines(buf)
+    assert all(r["gap"] and r["reason"] == "out_of_band" for r in recs if r["seq"] >= 300)
+    assert stats.invalid == {"out_of_band": 100}
+
+
+def test_nan_in_the_reference_window_is_skipped_and_all_nan_log_names_the_file(
+    model, capsys, tmp_path
+):
+    data = np.loadtxt(LOG, delimiter=",", skiprows=1)[:500]
+    data[:50, 1:] = np.nan
+    path = _write_log(tmp_path / "fbg.csv", data)
+    rc = main(["live", str(model), "--source", str(path), "--speed", "0", "--k", "5"])
+    assert rc == 0
+    recs = [json.loads(x) for x in capsys.readouterr().out.splitlines()]
+    assert [r["seq"] for r in recs if r.get("gap")] == list(range(50))
+    data[:, 1:] = np.nan
+    _write_log(path, data)
+    rc = main(["live", str(model), "--source", str(path), "--speed", "0", "--k", "5"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 1 and len(err) == 1 and str(path) in err[0]
+
+
+def test_empty_log_is_one_line_naming_the_file_without_a_warning(model, tmp_path):
+    import subprocess
+    import sys
+
+    path = tmp_path / "empty.csv"
+    path.write_text("")
+    proc = subprocess.run(
+        [sys.executable, "-m", "gtkit", "live", str(model), "--source", str(path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    err = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1 and len(err) == 1, proc.stderr
+    assert str(path) in err[0] and "Warning" not in proc.stderr
+
+
+def test_ctrl_c_exits_130_and_still_writes_the_stats(model, tmp_path):
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    stats = tmp_path / "stats.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "gtkit", "live", str(model), "--source", str(LOG)]
+        + ["--speed", "1", "--k", "5", "--reference-s", "0.5", "--stats", str(stats)],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])},
+    )
+    try:
+        assert proc.stdout is not None
+        proc.stdout.readline()  # the first estimate: the session is running
+        time.sleep(0.3)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=30)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "interrupted" in err
+    summary = json.loads(stats.read_text())
+    assert summary["exit"] == "interrupted" and summary["samples"] > 0
