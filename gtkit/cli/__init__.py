@@ -24,6 +24,7 @@ COMMANDS = (
     "run",
     "live",
     "inspect",
+    "export",
 )
 
 
@@ -67,6 +68,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"gtkit {args.command}: interrupted", file=sys.stderr)
         return 130
+    except ModuleNotFoundError as exc:
+        # An optional dependency (torch, open3d, rerun-sdk, pyigtl...) that a lean install
+        # lacks: one line naming the extra; any other missing module is a bug.
+        from gtkit.extras import missing_extra_message
+
+        msg = missing_extra_message(exc.name or "")
+        if msg is None:
+            raise
+        print(f"gtkit {args.command}: error: {msg}", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

@@ -41,6 +41,9 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="also send each JSON object as a UDP datagram",
     )
     p.add_argument("--quiet", action="store_true", help="no JSON on stdout (stats only)")
+    from gtkit.cli import live_extras
+
+    live_extras.add(p)
     p.add_argument(
         "--stats",
         default=None,
@@ -55,9 +58,9 @@ def run(args: argparse.Namespace) -> int:
 
     from gtkit.io import write_json_atomic
     from gtkit.live import ReplaySource, Sm130Source, processor_of, run_live
-    from gtkit.model import ShapeEstimator
+    from gtkit.cli import live_extras
 
-    est = ShapeEstimator.load(args.model)
+    est = live_extras.load_model(args)
     layout = processor_of(est).layout
     if args.source.startswith("sm130://"):
         hostport = args.source[len("sm130://") :]

@@ -29,7 +29,11 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--epochs", type=int, metavar="N", help="max epochs (overrides the config)")
     p.add_argument("--seed", type=int, metavar="N", help="seed (overrides the config)")
     p.add_argument("--no-baselines", action="store_true", help="do not fit the baselines")
-    p.add_argument("--export", metavar="PATH", help="also export a TorchScript module there")
+    p.add_argument(
+        "--export",
+        metavar="PATH",
+        help="also export the model there: PATH.onnx as ONNX (torch-free inference), else TorchScript",
+    )
     return p
 
 
@@ -66,6 +70,7 @@ def run(args: argparse.Namespace) -> int:
         path = save_baselines(baselines_path(args.out), fit_table_baselines(table))
         print(f"baselines (linear, poly2) -> {path}", file=sys.stderr)
     if args.export:
-        est.export_torchscript(args.export)
-        print(f"TorchScript -> {args.export}", file=sys.stderr)
+        from gtkit.cli.export_cmd import export_model
+
+        print(export_model(est, args.export), file=sys.stderr)
     return 0
