@@ -62,6 +62,7 @@ class SourceStats:
     malformed: int = 0
     reconnects: int = 0
     wrong_peak_count: int = 0
+    instrument_errors: int = 0  # samples whose header error byte was set (dropped)
 
 
 class ReplaySource:
@@ -194,6 +195,11 @@ class Sm130Source:
                     if not self._connect(first=False):
                         return
                     continue
+                if reply.error:
+                    # the instrument flagged this acquisition (header error byte): its peaks
+                    # cannot be trusted, and a shape from them would look valid downstream
+                    self.stats.instrument_errors += 1
+                    continue
                 chans = reply.peaks_nm[: self.fibres]
                 if len(chans) < self.fibres or any(len(c) != self.gratings for c in chans):
                     self.stats.wrong_peak_count += 1
@@ -243,6 +249,7 @@ class LiveStats:
             out["malformed"] = self.source.malformed
             out["reconnects"] = self.source.reconnects
             out["wrong_peak_count"] = self.source.wrong_peak_count
+            out["instrument_errors"] = self.source.instrument_errors
         return out
 
 
@@ -351,6 +358,8 @@ def run_live(
                     done = True
                     break
                 batch.append(nxt)
+            # re-read: a source may learn its rate from the instrument's own stamps
+            period = float(getattr(source, "expected_period_s", period))
             for s in batch:
                 if last_t is not None and s.t - last_t > 1.5 * period:
                     stats.gaps += 1

@@ -10,6 +10,7 @@ bytes       type    field
 ==========  ======  ===============================================================
 16-23       4xu16   number of peaks on channels 1..4
 28-31       u32     serial number
+47          u8      error code (high byte of the u32 at 44-47; 0 = no error)
 32-35       u32     timestamp, microseconds part
 36-39       u32     timestamp, seconds part
 48          u8      buffer fill; 49: header version; 50-51 (u16): header size (88)
@@ -51,11 +52,13 @@ class PeakReply:
         timestamp_s: interrogator time stamp, s.
         peaks_nm: list of 4 arrays (one per channel), each ``(n_c,)`` float64 nm.
         serial: interrogator serial number.
+        error: the header's error byte (0: a good acquisition).
     """
 
     timestamp_s: float
     peaks_nm: list[np.ndarray]
     serial: int
+    error: int = 0
 
 
 def frame(payload: bytes) -> bytes:
@@ -72,6 +75,7 @@ def encode_reply(
     start_nm: float = 1510.0,
     end_nm: float = 1590.0,
     buffer_fill: int = 0,
+    error: int = 0,
 ) -> bytes:
     """Encode one peaks reply (header + peaks), without the length prefix.
 
@@ -92,6 +96,7 @@ def encode_reply(
     if usecs >= 1_000_000:
         secs, usecs = secs + 1, usecs - 1_000_000
     struct.pack_into("<II", header, 32, usecs, secs)
+    header[47] = error & 0xFF
     header[48] = buffer_fill & 0xFF
     header[49] = 1
     struct.pack_into("<H", header, 50, HEADER_SIZE)
@@ -143,7 +148,9 @@ def parse_peaks(payload: bytes) -> PeakReply:
     for c in counts:
         peaks.append(raw[k : k + c])
         k += c
-    return PeakReply(timestamp_s=secs + usecs * 1e-6, peaks_nm=peaks, serial=serial)
+    return PeakReply(
+        timestamp_s=secs + usecs * 1e-6, peaks_nm=peaks, serial=serial, error=payload[47]
+    )
 
 
 def recv_exact(sock: socket.socket, n: int) -> bytes:
@@ -173,3 +180,36 @@ def read_reply(sock: socket.socket) -> bytes:
     if size > MAX_REPLY_BYTES:
         raise ProtocolError(f"sm130 length prefix announces {size} bytes")
     return recv_exact(sock, size)
+
+
+LEVEL_UNITS_PER_DB = 100  # #GET_DATA_AND_LEVELS: int16 levels in 0.01 dBm
+
+
+def encode_levels(levels_dbm: np.ndarray) -> bytes:
+    """Peak levels (dBm) as the little-endian int16 block after the peaks (0.01 dBm)."""
+    lv = np.round(np.asarray(levels_dbm, dtype=np.float64).reshape(-1) * LEVEL_UNITS_PER_DB)
+    return np.clip(lv, -32768, 32767).astype("<i2").tobytes()
+
+
+def parse_peaks_and_levels(payload: bytes) -> tuple[PeakReply, np.ndarray]:
+    """Parse a ``#GET_DATA_AND_LEVELS`` payload: header, n uint32 peaks, n int16 levels.
+
+    Returns:
+        ``(reply, levels_dbm (n,))``, levels in channel order like the peaks.
+
+    Raises:
+        ProtocolError: the lengths do not add up (see :func:`parse_peaks`).
+    """
+    if len(payload) < HEADER_SIZE:
+        raise ProtocolError(
+            f"sm130 reply of {len(payload)} bytes is shorter than the {HEADER_SIZE}-byte header"
+        )
+    n = sum(struct.unpack_from("<4H", payload, 16))
+    if len(payload) != HEADER_SIZE + 6 * n:
+        raise ProtocolError(
+            f"sm130 peaks-and-levels reply has {len(payload) - HEADER_SIZE} bytes after the "
+            f"header, {n} peaks need {6 * n}"
+        )
+    reply = parse_peaks(payload[: HEADER_SIZE + 4 * n])
+    levels = np.frombuffer(payload, dtype="<i2", count=n, offset=HEADER_SIZE + 4 * n)
+    return reply, levels.astype(np.float64) / LEVEL_UNITS_PER_DB

@@ -87,3 +87,142 @@ def test_wrong_peak_count_is_counted_and_skipped():
         got = list(src)
     assert got == []
     assert src.stats.wrong_peak_count == 10
+
+
+# ------------------------------------------------------------------ the emulator as an instrument
+# A third-party client's view: raw commands over a socket, replies read with the same framing.
+
+
+def _ask(sock: socket.socket, cmd: str) -> bytes:
+    sock.sendall((cmd + "\n").encode("ascii"))
+    return read_reply(sock)
+
+
+def _connect(emu) -> socket.socket:
+    s = socket.create_connection(("127.0.0.1", emu.port), timeout=5)
+    s.settimeout(5)
+    return s
+
+
+def test_identity_commands_and_invalid_ones():
+    with Sm130Emulator(_peaks(20), rate_hz=200.0, serial=4242) as emu, _connect(emu) as s:
+        assert _ask(s, "#GET_SN") == b"4242"
+        assert _ask(s, "#IDN?").startswith(b"Micron Optics sm130")
+        assert _ask(s, "#NOT_A_COMMAND") == b"!Invalid command or argument"
+        assert _ask(s, "#SET_NUM_AVERAGES x") == b"!Invalid command or argument"
+        assert _ask(s, "#SET_STREAMING_DATA 7") == b"!Invalid command or argument"
+        assert parse_peaks(_ask(s, "#GET_DATA")).serial == 4242
+
+
+def test_num_averages_and_interleave_divide_the_rate():
+    peaks = _peaks(80)
+    with Sm130Emulator(peaks, rate_hz=400.0) as emu, _connect(emu) as s:
+        assert _ask(s, "#SET_NUM_AVERAGES 4") == b"Setting number of averages to 4."
+        a, b = (parse_peaks(_ask(s, "#GET_DATA")) for _ in range(2))
+        # the mean of acquisitions 0-3, stamped at acquisition 3; then 4-7 at 7
+        np.testing.assert_allclose(a.peaks_nm[0], peaks[0:4, 0].mean(0), atol=1e-4)
+        np.testing.assert_allclose(b.peaks_nm[1], peaks[4:8, 1].mean(0), atol=1e-4)
+        assert b.timestamp_s - a.timestamp_s == pytest.approx(4 / 400.0, abs=2e-6)
+        assert _ask(s, "#SET_NUM_AVERAGES 1") == b"Setting number of averages to 1."
+        assert _ask(s, "#SET_DATA_INTERLEAVE 3") == b"Setting data interleave to 3."
+        c, d = (parse_peaks(_ask(s, "#GET_DATA")) for _ in range(2))
+        np.testing.assert_allclose(c.peaks_nm[0], peaks[10, 0], atol=1e-4)  # group 8-10
+        np.testing.assert_allclose(d.peaks_nm[0], peaks[13, 0], atol=1e-4)
+        assert d.timestamp_s - c.timestamp_s == pytest.approx(3 / 400.0, abs=2e-6)
+
+
+def test_buffer_count_and_flush():
+    with Sm130Emulator(_peaks(5000), rate_hz=1000.0) as emu, _connect(emu) as s:
+        parse_peaks(_ask(s, "#GET_DATA"))  # starts the acquisition clock
+        import time
+
+        time.sleep(0.2)
+        count = int(_ask(s, "#GET_BUFFER_COUNT"))
+        assert 150 <= count <= 400  # ~200 acquired at 1 kHz (scheduler slack either way)
+        assert _ask(s, "#FLUSH_BUFFER") == b"Buffer flushed."
+        assert int(_ask(s, "#GET_BUFFER_COUNT")) < 20
+        # the next sample is a fresh one, not the oldest buffered
+        nxt = parse_peaks(_ask(s, "#GET_DATA"))
+        assert nxt.timestamp_s - emu._stamp(0) > 0.15
+        assert emu.stats.flushed >= 150
+
+
+def test_data_and_levels():
+    from gtkit.sm130 import parse_peaks_and_levels
+
+    peaks = _peaks(10)
+    with Sm130Emulator(peaks, rate_hz=500.0) as emu, _connect(emu) as s:
+        reply, levels = parse_peaks_and_levels(_ask(s, "#GET_DATA_AND_LEVELS"))
+    np.testing.assert_allclose(np.concatenate(reply.peaks_nm), peaks[0].reshape(-1), atol=1e-4)
+    assert levels.shape == (8,) and np.all((levels <= -8.0) & (levels >= -14.0))
+    assert np.all(np.diff(levels[:4]) < 0)  # roll-off toward long wavelengths
+
+
+def test_streaming_pushes_every_sample_then_hangs_up():
+    peaks = _peaks(120)
+    with Sm130Emulator(peaks, rate_hz=600.0) as emu, _connect(emu) as s:
+        assert _ask(s, "#SET_STREAMING_DATA 1") == b"Streaming data enabled."
+        got = []
+        while True:
+            try:
+                got.append(parse_peaks(read_reply(s)))
+            except ConnectionError:
+                break
+    assert len(got) == 120
+    np.testing.assert_allclose(np.stack([g.peaks_nm[0] for g in got]), peaks[:, 0], atol=1e-4)
+    np.testing.assert_allclose(np.diff([g.timestamp_s for g in got]), 1 / 600.0, atol=2e-6)
+
+
+def test_header_error_byte_samples_are_dropped_and_counted():
+    peaks = _peaks(50)
+    with Sm130Emulator(peaks, rate_hz=500.0, error_at=(7, 8, 30)) as emu:
+        src = Sm130Source(port=emu.port, reconnect_timeout_s=0.5)
+        got = list(src)
+    assert src.stats.instrument_errors == 3 and emu.stats.error_replies == 3
+    kept = [i for i in range(50) if i not in (7, 8, 30)]
+    np.testing.assert_allclose(np.stack([g.peaks for g in got]), peaks[kept], atol=1e-4)
+    payload = encode_reply([np.array([1550.0])], 1.0, error=5)
+    assert payload[47] == 5 and parse_peaks(payload).error == 5
+
+
+@pytest.mark.parametrize("granularity", [1000, 20000, 100000])
+def test_any_granularity_is_read_from_the_header(granularity):
+    peaks = _peaks(10)
+    with Sm130Emulator(peaks, rate_hz=500.0, granularity=granularity) as emu:
+        got = list(Sm130Source(port=emu.port, reconnect_timeout_s=0.5))
+    np.testing.assert_allclose(
+        np.stack([g.peaks for g in got]), peaks, atol=0.5 / granularity + 1e-9
+    )
+
+
+def test_sample_rate_is_measured_from_the_stamps_at_1_khz():
+    from gtkit.live_sources import MeasuredRate
+
+    with Sm130Emulator(_peaks(300), rate_hz=1000.0) as emu:
+        src = MeasuredRate(Sm130Source(port=emu.port, reconnect_timeout_s=0.5))
+        assert src.expected_period_s == pytest.approx(0.01)  # the client's guess before data
+        got = list(src)
+    assert len(got) == 300 and src.measured
+    assert src.rate_hz == pytest.approx(1000.0, rel=1e-3)
+    assert src.stats.samples == 300  # attributes pass through to the wrapped source
+
+
+def test_measured_rate_ignores_lost_samples():
+    from gtkit.live import LiveSample
+    from gtkit.live_sources import MeasuredRate
+
+    t = np.delete(np.arange(100) * 0.002, [10, 11, 12, 40])  # 500 Hz with two gaps
+    samples = [LiveSample(i, float(v), np.zeros((2, 4)), 0.0) for i, v in enumerate(t)]
+    src = MeasuredRate(samples)
+    assert len(list(src)) == 96
+    assert src.expected_period_s == pytest.approx(0.002)
+
+
+def test_emulator_help_lists_its_options(capsys):
+    from gtkit.sim.sm130_emulator import main as emu_main
+
+    with pytest.raises(SystemExit):
+        emu_main(["--help"])
+    out = capsys.readouterr().out
+    for opt in ("--granularity", "--error-at", "--rate", "--serial", "--buffer-size"):
+        assert opt in out

@@ -56,9 +56,9 @@ def run(args: argparse.Namespace) -> int:
     import json
     import sys
 
+    from gtkit.cli import live_extras
     from gtkit.io import write_json_atomic
     from gtkit.live import ReplaySource, Sm130Source, processor_of, run_live
-    from gtkit.cli import live_extras
 
     est = live_extras.load_model(args)
     layout = processor_of(est).layout
@@ -66,10 +66,16 @@ def run(args: argparse.Namespace) -> int:
         hostport = args.source[len("sm130://") :]
         host, _, port = hostport.partition(":")
         source = Sm130Source(
-            host or "127.0.0.1", int(port or 1852), fibres=layout.fibres, gratings=layout.gratings
+            host or "127.0.0.1",
+            int(port or 1852),
+            fibres=layout.fibres,
+            gratings=layout.gratings,
+            **live_extras.sm130_kwargs(args),
         )
+        source = live_extras.wrap_sm130(source)
     else:
         source = ReplaySource(args.source, layout.fibres, layout.gratings, speed=args.speed)
+    sink = live_extras.open_sink(args)
     stats = run_live(
         est,
         source,
@@ -78,8 +84,10 @@ def run(args: argparse.Namespace) -> int:
         out=None if args.quiet else sys.stdout,
         udp=args.udp,
         duration_s=args.duration,
+        on_result=sink,
     )
     summary = stats.summary()
+    live_extras.close_sink(sink, summary, source)
     print(json.dumps({"summary": summary}), file=sys.stderr)
     if args.stats:
         write_json_atomic(args.stats, summary)

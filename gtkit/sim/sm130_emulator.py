@@ -11,7 +11,16 @@ samples the oldest are lost and counted, as on the instrument.
 Faults for testing clients: ``disconnect_at`` (sample indices before which the server drops the
 connection: the buffer survives, so a client that reconnects loses nothing) and ``corrupt_at``
 (sample indices before which one malformed reply is sent in place of a good one; the sample is
-not consumed, so a client that skips the malformed reply and asks again loses nothing).
+not consumed, so a client that skips the malformed reply and asks again loses nothing), and
+``error_at`` (acquisitions whose reply has the header's error byte, byte 47, set: a client
+should drop and count them).
+
+Beyond ``#GET_DATA`` it answers, as a third-party sm130 client expects: ``#GET_SN`` (serial),
+``#GET_BUFFER_COUNT`` (replies waiting), ``#FLUSH_BUFFER`` (drop them), ``#SET_NUM_AVERAGES n``
+(each reply the mean of n acquisitions), ``#SET_DATA_INTERLEAVE m`` (one reply per m groups),
+``#GET_DATA_AND_LEVELS`` (peaks followed by one int16 level per peak, 0.01 dBm), and
+``#SET_STREAMING_DATA 1|0`` (push every reply unasked on this connection until 0 or the end of
+the run); anything else gets ``!Invalid command or argument``. ``--help`` lists the options.
 """
 
 from __future__ import annotations
@@ -21,10 +30,11 @@ import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ..sm130 import DEFAULT_GRANULARITY, encode_reply, frame
+from ..sm130 import DEFAULT_GRANULARITY, encode_levels, encode_reply, frame
 
 
 @dataclass
@@ -36,6 +46,8 @@ class EmulatorStats:
     disconnects: int = 0
     corrupt_replies: int = 0
     connections: int = 0
+    error_replies: int = 0
+    flushed: int = 0
 
 
 @dataclass
@@ -53,6 +65,8 @@ class Sm130Emulator:
     buffer_size: int = 2000
     disconnect_at: tuple[int, ...] = ()
     corrupt_at: tuple[int, ...] = ()
+    error_at: tuple[int, ...] = ()
+    serial: int = 130
     stats: EmulatorStats = field(default_factory=EmulatorStats)
 
     def __post_init__(self) -> None:
@@ -68,6 +82,7 @@ class Sm130Emulator:
         self._t0: float | None = None
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
+        self._init_instrument()
 
     @classmethod
     def from_fbg_csv(
@@ -116,18 +131,10 @@ class Sm130Emulator:
         assert self._t0 is not None
         return self._t0 + i / self.rate_hz
 
-    def _reply_for(self, i: int) -> bytes:
-        chans = [self.peaks[i, c] for c in range(self.peaks.shape[1])]
-        return frame(
-            encode_reply(
-                chans,
-                self._stamp(i),
-                granularity=self.granularity,
-                buffer_fill=min(255, self._acquired(time.time()) - i),
-            )
-        )
+    def _reply_for(self, i: int, levels: bool = False) -> bytes:
+        return frame(self._payload_for(i, levels))
 
-    def _next_buffered(self) -> bytes | None:
+    def _next_buffered(self, levels: bool = False) -> bytes | None:
         """Wait for and return the next buffered sample's reply; None when the run is over."""
         while not self._stop.is_set():
             now = time.time()
@@ -137,13 +144,15 @@ class Sm130Emulator:
                     lost = n - self._next - self.buffer_size
                     self.stats.overflowed += lost
                     self._next += lost
-                if self._next >= len(self.peaks):
+                group = self._group()
+                if self._next + group > len(self.peaks):
+                    self._next = len(self.peaks)  # a partial last group is never acquired
                     return None
-                if self._next < n:
+                if self._next + group <= n:
                     i = self._next
-                    self._next += 1
+                    self._next += group
                     self.stats.served += 1
-                    return self._reply_for(i)
+                    return self._reply_for(i, levels)
                 wait = self._stamp(self._next) - now
             time.sleep(max(0.0, min(wait, 0.05)))
         return None
@@ -192,6 +201,9 @@ class Sm130Emulator:
 
     def _answer(self, conn: socket.socket, cmd: str) -> bool:
         """Answer one command; False means the connection is to be dropped."""
+        answered = self._answer_instrument(conn, cmd)
+        if answered is not None:
+            return answered
         if cmd == "#IDN?":
             conn.sendall(frame(b"Micron Optics sm130 (gtkit emulator)"))
             return True
@@ -229,6 +241,142 @@ class Sm130Emulator:
         conn.sendall(frame(b"!Invalid command or argument"))
         return True
 
+    # -- instrument commands beyond #GET_DATA (kept apart from the core server above) -----------
+    #
+    # Reply texts follow the instrument's "Setting ... to N." style as the public clients
+    # (petebachant/MicronOpt-Python) check it; the exact wording of these commands' acks is the
+    # emulator's own and a client should not depend on it beyond the framing.
+
+    def _init_instrument(self) -> None:
+        self._averages = 1
+        self._interleave = 1
+        self._errors = {int(i) for i in self.error_at}
+        self._send_lock = threading.Lock()
+        self._streams: dict[int, threading.Event] = {}
+
+    def _group(self) -> int:
+        """Acquisitions consumed per reply: interleave x averages."""
+        return self._averages * self._interleave
+
+    def _payload_for(self, i: int, levels: bool = False) -> bytes:
+        """The peaks payload for the reply whose group starts at acquisition ``i``.
+
+        With ``#SET_NUM_AVERAGES n`` the peaks are the mean of the group's last n acquisitions;
+        with ``#SET_DATA_INTERLEAVE m`` only one reply per m groups of averages is made. The
+        stamp is the group's last acquisition; the error byte is set when any acquisition of
+        the group is listed in ``error_at``.
+        """
+        last = i + self._group() - 1
+        rows = self.peaks[last - self._averages + 1 : last + 1]
+        mean = rows.mean(axis=0)
+        bad = any(j in self._errors for j in range(i, last + 1))
+        if bad:
+            self.stats.error_replies += 1
+        payload = encode_reply(
+            [mean[c] for c in range(mean.shape[0])],
+            self._stamp(last),
+            granularity=self.granularity,
+            serial=self.serial,
+            buffer_fill=min(255, self._acquired(time.time()) - i),
+            error=1 if bad else 0,
+        )
+        if levels:
+            payload += encode_levels(self._levels_dbm(mean))
+        return payload
+
+    @staticmethod
+    def _levels_dbm(peaks: np.ndarray) -> np.ndarray:
+        """Peak power per peak, dBm: a fixed, wavelength-dependent profile (-8 to -14 dBm),
+        the shape of a broadband source's roll-off, so a client can tell peaks apart."""
+        flat = np.asarray(peaks, dtype=np.float64).reshape(-1)
+        return -8.0 - 6.0 * np.clip((flat - 1510.0) / 80.0, 0.0, 1.0) ** 2
+
+    def _answer_instrument(self, conn: socket.socket, cmd: str) -> bool | None:
+        """Answer the commands beyond the core set; None: not one of them."""
+        name, _, arg = cmd.partition(" ")
+        arg = arg.strip()
+        if name == "#GET_SN":
+            self._send(conn, frame(f"{self.serial}".encode("ascii")))
+            return True
+        if name == "#GET_BUFFER_COUNT":
+            with self._lock:
+                count = max(0, self._acquired(time.time()) - self._next) // self._group()
+            self._send(conn, frame(f"{count}".encode("ascii")))
+            return True
+        if name == "#FLUSH_BUFFER":
+            with self._lock:
+                n = self._acquired(time.time())
+                self.stats.flushed += max(0, n - self._next)
+                self._next = max(self._next, n)
+            self._send(conn, frame(b"Buffer flushed."))
+            return True
+        if name in ("#SET_NUM_AVERAGES", "#SET_DATA_INTERLEAVE"):
+            value = int(arg) if arg.isdigit() else 0
+            if not 1 <= value <= 1000:
+                self._send(conn, frame(b"!Invalid command or argument"))
+                return True
+            with self._lock:
+                if name == "#SET_NUM_AVERAGES":
+                    self._averages = value
+                    text = f"Setting number of averages to {value}."
+                else:
+                    self._interleave = value
+                    text = f"Setting data interleave to {value}."
+            self._send(conn, frame(text.encode("ascii")))
+            return True
+        if name == "#GET_DATA_AND_LEVELS":
+            reply = self._next_buffered(levels=True)
+            if reply is None:
+                return False
+            self._send(conn, reply)
+            return True
+        if name == "#SET_STREAMING_DATA":
+            if arg not in ("0", "1"):
+                self._send(conn, frame(b"!Invalid command or argument"))
+                return True
+            key = conn.fileno()
+            if arg == "1" and key not in self._streams:
+                self._send(conn, frame(b"Streaming data enabled."))
+                on = threading.Event()
+                on.set()
+                self._streams[key] = on
+                threading.Thread(
+                    target=self._stream, args=(conn, on, key), name="sm130-stream", daemon=True
+                ).start()
+            elif arg == "0":
+                on = self._streams.pop(key, None)
+                if on is not None:
+                    on.clear()
+                self._send(conn, frame(b"Streaming data disabled."))
+            else:
+                self._send(conn, frame(b"Streaming data enabled."))
+            return True
+        return None
+
+    def _send(self, conn: socket.socket, data: bytes) -> None:
+        # one lock per emulator: a streaming thread and command replies share the socket
+        with self._send_lock:
+            conn.sendall(data)
+
+    def _stream(self, conn: socket.socket, on: threading.Event, key: int) -> None:
+        """Push every buffered reply unasked while streaming is on (``#SET_STREAMING_DATA 1``)."""
+        try:
+            while on.is_set() and not self._stop.is_set():
+                reply = self._next_buffered()
+                if reply is None:
+                    # run over: stop listening and hang up, as the #GET_DATA path does
+                    if self._sock is not None:
+                        self._sock.close()
+                    conn.shutdown(socket.SHUT_RDWR)
+                    return
+                if on.is_set():
+                    self._send(conn, reply)
+        except OSError:
+            return
+        finally:
+            if self._streams.get(key) is on:
+                del self._streams[key]
+
 
 def main(argv: list[str] | None = None) -> int:
     """``python -m gtkit.sim.sm130_emulator fbg.csv [--port 1852] [--rate 100]``."""
@@ -244,6 +392,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--fibres", type=int, default=2)
     ap.add_argument("--gratings", type=int, default=4)
     ap.add_argument("--repeat", type=int, default=1, help="play the log this many times over")
+    _add_instrument_options(ap)
     args = ap.parse_args(argv)
     emu = Sm130Emulator.from_fbg_csv(
         args.fbg_csv,
@@ -253,6 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         host=args.host,
         port=args.port,
         rate_hz=args.rate,
+        **_instrument_kwargs(args),
     )
     with emu:
         print(
@@ -265,6 +415,50 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt:
             pass
     return 0
+
+
+def _indices(text: str) -> tuple[int, ...]:
+    return tuple(int(v) for v in text.split(",") if v.strip()) if text else ()
+
+
+def _add_instrument_options(ap: Any) -> None:
+    ap.add_argument(
+        "--granularity",
+        type=int,
+        default=DEFAULT_GRANULARITY,
+        help=f"counts per nm in the peak words and header bytes 72-75 (default {DEFAULT_GRANULARITY}: "
+        "0.05 pm steps; clients must read it from the header, as the public ones do)",
+    )
+    ap.add_argument("--serial", type=int, default=130, help="serial number (#GET_SN, header 28-31)")
+    ap.add_argument(
+        "--buffer-size",
+        type=int,
+        default=2000,
+        help="acquisitions the buffer holds before the oldest are lost (default 2000)",
+    )
+    ap.add_argument(
+        "--error-at",
+        default="",
+        metavar="I,J,..",
+        help="acquisitions whose reply carries a set header error byte (byte 47)",
+    )
+    ap.add_argument(
+        "--disconnect-at", default="", metavar="I,J,..", help="drop the connection before these"
+    )
+    ap.add_argument(
+        "--corrupt-at", default="", metavar="I,J,..", help="send one malformed reply before these"
+    )
+
+
+def _instrument_kwargs(args: Any) -> dict[str, Any]:
+    return {
+        "granularity": args.granularity,
+        "serial": args.serial,
+        "buffer_size": args.buffer_size,
+        "error_at": _indices(args.error_at),
+        "disconnect_at": _indices(args.disconnect_at),
+        "corrupt_at": _indices(args.corrupt_at),
+    }
 
 
 if __name__ == "__main__":
