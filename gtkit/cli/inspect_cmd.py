@@ -21,7 +21,11 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
             "reprojected 3-D points (overlay_<frame>.png)."
         ),
     )
-    p.add_argument("markers", type=Path, help="markers.parquet written by gtkit extract")
+    p.add_argument(
+        "markers",
+        type=Path,
+        help="markers.parquet written by gtkit extract (with --rerun also a gtkit run RESULTS folder)",
+    )
     p.add_argument(
         "--frames",
         metavar="SEL",
@@ -53,6 +57,36 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         default=None,
         help="open an interactive open3d window (default: when $DISPLAY/$WAYLAND_DISPLAY is set)",
     )
+    r = p.add_argument_group("Rerun recording (gtkit[rerun]; entities in docs/inspect.md)")
+    r.add_argument(
+        "--rerun",
+        type=Path,
+        metavar="OUT.rrd",
+        help="write the run as one Rerun recording on the rig clock instead of the 3-D files",
+    )
+    r.add_argument(
+        "--rerun-spawn", action="store_true", help="also stream it to a spawned Rerun viewer"
+    )
+    r.add_argument(
+        "--recording",
+        type=Path,
+        metavar="REC",
+        help="the recording folder (images, fbg.csv under REC/<run>/); default: beside MARKERS",
+    )
+    r.add_argument("--run", metavar="NAME", help="which run of a RESULTS folder (default: first)")
+    r.add_argument(
+        "--model",
+        type=Path,
+        metavar="MODEL",
+        help="model (.pt or .onnx) for the estimate; default RESULTS/model/dse.onnx|.pt",
+    )
+    r.add_argument(
+        "--image-step",
+        type=int,
+        default=1,
+        metavar="N",
+        help="log the images of every N-th frame (0: none; default 1)",
+    )
     return p
 
 
@@ -62,6 +96,8 @@ def run(args: argparse.Namespace) -> int:
     from gtkit import inspect as gi
     from gtkit.errors import GtkitError
 
+    if args.rerun is not None or args.rerun_spawn:
+        return _run_rerun(args)
     params = gi.InspectParams.from_file(args.config) if args.config else gi.InspectParams()
     if args.renderer:
         params = dataclasses.replace(params, png_renderer=args.renderer)
@@ -110,4 +146,26 @@ def run(args: argparse.Namespace) -> int:
             if names:
                 shown = ", ".join(names[:8]) + (f" (+{len(names) - 8})" if len(names) > 8 else "")
                 print(f"worth a look ({key}): {shown}", file=sys.stderr)
+    return 0
+
+
+def _run_rerun(args: argparse.Namespace) -> int:
+    from gtkit import rerun_log
+
+    out = args.rerun if args.rerun is not None else Path("inspect.rrd")
+    inputs = rerun_log.resolve_inputs(
+        args.markers,
+        recording=args.recording,
+        run=args.run,
+        calib=args.calib,
+        model=args.model,
+        frames_dir=args.frames_dir,
+    )
+    res = rerun_log.log_run(inputs, out, image_step=args.image_step, spawn=args.rerun_spawn)
+    print(res.path)
+    print(
+        f"rerun: run {res.run}: {res.frames} frames, {res.images} images, {res.fbg_samples} FBG "
+        f"samples, {res.estimates} estimates ({res.warnings} warnings), {len(res.entities)} entities",
+        file=sys.stderr,
+    )
     return 0
