@@ -13,7 +13,7 @@ Two views, both meant for a person deciding whether the extraction can be truste
   the chain's order numbers, epipolar curves of the other view's markers and the 3-D points
   reprojected through the full distortion model, so a bad frame shows where it went wrong.
 
-open3d is a hard dependency of this module (it writes the PLY files and drives the window);
+open3d (the ``gtkit[3d]`` extra) writes the PLY files and drives the window;
 when it cannot be imported (on Debian it needs ``libusb-1.0-0``) every entry point raises a
 one-line :class:`~gtkit.errors.GtkitError` naming the missing library. See ``docs/inspect.md``.
 """
@@ -151,6 +151,14 @@ def require_open3d() -> Any:
     """
     try:
         import open3d
+    except ModuleNotFoundError as exc:
+        if exc.name != "open3d":
+            raise
+        from .extras import MissingExtraError, missing_extra_message
+
+        raise MissingExtraError(
+            missing_extra_message("open3d", "open3d's PLY writer and window")
+        ) from None
     except ImportError as exc:
         msg = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         lib = re.search(r"(lib[\w.+-]+\.so[\w.]*)", msg)
@@ -165,7 +173,7 @@ def require_open3d() -> Any:
                 f"open3d cannot be imported: missing system library {lib.group(1)}{fix}"
             ) from None
         raise GtkitError(
-            f"open3d cannot be imported ({msg}); install it with `pip install open3d`"
+            f"open3d cannot be imported ({msg}); install it with `pip install 'gtkit[3d]'`"
         ) from None
     except OSError as exc:  # a broken shared object rather than a missing module
         raise GtkitError(f"open3d cannot be imported: {str(exc).splitlines()[0]}") from None
@@ -590,7 +598,15 @@ def inspect_markers(
             selection.
     """
     params = params or InspectParams()
-    o3d = require_open3d()
+    from .extras import MissingExtraError
+
+    try:
+        o3d = require_open3d()
+    except MissingExtraError:
+        # a lean install: the PLY files come from gtkit's own writer, the PNG from matplotlib
+        if show or params.png_renderer == "open3d":
+            raise
+        o3d = None
     markers_path = Path(markers_path)
     out = Path(out_dir)
     shapes = read_markers(markers_path)
@@ -673,19 +689,24 @@ def inspect_markers(
     points_ply = out / "points.ply"
     lines_ply = out / "lines.ply"
     plane_ply = out / "plane.ply"
-    pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points)))
-    # uchar colours: what MeshLab, CloudCompare and open3d's legacy reader all expect.
-    pc.point.colors = o3d.core.Tensor(_to_u8(colours_pts))
-    pc.point.marker = o3d.core.Tensor(_col(mk_l))
-    pc.point.frame_index = o3d.core.Tensor(_col(fi_l))
-    pc.point.substituted = o3d.core.Tensor(_col(sub_l))
-    _write_o3d(points_ply, lambda tmp: o3d.t.io.write_point_cloud(str(tmp), pc))
-    line_set = lines.build(o3d)
-    _write_o3d(lines_ply, lambda tmp: o3d.io.write_line_set(str(tmp), line_set))
-    if plane is not None:
-        mesh = _plane_mesh(o3d, plane)
-        _write_o3d(plane_ply, lambda tmp: o3d.io.write_triangle_mesh(str(tmp), mesh))
-    elif plane_ply.exists():
+    if o3d is None:
+        _write_plys_numpy(
+            points_ply, lines_ply, plane_ply, points, colours_pts, mk_l, fi_l, sub_l, lines, plane
+        )
+    else:
+        pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points)))
+        # uchar colours: what MeshLab, CloudCompare and open3d's legacy reader all expect.
+        pc.point.colors = o3d.core.Tensor(_to_u8(colours_pts))
+        pc.point.marker = o3d.core.Tensor(_col(mk_l))
+        pc.point.frame_index = o3d.core.Tensor(_col(fi_l))
+        pc.point.substituted = o3d.core.Tensor(_col(sub_l))
+        _write_o3d(points_ply, lambda tmp: o3d.t.io.write_point_cloud(str(tmp), pc))
+        line_set = lines.build(o3d)
+        _write_o3d(lines_ply, lambda tmp: o3d.io.write_line_set(str(tmp), line_set))
+        if plane is not None:
+            mesh = _plane_mesh(o3d, plane)
+            _write_o3d(plane_ply, lambda tmp: o3d.io.write_triangle_mesh(str(tmp), mesh))
+    if plane is None and plane_ply.exists():
         plane_ply.unlink()  # a stale plane from an earlier run would be misleading
 
     n_sub = int(sum(int(s.sum()) for s in sub_l))
@@ -740,7 +761,7 @@ def inspect_markers(
         },
     )
 
-    window = display_available() if show is None else bool(show)
+    window = (display_available() if show is None else bool(show)) and o3d is not None
     if window:
         _show_window(o3d, pc, line_set, plane, title)
     return InspectResult(
@@ -786,6 +807,85 @@ class _LineBuilder:
             ls.lines = o3d.utility.Vector2iVector(np.vstack(self.edges_l))
             ls.colors = o3d.utility.Vector3dVector(np.vstack(self.cols))
         return ls
+
+
+def _write_ply(path: Path, elements: list[tuple[str, np.ndarray]], comment: str) -> None:
+    """Binary little-endian PLY of structured arrays, one per element (atomically); a face
+    element is given as ``(count, packed bytes)`` and must come last."""
+    names = {"f8": "double", "f4": "float", "u1": "uchar", "i4": "int"}
+    head = ["ply", "format binary_little_endian 1.0", f"comment {comment}"]
+    body = b""
+    for name, arr in elements:
+        if arr.dtype.names is None:  # pre-packed bytes for list properties
+            continue
+        head.append(f"element {name} {len(arr)}")
+        for prop in arr.dtype.names:
+            head.append(f"property {names[arr.dtype[prop].str[1:]]} {prop}")
+    for name, arr in elements:
+        if arr.dtype.names is None:
+            n_faces, packed = arr[0], arr[1]
+            head += [f"element {name} {n_faces}", "property list uchar int vertex_indices"]
+            body += packed
+        else:
+            body += arr.tobytes()
+    head.append("end_header")
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(("\n".join(head) + "\n").encode("ascii") + body)
+
+
+def _write_plys_numpy(
+    points_ply: Path,
+    lines_ply: Path,
+    plane_ply: Path,
+    points: np.ndarray,
+    colours: np.ndarray,
+    mk_l: list[np.ndarray],
+    fi_l: list[np.ndarray],
+    sub_l: list[np.ndarray],
+    lines: _LineBuilder,
+    plane: BendingPlane | None,
+) -> None:
+    """The three PLY files with the same elements and properties as open3d's writer, for an
+    install without open3d (``gtkit[3d]``)."""
+    comment = "gtkit inspect (numpy writer)"
+    rgb = [("red", "<u1"), ("green", "<u1"), ("blue", "<u1")]
+    xyz = [("x", "<f8"), ("y", "<f8"), ("z", "<f8")]
+    v = np.zeros(
+        len(points),
+        dtype=xyz + rgb + [(k, "<i4") for k in ("marker", "frame_index", "substituted")],
+    )
+    for i, k in enumerate("xyz"):
+        v[k] = points[:, i]
+    c = _to_u8(colours) if len(colours) else np.zeros((0, 3), np.uint8)
+    for i, k in enumerate(("red", "green", "blue")):
+        v[k] = c[:, i]
+    for k, parts in (("marker", mk_l), ("frame_index", fi_l), ("substituted", sub_l)):
+        v[k] = _col(parts).reshape(-1)
+    _write_ply(points_ply, [("vertex", v)], comment)
+    verts = np.vstack(lines.verts) if lines.verts else np.zeros((0, 3))
+    edges = np.vstack(lines.edges_l) if lines.edges_l else np.zeros((0, 2), np.int32)
+    ecol = _to_u8(np.vstack(lines.cols)) if lines.cols else np.zeros((0, 3), np.uint8)
+    lv = np.zeros(len(verts), dtype=xyz)
+    for i, k in enumerate("xyz"):
+        lv[k] = verts[:, i]
+    le = np.zeros(len(edges), dtype=[("vertex1", "<i4"), ("vertex2", "<i4"), *rgb])
+    le["vertex1"], le["vertex2"] = edges[:, 0], edges[:, 1]
+    for i, k in enumerate(("red", "green", "blue")):
+        le[k] = ecol[:, i]
+    _write_ply(lines_ply, [("vertex", lv), ("edge", le)], comment)
+    if plane is not None:
+        pv = np.zeros(4, dtype=xyz + rgb)
+        for i, k in enumerate("xyz"):
+            pv[k] = plane.corners[:, i]
+        for i, k in enumerate(("red", "green", "blue")):
+            pv[k] = _to_u8(np.asarray([COLOUR_PLANE]))[0, i]
+        tris = np.array([[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]], dtype="<i4")
+        faces = b"".join(b"\x03" + t.tobytes() for t in tris)
+        _write_ply(
+            plane_ply,
+            [("vertex", pv), ("face", np.array([len(tris), faces], dtype=object))],
+            comment,
+        )
 
 
 def _to_u8(colours: np.ndarray) -> np.ndarray:

@@ -286,10 +286,14 @@ class OnnxEstimator:
         try:
             sess = self._session(num_threads)
         except Exception as exc:  # onnxruntime raises its own Fail/InvalidGraph types
-            raise InputError(f"{p}: not a loadable ONNX model ({str(exc).splitlines()[0]})") from None
+            raise InputError(
+                f"{p}: not a loadable ONNX model ({str(exc).splitlines()[0]})"
+            ) from None
         raw = sess.get_modelmeta().custom_metadata_map.get(METADATA_KEY)
         if not raw:
-            raise InputError(f"{p}: ONNX model without gtkit metadata (export it with gtkit export)")
+            raise InputError(
+                f"{p}: ONNX model without gtkit metadata (export it with gtkit export)"
+            )
         meta = json.loads(raw)
         if meta.get("format") != ONNX_FORMAT or meta.get("version") != ONNX_FORMAT_VERSION:
             raise InputError(

@@ -317,7 +317,9 @@ def _frame_times(markers: Path, frames_table: Path) -> dict[str, float]:
         if p.is_file():
             tab = pq.read_table(p, columns=None)
             if "t" in tab.column_names:
-                for f, t in zip(tab.column("frame").to_pylist(), tab.column("t").to_pylist(), strict=True):
+                for f, t in zip(
+                    tab.column("frame").to_pylist(), tab.column("t").to_pylist(), strict=True
+                ):
                     if t is not None:
                         t_of.setdefault(str(f), float(t))
     return t_of
@@ -372,11 +374,7 @@ def _log_static(rr, rec, calib, shapes, info, margin, depth) -> None:
             strips += [v[list(pair)] for pair in e]
             colours += [_u8(colour)] * len(e)
         rec.log("world/frusta", rr.LineStrips3D(strips, colors=colours, radii=0.1), static=True)
-    good = [
-        s.points
-        for f, s in shapes.items()
-        if not (f in info and info[f].status == "rejected")
-    ]
+    good = [s.points for f, s in shapes.items() if not (f in info and info[f].status == "rejected")]
     plane = fit_bending_plane(np.vstack(good), margin_mm=margin) if good else None
     if plane is not None:
         tris = np.array([[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]], dtype=np.uint32)
@@ -423,7 +421,9 @@ def _log_fbg(rr, rec, inputs, order, t_of, shapes, info, reference_s, k, seed, s
         for g in range(layout.gratings):
             name = f"ch{c + 1}_p{g + 1}"
             rec.send_columns(
-                f"fbg/raw/{name}", indexes=time_col, columns=rr.Scalars.columns(scalars=peaks[:, c, g])
+                f"fbg/raw/{name}",
+                indexes=time_col,
+                columns=rr.Scalars.columns(scalars=peaks[:, c, g]),
             )
             rec.send_columns(
                 f"fbg/corrected/{name}",
@@ -456,7 +456,9 @@ def _log_fbg(rr, rec, inputs, order, t_of, shapes, info, reference_s, k, seed, s
         if s is not None and not (f in info and info[f].status == "rejected"):
             rec.log(
                 "estimate/truth",
-                rr.LineStrips2D([s.points[:, :2] - s.points[0, :2]], colors=_u8(COLOUR_TRUTH), radii=0.03),
+                rr.LineStrips2D(
+                    [s.points[:, :2] - s.points[0, :2]], colors=_u8(COLOUR_TRUTH), radii=0.03
+                ),
             )
         summary.estimates += 1
         summary.warnings += int(warn)
@@ -485,7 +487,8 @@ def summarise_rrd(path: str | os.PathLike[str]) -> dict[str, Any]:
             continue
         rb = ch.to_record_batch()
         d = ents.setdefault(
-            e.lstrip("/"), {"rows": 0, "static": ch.is_static, "timelines": set(), "components": set()}
+            e.lstrip("/"),
+            {"rows": 0, "static": ch.is_static, "timelines": set(), "components": set()},
         )
         d["rows"] += ch.num_rows
         d["timelines"] |= set(ch.timeline_names)

@@ -1,9 +1,10 @@
 #!/usr/bin/env bash
 # Create .venv (if missing) and install gtkit into it, editable, building the Rust extension.
-# Usage: scripts/setup.sh [EXTRAS]   e.g. scripts/setup.sh test
+# Usage: scripts/setup.sh [EXTRAS]   default "all" (train, 3d, rerun, igtl); e.g. "all,test",
+# or "none" for the lean core (calibrate, extract, pair, inspect PNG, live on an ONNX model).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-extras="${1:-}"
+extras="${1:-all}"
 # open3d (gtkit inspect) loads Debian's libusb-1.0 at import time.
 if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null; then
@@ -16,7 +17,7 @@ fi
 [ -x .venv/bin/python ] || python3 -m venv .venv
 .venv/bin/python -m pip install -q --upgrade pip
 rm -f gtkit/_gtkit*.so  # a stale extension would shadow the fresh build
-if [ -n "$extras" ]; then
+if [ -n "$extras" ] && [ "$extras" != none ]; then
   .venv/bin/python -m pip install -q -e ".[$extras]"
 else
   .venv/bin/python -m pip install -q -e .

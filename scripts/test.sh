@@ -3,6 +3,6 @@
 # tests (cargo test) and the Python suite (pytest).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh test
+bash scripts/setup.sh all,test
 cargo test --locked --release -q
 .venv/bin/python -m pytest tests

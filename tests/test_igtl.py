@@ -130,8 +130,16 @@ def test_point_messages_and_client_mode():
         assert sink.wait_connected(5.0)
         shape = np.c_[np.zeros(30), np.arange(30) * 1.2]
         for seq in range(5):
-            sink({"seq": seq, "t": 100.0 + seq, "shape_mm": shape + seq, "sigma_mm": None,
-                  "sigma_max_mm": 0.01, "warning": seq == 4})
+            sink(
+                {
+                    "seq": seq,
+                    "t": 100.0 + seq,
+                    "shape_mm": shape + seq,
+                    "sigma_mm": None,
+                    "sigma_max_mm": 0.01,
+                    "warning": seq == 4,
+                }
+            )
         sink.drain(5.0)
         deadline = time.time() + 5.0
         while len(rec.log) < 15 and time.time() < deadline:

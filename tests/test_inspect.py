@@ -578,3 +578,51 @@ def test_find_pair_matches_names_and_numbers(tmp_path):
     assert gi.find_pair(tmp_path, "000150")[0] == tmp_path / "left" / "000150.png"
     with pytest.raises(InputError, match="no image of frame '151'"):
         gi.find_pair(tmp_path, 151)
+
+
+# ------------------------------------------------------------------------------ lean install
+
+
+def test_without_open3d_the_numpy_writer_gives_the_same_ply_content(
+    monkeypatch, recording, tmp_path
+):
+    """A lean install (no gtkit[3d]): same points, attributes, lines and plane as open3d's files."""
+    ref = gi.inspect_markers(
+        recording.markers,
+        frames=slice(3, 10),
+        calib=recording.calib,
+        out_dir=tmp_path / "o3d",
+        show=False,
+    )
+    real_import = builtins.__import__
+
+    def fake(name, *args, **kwargs):
+        if name == "open3d" or name.startswith("open3d."):
+            raise ModuleNotFoundError(f"No module named {name!r}", name="open3d")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", fake)
+    lean = gi.inspect_markers(
+        recording.markers,
+        frames=slice(3, 10),
+        calib=recording.calib,
+        out_dir=tmp_path / "np",
+        show=None,
+    )
+    monkeypatch.setattr(builtins, "__import__", real_import)
+    assert not lean.window and lean.png.is_file()
+    a = o3d.t.io.read_point_cloud(str(ref.points_ply)).point
+    b = o3d.t.io.read_point_cloud(str(lean.points_ply)).point
+    for key in ("positions", "colors", "marker", "frame_index", "substituted"):
+        np.testing.assert_array_equal(getattr(a, key).numpy(), getattr(b, key).numpy())
+    la, lb = (o3d.io.read_line_set(str(p.lines_ply)) for p in (ref, lean))
+    np.testing.assert_array_equal(np.asarray(la.points), np.asarray(lb.points))
+    np.testing.assert_array_equal(np.asarray(la.lines), np.asarray(lb.lines))
+    np.testing.assert_allclose(np.asarray(la.colors), np.asarray(lb.colors), atol=1 / 255)
+    ma, mb = (o3d.io.read_triangle_mesh(str(p.plane_ply)) for p in (ref, lean))
+    np.testing.assert_array_equal(np.asarray(ma.vertices), np.asarray(mb.vertices))
+    np.testing.assert_array_equal(np.asarray(ma.triangles), np.asarray(mb.triangles))
+    # asking for the window itself says which extra is missing
+    monkeypatch.setattr(builtins, "__import__", fake)
+    with pytest.raises(GtkitError, match=r"pip install 'gtkit\[3d\]'"):
+        gi.inspect_markers(recording.markers, out_dir=tmp_path / "w", show=True)

@@ -15,7 +15,7 @@ pytest.importorskip("onnx")
 
 from gtkit.cli import main  # noqa: E402
 from gtkit.errors import ConfigError, InputError  # noqa: E402
-from gtkit.model import ShapeEstimator, TrainConfig, make_synthetic_table, train  # noqa: E402
+from gtkit.model import TrainConfig, make_synthetic_table, train  # noqa: E402
 from gtkit.onnx_model import (  # noqa: E402
     OnnxEstimator,
     export_onnx,
@@ -181,4 +181,6 @@ def test_live_onnx_runs_without_torch(sample_onnx, tmp_path):
     cmd = [sys.executable, "-c", _LEAN, "live", str(pt), "--source", str(LOG), "--quiet"]
     r = subprocess.run(cmd, capture_output=True, text=True, cwd=ROOT, timeout=120)
     err = [line for line in r.stderr.splitlines() if line.startswith("gtkit live")]
-    assert err == ["gtkit live: error: this needs torch, which is not installed: pip install 'gtkit[train]'"]
+    assert err == [
+        "gtkit live: error: this needs torch, which is not installed: pip install 'gtkit[train]'"
+    ]

@@ -78,9 +78,13 @@ def test_a_known_marker_and_its_reprojection(sample_rrd):
     labels = entity_rows(rrd, "world/markers", "Points3D:labels")[0][1]
     assert labels[:3] == ["1", "2", "3"]
     calib = load_stereo(out / "calib" / "stereo.yaml")
-    rep = np.asarray(entity_rows(rrd, "world/camera_right/image/reprojected", "Points2D:positions")[0][1])
+    rep = np.asarray(
+        entity_rows(rrd, "world/camera_right/image/reprojected", "Points2D:positions")[0][1]
+    )
     np.testing.assert_allclose(rep, calib.project(cols("x", "y", "z"), "right"), atol=1e-3)
-    det = np.asarray(entity_rows(rrd, "world/camera_left/image/detections", "Points2D:positions")[0][1])
+    det = np.asarray(
+        entity_rows(rrd, "world/camera_left/image/detections", "Points2D:positions")[0][1]
+    )
     np.testing.assert_allclose(det, cols("u_left", "v_left"), atol=1e-3)
 
 
@@ -91,8 +95,13 @@ def test_estimate_is_near_the_truth_and_carries_sigma(sample_rrd):
     sig = entity_rows(rrd, "estimate/sigma_max_mm", "Scalars:scalars")
     warn = entity_rows(rrd, "estimate/warning", "Scalars:scalars")
     assert len(est) == len(truth) == len(sig) == len(warn) == 16
-    err = [np.abs(np.asarray(e[1][0]) - np.asarray(t[1][0])).max() for e, t in zip(est, truth, strict=True)]
-    assert np.median(err) < 2.0  # mm: the model's error on this OOD run is well under the CDM's 35 mm
+    err = [
+        np.abs(np.asarray(e[1][0]) - np.asarray(t[1][0])).max()
+        for e, t in zip(est, truth, strict=True)
+    ]
+    assert (
+        np.median(err) < 2.0
+    )  # mm: the model's error on this OOD run is well under the CDM's 35 mm
     assert all(v[1][0] > 0 for v in sig) and {v[1][0] for v in warn} <= {0.0, 1.0}
 
 

@@ -79,9 +79,7 @@ def open_sink(args: argparse.Namespace) -> Any:
     from gtkit.igtl import IgtlSink
 
     sink = IgtlSink(args.igtl, mode=args.igtl_mode, shape=args.igtl_shape)
-    print(
-        f"gtkit live: OpenIGTLink {args.igtl_mode} on {sink.host}:{sink.port}", file=sys.stderr
-    )
+    print(f"gtkit live: OpenIGTLink {args.igtl_mode} on {sink.host}:{sink.port}", file=sys.stderr)
     if args.igtl_wait > 0 and not sink.wait_connected(args.igtl_wait):
         print(f"gtkit live: no OpenIGTLink peer after {args.igtl_wait:g} s", file=sys.stderr)
     return sink
