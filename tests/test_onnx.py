@@ -151,7 +151,12 @@ def test_live_with_onnx_gives_the_torch_shapes(sample_onnx, capsys):
     sig = np.array([r["sigma_mm"] for r in a])
     # MC means of K = 200 passes: within a few standard errors of each other
     assert np.median(np.abs(sa - sb)) < 2 * np.median(sig) / np.sqrt(200) + 1e-3
-    assert [r["warning"] for r in a] == [r["warning"] for r in b]
+    # sigma_max (a max over 60 noisy stds) scatters by ~10 % between two K = 200 draws, so the
+    # flag flips near the threshold; its rate and sigma's level are what must agree
+    ma, mb = (np.array([r["sigma_max_mm"] for r in x]) for x in (a, b))
+    assert np.median(mb / ma) == pytest.approx(1.0, abs=0.03)
+    wa, wb = (sum(r["warning"] for r in x) for x in (a, b))
+    assert abs(wa - wb) < 0.02 * len(a)
 
 
 # A live session on an ONNX model with torch and open3d made unimportable, as in a lean install.
