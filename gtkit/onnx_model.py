@@ -343,7 +343,7 @@ class OnnxEstimator:
     def masks(self, n: int, k: int, seed: int, mc: bool = True) -> dict[str, np.ndarray]:
         """The dropout masks for ``n`` samples and ``k`` passes, ``{name: (n, k, H) float32}``.
 
-        Inverted dropout: each unit is kept with probability ``1 - p`` and scaled by
+        Inverted dropout: each unit is kept with probability ``1 - p`` (to 2^-16) and scaled by
         ``1 / (1 - p)``. ``mc=False`` (or p = 0) gives all-ones masks with k = 1.
         """
         if not mc or self.dropout == 0.0:
@@ -352,11 +352,19 @@ class OnnxEstimator:
                 for _, i, name in self._mask_names
             }
         keep = 1.0 - self.dropout
+        # 16 random bits per unit, compared with keep * 2^16: the keep probability is exact to
+        # 2^-16 (well inside MC error), and drawing raw bytes is ~2.5x faster than uniform
+        # floats, which is most of a one-sample call's host cost (benchmarks/onnx_latency.py)
+        threshold = int(round(keep * 65536))
+        scale = np.float32(1.0 / keep)
         rng = np.random.default_rng(seed)
         out = {}
         for _, i, name in self._mask_names:
-            u = rng.random((n, k, self.hidden[i - 1]), dtype=np.float32)
-            out[name] = (u < keep).astype(np.float32) * np.float32(1.0 / keep)
+            shape = (n, k, self.hidden[i - 1])
+            bits = np.frombuffer(rng.bytes(2 * n * k * shape[2]), dtype="<u2").reshape(shape)
+            m = np.empty(shape, np.float32)
+            np.multiply(bits < threshold, scale, out=m)
+            out[name] = m
         return out
 
     def run(

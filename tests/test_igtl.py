@@ -151,3 +151,27 @@ def test_point_messages_and_client_mode():
     assert len(points) == 5
     np.testing.assert_allclose(np.asarray(points[3].positions)[:, :2], shape + 3, atol=1e-4)
     assert points[0].names[:2] == ["M1", "M2"]
+
+
+def test_cli_live_at_1_khz_remote_clock_with_igtl(sample_results, tmp_path, capsys):
+    """`gtkit live --igtl ... --interrogator-clock remote` on a 1 kHz emulator: the rate comes
+    from the stamps (no gaps counted against the 100 Hz guess), and every estimate is sent."""
+    from gtkit.cli import main
+
+    out, _ = sample_results
+    peaks = np.loadtxt(LOG, delimiter=",", skiprows=1)[:1500, 1:].reshape(-1, 2, 4)
+    stats = tmp_path / "stats.json"
+    with Sm130Emulator(peaks, rate_hz=1000.0, error_at=(900,)) as emu:
+        rc = main(
+            ["live", str(out / "model" / "dse.pt"), "--source", f"sm130://127.0.0.1:{emu.port}"]
+            + ["--k", "10", "--reference-s", "0.3", "--quiet", "--stats", str(stats)]
+            + ["--interrogator-clock", "remote", "--igtl", "127.0.0.1:0"]
+        )
+    assert rc == 0
+    s = json.loads(stats.read_text())
+    assert s["interrogator_rate_hz"] == pytest.approx(1000.0, rel=1e-3)
+    assert s["instrument_errors"] == 1
+    # the dropped error sample is the only hole in the stream
+    assert s["gaps"] == 1 and s["missing_samples"] == 1
+    assert s["igtl"]["messages"] == 3 * s["samples"] and s["samples"] > 1000
+    assert "OpenIGTLink server on 127.0.0.1:" in capsys.readouterr().err
