@@ -55,6 +55,11 @@ _API = {
     "ExtractSummary": "gtkit.extract:ExtractSummary",
     "PairAnalysis": "gtkit.extract:PairAnalysis",
     "analyze_pair": "gtkit.extract:analyze_pair",
+    "OnnxEstimator": "gtkit.onnx_model:OnnxEstimator",
+    "export_onnx": "gtkit.onnx_model:export_onnx",
+    "load_estimator": "gtkit.onnx_model:load_estimator",
+    "IgtlSink": "gtkit.igtl:IgtlSink",
+    "log_run": "gtkit.rerun_log:log_run",
 }
 
 __all__ = sorted(_API)
