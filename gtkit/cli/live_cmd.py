@@ -60,6 +60,9 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="also send each JSON object as a UDP datagram",
     )
     p.add_argument("--quiet", action="store_true", help="no JSON on stdout (stats only)")
+    from gtkit.cli import live_extras
+
+    live_extras.add(p)
     p.add_argument(
         "--stats",
         default=None,
@@ -73,15 +76,16 @@ def run(args: argparse.Namespace) -> int:
     import signal
     import sys
 
+    from gtkit.cli import live_extras
     from gtkit.errors import InputError
     from gtkit.io import write_json_atomic
     from gtkit.live import LiveStats, ReplaySource, Sm130Source, processor_of, run_live
-    from gtkit.model import ShapeEstimator
 
     def log(msg: str) -> None:
         print(f"gtkit live: {msg}", file=sys.stderr, flush=True)
 
     stats = LiveStats()
+    source = sink = None
 
     def terminated(signum: int, frame: object) -> None:
         stats.exit = "terminated"
@@ -92,7 +96,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError:  # not the main thread (an embedding application): leave its handler
         old_term = None
     try:
-        est = ShapeEstimator.load(args.model)
+        est = live_extras.load_model(args)
         layout = processor_of(est).layout
         if args.source.startswith("sm130://"):
             hostport = args.source[len("sm130://") :]
@@ -106,9 +110,12 @@ def run(args: argparse.Namespace) -> int:
                 gratings=layout.gratings,
                 reconnect_timeout_s=args.reconnect_timeout,
                 log=log,
+                **live_extras.sm130_kwargs(args),
             )
+            source = live_extras.wrap_sm130(source)
         else:
             source = ReplaySource(args.source, speed=args.speed, layout=layout)
+        sink = live_extras.open_sink(args)
         run_live(
             est,
             source,
@@ -119,6 +126,7 @@ def run(args: argparse.Namespace) -> int:
             duration_s=args.duration,
             watchdog_s=args.watchdog if args.watchdog and args.watchdog > 0 else None,
             stats=stats,
+            on_result=sink,
         )
     except KeyboardInterrupt:
         stats.exit = "interrupted"
@@ -130,9 +138,11 @@ def run(args: argparse.Namespace) -> int:
     finally:
         if old_term is not None:
             signal.signal(signal.SIGTERM, old_term)
+        summary = stats.summary()
+        live_extras.close_sink(sink, summary, source)
         # Stats on every exit path: normal end, --duration, an error, Ctrl-C, SIGTERM.
         if args.stats:
-            write_json_atomic(args.stats, stats.summary())
+            write_json_atomic(args.stats, summary)
     # On a failure stderr keeps to the one-line error; the summary is for a session that ran.
-    print(json.dumps({"summary": stats.summary()}), file=sys.stderr)
+    print(json.dumps({"summary": summary}), file=sys.stderr)
     return 0
