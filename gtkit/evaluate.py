@@ -255,6 +255,112 @@ def _uncertainty(
     return out
 
 
+BASELINE_LABELS = {"linear": "Lin", "poly2": "Poly"}
+# the uncertainty scores compared side by side (ShapeEstimator.uncertainty), in report order
+SCORE_LABELS = {
+    "mc": "MC dropout (1st network)",
+    "ensemble": "deep ensemble spread",
+    "sigma": "predictive sigma",
+    "distance": "k-NN input distance",
+    "combined": "combined (sigma, distance)",
+}
+
+
+def baseline_label(kind: str, model: Any) -> str:
+    """The table/figure label of a baseline: Lin, Poly, or the model's own ``label``."""
+    return BASELINE_LABELS.get(kind) or str(getattr(model, "label", kind))
+
+
+def _uncertainty_chunked(
+    est: ShapeEstimator, features: np.ndarray, cfg: EvalConfig, progress: bool
+) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
+    """:meth:`ShapeEstimator.uncertainty` over chunks: shape, sigma ``(N, M, 2)`` mm, scores."""
+    from tqdm import tqdm
+
+    shapes, sigmas, scores = [], [], []
+    starts = range(0, len(features), cfg.chunk)
+    for i, i0 in enumerate(
+        tqdm(starts, desc="DNN uncertainty", unit="chunk", file=sys.stderr, leave=False,
+             disable=not progress)
+    ):
+        u = est.uncertainty(
+            features[i0 : i0 + cfg.chunk], k=cfg.k, seed=cfg.seed + i, backend=cfg.backend
+        )
+        shapes.append(u["shape"])
+        sigmas.append(u["sigma"])
+        scores.append(u["scores"])
+    keys = scores[0].keys() if scores else []
+    return (
+        np.concatenate(shapes),
+        np.concatenate(sigmas),
+        {k: np.concatenate([np.atleast_1d(c[k]) for c in scores]) for k in keys},
+    )
+
+
+def uncertainty_methods(
+    dnn: ShapeEstimator,
+    pred: Predictions,
+    data: TableData,
+    scores: dict[str, np.ndarray],
+    cfg: EvalConfig,
+) -> dict[str, Any]:
+    """Every uncertainty score side by side: AUROC (OOD vs test), Spearman with the sample
+    error, and the warning at the model's calibrated threshold: recall of large errors
+    (largest marker error > ``cfg.error_threshold_mm``) and the false-positive rate (warnings
+    among in-distribution samples without a large error)."""
+    err = pred.errors(data.shapes).max(axis=1)
+    ind, ood = data.split == "test", data.split == "ood"
+    large = err > cfg.error_threshold_mm
+    out: dict[str, Any] = {
+        "default": dnn.config.warn_method,
+        "error_threshold_mm": cfg.error_threshold_mm,
+        "labels": dict(SCORE_LABELS),
+        "methods": {},
+    }
+    for name in SCORE_LABELS:
+        if name not in scores:
+            continue
+        sc = np.asarray(scores[name], dtype=np.float64)
+        thr = dnn.warn_thresholds.get(name, float("nan"))
+        warn = sc > thr
+        row: dict[str, Any] = {
+            "threshold": thr,
+            "auroc_ood_vs_test": auroc(sc[ood], sc[ind]),
+            "spearman_test": spearman(sc[ind], err[ind]),
+            "spearman_ood": spearman(sc[ood], err[ood]),
+            "spearman_all": spearman(sc[ind | ood], err[ind | ood]),
+        }
+        for split, m in (("test", ind), ("ood", ood), ("all", ind | ood)):
+            lg = large & m
+            row[f"n_large_{split}"] = int(lg.sum())
+            row[f"recall_large_{split}"] = float(np.mean(warn[lg])) if lg.any() else float("nan")
+            row[f"warning_rate_{split}"] = float(np.mean(warn[m])) if m.any() else float("nan")
+        ok = ind & ~large
+        row["fpr_test"] = float(np.mean(warn[ok])) if ok.any() else float("nan")
+        out["methods"][name] = row
+    return out
+
+
+def coverage_breakdown(dnn: ShapeEstimator, pred: Predictions, data: TableData) -> dict[str, Any]:
+    """Conformal coverage (markers inside ``omega * sigma``) per experiment and per marker,
+    in-distribution test rows and OOD rows apart."""
+    truth = data.shapes[:, pred.markers - 1, :]
+    inside = conformal_scores(pred.shape - truth, pred.sigma) <= dnn.interval_omega()[None, :]
+    out: dict[str, Any] = {"target": dnn.config.coverage, "per_experiment": {}, "per_marker": {}}
+    for exp in sorted(set(data.experiment.tolist())):
+        m = data.experiment == exp
+        out["per_experiment"][exp] = {
+            "split": "ood" if (data.split[m] == "ood").all() else "test",
+            "n_samples": int(m.sum()),
+            "coverage": float(np.mean(inside[m])),
+        }
+    for split in ("test", "ood"):
+        m = data.split == split
+        if m.any():
+            out["per_marker"][split] = [float(v) for v in inside[m].mean(axis=0)]
+    return out
+
+
 def evaluate(
     model: str | os.PathLike[str] | ShapeEstimator,
     dataset: Any,
@@ -327,12 +433,13 @@ def evaluate(
     if len(data.t) == 0:
         raise InputError(f"{table.source}: no test or ood rows to evaluate")
     preds: dict[str, Predictions] = {}
-    for kind, label in (("linear", "Lin"), ("poly2", "Poly")):
-        if kind in base:
-            s, g = base[kind].predict(data.features)
-            preds[label] = Predictions(label, base[kind].markers, s, g)
+    for kind, bmodel in base.items():
+        label = baseline_label(kind, bmodel)
+        s, g = bmodel.predict(data.features)
+        preds[label] = Predictions(label, bmodel.markers, s, g)
+    scores: dict[str, np.ndarray] = {}
     if dse is not None:
-        s, g = _predict_chunked(dse, data.features, config, "DNN (DSE) MC dropout", progress)
+        s, g, scores = _uncertainty_chunked(dse, data.features, config, progress)
         preds["DNN"] = Predictions("DNN", dse.markers, s, g)
     if tpe is not None:
         s, g = _predict_chunked(tpe, data.features, config, "DNN (TPE) MC dropout", progress)
@@ -361,14 +468,27 @@ def evaluate(
                 row[key] = error_stats(err)
             tables[which][gname] = row
     main = preds.get("DNN") or preds["DNN-TPE"]
+    if not scores:
+        _, _, scores = _uncertainty_chunked(dnn, data.features, config, progress)
     metrics: dict[str, Any] = {
         "table_I_tip": tables["tip"],
         "table_II_shape": tables["shape"],
         "uncertainty": _uncertainty(dnn, main, data, config),
+        "uncertainty_methods": uncertainty_methods(dnn, main, data, scores, config),
+        "coverage": coverage_breakdown(dnn, main, data),
         "paper_dnn": PAPER_DNN,
         "models": {
             "dnn_variant": dnn.variant,
             "tip_from": "TPE model" if tpe is not None else "DSE model (tip marker)",
+            "table_I_dnn": "DNN = the TPE (tip-only) network; DNN-DSE = the tip marker of the "
+            "DSE (whole-shape) network"
+            if tpe is not None
+            else "DNN = the tip marker of the DSE (whole-shape) network",
+            "warn_method": dnn.config.warn_method,
+            "ensemble_members": dnn.n_members,
+            "recipe": dnn.history.get("recipe"),
+            "recipe_search": dnn.history.get("search"),
+            "train_seconds": dnn.history.get("train_seconds"),
             "k": config.k,
             "seed": config.seed,
             "n_markers": table.n_markers,

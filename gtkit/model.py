@@ -46,7 +46,8 @@ from .errors import ConfigError, InputError
 from .io import atomic_path, write_bytes_atomic
 
 MODEL_FORMAT = "gtkit.shape_estimator"
-MODEL_FORMAT_VERSION = 1
+MODEL_FORMAT_VERSION = 2
+_READABLE_VERSIONS = (1, 2)
 VARIANTS = ("dse", "tpe")
 _FEATURE_RE = re.compile(r"^dl_ch(\d+)_p(\d+)$")
 _TARGET_RE = re.compile(r"^([xy])_(\d+)$")
@@ -57,9 +58,24 @@ _RANGE_FLOOR = 1e-9  # a feature or coordinate with a smaller training range is 
 # configuration
 
 
+# The recipes `train` chooses among on the table's own held-out bends (TrainConfig.search).
+# Each overrides a few TrainConfig fields; "paper" is the paper's method with standardised
+# outputs. Kept few and different on purpose: a search over many near-duplicates would overfit
+# the validation bends and cost the user's time.
+RECIPES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "low_dropout": {"dropout": 0.1},
+    "wide": {"hidden": (1024, 512)},
+    "large_batch": {"batch_size": 1024, "lr": 2e-3},
+    "global_norm": {"target_norm": "global"},
+}
+WARN_METHODS = ("sigma", "distance", "combined")
+
+
 @dataclass(frozen=True)
 class TrainConfig:
-    """Training recipe of the shape network (defaults: the paper's model, tuned on validation).
+    """Training recipe of the shape network and its uncertainty (defaults chosen on randomised
+    validation rigs, see ``benchmarks/uncertainty_family.py``).
 
     Attributes:
         variant: ``"dse"`` (all markers, output 2M) or ``"tpe"`` (tip only, output 2).
@@ -75,24 +91,44 @@ class TrainConfig:
         lr_patience: halve the learning rate after this many epochs without improvement
             (``ReduceLROnPlateau``; 0 disables).
         min_lr: floor of the learning-rate schedule.
-        target_norm: ``"global"`` centres every output coordinate on its training mid-range and
-            divides all by one common scale (the largest half-range), so the loss stays
-            proportional to mm^2 while outputs are O(1); ``"per_coordinate"`` min-max scales each
-            output to [-1, 1] (up-weights the near-immobile base markers); ``"none"``: raw mm.
+        target_norm: ``"standard"`` z-scores every output coordinate on the fit rows (the
+            paper's recipe); ``"global"`` centres every coordinate on its mid-range and divides
+            all by one common scale (loss proportional to mm^2: under-weights the base markers);
+            ``"per_coordinate"`` min-max scales each output to [-1, 1]; ``"none"``: raw mm.
         holdout_unit: how validation/calibration rows are carved from the ``train`` rows:
-            ``"block"`` (contiguous ``block_s`` blocks of a run), ``"run"`` (whole runs), or
-            ``"auto"`` (runs when there are at least ``min_runs_for_run_split`` training runs, so
-            that a tenth of them is still a representative hold-out).
-        block_s: length of one hold-out block (s); about one paper bend (~70 s at 0.1 mm/s).
-        min_runs_for_run_split: see ``holdout_unit``.
-        val_fraction: fraction of training rows (by whole groups) for early stopping.
-        calib_fraction: fraction of training rows (by whole groups) for conformal calibration.
+            ``"bend"`` (whole bends, found from the tip's excursion from rest; each bend split
+            into its loading and unloading sweeps when there are fewer than
+            ``min_bends_for_whole`` bends), ``"run"`` (whole runs), ``"block"`` (contiguous
+            ``block_s`` blocks of a run) or ``"auto"`` (= bend).
+        block_s: length of one hold-out block (s) for ``holdout_unit = "block"``.
+        min_bends_for_whole: see ``holdout_unit``.
+        min_runs_for_run_split: kept for old config files; unused.
+        val_fraction: fraction of training rows (by whole groups) for early stopping and the
+            recipe choice.
+        calib_fraction: fraction of training rows (by whole groups) for conformal calibration
+            and the warning thresholds.
         coverage: target fraction of markers inside ``omega * sigma`` (split conformal).
         interval_mode: ``"per_marker"`` (one conformal omega per marker, each covering
             ``coverage`` of its marker) or ``"pooled"`` (one omega over all markers).
-        sigma_quantile: quantile of the per-sample sigma on the calibration split used as the
-            warning threshold (0.99 = warn on the 1 % least certain in-distribution samples).
-        mc_samples: default K of Monte-Carlo dropout (paper: 100).
+        sigma_quantile: quantile of the per-sample MC sigma on the calibration split used as
+            the MC-only warning threshold (``sigma_threshold_mm``).
+        warn_method: the score behind :meth:`ShapeEstimator.warning` (and ``gtkit live``):
+            ``"sigma"`` (the predictive sigma: MC dropout, pooled over the members of an
+            ensemble), ``"distance"`` (k-NN distance of the standardised inputs to the fit
+            rows) or ``"combined"`` (the larger of the two, each divided by its calibration
+            threshold).
+        warn_quantile: each warning threshold is this quantile of its score on the calibration
+            bends, so about ``1 - warn_quantile`` of in-distribution samples warn.
+        ensemble: members of the deep ensemble (Lakshminarayanan et al., NeurIPS 2017), each
+            trained from its own seed and batch order; 1 = a single network.
+        knn_k: neighbours of the distance score.
+        knn_max_ref: at most this many fit rows (seeded subsample) are kept as its reference.
+        search: recipes from :data:`RECIPES` tried on the held-out validation bends; the best
+            median marker error wins (empty: use this config as it is).
+        search_budget_s: wall-clock budget of the search (s); every recipe gets an equal share
+            and keeps its best epoch within it.
+        mc_samples: default K of Monte-Carlo dropout (paper: 100); with an ensemble the K
+            passes are shared among the members.
         seed: seeds the split, the weight init, the batch order and dropout.
         num_threads: torch intra-op threads for training. 1 by default: measured on the 2-core
             box, an epoch of 60 k samples at batch 1024 took 2.2 s with 1 thread and 19 s with 2
@@ -102,23 +138,31 @@ class TrainConfig:
     variant: str = "dse"
     hidden: tuple[int, ...] = (512, 256)
     dropout: float = 0.3
-    lr: float = 2e-3
+    lr: float = 1e-3
     weight_decay: float = 0.0
-    batch_size: int = 1024
+    batch_size: int = 256
     min_steps_per_epoch: int = 32
-    max_epochs: int = 200
-    patience: int = 15
-    lr_patience: int = 5
+    max_epochs: int = 300
+    patience: int = 20
+    lr_patience: int = 8
     min_lr: float = 1e-5
-    target_norm: str = "global"
+    target_norm: str = "standard"
     holdout_unit: str = "auto"
     block_s: float = 60.0
+    min_bends_for_whole: int = 10
     min_runs_for_run_split: int = 30
-    val_fraction: float = 0.1
-    calib_fraction: float = 0.1
+    val_fraction: float = 0.15
+    calib_fraction: float = 0.2
     coverage: float = 0.95
     interval_mode: str = "per_marker"
     sigma_quantile: float = 0.99
+    warn_method: str = "combined"
+    warn_quantile: float = 0.98
+    ensemble: int = 1
+    knn_k: int = 10
+    knn_max_ref: int = 20000
+    search: tuple[str, ...] = ()
+    search_budget_s: float = 60.0
     mc_samples: int = 100
     seed: int = 0
     num_threads: int = 1
@@ -128,28 +172,40 @@ class TrainConfig:
             raise ConfigError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
         if not self.hidden or any(int(h) <= 0 for h in self.hidden):
             raise ConfigError(f"hidden must be positive widths, got {self.hidden!r}")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "search", tuple(str(r) for r in self.search))
         if not 0.0 <= self.dropout < 1.0:
             raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
-        if self.target_norm not in ("global", "per_coordinate", "none"):
+        if self.target_norm not in ("standard", "global", "per_coordinate", "none"):
             raise ConfigError(
-                f"target_norm must be global|per_coordinate|none, got {self.target_norm!r}"
+                "target_norm must be standard|global|per_coordinate|none, "
+                f"got {self.target_norm!r}"
             )
         if self.interval_mode not in ("per_marker", "pooled"):
             raise ConfigError(
                 f"interval_mode must be per_marker|pooled, got {self.interval_mode!r}"
             )
-        if self.holdout_unit not in ("auto", "block", "run"):
-            raise ConfigError(f"holdout_unit must be auto|block|run, got {self.holdout_unit!r}")
+        if self.holdout_unit not in ("auto", "bend", "block", "run"):
+            raise ConfigError(
+                f"holdout_unit must be auto|bend|block|run, got {self.holdout_unit!r}"
+            )
+        if self.warn_method not in WARN_METHODS:
+            raise ConfigError(f"warn_method must be one of {WARN_METHODS}, got {self.warn_method!r}")
+        unknown = [r for r in self.search if r not in RECIPES]
+        if unknown:
+            raise ConfigError(f"search: unknown recipe(s) {unknown} (known: {sorted(RECIPES)})")
         for name in ("val_fraction", "calib_fraction"):
             if not 0.0 < getattr(self, name) < 0.5:
                 raise ConfigError(f"{name} must be in (0, 0.5), got {getattr(self, name)}")
         if not 0.0 < self.coverage < 1.0 or not 0.0 < self.sigma_quantile <= 1.0:
             raise ConfigError("coverage must be in (0, 1) and sigma_quantile in (0, 1]")
-        for name in ("batch_size", "max_epochs", "mc_samples", "num_threads"):
+        if not 0.5 <= self.warn_quantile < 1.0:
+            raise ConfigError(f"warn_quantile must be in [0.5, 1), got {self.warn_quantile}")
+        for name in ("batch_size", "max_epochs", "mc_samples", "num_threads", "ensemble", "knn_k"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.lr <= 0 or self.block_s <= 0:
-            raise ConfigError("lr and block_s must be > 0")
+        if self.lr <= 0 or self.block_s <= 0 or self.search_budget_s <= 0:
+            raise ConfigError("lr, block_s and search_budget_s must be > 0")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
@@ -172,6 +228,7 @@ class TrainConfig:
         """Plain dict (tuples as lists) for saving."""
         d = dataclasses.asdict(self)
         d["hidden"] = list(self.hidden)
+        d["search"] = list(self.search)
         return d
 
 
@@ -323,19 +380,72 @@ def load_table(table: Any) -> TableData:
     )
 
 
+def bend_labels(data: TableData, halves: bool = False, min_rows: int = 15) -> np.ndarray:
+    """Number the bends of every run: ``(N,)`` int, -1 for rows at rest between bends.
+
+    A bend is a maximal stretch of rows whose chord (tip distance from marker 1, longest when
+    the CDM is straight) is shorter than the run's longest by more than 10 % of the run's
+    largest shortening; stretches under ``min_rows`` rows are noise and count as rest. Rest
+    rows then join the nearest bend in time, so every row belongs to a bend of its run. With
+    ``halves`` each bend is split at its largest excursion into its loading and unloading
+    sweep. Labels are unique over the table and numbered in (run, time) order.
+    """
+    labels = np.full(len(data.t), -1, dtype=np.int64)
+    nxt = 0
+    for r in sorted(np.unique(data.run).tolist()):
+        idx = np.flatnonzero(data.run == r)
+        idx = idx[np.argsort(data.t[idx], kind="stable")]
+        chord = np.linalg.norm(data.shapes[idx, -1, :], axis=1)
+        d = float(chord.max()) - chord
+        moving = d > 0.1 * max(float(d.max()), 1e-9)
+        lab = np.full(len(idx), -1, dtype=np.int64)
+        starts = np.flatnonzero(moving & ~np.concatenate([[False], moving[:-1]]))
+        k = 0
+        for s0 in starts:
+            e = s0
+            while e + 1 < len(idx) and moving[e + 1]:
+                e += 1
+            if e + 1 - s0 < min_rows:
+                continue
+            lab[s0 : e + 1] = k
+            if halves and e > s0:
+                peak = s0 + int(np.argmax(d[s0 : e + 1]))
+                lab[s0 : e + 1] = 2 * k
+                lab[peak + 1 : e + 1] = 2 * k + 1
+            k += 1
+        if (lab < 0).all():
+            lab[:] = 0
+        else:
+            # rest rows join the nearest moving row's bend (ties: the earlier one)
+            mv = np.flatnonzero(lab >= 0)
+            pos = np.searchsorted(mv, np.arange(len(idx)))
+            left = mv[np.clip(pos - 1, 0, len(mv) - 1)]
+            right = mv[np.clip(pos, 0, len(mv) - 1)]
+            near = np.where(np.abs(np.arange(len(idx)) - left) <= np.abs(right - np.arange(len(idx))), left, right)
+            lab = np.where(lab >= 0, lab, lab[near])
+        _, lab = np.unique(lab, return_inverse=True)
+        labels[idx] = lab + nxt
+        nxt += int(lab.max()) + 1
+    return labels
+
+
 def holdout_groups(data: TableData, config: TrainConfig) -> tuple[np.ndarray, str]:
     """Assign every row to a hold-out group; returns ``(group id (N,) int, unit name)``.
 
-    Groups are whole runs or contiguous ``block_s`` blocks of one run (see
-    :class:`TrainConfig`); ids are numbered in sorted (run, block) order so they are stable.
+    Groups are whole bends (or their loading/unloading sweeps on tables with few bends),
+    whole runs or contiguous ``block_s`` blocks of one run (see :class:`TrainConfig`); ids are
+    numbered in sorted (run, time) order so they are stable.
     """
-    runs = np.unique(data.run)
     unit = config.holdout_unit
-    if unit == "auto":
-        unit = "run" if len(runs) >= config.min_runs_for_run_split else "block"
+    if unit in ("auto", "bend"):
+        gid = bend_labels(data)
+        if int(gid.max()) + 1 >= config.min_bends_for_whole:
+            return gid, "bend"
+        return bend_labels(data, halves=True), "half-bend"
     if unit == "run":
         _, gid = np.unique(data.run, return_inverse=True)
         return gid.astype(np.int64), "run"
+    runs = np.unique(data.run)
     keys = np.empty(len(data.t), dtype=object)
     for r in runs:
         m = data.run == r
@@ -363,7 +473,19 @@ def split_roles(data: TableData, config: TrainConfig) -> tuple[np.ndarray, dict[
             "need >= 3 (lower block_s or use holdout_unit='block')"
         )
     rng = np.random.default_rng(config.seed)
-    order = rng.permutation(n_groups)
+    # stratified by experiment: groups are taken round-robin over the experiments (each
+    # experiment's groups and the experiments' order shuffled), so val and calib each see as
+    # many placements as their size allows, as the test runs do
+    exp_of_group = np.empty(n_groups, dtype=object)
+    exp_of_group[gid] = train.experiment
+    per_exp = [rng.permutation(np.flatnonzero(exp_of_group == e)).tolist()
+               for e in rng.permutation(sorted(set(exp_of_group.tolist())))]
+    order = []
+    while any(per_exp):
+        for q in per_exp:
+            if q:
+                order.append(q.pop(0))
+    order = np.asarray(order, dtype=np.int64)
     sizes = np.bincount(gid, minlength=n_groups)
     n = len(gid)
     role_of_group = np.full(n_groups, "fit", dtype=object)
@@ -510,6 +632,9 @@ class ShapeEstimator:
         sigma_threshold_mm: float = float("nan"),
         fbg_processor: dict[str, Any] | None = None,
         history: dict[str, Any] | None = None,
+        members: list[dict[str, Any]] | None = None,
+        knn_ref: Any = None,
+        warn_thresholds: dict[str, float] | None = None,
     ) -> None:
         import torch
 
@@ -529,14 +654,28 @@ class ShapeEstimator:
         self.sigma_threshold_mm = float(sigma_threshold_mm)
         self.fbg_processor = fbg_processor
         self.history = history or {}
+        self.warn_thresholds = dict(warn_thresholds or {})
         n_out = 2 * len(self.markers)
-        self.net = _build_mlp(len(self.feature_names), tuple(config.hidden), n_out, config.dropout)
-        self.net.load_state_dict(state_dict)
-        self.net.eval()
-        self._weights_np = _linear_weights(self.net)
-        self._weights_t = [(torch.from_numpy(w), torch.from_numpy(b)) for w, b in self._weights_np]
-        self._kernel: Any = None
+        self.nets = []
+        for sd in [state_dict, *(members or [])]:
+            net = _build_mlp(len(self.feature_names), tuple(config.hidden), n_out, config.dropout)
+            net.load_state_dict(sd)
+            net.eval()
+            self.nets.append(net)
+        self.net = self.nets[0]
+        self._weights_np_all = [_linear_weights(n) for n in self.nets]
+        self._weights_np = self._weights_np_all[0]
+        self._weights_t_all = [
+            [(torch.from_numpy(w), torch.from_numpy(b)) for w, b in wn]
+            for wn in self._weights_np_all
+        ]
+        self._weights_t = self._weights_t_all[0]
+        self._kernels: list[Any] = [None] * len(self.nets)
         self._calls = 0
+        self.knn_ref = (
+            None if knn_ref is None else np.asarray(knn_ref, dtype=np.float64).reshape(-1, len(self.feature_names))
+        )
+        self._tree: Any = None
 
     # ---- shapes and normalisation
 
@@ -549,6 +688,11 @@ class ShapeEstimator:
     def n_markers(self) -> int:
         """Number of output markers M."""
         return int(len(self.markers))
+
+    @property
+    def n_members(self) -> int:
+        """Networks in the ensemble (1 = a single network)."""
+        return len(self.nets)
 
     def _normalise(self, features: np.ndarray) -> np.ndarray:
         return ((features - self.x_min) / self.x_range).astype(np.float32)
@@ -608,24 +752,60 @@ class ShapeEstimator:
         if seed is None:
             seed = (self.config.seed * 1_000_003 + self._calls) % (2**63)
             self._calls += 1
-        if not mc or self.config.dropout == 0.0:
-            mean = self._forward_plain(xn)
-            std = np.zeros_like(mean)
-        else:
-            mean, std = self._forward_mc(xn, k, int(seed), backend, num_threads)
+        mean, std = self._members_forward(xn, k, mc, int(seed), backend, num_threads)
         shape, sigma = self._to_shape(mean, False), self._to_shape(std, True)
         if single:
             return shape[0], sigma[0]
         return shape, sigma
 
-    def _forward_plain(self, xn: np.ndarray) -> np.ndarray:
+    def _members_forward(
+        self,
+        xn: np.ndarray,
+        k: int,
+        mc: bool,
+        seed: int,
+        backend: str,
+        num_threads: int | None,
+        members: list[int] | None = None,
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """Mean and std ``(N, 2M)`` (normalised units) over the given members (default all).
+
+        Each of M members gets ``ceil(K / M)`` MC passes, so an ensemble costs about what one
+        network's K passes cost; the predictive variance is the law of total variance, the mean
+        of the members' MC variances plus the variance of their means.
+        """
+        use = list(range(self.n_members)) if members is None else list(members)
+        k_m = max(1, math.ceil(k / len(use)))
+        means, vars_ = [], []
+        for j, i in enumerate(use):
+            if not mc or self.config.dropout == 0.0:
+                m_i = self._forward_plain(xn, i)
+                v_i = np.zeros_like(m_i)
+            else:
+                m_i, s_i = self._forward_mc(xn, k_m, seed + 7919 * j, backend, num_threads, i)
+                v_i = s_i.astype(np.float64) ** 2
+            means.append(m_i.astype(np.float64))
+            vars_.append(v_i)
+        if len(use) == 1:
+            return means[0], np.sqrt(vars_[0])
+        mu = np.mean(means, axis=0)
+        var = np.mean(vars_, axis=0) + np.var(means, axis=0)
+        return mu, np.sqrt(var)
+
+    def _forward_plain(self, xn: np.ndarray, member: int = 0) -> np.ndarray:
         import torch
 
         with torch.inference_mode():
-            return self.net(torch.from_numpy(xn)).numpy()
+            return self.nets[member](torch.from_numpy(xn)).numpy()
 
     def _forward_mc(
-        self, xn: np.ndarray, k: int, seed: int, backend: str, num_threads: int | None
+        self,
+        xn: np.ndarray,
+        k: int,
+        seed: int,
+        backend: str,
+        num_threads: int | None,
+        member: int = 0,
     ) -> tuple[np.ndarray, np.ndarray]:
         if backend not in ("auto", "rust", "torch"):
             raise ConfigError(f"backend must be auto|rust|torch, got {backend!r}")
@@ -633,14 +813,13 @@ class ShapeEstimator:
         if backend == "rust" and kernel_cls is None:
             raise ConfigError("backend='rust' but gtkit._gtkit has no McDropoutMlp (rebuild gtkit)")
         if kernel_cls is not None:
-            if self._kernel is None:
-                self._kernel = kernel_cls(
-                    [w for w, _ in self._weights_np],
-                    [b for _, b in self._weights_np],
-                    float(self.config.dropout),
+            if self._kernels[member] is None:
+                wn = self._weights_np_all[member]
+                self._kernels[member] = kernel_cls(
+                    [w for w, _ in wn], [b for _, b in wn], float(self.config.dropout)
                 )
             threads = num_threads if num_threads is not None else (1 if len(xn) == 1 else 0)
-            mean, std = self._kernel.run(np.ascontiguousarray(xn), k, seed, threads)
+            mean, std = self._kernels[member].run(np.ascontiguousarray(xn), k, seed, threads)
             return np.asarray(mean), np.asarray(std)
         import torch
 
@@ -650,11 +829,112 @@ class ShapeEstimator:
             torch.set_num_threads(num_threads)
         try:
             mean, std = mc_forward_torch(
-                self._weights_t, torch.from_numpy(xn), k, float(self.config.dropout), gen
+                self._weights_t_all[member],
+                torch.from_numpy(xn),
+                k,
+                float(self.config.dropout),
+                gen,
             )
         finally:
             torch.set_num_threads(old)
         return mean.numpy(), std.numpy()
+
+    # ---- uncertainty scores and the warning
+
+    def distance(self, features: Any, k: int | None = None) -> np.ndarray:
+        """k-NN distance score: mean Euclidean distance of the standardised inputs to their
+        ``k`` nearest fit rows (z-scored with the reference's own mean and std).
+
+        ``features``: ``(N, F)`` or ``(F,)`` nm. Returns ``(N,)`` (or a float), unitless (in
+        reference standard deviations). Large far from the training data, whatever the
+        network does there, which MC dropout alone cannot promise.
+        """
+        from scipy.spatial import cKDTree
+
+        if self.knn_ref is None:
+            raise ConfigError("this model has no k-NN reference (trained by an older gtkit)")
+        f, single = self._check_features(features)
+        if self._tree is None:
+            mu = self.knn_ref.mean(axis=0)
+            sd = self.knn_ref.std(axis=0)
+            self._knn_norm = (mu, np.where(sd > _RANGE_FLOOR, sd, 1.0))
+            self._tree = cKDTree((self.knn_ref - mu) / self._knn_norm[1])
+        kk = int(min(k or self.config.knn_k, len(self.knn_ref)))
+        z = (f - self._knn_norm[0]) / self._knn_norm[1]
+        d, _ = self._tree.query(z, k=kk)
+        d = np.asarray(d, dtype=np.float64).reshape(len(z), kk).mean(axis=1)
+        return float(d[0]) if single else d
+
+    def _combined(self, u: dict[str, Any]) -> np.ndarray:
+        """Largest of the sample sigma and distance scores, each over its threshold."""
+        parts = [
+            np.asarray(u[name], dtype=np.float64) / max(self.warn_thresholds[name], 1e-12)
+            for name in ("sigma", "distance")
+            if name in u and name in self.warn_thresholds
+        ]
+        if not parts:
+            return np.asarray(u["sigma"], dtype=np.float64)
+        return np.max(parts, axis=0)
+
+    def uncertainty(
+        self,
+        features: Any,
+        k: int | None = None,
+        seed: int | None = None,
+        *,
+        backend: str = "auto",
+        num_threads: int | None = None,
+    ) -> dict[str, Any]:
+        """Every uncertainty score gtkit offers, side by side, for ``(N, F)`` nm features.
+
+        Returns a dict: ``shape``, ``sigma`` ``(N, M, 2)`` mm (as :meth:`predict`) and
+        ``scores``, per-sample scores ``(N,)``: ``sigma`` (largest radial marker sigma of the predictive sigma, mm),
+        ``mc`` (the same for MC dropout of the first network alone, the paper's method, mm),
+        ``ensemble`` (spread of the members' deterministic outputs, mm; ensembles only),
+        ``distance`` (:meth:`distance`) and ``combined`` (largest of sigma and distance over
+        their thresholds; > 1 warns when ``warn_method = "combined"``).
+        """
+        f, _ = self._check_features(features)
+        kk = int(self.config.mc_samples if k is None else k)
+        if seed is None:
+            seed = (self.config.seed * 1_000_003 + self._calls) % (2**63)
+            self._calls += 1
+        shape, sigma = self.predict(f, k=kk, seed=seed, backend=backend, num_threads=num_threads)
+        xn = self._normalise(f)
+        scores: dict[str, Any] = {"sigma": self.sample_sigma(sigma)}
+        if self.n_members > 1:
+            _, s0 = self._members_forward(xn, kk, True, int(seed) + 1, backend, num_threads, [0])
+            scores["mc"] = self.sample_sigma(self._to_shape(s0, True))
+            means = np.stack([self._forward_plain(xn, i) for i in range(self.n_members)])
+            spread = self._to_shape(means.std(axis=0).astype(np.float64), True)
+            scores["ensemble"] = self.sample_sigma(spread)
+        else:
+            scores["mc"] = scores["sigma"]
+        if self.knn_ref is not None:
+            scores["distance"] = np.atleast_1d(self.distance(f))
+        if self.warn_thresholds:
+            scores["combined"] = self._combined(scores)
+        return {"shape": shape, "sigma": sigma, "scores": scores}
+
+    def warning(self, features: Any, sigma: np.ndarray) -> np.ndarray:
+        """``(N,)`` bool: do not trust these estimates, by ``config.warn_method``.
+
+        ``features``: ``(N, F)`` nm, the inputs of a :meth:`predict` call; ``sigma``: its
+        ``(N, M, 2)`` mm output. Thresholds come from the calibration bends
+        (:func:`calibrate`); a model without them falls back to :attr:`sigma_threshold_mm`.
+        """
+        sig = self.sample_sigma(np.asarray(sigma).reshape(-1, self.n_markers, 2))
+        method = self.config.warn_method
+        if not self.warn_thresholds:
+            return sig > self.sigma_threshold_mm
+        if method == "sigma":
+            return sig > self.warn_thresholds["sigma"]
+        u: dict[str, Any] = {"sigma": sig}
+        if self.knn_ref is not None:
+            u["distance"] = np.atleast_1d(self.distance(features))
+        if method == "distance" and "distance" in u:
+            return u["distance"] > self.warn_thresholds["distance"]
+        return self._combined(u) > self.warn_thresholds.get("combined", 1.0)
 
     @staticmethod
     def marker_sigma(sigma: np.ndarray) -> np.ndarray:
@@ -702,6 +982,13 @@ class ShapeEstimator:
             "omega": self.omega,
             "omega_markers": [float(v) for v in self.omega_markers],
             "sigma_threshold_mm": self.sigma_threshold_mm,
+            "warn_thresholds": {k: float(v) for k, v in sorted(self.warn_thresholds.items())},
+            "members": [
+                {k: v.detach().clone() for k, v in n.state_dict().items()} for n in self.nets[1:]
+            ],
+            "knn_ref": torch.from_numpy(self.knn_ref.astype(np.float32))
+            if self.knn_ref is not None
+            else None,
             "fbg_processor": json.dumps(self.fbg_processor, sort_keys=True)
             if self.fbg_processor is not None
             else "",
@@ -737,7 +1024,7 @@ class ShapeEstimator:
             raise InputError(f"{p}: not a gtkit model file ({exc.__class__.__name__})") from exc
         if not isinstance(d, dict) or d.get("format") != MODEL_FORMAT:
             raise InputError(f"{p}: not a gtkit model file (format tag missing)")
-        if d.get("version") != MODEL_FORMAT_VERSION:
+        if d.get("version") not in _READABLE_VERSIONS:
             raise InputError(f"{p}: model format version {d.get('version')} is not supported")
         norm = d["normalisation"]
         fbg = d.get("fbg_processor") or ""
@@ -755,6 +1042,9 @@ class ShapeEstimator:
             sigma_threshold_mm=d["sigma_threshold_mm"],
             fbg_processor=json.loads(fbg) if fbg else None,
             history=json.loads(d["history"]),
+            members=d.get("members") or [],
+            knn_ref=d["knn_ref"].numpy() if d.get("knn_ref") is not None else None,
+            warn_thresholds=d.get("warn_thresholds") or {},
         )
 
     def export_torchscript(self, path: str | os.PathLike[str]) -> Path:
@@ -859,6 +1149,9 @@ def _target_normalisation(y: np.ndarray, mode: str) -> tuple[np.ndarray, np.ndar
     if mode == "global":
         s = max(float(half.max()), _RANGE_FLOOR)
         return mid, np.full_like(mid, s)
+    if mode == "standard":
+        sd = y.std(axis=0)
+        return y.mean(axis=0), np.where(sd > _RANGE_FLOOR, sd, 1.0)
     return mid, np.where(half > _RANGE_FLOOR, half, 1.0)
 
 
@@ -891,6 +1184,124 @@ def _rows_with_bad_values(data: TableData) -> np.ndarray:
     return ~(np.isfinite(data.features).all(axis=1) & np.isfinite(data.shapes).all(axis=(1, 2)))
 
 
+@dataclass
+class _Fitted:
+    """One trained network: best weights, per-epoch history, validation scores."""
+
+    state: dict[str, Any]
+    history: dict[str, Any]
+    val_median_mm: float
+    val_rmse_mm: float
+    seconds: float
+    stopped_by_budget: bool
+
+
+def _fit_network(
+    cfg: TrainConfig,
+    xf: Any,
+    yf: Any,
+    xv: Any,
+    yv: Any,
+    y_scale: np.ndarray,
+    seed: int,
+    time_limit_s: float | None,
+    desc: str,
+    progress: bool,
+) -> _Fitted:
+    """Adam on the MSE of normalised outputs with early stopping on the validation bends.
+
+    ``xf (n, F)``, ``yf (n, 2M)``, ``xv``, ``yv``: float32 tensors, normalised. Returns the
+    weights of the epoch with the lowest validation MSE (deterministic net, dropout off).
+    """
+    import time
+
+    import torch
+    from tqdm import tqdm
+
+    t0 = time.perf_counter()
+    torch.manual_seed(seed)
+    gen = torch.Generator().manual_seed(seed)
+    net = _build_mlp(xf.shape[1], tuple(cfg.hidden), yf.shape[1], cfg.dropout)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = (
+        torch.optim.lr_scheduler.ReduceLROnPlateau(
+            opt, factor=0.5, patience=cfg.lr_patience, min_lr=cfg.min_lr
+        )
+        if cfg.lr_patience > 0
+        else None
+    )
+    loss_fn = torch.nn.MSELoss()
+    scale = torch.from_numpy(y_scale.astype(np.float32))
+    best_val, best_epoch, best_state = float("inf"), -1, None
+    best_med, best_rmse = float("nan"), float("nan")
+    hist: dict[str, list[float]] = {"train_loss": [], "val_loss": [], "val_rmse_mm": [], "lr": []}
+    n_fit = xf.shape[0]
+    m = yf.shape[1] // 2
+    # A small table (a short recording) would get one or two Adam steps per epoch at the
+    # paper-scale batch size, so early stopping would end training before it converged: keep at
+    # least min_steps_per_epoch steps (the batch never drops below 32 samples).
+    batch_size = int(min(cfg.batch_size, max(32, n_fit // max(1, cfg.min_steps_per_epoch))))
+    bar = tqdm(
+        range(cfg.max_epochs),
+        desc=desc,
+        unit="epoch",
+        file=sys.stderr,
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    by_budget = False
+    try:
+        for epoch in bar:
+            net.train()
+            perm = torch.randperm(n_fit, generator=gen)
+            total = 0.0
+            for i0 in range(0, n_fit, batch_size):
+                b = perm[i0 : i0 + batch_size]
+                opt.zero_grad(set_to_none=True)
+                loss = loss_fn(net(xf[b]), yf[b])
+                loss.backward()
+                opt.step()
+                total += float(loss.detach()) * len(b)
+            net.eval()
+            with torch.inference_mode():
+                err = net(xv) - yv
+                vloss = float(torch.mean(err**2))
+                e_mm = err * scale
+                vrmse = float(torch.sqrt(torch.mean(e_mm**2)))
+            hist["train_loss"].append(total / n_fit)
+            hist["val_loss"].append(vloss)
+            hist["val_rmse_mm"].append(vrmse)
+            hist["lr"].append(opt.param_groups[0]["lr"])
+            if sched is not None:
+                sched.step(vloss)
+            # relative improvement threshold: float noise must not reset the patience counter
+            if vloss < best_val * (1.0 - 1e-4):
+                best_val, best_epoch, best_rmse = vloss, epoch, vrmse
+                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
+                with torch.inference_mode():
+                    e2 = torch.sqrt(e_mm[:, :m] ** 2 + e_mm[:, m:] ** 2)
+                    best_med = float(torch.median(e2))
+            bar.set_postfix(loss=f"{total / n_fit:.2e}", val_mm=f"{vrmse:.4f}", best=best_epoch)
+            if epoch - best_epoch >= cfg.patience:
+                break
+            if time_limit_s is not None and time.perf_counter() - t0 > time_limit_s:
+                by_budget = True
+                break
+    finally:
+        bar.close()
+    assert best_state is not None
+    history: dict[str, Any] = {
+        **hist,
+        "best_epoch": best_epoch,
+        "epochs_run": len(hist["train_loss"]),
+        "best_val_loss": best_val,
+        "batch_size_used": batch_size,
+    }
+    return _Fitted(
+        best_state, history, best_med, best_rmse, time.perf_counter() - t0, by_budget
+    )
+
+
 def train(
     table: Any,
     config: TrainConfig = TrainConfig(),
@@ -900,6 +1311,13 @@ def train(
 ) -> ShapeEstimator:
     """Train the shape network on the ``train`` rows of a training table.
 
+    Steps: the ``train`` rows are split by whole bends into fit / val / calib
+    (:func:`split_roles`); when ``config.search`` names recipes, each is trained on fit within
+    an equal share of ``search_budget_s`` and the lowest median marker error on the val bends
+    wins; ``config.ensemble - 1`` more members of the winning recipe are trained from other
+    seeds; the k-NN reference of the distance score is taken from the fit rows; finally
+    :func:`calibrate` sets the conformal omegas and the warning thresholds on the calib bends.
+
     Args:
         table: a ``pyarrow.Table`` in the training-table schema (docs/formats.md) or its path.
         config: the recipe (:class:`TrainConfig`).
@@ -907,12 +1325,14 @@ def train(
         progress: show a tqdm bar over epochs (stderr).
 
     Returns:
-        The trained :class:`ShapeEstimator` (best validation epoch), with omega and the sigma
-        threshold calibrated on the held-out calibration groups.
+        The trained :class:`ShapeEstimator`; ``history["search"]`` holds every recipe's
+        validation scores and ``history["recipe"]`` the one chosen.
     """
-    import torch
-    from tqdm import tqdm
+    import time
 
+    import torch
+
+    t_start = time.perf_counter()
     data = load_table(table)
     bad = _rows_with_bad_values(data)
     dropped = {"non_finite_values": int(bad[data.split == "train"].sum())}
@@ -932,115 +1352,140 @@ def train(
     x_range = x_fit.max(axis=0) - x_min
     x_range = np.where(x_range > _RANGE_FLOOR, x_range, 1.0)
     y_fit = targets(data, fit)
-    y_offset, y_scale = _target_normalisation(y_fit, config.target_norm)
 
     def tens(x: np.ndarray) -> Any:
         return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
 
     xf = tens((x_fit - x_min) / x_range)
-    yf = tens((y_fit - y_offset) / y_scale)
     xv = tens((data.features[val] - x_min) / x_range)
-    yv = tens((targets(data, val) - y_offset) / y_scale)
+    y_val = targets(data, val)
 
     old_threads = torch.get_num_threads()
     torch.set_num_threads(config.num_threads)
-    torch.manual_seed(config.seed)
-    gen = torch.Generator().manual_seed(config.seed)
-    net = _build_mlp(xf.shape[1], tuple(config.hidden), yf.shape[1], config.dropout)
-    opt = torch.optim.Adam(net.parameters(), lr=config.lr, weight_decay=config.weight_decay)
-    sched = (
-        torch.optim.lr_scheduler.ReduceLROnPlateau(
-            opt, factor=0.5, patience=config.lr_patience, min_lr=config.min_lr
-        )
-        if config.lr_patience > 0
-        else None
-    )
-    loss_fn = torch.nn.MSELoss()
-    best_val, best_epoch, best_state = float("inf"), -1, None
-    hist: dict[str, list[float]] = {"train_loss": [], "val_loss": [], "val_rmse_mm": [], "lr": []}
-    n_fit = xf.shape[0]
-    # A small table (a short recording) would get one or two Adam steps per epoch at the
-    # paper-scale batch size, so early stopping would end training before it converged: keep at
-    # least min_steps_per_epoch steps (the batch never drops below 32 samples).
-    batch_size = int(min(config.batch_size, max(32, n_fit // max(1, config.min_steps_per_epoch))))
-    bar = tqdm(
-        range(config.max_epochs),
-        desc=f"train {config.variant}",
-        unit="epoch",
-        file=sys.stderr,
-        disable=not progress,
-        dynamic_ncols=True,
-    )
+    search: list[dict[str, Any]] = []
     try:
-        for epoch in bar:
-            net.train()
-            perm = torch.randperm(n_fit, generator=gen)
-            total = 0.0
-            for i0 in range(0, n_fit, batch_size):
-                b = perm[i0 : i0 + batch_size]
-                opt.zero_grad(set_to_none=True)
-                loss = loss_fn(net(xf[b]), yf[b])
-                loss.backward()
-                opt.step()
-                total += float(loss.detach()) * len(b)
-            net.eval()
-            with torch.inference_mode():
-                err = net(xv) - yv
-                vloss = float(torch.mean(err**2))
-            scale = torch.from_numpy(y_scale.astype(np.float32))
-            vrmse = float(torch.sqrt(torch.mean((err * scale) ** 2)))
-            hist["train_loss"].append(total / n_fit)
-            hist["val_loss"].append(vloss)
-            hist["val_rmse_mm"].append(vrmse)
-            hist["lr"].append(opt.param_groups[0]["lr"])
-            if sched is not None:
-                sched.step(vloss)
-            # relative improvement threshold: float noise must not reset the patience counter
-            if vloss < best_val * (1.0 - 1e-4):
-                best_val, best_epoch = vloss, epoch
-                best_state = {k: v.detach().clone() for k, v in net.state_dict().items()}
-            bar.set_postfix(loss=f"{total / n_fit:.2e}", val_mm=f"{vrmse:.4f}", best=best_epoch)
-            if epoch - best_epoch >= config.patience:
-                break
+        candidates = list(config.search) or ["as_configured"]
+        share = config.search_budget_s / len(candidates) if config.search else None
+        best: tuple[float, str, TrainConfig, _Fitted, np.ndarray, np.ndarray] | None = None
+        for name in candidates:
+            cfg = config if name == "as_configured" else config.replace(**RECIPES[name])
+            y_off, y_sc = _target_normalisation(y_fit, cfg.target_norm)
+            f = _fit_network(
+                cfg,
+                xf,
+                tens((y_fit - y_off) / y_sc),
+                xv,
+                tens((y_val - y_off) / y_sc),
+                y_sc,
+                config.seed,
+                share,
+                f"train {config.variant} [{name}]",
+                progress,
+            )
+            search.append(
+                {
+                    "recipe": name,
+                    "overrides": {
+                        k: list(v) if isinstance(v, tuple) else v
+                        for k, v in RECIPES.get(name, {}).items()
+                    },
+                    "val_median_mm": f.val_median_mm,
+                    "val_rmse_mm": f.val_rmse_mm,
+                    "epochs_run": f.history["epochs_run"],
+                    "best_epoch": f.history["best_epoch"],
+                    "seconds": round(f.seconds, 2),
+                    "stopped_by_budget": f.stopped_by_budget,
+                }
+            )
+            if best is None or f.val_median_mm < best[0]:
+                best = (f.val_median_mm, name, cfg, f, y_off, y_sc)
+        assert best is not None
+        _, chosen, cfg, first, y_offset, y_scale = best
+        members = [first]
+        yf = tens((y_fit - y_offset) / y_scale)
+        yv = tens((y_val - y_offset) / y_scale)
+        for j in range(1, config.ensemble):
+            members.append(
+                _fit_network(
+                    cfg,
+                    xf,
+                    yf,
+                    xv,
+                    yv,
+                    y_scale,
+                    config.seed + 7919 * j,
+                    None,
+                    f"train {config.variant} [member {j + 1}/{config.ensemble}]",
+                    progress,
+                )
+            )
     finally:
-        bar.close()
         torch.set_num_threads(old_threads)
-    assert best_state is not None
+    # the distance score's reference: standardised fit inputs, a seeded subsample when large
+    rng = np.random.default_rng(config.seed)
+    keep = np.arange(len(x_fit))
+    if len(keep) > config.knn_max_ref:
+        keep = np.sort(rng.choice(len(keep), config.knn_max_ref, replace=False))
     history: dict[str, Any] = {
-        **hist,
-        "best_epoch": best_epoch,
-        "epochs_run": len(hist["train_loss"]),
-        "best_val_loss": best_val,
+        **first.history,
         "split": split_info,
         "dropped_rows": dropped,
         "table": data.source,
+        "recipe": chosen,
+        "search": search,
+        "search_budget_s": config.search_budget_s if config.search else None,
+        "members": [
+            {
+                "epochs_run": f.history["epochs_run"],
+                "best_epoch": f.history["best_epoch"],
+                "val_rmse_mm": f.val_rmse_mm,
+                "val_median_mm": f.val_median_mm,
+                "seconds": round(f.seconds, 2),
+            }
+            for f in members
+        ],
     }
+    # the stored config is the chosen recipe (the search list kept for the record)
     est = ShapeEstimator(
-        config=config,
-        state_dict=best_state,
+        config=cfg,
+        state_dict=first.state,
+        members=[f.state for f in members[1:]],
         feature_names=data.feature_names,
         markers=markers,
         x_min=x_min,
         x_range=x_range,
         y_offset=y_offset,
         y_scale=y_scale,
+        knn_ref=x_fit[keep],
         fbg_processor=data.fbg_processor(),
         history=history,
     )
-    calibrate(est, data.features[cal], data.shapes[cal][:, idx, :])
+    calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
+    est.history["train_seconds"] = round(time.perf_counter() - t_start, 2)
     if out is not None:
         est.save(out)
     return est
 
 
-def calibrate(est: ShapeEstimator, features: np.ndarray, shapes: np.ndarray) -> dict[str, float]:
-    """Set ``est.omega``, ``est.omega_markers`` and ``est.sigma_threshold_mm`` from held-out
-    calibration samples (split conformal).
+def calibrate(
+    est: ShapeEstimator,
+    features: np.ndarray,
+    shapes: np.ndarray,
+    experiment: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """Set the conformal multipliers and the warning thresholds from held-out calibration
+    bends (split conformal, Lei et al. 2018).
+
+    Sets ``est.omega`` (pooled), ``est.omega_markers`` (per marker), ``est.sigma_threshold_mm``
+    (MC sigma at ``sigma_quantile``) and ``est.warn_thresholds`` (every score of
+    :meth:`ShapeEstimator.uncertainty` at ``warn_quantile``; the combined score's threshold
+    last, since it divides the others by theirs).
 
     Args:
         est: the estimator (modified in place).
         features: ``(N, F)`` nm, calibration inputs.
         shapes: ``(N, M, 2)`` mm, their true marker positions (the estimator's markers).
+        experiment: ``(N,)`` experiment labels (for the per-experiment calib coverage).
 
     Returns:
         The calibration numbers (also stored in ``est.history["calibration"]``).
@@ -1048,23 +1493,41 @@ def calibrate(est: ShapeEstimator, features: np.ndarray, shapes: np.ndarray) -> 
     cfg = est.config
     if len(features) == 0:
         raise ConfigError("calibration split is empty: raise calib_fraction")
-    mean, sigma = est.predict(features, k=cfg.mc_samples, seed=cfg.seed + 1)
+    est.warn_thresholds = {}
+    res = est.uncertainty(features, k=cfg.mc_samples, seed=cfg.seed + 1)
+    mean, sigma, u = res["shape"], res["sigma"], res["scores"]
     scores = conformal_scores(mean - shapes, sigma)
     est.omega = conformal_quantile(scores, cfg.coverage)
     est.omega_markers = np.array(
         [conformal_quantile(scores[:, m], cfg.coverage) for m in range(scores.shape[1])]
     )
-    est.sigma_threshold_mm = float(np.quantile(est.sample_sigma(sigma), cfg.sigma_quantile))
-    info = {
+    est.sigma_threshold_mm = float(np.quantile(u["mc"], cfg.sigma_quantile))
+    thr = {}
+    for name in ("sigma", "mc", "ensemble", "distance"):
+        if name in u:
+            thr[name] = float(np.quantile(u[name], cfg.warn_quantile))
+    est.warn_thresholds = thr
+    # the combined score (max of the normalised ones) gets its own quantile, so its false-alarm
+    # rate on the calibration bends is 1 - warn_quantile like the single scores'
+    comb = est._combined(u)
+    thr["combined"] = float(np.quantile(comb, cfg.warn_quantile))
+    est.warn_thresholds = thr
+    inside = scores <= est.interval_omega()[None, :]
+    info: dict[str, Any] = {
         "n_samples": int(len(features)),
         "omega": est.omega,
         "sigma_threshold_mm": est.sigma_threshold_mm,
+        "warn_method": cfg.warn_method,
+        "warn_thresholds": dict(thr),
+        "warn_quantile": cfg.warn_quantile,
         "coverage_target": cfg.coverage,
-        "coverage_calib": float(np.mean(scores <= est.interval_omega()[None, :])),
+        "coverage_calib": float(np.mean(inside)),
         "coverage_calib_pooled": float(np.mean(scores <= est.omega)),
         "omega_markers": [float(v) for v in est.omega_markers],
         "median_error_mm": float(np.median(np.linalg.norm(mean - shapes, axis=-1))),
     }
+    if experiment is not None:
+        info["experiments"] = sorted(set(np.asarray(experiment).tolist()))
     est.history["calibration"] = info
     return info
 

@@ -59,6 +59,8 @@ class FbgParams:
         temp_trend_k_per_h: largest linear room trend, K/h (drawn per run) [E].
         gradient_max_k: largest inter-fibre temperature difference, K [E] (0.05).
         min_separation_nm: smallest allowed gap between neighbouring peaks of one fibre, nm.
+        strain_gain: ``(F, G)`` multiplicative strain-transfer factor per grating (bonding and
+            offset differences between gratings of a real sensor) [E]; empty = all 1.
     """
 
     n_fibres: int = 2
@@ -82,9 +84,20 @@ class FbgParams:
     temp_trend_k_per_h: float = 1.0
     gradient_max_k: float = 0.05
     min_separation_nm: float = 1.0
+    strain_gain: tuple = ()
 
     def __post_init__(self) -> None:
         bragg = np.asarray(self.bragg_nm, dtype=np.float64)
+        if len(self.strain_gain):
+            gain = np.asarray(self.strain_gain, dtype=np.float64)
+            if gain.shape != (self.n_fibres, self.n_gratings) or np.any(gain <= 0):
+                raise ConfigError(
+                    f"fbg.strain_gain must be {self.n_fibres} x {self.n_gratings} positive "
+                    f"factors, got shape {gain.shape}"
+                )
+            object.__setattr__(
+                self, "strain_gain", tuple(tuple(float(v) for v in r) for r in gain)
+            )
         if bragg.shape != (self.n_fibres, self.n_gratings):
             raise ConfigError(
                 f"fbg.bragg_nm must be {self.n_fibres} x {self.n_gratings}, got {bragg.shape}"
@@ -144,6 +157,8 @@ def ideal_peaks(
     bragg = np.asarray(params.bragg_nm)  # (F, G)
     eps_axial = -np.asarray(tension_n, dtype=np.float64) / params.axial_stiffness_n  # (M,)
     eps = params.fibre_sides[None, :, None] * params.delta_mm * kappa[:, None, :]
+    if len(params.strain_gain):
+        eps = eps * np.asarray(params.strain_gain)[None]
     eps = eps + eps_axial[:, None, None]
     d_temp = (np.asarray(temperature_k, dtype=np.float64) - params.room_temperature_k)[
         :, None, None
