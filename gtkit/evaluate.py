@@ -121,6 +121,7 @@ class EvalResult:
     dnn: ShapeEstimator
     contact: dict[str, np.ndarray] = field(default_factory=dict)
     out: Path | None = None
+    scores: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def _predict_chunked(
@@ -488,7 +489,7 @@ def evaluate(
             "ensemble_members": dnn.n_members,
             "recipe": dnn.history.get("recipe"),
             "recipe_search": dnn.history.get("search"),
-            "train_seconds": dnn.history.get("train_seconds"),
+            "train_seconds": dnn.timing.get("total_s"),
             "k": config.k,
             "seed": config.seed,
             "n_markers": table.n_markers,
@@ -513,7 +514,9 @@ def evaluate(
         },
     }
     contact = _read_contact(truth, data) if truth is not None else {}
-    result = EvalResult(metrics, data, preds, dnn, contact, Path(out) if out is not None else None)
+    result = EvalResult(
+        metrics, data, preds, dnn, contact, Path(out) if out is not None else None, scores
+    )
     if out is not None:
         from .report import write_report
 

@@ -127,6 +127,10 @@ class TrainConfig:
             median marker error wins (empty: use this config as it is).
         search_budget_s: wall-clock budget of the search (s); every recipe gets an equal share
             and keeps its best epoch within it.
+        search_rows: the search trains on at most this many fit rows (a seeded subsample; the
+            validation bends stay whole), so that it costs a fraction of the final training.
+        max_train_s: wall-clock budget of the final network(s) after the search (s; shared
+            equally by the members of an ensemble); each keeps its best epoch within it.
         mc_samples: default K of Monte-Carlo dropout (paper: 100); with an ensemble the K
             passes are shared among the members.
         seed: seeds the split, the weight init, the batch order and dropout.
@@ -161,8 +165,10 @@ class TrainConfig:
     ensemble: int = 1
     knn_k: int = 10
     knn_max_ref: int = 20000
-    search: tuple[str, ...] = ()
+    search: tuple[str, ...] = ("paper", "low_dropout", "large_batch")
     search_budget_s: float = 60.0
+    search_rows: int = 8000
+    max_train_s: float = 150.0
     mc_samples: int = 100
     seed: int = 0
     num_threads: int = 1
@@ -204,8 +210,10 @@ class TrainConfig:
         for name in ("batch_size", "max_epochs", "mc_samples", "num_threads", "ensemble", "knn_k"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
-        if self.lr <= 0 or self.block_s <= 0 or self.search_budget_s <= 0:
-            raise ConfigError("lr, block_s and search_budget_s must be > 0")
+        if min(self.lr, self.block_s, self.search_budget_s, self.max_train_s) <= 0:
+            raise ConfigError("lr, block_s, search_budget_s and max_train_s must be > 0")
+        if self.search_rows < 100:
+            raise ConfigError(f"search_rows must be >= 100, got {self.search_rows}")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
@@ -676,6 +684,7 @@ class ShapeEstimator:
             None if knn_ref is None else np.asarray(knn_ref, dtype=np.float64).reshape(-1, len(self.feature_names))
         )
         self._tree: Any = None
+        self.timing: dict[str, Any] = {}  # wall-clock seconds of train(), not saved
 
     # ---- shapes and normalisation
 
@@ -1312,10 +1321,11 @@ def train(
     """Train the shape network on the ``train`` rows of a training table.
 
     Steps: the ``train`` rows are split by whole bends into fit / val / calib
-    (:func:`split_roles`); when ``config.search`` names recipes, each is trained on fit within
-    an equal share of ``search_budget_s`` and the lowest median marker error on the val bends
-    wins; ``config.ensemble - 1`` more members of the winning recipe are trained from other
-    seeds; the k-NN reference of the distance score is taken from the fit rows; finally
+    (:func:`split_roles`); when ``config.search`` names several recipes, each is trained on
+    (up to ``search_rows`` of) the fit rows within an equal share of ``search_budget_s`` and
+    the lowest median marker error on the val bends wins; ``config.ensemble`` networks of the
+    winning recipe are then trained on all fit rows from their own seeds within
+    ``max_train_s``, early-stopped on the val bends; the k-NN reference of the distance score is taken from the fit rows; finally
     :func:`calibrate` sets the conformal omegas and the warning thresholds on the calib bends.
 
     Args:
@@ -1363,48 +1373,57 @@ def train(
     old_threads = torch.get_num_threads()
     torch.set_num_threads(config.num_threads)
     search: list[dict[str, Any]] = []
+    # wall-clock times stay out of the saved model, whose bytes must not depend on them
+    timing: dict[str, float] = {}
+    rng_s = np.random.default_rng([config.seed, 0x5EA2C4])
+    sub = np.arange(len(x_fit))
+    if len(sub) > config.search_rows:
+        sub = np.sort(rng_s.choice(len(sub), config.search_rows, replace=False))
     try:
-        candidates = list(config.search) or ["as_configured"]
-        share = config.search_budget_s / len(candidates) if config.search else None
-        best: tuple[float, str, TrainConfig, _Fitted, np.ndarray, np.ndarray] | None = None
-        for name in candidates:
-            cfg = config if name == "as_configured" else config.replace(**RECIPES[name])
-            y_off, y_sc = _target_normalisation(y_fit, cfg.target_norm)
-            f = _fit_network(
-                cfg,
-                xf,
-                tens((y_fit - y_off) / y_sc),
-                xv,
-                tens((y_val - y_off) / y_sc),
-                y_sc,
-                config.seed,
-                share,
-                f"train {config.variant} [{name}]",
-                progress,
-            )
-            search.append(
-                {
-                    "recipe": name,
-                    "overrides": {
-                        k: list(v) if isinstance(v, tuple) else v
-                        for k, v in RECIPES.get(name, {}).items()
-                    },
-                    "val_median_mm": f.val_median_mm,
-                    "val_rmse_mm": f.val_rmse_mm,
-                    "epochs_run": f.history["epochs_run"],
-                    "best_epoch": f.history["best_epoch"],
-                    "seconds": round(f.seconds, 2),
-                    "stopped_by_budget": f.stopped_by_budget,
-                }
-            )
-            if best is None or f.val_median_mm < best[0]:
-                best = (f.val_median_mm, name, cfg, f, y_off, y_sc)
-        assert best is not None
-        _, chosen, cfg, first, y_offset, y_scale = best
-        members = [first]
+        chosen, cfg = "as_configured", config
+        if len(config.search) > 1:
+            share = config.search_budget_s / len(config.search)
+            best_score = float("inf")
+            for name in config.search:
+                c = config.replace(**RECIPES[name])
+                y_off, y_sc = _target_normalisation(y_fit[sub], c.target_norm)
+                f = _fit_network(
+                    c,
+                    xf[sub],
+                    tens((y_fit[sub] - y_off) / y_sc),
+                    xv,
+                    tens((y_val - y_off) / y_sc),
+                    y_sc,
+                    config.seed,
+                    share,
+                    f"search {config.variant} [{name}]",
+                    progress,
+                )
+                search.append(
+                    {
+                        "recipe": name,
+                        "overrides": {
+                            k: list(v) if isinstance(v, tuple) else v
+                            for k, v in RECIPES[name].items()
+                        },
+                        "fit_rows": int(len(sub)),
+                        "val_median_mm": f.val_median_mm,
+                        "val_rmse_mm": f.val_rmse_mm,
+                        "epochs_run": f.history["epochs_run"],
+                        "best_epoch": f.history["best_epoch"],
+                        "stopped_by_budget": f.stopped_by_budget,
+                    }
+                )
+                timing[f"search_{name}_s"] = round(f.seconds, 2)
+                if f.val_median_mm < best_score:
+                    best_score, chosen, cfg = f.val_median_mm, name, c
+        elif len(config.search) == 1:
+            chosen, cfg = config.search[0], config.replace(**RECIPES[config.search[0]])
+        y_offset, y_scale = _target_normalisation(y_fit, cfg.target_norm)
         yf = tens((y_fit - y_offset) / y_scale)
         yv = tens((y_val - y_offset) / y_scale)
-        for j in range(1, config.ensemble):
+        members = []
+        for j in range(config.ensemble):
             members.append(
                 _fit_network(
                     cfg,
@@ -1414,13 +1433,14 @@ def train(
                     yv,
                     y_scale,
                     config.seed + 7919 * j,
-                    None,
-                    f"train {config.variant} [member {j + 1}/{config.ensemble}]",
+                    config.max_train_s / config.ensemble,
+                    f"train {config.variant} [{chosen}, {j + 1}/{config.ensemble}]",
                     progress,
                 )
             )
     finally:
         torch.set_num_threads(old_threads)
+    first = members[0]
     # the distance score's reference: standardised fit inputs, a seeded subsample when large
     rng = np.random.default_rng(config.seed)
     keep = np.arange(len(x_fit))
@@ -1433,14 +1453,15 @@ def train(
         "table": data.source,
         "recipe": chosen,
         "search": search,
-        "search_budget_s": config.search_budget_s if config.search else None,
+        "search_budget_s": config.search_budget_s if len(config.search) > 1 else None,
+        "max_train_s": config.max_train_s,
         "members": [
             {
                 "epochs_run": f.history["epochs_run"],
                 "best_epoch": f.history["best_epoch"],
                 "val_rmse_mm": f.val_rmse_mm,
                 "val_median_mm": f.val_median_mm,
-                "seconds": round(f.seconds, 2),
+                "stopped_by_budget": f.stopped_by_budget,
             }
             for f in members
         ],
@@ -1461,7 +1482,9 @@ def train(
         history=history,
     )
     calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
-    est.history["train_seconds"] = round(time.perf_counter() - t_start, 2)
+    timing["members_s"] = [round(f.seconds, 2) for f in members]  # type: ignore[assignment]
+    timing["total_s"] = round(time.perf_counter() - t_start, 2)
+    est.timing = timing
     if out is not None:
         est.save(out)
     return est

@@ -29,10 +29,34 @@ if TYPE_CHECKING:
 COLOURS = {
     "truth": "black",
     "DNN": "tab:blue",
-    "DNN-TPE": "tab:cyan",
+    "DNN-TPE": "tab:purple",
     "Lin": "tab:orange",
     "Poly": "tab:green",
+    "Model": "tab:red",
 }
+_EXTRA = ("tab:brown", "tab:pink", "tab:olive", "tab:gray")
+# what each prediction is, in figure legends (the bare "DNN" was ambiguous next to DNN-TPE)
+LEGEND = {"DNN": "DNN-DSE (shape net)", "DNN-TPE": "DNN-TPE (tip net)"}
+
+
+def _colour(label: str) -> str:
+    if label in COLOURS:
+        return COLOURS[label]
+    return _EXTRA[sum(map(ord, label)) % len(_EXTRA)]
+
+
+def _baseline_labels(preds: dict[str, Any]) -> list[str]:
+    """The point-estimate baselines in the predictions (Lin, Poly, and any other), in order."""
+    return [k for k in preds if not k.startswith("DNN")]
+
+
+def _plain_log_axis(axis: Any) -> None:
+    """Log axis with plain decimal tick labels (0.01, 0.1, 1) instead of 3x10^0."""
+    from matplotlib.ticker import FuncFormatter, LogLocator, NullFormatter
+
+    axis.set_major_locator(LogLocator(base=10.0, subs=(1.0, 2.0, 5.0), numticks=12))
+    axis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:g}"))
+    axis.set_minor_formatter(NullFormatter())
 
 
 def _savefig(fig: Any, path: Path) -> None:
@@ -85,40 +109,65 @@ def fig_shapes(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
     truth = data.shapes[rows]
     tip = np.linalg.norm(truth[:, -1, :] - truth[:, -1, :][0], axis=-1)
     stages = rows[_stage_rows(tip, cfg.stages)]
-    fig, axes = plt.subplots(2, len(stages), figsize=(3.6 * len(stages), 7.4), squeeze=False)
+    n = len(stages)
+    fig, axes = plt.subplots(
+        2, n, figsize=(3.2 * n, 7.2), squeeze=False, gridspec_kw={"height_ratios": [1.5, 1.0]}
+    )
+    # one common window for the top row, so the stages compare at the same scale and the
+    # panels are not squeezed by a shared aspect
+    allpts = np.concatenate([truth[np.searchsorted(rows, stages)].reshape(-1, 2)])
+    lo, hi = allpts.min(axis=0) - 2.0, allpts.max(axis=0) + 2.0
+    span = float(max(hi - lo))
+    ctr = (lo + hi) / 2.0
+    handles: dict[str, Any] = {}
     for c, r in enumerate(stages):
         i = int(np.flatnonzero(rows == r)[0])
         gt = truth[i]
-        for row_ax, zoom in ((axes[0, c], False), (axes[1, c], True)):
-            ax = row_ax
-            ax.plot(gt[:, 0], gt[:, 1], "o-", color=COLOURS["truth"], ms=3, lw=1, label="truth")
-            for label in ("Lin", "Poly"):
-                if label in preds:
-                    s = preds[label].shape[r]
-                    ax.plot(s[:, 0], s[:, 1], ".--", color=COLOURS[label], ms=3, lw=1, label=label)
-            s, g = dnn.shape[r], dnn.sigma[r]
-            ax.plot(s[:, 0], s[:, 1], "x-", color=COLOURS["DNN"], ms=4, lw=1, label="DNN")
+        s, g = dnn.shape[r], dnn.sigma[r]
+        for ax, zoom in ((axes[0, c], False), (axes[1, c], True)):
+            (h,) = ax.plot(gt[:, 0], gt[:, 1], "o-", color="black", ms=3, lw=1)
+            handles.setdefault("truth", h)
+            for label in _baseline_labels(preds):
+                b = preds[label].shape[r]
+                (h,) = ax.plot(b[:, 0], b[:, 1], ".--", color=_colour(label), ms=3, lw=1)
+                handles.setdefault(label, h)
+            (h,) = ax.plot(s[:, 0], s[:, 1], "x-", color=COLOURS["DNN"], ms=4, lw=1)
+            handles.setdefault(LEGEND["DNN"] + ", 3σ ellipses", h)
             for (x, y), (sx, sy) in zip(s, g, strict=True):
                 ax.add_patch(
                     Ellipse((x, y), 6 * sx, 6 * sy, fill=False, color=COLOURS["DNN"], lw=0.8)
                 )
-            ax.set_aspect("equal")
+            ax.set_aspect("equal", adjustable="box")
             ax.grid(alpha=0.3)
             if zoom:
-                half = max(1.0, 4 * float(np.max(g[-5:]))) * 1.5
-                ax.set_xlim(gt[-1, 0] - half, gt[-1, 0] + half)
-                ax.set_ylim(gt[-1, 1] - half, gt[-1, 1] + half)
+                # centred between the true and the estimated tip, wide enough for the tip's
+                # ellipse and both points
+                centre = (gt[-1] + s[-1]) / 2.0
+                half = max(0.5, 3.5 * float(np.max(g[-1])), 0.75 * float(np.linalg.norm(s[-1] - gt[-1])))
+                half *= 1.25
+                ax.set_xlim(centre[0] - half, centre[0] + half)
+                ax.set_ylim(centre[1] - half, centre[1] + half)
                 ax.set_title(
-                    f"tip zoom (3σ ellipses), err {np.linalg.norm(s[-1] - gt[-1]):.3f} mm",
+                    f"tip zoom: DNN-DSE tip error {np.linalg.norm(s[-1] - gt[-1]):.3f} mm",
                     fontsize=8,
                 )
             else:
-                ax.set_title(f"{run} t={data.t[r]:.1f} s", fontsize=9)
+                ax.set_xlim(ctr[0] - span / 2, ctr[0] + span / 2)
+                ax.set_ylim(ctr[1] - span / 2, ctr[1] + span / 2)
+                ax.set_title(f"t = {data.t[r]:.1f} s", fontsize=9)
             ax.set_xlabel("x (mm)")
-            ax.set_ylabel("y (mm)")
-    axes[0, 0].legend(fontsize=7, loc="best")
-    fig.suptitle("Fig. 5: estimated shapes at four bending stages (ellipses: 3σ)")
-    fig.tight_layout()
+            if c == 0:
+                ax.set_ylabel("y (mm)")
+    fig.legend(
+        list(handles.values()),
+        list(handles.keys()),
+        loc="lower center",
+        ncol=min(len(handles), 5),
+        fontsize=8,
+        frameon=False,
+    )
+    fig.suptitle(f"Fig. 5: estimated shapes at {n} bending stages, run {run}")
+    fig.tight_layout(rect=(0, 0.05, 1, 0.97))
     _savefig(fig, path)
     plt.close(fig)
     return run
@@ -159,12 +208,19 @@ def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
             if col.size == 0:
                 continue
             v = p.shape[rows, col[0], comp]
-            ax.plot(t, v, color=COLOURS.get(label, "gray"), lw=0.8, label=label)
             if p is main:
                 u = omega * p.sigma[rows, col[0], comp]
                 ax.fill_between(
-                    t, v - u, v + u, color=COLOURS["DNN"], alpha=0.25, lw=0, label="DNN ± ωσ"
+                    t,
+                    v - u,
+                    v + u,
+                    color=_colour(label),
+                    alpha=0.35,
+                    lw=0.6,
+                    edgecolor=_colour(label),
+                    label=f"{LEGEND.get(label, label)} ± ωσ (ω = {omega:.2f})",
                 )
+            ax.plot(t, v, color=_colour(label), lw=0.8, label=LEGEND.get(label, label))
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, ncol=5, loc="upper left")
@@ -174,18 +230,30 @@ def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
         col = np.flatnonzero(p.markers == tip_idx + 1)
         if col.size:
             e = np.linalg.norm(p.shape[rows, col[0], :] - gt, axis=-1)
-            ax.plot(t, e, color=COLOURS.get(label, "gray"), lw=0.8, label=label)
+            ax.plot(t, e, color=_colour(label), lw=0.8, label=LEGEND.get(label, label))
     ax.set_ylabel("tip error (mm)")
     ax.set_yscale("log")
+    _plain_log_axis(ax.yaxis)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, ncol=4)
     ax = axes[3]
     shade(ax)
-    sig = result.dnn.sample_sigma(main.sigma[rows])
-    ax.plot(t, sig, color=COLOURS["DNN"], lw=0.8, label="sample σ")
-    thr = cfg.sigma_threshold_mm or result.dnn.sigma_threshold_mm
-    ax.axhline(thr, color="red", ls="--", lw=1, label=f"warning threshold {thr:.3f} mm")
-    ax.set_ylabel("σ (mm)")
+    sc = result.scores.get("combined") if result.scores else None
+    if sc is not None and result.dnn.config.warn_method == "combined":
+        ax.plot(t, sc[rows], color=COLOURS["DNN"], lw=0.8, label="warning score (σ, k-NN distance)")
+        ax.axhline(
+            result.dnn.warn_thresholds["combined"], color="red", ls="--", lw=1,
+            label="warning threshold",
+        )
+        ax.set_yscale("log")
+        _plain_log_axis(ax.yaxis)
+        ax.set_ylabel("warning score")
+    else:
+        sig = result.dnn.sample_sigma(main.sigma[rows])
+        ax.plot(t, sig, color=COLOURS["DNN"], lw=0.8, label="sample σ")
+        thr = cfg.sigma_threshold_mm or result.dnn.sigma_threshold_mm
+        ax.axhline(thr, color="red", ls="--", lw=1, label=f"warning threshold {thr:.3f} mm")
+        ax.set_ylabel("σ (mm)")
     ax.set_xlabel("t (s)")
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
@@ -214,7 +282,6 @@ def fig_error_sigma(result: EvalResult, path: Path, cfg: EvalConfig) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.colors import LogNorm
-    from matplotlib.ticker import NullFormatter
 
     data = result.data
     main = result.predictions.get("DNN") or result.predictions["DNN-TPE"]
@@ -237,7 +304,7 @@ def fig_error_sigma(result: EvalResult, path: Path, cfg: EvalConfig) -> None:
         ax.set_xscale("log")
         ax.set_yscale("log")
         for axis in (ax.xaxis, ax.yaxis):
-            axis.set_minor_formatter(NullFormatter())  # minor labels collide on short decades
+            _plain_log_axis(axis)
         ax.set_xlabel("sample σ (mm)")
         ax.set_title(f"{title}, n = {int(m.sum())}")
         ax.grid(alpha=0.3, which="both")
@@ -283,10 +350,22 @@ def _fmt(v: Any) -> str:
 
 
 def _table_md(table: dict[str, Any], which: str) -> str:
-    methods = [
-        m for m in ("Lin", "Poly", "DNN", "DNN-DSE") if any(m in row for row in table.values())
+    seen: list[str] = []
+    for row in table.values():
+        for k, v in row.items():
+            if isinstance(v, dict) and k not in seen:
+                seen.append(k)
+    methods = [m for m in seen if not m.startswith("DNN")] + [
+        m for m in ("DNN", "DNN-DSE") if m in seen
     ]
-    head = "| experiment | n | " + " | ".join(f"{m} median | {m} max" for m in methods)
+    shown = {m: m for m in methods}
+    if which == "tip" and "DNN-DSE" in methods:
+        shown["DNN"] = "DNN-TPE"
+    elif which == "shape":
+        shown["DNN"] = "DNN-DSE"
+    head = "| experiment | n | " + " | ".join(
+        f"{shown[m]} median | {shown[m]} max" for m in methods
+    )
     head += " | paper DNN median | paper DNN max |"
     sep = "|" + "---|" * (2 + 2 * len(methods) + 2)
     lines = [head, sep]
@@ -323,32 +402,37 @@ def write_report(result: EvalResult, out: Path, cfg: EvalConfig) -> Path:
     write_json_atomic(out / "metrics.json", _jsonable(metrics))
 
     u = metrics["uncertainty"]
+    mod = metrics["models"]
+    tip_names = (
+        "DNN = the TPE (tip-only) network, DNN-DSE = the tip marker of the shape network"
+        if mod.get("tip_from") == "TPE model"
+        else "DNN = the tip marker of the DSE (shape) network"
+    )
     md = [
         "# gtkit evaluation report",
         "",
-        f"Evaluated rows: {metrics['models']['n_eval_samples']} (test + ood); "
-        f"OOD placements: {', '.join(metrics['models']['ood_experiments']) or 'none'}; "
-        f"MC dropout K = {metrics['models']['k']}. Errors are Euclidean per marker (mm); "
+        f"Evaluated rows: {mod['n_eval_samples']} (test + ood); "
+        f"OOD placements: {', '.join(mod['ood_experiments']) or 'none'}; "
+        f"MC dropout K = {mod['k']}. Errors are Euclidean per marker (mm); "
         "max = the highest single-marker error; shape statistics pool all markers.",
         "",
-        f"## Table I: tip error (mm), tip from the {metrics['models']['tip_from']}",
+        *_training_md(metrics),
+        f"## Table I: tip error (mm); {tip_names}",
         "",
         _table_md(metrics["table_I_tip"], "tip"),
         "",
-        "## Table II: shape error (mm)",
+        "## Table II: shape error (mm), DNN = the DSE (shape) network",
         "",
         _table_md(metrics["table_II_shape"], "shape"),
         "",
-        "## Uncertainty",
+        *_methods_md(metrics),
+        "## Conformal intervals and the paper's σ statistics",
         "",
-        f"Split-conformal intervals u = ω·σ, target {u['coverage_target']:.0%} of markers, "
-        f"mode {u['interval_mode']}: ω per marker from {u['omega_markers'][0]:.2f} (marker 1) to "
-        f"{u['omega_markers'][-1]:.2f} (tip); pooled ω = {u['omega']:.3f}; "
-        f"sigma threshold = {u['sigma_threshold_mm']:.4f} mm; error threshold = "
-        f"{u['error_threshold_mm']:.3f} mm. {u['per_sample_definition']}.",
+        _omega_sentence(u),
         "",
+        *_coverage_md(metrics),
         "| rows | n | mean σ (mm) | mean error (mm) | Spearman (sample) | Spearman (marker) | "
-        "coverage (markers) | coverage (pooled ω) | large errors | missed large errors | confident & wrong | warnings |",
+        "coverage (markers) | coverage (pooled ω) | large errors | missed by σ threshold | confident & wrong | σ warnings |",
         "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name in ("test", "ood", "all"):
@@ -360,7 +444,7 @@ def write_report(result: EvalResult, out: Path, cfg: EvalConfig) -> Path:
             f"{s['n_large_error']} | {_fmt(s['fpr_large_error_missed'])} | "
             f"{_fmt(s['rate_confident_and_wrong'])} | {_fmt(s['warning_rate'])} |"
         )
-    md += ["", f"AUROC of σ, OOD vs test: {_fmt(u['auroc_ood_vs_test'])}", ""]
+    md += ["", f"AUROC of the MC σ, OOD vs test: {_fmt(u['auroc_ood_vs_test'])}", ""]
     captions = {
         "fig5": f"Fig. 5: shapes at bending stages, run {run5}",
         "fig6": f"Fig. 6: tracking, run {run6}",
@@ -373,6 +457,112 @@ def write_report(result: EvalResult, out: Path, cfg: EvalConfig) -> Path:
     index = out / "index.md"
     write_text_atomic(index, "\n".join(md))
     return index
+
+
+def _omega_sentence(u: dict[str, Any]) -> str:
+    """The conformal sentence, every number read from the metrics (smallest and largest
+    per-marker omega with their markers, and the median)."""
+    om = np.asarray(u["omega_markers"], dtype=float)
+    lo, hi = int(np.nanargmin(om)), int(np.nanargmax(om))
+    return (
+        f"Split-conformal intervals u = ω·σ calibrated on held-out bends, target "
+        f"{u['coverage_target']:.0%} of markers, mode {u['interval_mode']}: ω per marker "
+        f"ranges from {om[lo]:.2f} (marker {lo + 1}) to {om[hi]:.2f} (marker {hi + 1}), "
+        f"median {np.nanmedian(om):.2f}, tip {om[-1]:.2f}; pooled ω = {u['omega']:.3f}. "
+        f"MC σ threshold = {u['sigma_threshold_mm']:.4f} mm; error threshold = "
+        f"{u['error_threshold_mm']:.3f} mm. {u['per_sample_definition']}."
+    )
+
+
+def _training_md(metrics: dict[str, Any]) -> list[str]:
+    mod = metrics["models"]
+    search = mod.get("recipe_search") or []
+    lines = ["## Training", ""]
+    tr = mod.get("training", {})
+    for variant, info in tr.items():
+        split = info.get("split") or {}
+        lines.append(
+            f"* {variant.upper()}: hold-out by {split.get('unit', '?')} "
+            f"({split.get('n_groups', '?')} groups; rows {split.get('rows', {})}), "
+            f"{info.get('epochs_run')} epochs (best {info.get('best_epoch')})."
+        )
+    if mod.get("train_seconds") is not None:
+        lines.append(
+            f"* recipe `{mod.get('recipe')}`, {mod.get('ensemble_members', 1)} network(s), "
+            f"trained in {mod['train_seconds']:.1f} s; warning score `{mod.get('warn_method')}`."
+        )
+    if len(search) > 1:
+        lines += [
+            "",
+            "Recipe search on the held-out validation bends (each within an equal share of the "
+            "time budget; lowest median marker error wins):",
+            "",
+            "| recipe | overrides | val median (mm) | val RMSE (mm) | epochs | s | cut by budget |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        for r in search:
+            lines.append(
+                f"| {r['recipe']}{' (chosen)' if r['recipe'] == mod.get('recipe') else ''} | "
+                f"{r['overrides'] or '-'} | {_fmt(r['val_median_mm'])} | "
+                f"{_fmt(r['val_rmse_mm'])} | {r['epochs_run']} | {r['seconds']} | "
+                f"{'yes' if r['stopped_by_budget'] else 'no'} |"
+            )
+    lines.append("")
+    return lines
+
+
+def _methods_md(metrics: dict[str, Any]) -> list[str]:
+    um = metrics.get("uncertainty_methods")
+    if not um:
+        return []
+    thr = um["error_threshold_mm"]
+    lines = [
+        "## Uncertainty methods side by side",
+        "",
+        f"A large error: the sample's largest marker error exceeds {thr:g} mm. Recall = share "
+        "of large errors that warn; FPR = share of in-distribution test samples without a large "
+        "error that warn; thresholds from the calibration bends. "
+        f"Default warning (and `gtkit live`): **{um['default']}**.",
+        "",
+        "| score | AUROC OOD vs test | Spearman test | Spearman OOD | recall, all (n) | "
+        "recall, OOD | recall, test | FPR test | warnings OOD |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in um["methods"].items():
+        label = um["labels"].get(name, name)
+        lines.append(
+            f"| {label}{' (default)' if name == um['default'] else ''} | "
+            f"{_fmt(r['auroc_ood_vs_test'])} | {_fmt(r['spearman_test'])} | "
+            f"{_fmt(r['spearman_ood'])} | {_fmt(r['recall_large_all'])} ({r['n_large_all']}) | "
+            f"{_fmt(r['recall_large_ood'])} | {_fmt(r['recall_large_test'])} | "
+            f"{_fmt(r['fpr_test'])} | {_fmt(r['warning_rate_ood'])} |"
+        )
+    lines.append("")
+    return lines
+
+
+def _coverage_md(metrics: dict[str, Any]) -> list[str]:
+    cov = metrics.get("coverage")
+    if not cov:
+        return []
+    lines = [
+        f"Coverage of the conformal intervals per experiment (target {cov['target']:.0%}):",
+        "",
+        "| experiment | split | n | coverage |",
+        "|---|---|---|---|",
+    ]
+    for exp, r in cov["per_experiment"].items():
+        lines.append(f"| {exp} | {r['split']} | {r['n_samples']} | {_fmt(r['coverage'])} |")
+    for split, per in cov.get("per_marker", {}).items():
+        v = np.asarray(per, dtype=float)
+        lo, hi = int(np.argmin(v)), int(np.argmax(v))
+        lines.append("")
+        lines.append(
+            f"Per marker ({split}): from {v[lo]:.3f} (marker {lo + 1}) to {v[hi]:.3f} "
+            f"(marker {hi + 1}), tip {v[-1]:.3f}."
+        )
+    lines.append("")
+    return lines
 
 
 def _jsonable(obj: Any) -> Any:
@@ -402,7 +592,11 @@ def table_rows(metrics: dict[str, Any]) -> list[str]:
         table = metrics.get(key) or {}
         if not table:
             continue
-        methods = [m for m in ("Lin", "Poly", "DNN") if any(m in row for row in table.values())]
+        methods: list[str] = []
+        for row in table.values():
+            for k, v in row.items():
+                if isinstance(v, dict) and k not in methods:
+                    methods.append(k)
         lines.append(f"{title} (median / max, mm):")
         lines.append(f"  {'experiment':<22}" + "".join(f"{m:>16}" for m in methods))
         order = [

@@ -23,6 +23,8 @@ from gtkit.model import (
     load_table,
     load_torchscript,
     make_synthetic_table,
+    bend_labels,
+    conformal_scores,
     split_roles,
     target_columns,
     train,
@@ -37,6 +39,7 @@ FAST = TrainConfig(
     block_s=6.0,
     mc_samples=30,
     num_threads=1,
+    search=(),
 )
 
 
@@ -75,18 +78,33 @@ def test_training_reduces_the_loss(est):
     assert h["val_loss"][h["best_epoch"]] == min(h["val_loss"])
 
 
-def test_holdout_takes_whole_blocks_of_train_rows_only(table):
+def test_holdout_takes_whole_bends_of_train_rows_only(table):
     d = load_table(table)
     role, info = split_roles(d, FAST)
+    assert info["unit"] == "bend"
     assert set(role[d.split != "train"]) == {""}
     assert set(role[d.split == "train"]) == {"fit", "val", "calib"}
-    # a 6 s block is never shared between roles: no near-duplicate frames leak across
-    for run in np.unique(d.run[d.split == "train"]):
-        m = d.run == run
-        block = np.floor((d.t[m] - d.t[m].min()) / FAST.block_s)
-        for b in np.unique(block):
-            assert len(set(role[m][block == b])) == 1
-    assert abs(info["rows"]["val"] / (d.split == "train").sum() - FAST.val_fraction) < 0.1
+    tr = d.subset(d.split == "train")
+    bends = bend_labels(tr)
+    # the synthetic table has 2 bends per run: every one is found, and a bend is never shared
+    # between roles (no near-duplicate frames of one sweep leak from fit into val or calib)
+    assert bends.max() + 1 == 2 * len(np.unique(tr.run))
+    for b in np.unique(bends):
+        assert len(set(role[d.split == "train"][bends == b])) == 1
+    # stratified: the calibration bends come from more than one experiment
+    assert len(set(d.experiment[role == "calib"])) >= 2
+
+
+def test_bends_split_into_sweeps_when_there_are_few():
+    t = load_table(make_synthetic_table(runs_per_experiment=1, bends_per_run=1, test_runs=0))
+    tr = t.subset(t.split == "train")
+    whole, halves = bend_labels(tr), bend_labels(tr, halves=True)
+    assert halves.max() + 1 == 2 * (whole.max() + 1)
+    # the loading sweep ends where the chord is shortest (the largest bend)
+    chord = np.linalg.norm(tr.shapes[:, -1, :], axis=1)
+    first = tr.run == tr.run[0]
+    peak = int(np.argmin(chord[first]))
+    assert halves[first][max(peak - 3, 0)] != halves[first][min(peak + 3, first.sum() - 1)]
 
 
 def test_too_few_groups_is_a_config_error(table):
@@ -275,3 +293,64 @@ def test_baselines_save_load_round_trip_is_exact(tmp_path):
         np.testing.assert_array_equal(back[kind].predict(x)[0], models[kind].predict(x)[0])
     with pytest.raises(InputError, match="nothere.json: baselines file not found"):
         load_baselines(tmp_path / "nothere.json")
+
+
+def test_ensemble_and_distance_scores_are_deterministic_under_a_seed(table):
+    cfg = FAST.replace(max_epochs=3, ensemble=2)
+    a = train(table, cfg, progress=False)
+    b = train(table, cfg, progress=False)
+    x = load_table(table).features[::11]
+    ua = a.uncertainty(x, k=20, seed=5, backend="torch")
+    ub = b.uncertainty(x, k=20, seed=5, backend="torch")
+    assert a.n_members == 2
+    for name in ("ensemble", "distance", "sigma", "combined"):
+        np.testing.assert_array_equal(ua["scores"][name], ub["scores"][name])
+    np.testing.assert_array_equal(ua["shape"], ub["shape"])
+    # the members really differ (else the ensemble spread would be zero)
+    assert np.median(ua["scores"]["ensemble"]) > 0
+    c = train(table, cfg.replace(seed=1), progress=False)
+    assert not np.array_equal(c.uncertainty(x, k=20, seed=5)["scores"]["ensemble"],
+                              ua["scores"]["ensemble"])
+
+
+def test_split_conformal_covers_exchangeable_data_within_sampling_error():
+    # heteroscedastic Gaussian errors with a known sigma per sample: the normalised score is
+    # exchangeable between a calibration and a test draw, so the conformal omega covers a
+    # fresh test set at the target up to binomial noise (Lei et al. 2018)
+    rng = np.random.default_rng(0)
+    target, n_cal, n_test, trials = 0.9, 400, 4000, 40
+    cover = []
+    for _ in range(trials):
+        sig = rng.uniform(0.05, 2.0, (n_cal + n_test, 1, 2))
+        err = rng.standard_normal(sig.shape) * sig * rng.uniform(0.5, 1.5, (n_cal + n_test, 1, 1))
+        sc = conformal_scores(err, sig)[:, 0]
+        omega = conformal_quantile(sc[:n_cal], target)
+        cover.append(np.mean(sc[n_cal:] <= omega))
+    cover = np.asarray(cover)
+    # marginal guarantee: E[coverage] in [target, target + 1 / (n_cal + 1)]; the mean over
+    # trials has a standard error of about sqrt(t (1 - t) / n_cal / trials) = 0.0024
+    assert target - 0.008 < cover.mean() < target + 1 / (n_cal + 1) + 0.008
+    # each trial's coverage scatters by the calibration set's own beta spread (~0.015)
+    assert cover.min() > target - 0.06
+
+
+def test_an_input_far_from_the_training_set_gets_the_warning(est, table):
+    d = load_table(table)
+    x_in = d.features[d.split == "test"]
+    _, g_in = est.predict(x_in, k=30, seed=2)
+    # about 1 - warn_quantile of in-distribution samples warn; a far input always does
+    assert est.warning(x_in, g_in).mean() < 0.2
+    far = np.tile(d.features[d.split == "train"].max(axis=0) * 4.0, (5, 1))
+    _, g_far = est.predict(far, k=30, seed=2)
+    assert est.warning(far, g_far).all()
+    assert (est.distance(far) > est.warn_thresholds["distance"]).all()
+
+
+def test_recipe_search_keeps_the_best_validation_recipe_and_records_all(table):
+    cfg = FAST.replace(max_epochs=4, search=("paper", "low_dropout"), search_budget_s=60.0)
+    e = train(table, cfg, progress=False)
+    runs = e.history["search"]
+    assert [r["recipe"] for r in runs] == ["paper", "low_dropout"]
+    best = min(runs, key=lambda r: r["val_median_mm"])
+    assert e.history["recipe"] == best["recipe"]
+    assert e.config.dropout == (0.1 if best["recipe"] == "low_dropout" else FAST.dropout)
