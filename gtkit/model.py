@@ -679,6 +679,7 @@ class ShapeEstimator:
         ]
         self._weights_t = self._weights_t_all[0]
         self._kernels: list[Any] = [None] * len(self.nets)
+        self._plain_kernels: list[Any] = [None] * len(self.nets)
         self._calls = 0
         self.knn_ref = (
             None if knn_ref is None else np.asarray(knn_ref, dtype=np.float64).reshape(-1, len(self.feature_names))
@@ -804,6 +805,17 @@ class ShapeEstimator:
     def _forward_plain(self, xn: np.ndarray, member: int = 0) -> np.ndarray:
         import torch
 
+        kernel_cls = _rust_kernel() if len(xn) <= 16 else None
+        if kernel_cls is not None:
+            # a live-size call: the compiled kernel with p = 0 skips torch's per-call overhead,
+            # which is most of a one-sample forward (and five of them for an ensemble)
+            if self._plain_kernels[member] is None:
+                wn = self._weights_np_all[member]
+                self._plain_kernels[member] = kernel_cls(
+                    [w for w, _ in wn], [b for _, b in wn], 0.0
+                )
+            mean, _ = self._plain_kernels[member].run(np.ascontiguousarray(xn), 1, 0, 1)
+            return np.asarray(mean)
         with torch.inference_mode():
             return self.nets[member](torch.from_numpy(xn)).numpy()
 
