@@ -75,10 +75,14 @@ RECIPES = {
 def summarise(metrics: dict) -> dict:
     shape, tip = metrics["table_II_shape"], metrics["table_I_tip"]
     out = {
-        "shape_median": {g: {k: v["median"] for k, v in row.items() if isinstance(v, dict)}
-                         for g, row in shape.items()},
-        "tip_median": {g: {k: v["median"] for k, v in row.items() if isinstance(v, dict)}
-                       for g, row in tip.items()},
+        "shape_median": {
+            g: {k: v["median"] for k, v in row.items() if isinstance(v, dict)}
+            for g, row in shape.items()
+        },
+        "tip_median": {
+            g: {k: v["median"] for k, v in row.items() if isinstance(v, dict)}
+            for g, row in tip.items()
+        },
         "ood": [g for g, row in shape.items() if row["ood"]],
         "methods": metrics["uncertainty_methods"]["methods"],
         "coverage": metrics["coverage"]["per_experiment"],
@@ -112,20 +116,32 @@ def main(argv: list[str] | None = None) -> int:
             est = train(table, cfg, progress=False)
             dt = time.perf_counter() - t0
             res = evaluate(est, table, baselines=base, config=EvalConfig(k=args.k), progress=False)
-            rec = {"rig": seed, "role": args.role, "recipe": name, "train_s": round(dt, 1),
-                   "epochs": est.history["epochs_run"], "split": est.history["split"],
-                   **summarise(res.metrics)}
+            rec = {
+                "rig": seed,
+                "role": args.role,
+                "recipe": name,
+                "train_s": round(dt, 1),
+                "epochs": est.history["epochs_run"],
+                "split": est.history["split"],
+                **summarise(res.metrics),
+            }
             with out.open("a") as fh:
                 fh.write(json.dumps(rec, default=float) + "\n")
             m = rec["methods"]
             print(
                 f"rig {seed} {name}: {dt:.0f}s shape "
-                + " ".join(f"{g}={v.get('DNN', np.nan):.3f}/{v.get('Poly', np.nan):.3f}"
-                           for g, v in rec["shape_median"].items())
-                + " | AUROC " + " ".join(f"{k}={v['auroc_ood_vs_test']:.2f}" for k, v in m.items())
-                + " | recall/fpr " + " ".join(
-                    f"{k}={v['recall_large_all']:.2f}/{v['fpr_test']:.3f}" for k, v in m.items()),
-                file=sys.stderr, flush=True,
+                + " ".join(
+                    f"{g}={v.get('DNN', np.nan):.3f}/{v.get('Poly', np.nan):.3f}"
+                    for g, v in rec["shape_median"].items()
+                )
+                + " | AUROC "
+                + " ".join(f"{k}={v['auroc_ood_vs_test']:.2f}" for k, v in m.items())
+                + " | recall/fpr "
+                + " ".join(
+                    f"{k}={v['recall_large_all']:.2f}/{v['fpr_test']:.3f}" for k, v in m.items()
+                ),
+                file=sys.stderr,
+                flush=True,
             )
     return 0
 

@@ -281,8 +281,14 @@ def _uncertainty_chunked(
     shapes, sigmas, scores = [], [], []
     starts = range(0, len(features), cfg.chunk)
     for i, i0 in enumerate(
-        tqdm(starts, desc="DNN uncertainty", unit="chunk", file=sys.stderr, leave=False,
-             disable=not progress)
+        tqdm(
+            starts,
+            desc="DNN uncertainty",
+            unit="chunk",
+            file=sys.stderr,
+            leave=False,
+            disable=not progress,
+        )
     ):
         u = est.uncertainty(
             features[i0 : i0 + cfg.chunk], k=cfg.k, seed=cfg.seed + i, backend=cfg.backend

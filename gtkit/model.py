@@ -184,8 +184,7 @@ class TrainConfig:
             raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
         if self.target_norm not in ("standard", "global", "per_coordinate", "none"):
             raise ConfigError(
-                "target_norm must be standard|global|per_coordinate|none, "
-                f"got {self.target_norm!r}"
+                f"target_norm must be standard|global|per_coordinate|none, got {self.target_norm!r}"
             )
         if self.interval_mode not in ("per_marker", "pooled"):
             raise ConfigError(
@@ -196,7 +195,9 @@ class TrainConfig:
                 f"holdout_unit must be auto|bend|block|run, got {self.holdout_unit!r}"
             )
         if self.warn_method not in WARN_METHODS:
-            raise ConfigError(f"warn_method must be one of {WARN_METHODS}, got {self.warn_method!r}")
+            raise ConfigError(
+                f"warn_method must be one of {WARN_METHODS}, got {self.warn_method!r}"
+            )
         unknown = [r for r in self.search if r not in RECIPES]
         if unknown:
             raise ConfigError(f"search: unknown recipe(s) {unknown} (known: {sorted(RECIPES)})")
@@ -429,7 +430,11 @@ def bend_labels(data: TableData, halves: bool = False, min_rows: int = 15) -> np
             pos = np.searchsorted(mv, np.arange(len(idx)))
             left = mv[np.clip(pos - 1, 0, len(mv) - 1)]
             right = mv[np.clip(pos, 0, len(mv) - 1)]
-            near = np.where(np.abs(np.arange(len(idx)) - left) <= np.abs(right - np.arange(len(idx))), left, right)
+            near = np.where(
+                np.abs(np.arange(len(idx)) - left) <= np.abs(right - np.arange(len(idx))),
+                left,
+                right,
+            )
             lab = np.where(lab >= 0, lab, lab[near])
         _, lab = np.unique(lab, return_inverse=True)
         labels[idx] = lab + nxt
@@ -486,8 +491,10 @@ def split_roles(data: TableData, config: TrainConfig) -> tuple[np.ndarray, dict[
     # many placements as their size allows, as the test runs do
     exp_of_group = np.empty(n_groups, dtype=object)
     exp_of_group[gid] = train.experiment
-    per_exp = [rng.permutation(np.flatnonzero(exp_of_group == e)).tolist()
-               for e in rng.permutation(sorted(set(exp_of_group.tolist())))]
+    per_exp = [
+        rng.permutation(np.flatnonzero(exp_of_group == e)).tolist()
+        for e in rng.permutation(sorted(set(exp_of_group.tolist())))
+    ]
     order = []
     while any(per_exp):
         for q in per_exp:
@@ -682,7 +689,9 @@ class ShapeEstimator:
         self._plain_kernels: list[Any] = [None] * len(self.nets)
         self._calls = 0
         self.knn_ref = (
-            None if knn_ref is None else np.asarray(knn_ref, dtype=np.float64).reshape(-1, len(self.feature_names))
+            None
+            if knn_ref is None
+            else np.asarray(knn_ref, dtype=np.float64).reshape(-1, len(self.feature_names))
         )
         self._tree: Any = None
         self.timing: dict[str, Any] = {}  # wall-clock seconds of train(), not saved
@@ -1318,9 +1327,7 @@ def _fit_network(
         "best_val_loss": best_val,
         "batch_size_used": batch_size,
     }
-    return _Fitted(
-        best_state, history, best_med, best_rmse, time.perf_counter() - t0, by_budget
-    )
+    return _Fitted(best_state, history, best_med, best_rmse, time.perf_counter() - t0, by_budget)
 
 
 def train(

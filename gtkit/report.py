@@ -143,7 +143,9 @@ def fig_shapes(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
                 # centred between the true and the estimated tip, wide enough for the tip's
                 # ellipse and both points
                 centre = (gt[-1] + s[-1]) / 2.0
-                half = max(0.5, 3.5 * float(np.max(g[-1])), 0.75 * float(np.linalg.norm(s[-1] - gt[-1])))
+                half = max(
+                    0.5, 3.5 * float(np.max(g[-1])), 0.75 * float(np.linalg.norm(s[-1] - gt[-1]))
+                )
                 half *= 1.25
                 ax.set_xlim(centre[0] - half, centre[0] + half)
                 ax.set_ylim(centre[1] - half, centre[1] + half)
@@ -242,7 +244,10 @@ def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
     if sc is not None and result.dnn.config.warn_method == "combined":
         ax.plot(t, sc[rows], color=COLOURS["DNN"], lw=0.8, label="warning score (σ, k-NN distance)")
         ax.axhline(
-            result.dnn.warn_thresholds["combined"], color="red", ls="--", lw=1,
+            result.dnn.warn_thresholds["combined"],
+            color="red",
+            ls="--",
+            lw=1,
             label="warning threshold",
         )
         ax.set_yscale("log")
@@ -497,14 +502,14 @@ def _training_md(metrics: dict[str, Any]) -> list[str]:
             "Recipe search on the held-out validation bends (each within an equal share of the "
             "time budget; lowest median marker error wins):",
             "",
-            "| recipe | overrides | val median (mm) | val RMSE (mm) | epochs | s | cut by budget |",
+            "| recipe | overrides | fit rows | val median (mm) | val RMSE (mm) | epochs | cut by budget |",
             "|---|---|---|---|---|---|---|",
         ]
         for r in search:
             lines.append(
                 f"| {r['recipe']}{' (chosen)' if r['recipe'] == mod.get('recipe') else ''} | "
-                f"{r['overrides'] or '-'} | {_fmt(r['val_median_mm'])} | "
-                f"{_fmt(r['val_rmse_mm'])} | {r['epochs_run']} | {r['seconds']} | "
+                f"{r['overrides'] or '-'} | {r.get('fit_rows', '-')} | {_fmt(r['val_median_mm'])} | "
+                f"{_fmt(r['val_rmse_mm'])} | {r['epochs_run']} | "
                 f"{'yes' if r['stopped_by_budget'] else 'no'} |"
             )
     lines.append("")

@@ -22,6 +22,7 @@ FAST = TrainConfig(
     block_s=6.0,
     mc_samples=20,
     num_threads=1,
+    search=(),
 )
 EVAL = EvalConfig(k=20, seed=0, stages=4)
 
@@ -168,3 +169,59 @@ def test_cli_train_then_evaluate(table, tmp_path):
     assert (
         main(["evaluate", str(tmp_path / "none.pt"), str(data), "--out", str(tmp_path / "r2")]) == 1
     )
+
+
+def test_uncertainty_methods_side_by_side_match_their_definitions(result):
+    um = result.metrics["uncertainty_methods"]
+    assert um["default"] == result.dnn.config.warn_method
+    assert {"mc", "sigma", "distance", "combined"} <= set(um["methods"])
+    data, dnn = result.data, result.predictions["DNN"]
+    err = dnn.errors(data.shapes).max(axis=1)
+    ind, ood = data.split == "test", data.split == "ood"
+    for name, row in um["methods"].items():
+        sc = result.scores[name]
+        warn = sc > result.dnn.warn_thresholds[name]
+        large = err > um["error_threshold_mm"]
+        assert row["auroc_ood_vs_test"] == pytest.approx(auroc(sc[ood], sc[ind]))
+        ok = ind & ~large
+        assert row["fpr_test"] == pytest.approx(warn[ok].mean())
+        if large.any():
+            assert row["recall_large_all"] == pytest.approx(warn[large].mean())
+    # the k-NN distance sees the held-out placements far from the training inputs
+    assert um["methods"]["distance"]["auroc_ood_vs_test"] > 0.7
+    cov = result.metrics["coverage"]
+    assert set(cov["per_experiment"]) == set(data.experiment.tolist())
+    assert len(cov["per_marker"]["test"]) == 30
+
+
+def test_report_sentences_come_from_the_numbers(result):
+    index = (result.out / "index.md").read_text()
+    om = np.asarray(result.metrics["uncertainty"]["omega_markers"])
+    lo, hi = int(np.argmin(om)), int(np.argmax(om))
+    assert f"from {om[lo]:.2f} (marker {lo + 1}) to {om[hi]:.2f} (marker {hi + 1})" in index
+    assert "Uncertainty methods side by side" in index
+    assert "DNN-DSE" in index
+
+
+class _ShiftedPoly:
+    """A stand-in for a further baseline (e.g. a model-based estimator) with its own label."""
+
+    label = "Model"
+
+    def __init__(self, base):
+        self.base, self.markers = base, base.markers
+
+    def predict(self, features, *_, **__):
+        s, g = self.base.predict(features)
+        return s + 0.01, g
+
+
+def test_a_further_baseline_gets_its_own_column(result, table, tmp_path):
+    from gtkit.baselines import fit_table_baselines
+
+    base = fit_table_baselines(table)
+    base["model"] = _ShiftedPoly(base["poly2"])
+    res = evaluate(result.dnn, table, tmp_path, baselines=base, config=EVAL)
+    row = res.metrics["table_II_shape"]["freespace"]
+    assert {"Lin", "Poly", "Model", "DNN"} <= set(row)
+    assert "Model median" in (tmp_path / "index.md").read_text()

@@ -18,13 +18,13 @@ from gtkit.errors import ConfigError, InputError
 from gtkit.model import (
     ShapeEstimator,
     TrainConfig,
+    bend_labels,
     conformal_quantile,
+    conformal_scores,
     feature_columns,
     load_table,
     load_torchscript,
     make_synthetic_table,
-    bend_labels,
-    conformal_scores,
     split_roles,
     target_columns,
     train,
@@ -309,8 +309,9 @@ def test_ensemble_and_distance_scores_are_deterministic_under_a_seed(table):
     # the members really differ (else the ensemble spread would be zero)
     assert np.median(ua["scores"]["ensemble"]) > 0
     c = train(table, cfg.replace(seed=1), progress=False)
-    assert not np.array_equal(c.uncertainty(x, k=20, seed=5)["scores"]["ensemble"],
-                              ua["scores"]["ensemble"])
+    assert not np.array_equal(
+        c.uncertainty(x, k=20, seed=5)["scores"]["ensemble"], ua["scores"]["ensemble"]
+    )
 
 
 def test_split_conformal_covers_exchangeable_data_within_sampling_error():

@@ -28,6 +28,21 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument("--config", metavar="TOML", help="TrainConfig overrides (top level or [train])")
     p.add_argument("--epochs", type=int, metavar="N", help="max epochs (overrides the config)")
     p.add_argument("--seed", type=int, metavar="N", help="seed (overrides the config)")
+    p.add_argument(
+        "--ensemble", type=int, metavar="M", help="deep-ensemble members (overrides the config)"
+    )
+    p.add_argument(
+        "--budget",
+        type=float,
+        metavar="S",
+        help="seconds for the final training (max_train_s; the recipe search has its own "
+        "search_budget_s)",
+    )
+    p.add_argument(
+        "--no-search",
+        action="store_true",
+        help="train the configured recipe as it is (no recipe search on held-out bends)",
+    )
     p.add_argument("--no-baselines", action="store_true", help="do not fit the baselines")
     p.add_argument("--export", metavar="PATH", help="also export a TorchScript module there")
     return p
@@ -48,6 +63,12 @@ def run(args: argparse.Namespace) -> int:
         changes["max_epochs"] = args.epochs
     if args.seed is not None:
         changes["seed"] = args.seed
+    if args.ensemble is not None:
+        changes["ensemble"] = args.ensemble
+    if args.budget is not None:
+        changes["max_train_s"] = args.budget
+    if args.no_search:
+        changes["search"] = ()
     cfg = cfg.replace(**changes)
     table = load_table(args.dataset)
     t0 = time.perf_counter()
@@ -55,6 +76,19 @@ def run(args: argparse.Namespace) -> int:
     dt = time.perf_counter() - t0
     h = est.history
     cal = h["calibration"]
+    for r in h.get("search") or []:
+        print(
+            f"  recipe {r['recipe']:<12} val median {r['val_median_mm']:.4f} mm, "
+            f"RMSE {r['val_rmse_mm']:.4f} mm ({r['epochs_run']} epochs on {r['fit_rows']} rows)"
+            + ("  <- chosen" if r["recipe"] == h["recipe"] else ""),
+            file=sys.stderr,
+        )
+    split = h["split"]
+    print(
+        f"  hold-out by {split['unit']} ({split['n_groups']} groups): rows {split['rows']}; "
+        f"{est.n_members} network(s); warning: {est.config.warn_method}",
+        file=sys.stderr,
+    )
     print(
         f"trained {cfg.variant} in {dt:.1f} s: {h['epochs_run']} epochs (best {h['best_epoch'] + 1}), "
         f"val RMSE {min(h['val_rmse_mm']):.4f} mm, omega {est.omega:.3f}, "

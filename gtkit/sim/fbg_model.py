@@ -95,9 +95,7 @@ class FbgParams:
                     f"fbg.strain_gain must be {self.n_fibres} x {self.n_gratings} positive "
                     f"factors, got shape {gain.shape}"
                 )
-            object.__setattr__(
-                self, "strain_gain", tuple(tuple(float(v) for v in r) for r in gain)
-            )
+            object.__setattr__(self, "strain_gain", tuple(tuple(float(v) for v in r) for r in gain))
         if bragg.shape != (self.n_fibres, self.n_gratings):
             raise ConfigError(
                 f"fbg.bragg_nm must be {self.n_fibres} x {self.n_gratings}, got {bragg.shape}"
