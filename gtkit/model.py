@@ -124,7 +124,10 @@ class TrainConfig:
         knn_k: neighbours of the distance score.
         knn_max_ref: at most this many fit rows (seeded subsample) are kept as its reference.
         search: recipes from :data:`RECIPES` tried on the held-out validation bends; the best
-            median marker error wins (empty: use this config as it is).
+            median marker error wins (empty: use this config as it is). The default pair costs
+            the same per epoch, so an equal time share is a fair race; on validation rig 101 a
+            search that also raced ``large_batch`` picked it for its fast start and ended worse
+            than the plain recipe.
         search_budget_s: wall-clock budget of the search (s); every recipe gets an equal share
             and keeps its best epoch within it.
         search_rows: the search trains on at most this many fit rows (a seeded subsample; the
@@ -165,10 +168,10 @@ class TrainConfig:
     ensemble: int = 1
     knn_k: int = 10
     knn_max_ref: int = 20000
-    search: tuple[str, ...] = ("paper", "low_dropout", "large_batch")
+    search: tuple[str, ...] = ("paper", "low_dropout")
     search_budget_s: float = 60.0
     search_rows: int = 8000
-    max_train_s: float = 150.0
+    max_train_s: float = 300.0
     mc_samples: int = 100
     seed: int = 0
     num_threads: int = 1
