@@ -14,8 +14,10 @@ robot controller in any language can read them::
     {"seq": 812, "t": 1718.34, "shape_mm": [[x1, y1], ... [x30, y30]],
      "sigma_mm": [[sx1, sy1], ...], "sigma_max_mm": 0.041, "warning": false, "latency_ms": 2.7}
 
-``warning`` is true when the largest per-coordinate sigma exceeds the model's calibrated
-threshold (:attr:`ShapeEstimator.sigma_threshold_mm`), i.e. the estimate should not be trusted.
+``warning`` is :meth:`ShapeEstimator.warning` (the model's calibrated warning score, by default
+the k-NN distance of the inputs to the training set), i.e. the estimate should not be trusted;
+an estimator without that method falls back to its largest sigma against
+:attr:`sigma_threshold_mm`.
 """
 
 from __future__ import annotations
@@ -373,11 +375,13 @@ def run_live(
             # costs more than it saves while competing with the reader for the two cores.
             shape, sigma = estimator.predict(feats, k=k, mc=True, seed=rng_seed, num_threads=1)
             rng_seed += 1
+            # the model's own warning (its calibrated score, e.g. the k-NN input distance)
+            flags = estimator.warning(feats, sigma) if hasattr(estimator, "warning") else None
             stats.compute_ms.append((time.perf_counter() - c0) * 1e3)
             stats.batches += 1
             for j, s in enumerate(batch):
                 smax = float(sigma[j].max())
-                warn = bool(smax > threshold)
+                warn = bool(flags[j]) if flags is not None else bool(smax > threshold)
                 now = time.time()
                 latency = (now - (s.t if from_acquisition else s.received)) * 1e3
                 rec = {

@@ -119,6 +119,14 @@ class TrainConfig:
             threshold).
         warn_quantile: each warning threshold is this quantile of its score on the calibration
             bends, so about ``1 - warn_quantile`` of in-distribution samples warn.
+        warn_margin: the distance threshold is this multiple of its calibration quantile. Bends
+            of a new run (a new reference state, drift) sit farther from the fit rows than
+            held-out bends of the training runs: on validation rigs 101-103 the test runs'
+            warning rate at the plain quantile was 0.6 / 7.5 / 1.4 % and at 2x 0 / 0 / 0.2 %,
+            while the OOD rows' rate fell by 1-2 points only.
+        The default warning is ``"distance"``: on validation rig 101 it caught every sample
+        with a marker error > 1 mm at 0.6 % false alarms, against 1.8 % for ``"combined"`` and
+        1 % recall for the MC sigma alone (``benchmarks/uncertainty_family.py``).
         ensemble: members of the deep ensemble (Lakshminarayanan et al., NeurIPS 2017), each
             trained from its own seed and batch order; 1 = a single network.
         knn_k: neighbours of the distance score.
@@ -128,8 +136,10 @@ class TrainConfig:
             the same per epoch, so an equal time share is a fair race; on validation rig 101 a
             search that also raced ``large_batch`` picked it for its fast start and ended worse
             than the plain recipe.
-        search_budget_s: wall-clock budget of the search (s); every recipe gets an equal share
-            and keeps its best epoch within it.
+        search_budget_s: wall-clock cap of the search (s); every recipe gets an equal share
+            and keeps its best epoch within it (a safety cap: the race itself is by epochs).
+        search_epochs: epochs each recipe gets in the search. Equal epochs, not equal time:
+            under a loaded CPU a time share gave the first recipe 1 epoch and the second 13.
         search_rows: the search trains on at most this many fit rows (a seeded subsample; the
             validation bends stay whole), so that it costs a fraction of the final training.
         max_train_s: wall-clock budget of the final network(s) after the search (s; shared
@@ -163,13 +173,15 @@ class TrainConfig:
     coverage: float = 0.95
     interval_mode: str = "per_marker"
     sigma_quantile: float = 0.99
-    warn_method: str = "combined"
+    warn_method: str = "distance"
     warn_quantile: float = 0.98
+    warn_margin: float = 2.0
     ensemble: int = 1
     knn_k: int = 10
     knn_max_ref: int = 20000
     search: tuple[str, ...] = ("paper", "low_dropout")
-    search_budget_s: float = 60.0
+    search_budget_s: float = 120.0
+    search_epochs: int = 40
     search_rows: int = 8000
     max_train_s: float = 300.0
     mc_samples: int = 100
@@ -209,6 +221,8 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be in (0, 0.5), got {getattr(self, name)}")
         if not 0.0 < self.coverage < 1.0 or not 0.0 < self.sigma_quantile <= 1.0:
             raise ConfigError("coverage must be in (0, 1) and sigma_quantile in (0, 1]")
+        if self.warn_margin < 1.0:
+            raise ConfigError(f"warn_margin must be >= 1, got {self.warn_margin}")
         if not 0.5 <= self.warn_quantile < 1.0:
             raise ConfigError(f"warn_quantile must be in [0.5, 1), got {self.warn_quantile}")
         for name in ("batch_size", "max_epochs", "mc_samples", "num_threads", "ensemble", "knn_k"):
@@ -216,6 +230,8 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if min(self.lr, self.block_s, self.search_budget_s, self.max_train_s) <= 0:
             raise ConfigError("lr, block_s, search_budget_s and max_train_s must be > 0")
+        if self.search_epochs < 1:
+            raise ConfigError(f"search_epochs must be >= 1, got {self.search_epochs}")
         if self.search_rows < 100:
             raise ConfigError(f"search_rows must be >= 100, got {self.search_rows}")
 
@@ -1408,9 +1424,10 @@ def train(
             best_score = float("inf")
             for name in config.search:
                 c = config.replace(**RECIPES[name])
+                c_search = c.replace(max_epochs=min(c.max_epochs, config.search_epochs))
                 y_off, y_sc = _target_normalisation(y_fit[sub], c.target_norm)
                 f = _fit_network(
-                    c,
+                    c_search,
                     xf[sub],
                     tens((y_fit[sub] - y_off) / y_sc),
                     xv,
@@ -1551,6 +1568,8 @@ def calibrate(
     for name in ("sigma", "mc", "ensemble", "distance"):
         if name in u:
             thr[name] = float(np.quantile(u[name], cfg.warn_quantile))
+    if "distance" in thr:
+        thr["distance"] *= cfg.warn_margin
     est.warn_thresholds = thr
     # the combined score (max of the normalised ones) gets its own quantile, so its false-alarm
     # rate on the calibration bends is 1 - warn_quantile like the single scores'

@@ -225,7 +225,8 @@ def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
             ax.plot(t, v, color=_colour(label), lw=0.8, label=LEGEND.get(label, label))
         ax.set_ylabel(name)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=7, ncol=5, loc="upper left")
+    # above the panel: inside it the legend covered the curves' start
+    axes[0].legend(fontsize=7, ncol=5, loc="lower left", bbox_to_anchor=(0.0, 1.0), frameon=False)
     ax = axes[2]
     shade(ax)
     for label, p in preds.items():
@@ -240,19 +241,21 @@ def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
     ax.legend(fontsize=7, ncol=4)
     ax = axes[3]
     shade(ax)
-    sc = result.scores.get("combined") if result.scores else None
-    if sc is not None and result.dnn.config.warn_method == "combined":
-        ax.plot(t, sc[rows], color=COLOURS["DNN"], lw=0.8, label="warning score (σ, k-NN distance)")
+    method = result.dnn.config.warn_method
+    sc = result.scores.get(method) if result.scores and method != "sigma" else None
+    if sc is not None:
+        names = {"distance": "k-NN input distance", "combined": "warning score (σ, distance)"}
+        ax.plot(t, sc[rows], color=COLOURS["DNN"], lw=0.8, label=names.get(method, method))
         ax.axhline(
-            result.dnn.warn_thresholds["combined"],
+            result.dnn.warn_thresholds[method],
             color="red",
             ls="--",
             lw=1,
-            label="warning threshold",
+            label="warning threshold (default warning)",
         )
         ax.set_yscale("log")
         _plain_log_axis(ax.yaxis)
-        ax.set_ylabel("warning score")
+        ax.set_ylabel(names.get(method, method))
     else:
         sig = result.dnn.sample_sigma(main.sigma[rows])
         ax.plot(t, sig, color=COLOURS["DNN"], lw=0.8, label="sample σ")
@@ -281,7 +284,9 @@ def _log_bins(v: np.ndarray, n: int) -> np.ndarray:
 
 
 def fig_error_sigma(result: EvalResult, path: Path, cfg: EvalConfig) -> None:
-    """Fig. 7: per-sample error vs sigma 2-D histograms (log counts), test and OOD rows."""
+    """Fig. 7: per-sample error vs uncertainty, 2-D histograms (log counts), test and OOD
+    rows: the MC-dropout sigma (the paper's figure) and, in a second row, the score behind
+    the default warning when that is not the sigma."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -291,31 +296,52 @@ def fig_error_sigma(result: EvalResult, path: Path, cfg: EvalConfig) -> None:
     data = result.data
     main = result.predictions.get("DNN") or result.predictions["DNN-TPE"]
     err = main.errors(data.shapes).max(axis=1)
-    sig = result.dnn.sample_sigma(main.sigma)
     be = _log_bins(err, cfg.hist_bins)
-    bs = _log_bins(sig, cfg.hist_bins)
-    fig, axes = plt.subplots(1, 2, figsize=(11, 4.6), sharex=True, sharey=True)
-    thr = cfg.sigma_threshold_mm or result.dnn.sigma_threshold_mm
-    for ax, split, title in (
-        (axes[0], "test", "in-distribution (test)"),
-        (axes[1], "ood", "out-of-distribution"),
-    ):
-        m = data.split == split
-        if m.any():
-            h = ax.hist2d(sig[m], err[m], bins=[bs, be], norm=LogNorm(), cmap="viridis")
-            fig.colorbar(h[3], ax=ax, label="samples")
-        ax.axvline(thr, color="red", ls="--", lw=1, label="σ threshold")
-        ax.axhline(cfg.error_threshold_mm, color="orange", ls="--", lw=1, label="error threshold")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
-        for axis in (ax.xaxis, ax.yaxis):
-            _plain_log_axis(axis)
-        ax.set_xlabel("sample σ (mm)")
-        ax.set_title(f"{title}, n = {int(m.sum())}")
-        ax.grid(alpha=0.3, which="both")
-    axes[0].set_ylabel("sample error (mm, largest marker)")
-    axes[0].legend(fontsize=7, loc="upper left")
-    fig.suptitle("Fig. 7: error vs MC-dropout σ")
+    dnn = result.dnn
+    rows = [
+        (
+            "MC-dropout σ (mm)",
+            result.scores.get("mc", dnn.sample_sigma(main.sigma)),
+            cfg.sigma_threshold_mm or dnn.sigma_threshold_mm,
+            "σ threshold",
+        )
+    ]
+    method = dnn.config.warn_method
+    if method != "sigma" and method in result.scores:
+        label = "warning score (σ and k-NN distance, each over its threshold)"
+        if method == "distance":
+            label = "k-NN input distance"
+        rows.append(
+            (label, result.scores[method], dnn.warn_thresholds[method], "warning threshold")
+        )
+    fig, axes = plt.subplots(
+        len(rows), 2, figsize=(11, 4.4 * len(rows)), sharey=True, squeeze=False
+    )
+    for r, (xlabel, score, thr, thr_label) in enumerate(rows):
+        bs = _log_bins(np.asarray(score, dtype=float), cfg.hist_bins)
+        for c, (split, title) in enumerate(
+            (("test", "in-distribution (test)"), ("ood", "out-of-distribution"))
+        ):
+            ax = axes[r, c]
+            m = data.split == split
+            if m.any():
+                h = ax.hist2d(score[m], err[m], bins=[bs, be], norm=LogNorm(), cmap="viridis")
+                cb = fig.colorbar(h[3], ax=ax, label="samples")
+                _plain_log_axis(cb.ax.yaxis)
+            ax.axvline(thr, color="red", ls="--", lw=1, label=thr_label)
+            ax.axhline(
+                cfg.error_threshold_mm, color="orange", ls="--", lw=1, label="error threshold"
+            )
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            for axis in (ax.xaxis, ax.yaxis):
+                _plain_log_axis(axis)
+            ax.set_xlabel(xlabel)
+            ax.set_title(f"{title}, n = {int(m.sum())}", fontsize=10)
+            ax.grid(alpha=0.3, which="both")
+        axes[r, 0].set_ylabel("sample error (mm, largest marker)")
+        axes[r, 0].legend(fontsize=7, loc="upper left")
+    fig.suptitle("Fig. 7: DNN-DSE error vs its uncertainty")
     fig.tight_layout()
     _savefig(fig, path)
     plt.close(fig)
