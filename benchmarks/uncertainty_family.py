@@ -115,7 +115,10 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             est = train(table, cfg, progress=False)
             dt = time.perf_counter() - t0
-            res = evaluate(est, table, baselines=base, config=EvalConfig(k=args.k), progress=False)
+            truth = Path(args.root) / f"rig_{seed}" / "truth"
+            res = evaluate(
+                est, table, baselines=base, truth=truth, config=EvalConfig(k=args.k), progress=False
+            )
             rec = {
                 "rig": seed,
                 "role": args.role,

@@ -310,13 +310,21 @@ def uncertainty_methods(
     data: TableData,
     scores: dict[str, np.ndarray],
     cfg: EvalConfig,
+    contact: dict[str, np.ndarray] | None = None,
 ) -> dict[str, Any]:
     """Every uncertainty score side by side: AUROC (OOD vs test), Spearman with the sample
     error, and the warning at the model's calibrated threshold: recall of large errors
     (largest marker error > ``cfg.error_threshold_mm``) and the false-positive rate (warnings
-    among in-distribution samples without a large error)."""
+    among in-distribution samples without a large error).
+
+    With ``contact`` (``{run: (rows,) bool}`` from a simulator truth folder) the AUROC is also
+    given for the OOD rows in contact with their obstacle only: before contact an OOD run is
+    physically the same bend as a training one, and no score can tell them apart."""
     err = pred.errors(data.shapes).max(axis=1)
     ind, ood = data.split == "test", data.split == "ood"
+    in_contact = np.zeros(len(data.t), dtype=bool)
+    for run, c in (contact or {}).items():
+        in_contact[data.run == run] = c
     large = err > cfg.error_threshold_mm
     out: dict[str, Any] = {
         "default": dnn.config.warn_method,
@@ -333,6 +341,9 @@ def uncertainty_methods(
         row: dict[str, Any] = {
             "threshold": thr,
             "auroc_ood_vs_test": auroc(sc[ood], sc[ind]),
+            "auroc_ood_in_contact_vs_test": auroc(sc[ood & in_contact], sc[ind])
+            if (ood & in_contact).any()
+            else float("nan"),
             "spearman_test": spearman(sc[ind], err[ind]),
             "spearman_ood": spearman(sc[ood], err[ood]),
             "spearman_all": spearman(sc[ind | ood], err[ind | ood]),
@@ -475,13 +486,14 @@ def evaluate(
                 row[key] = error_stats(err)
             tables[which][gname] = row
     main = preds.get("DNN") or preds["DNN-TPE"]
+    contact = _read_contact(truth, data) if truth is not None else {}
     if not scores:
         _, _, scores = _uncertainty_chunked(dnn, data.features, config, progress)
     metrics: dict[str, Any] = {
         "table_I_tip": tables["tip"],
         "table_II_shape": tables["shape"],
         "uncertainty": _uncertainty(dnn, main, data, config),
-        "uncertainty_methods": uncertainty_methods(dnn, main, data, scores, config),
+        "uncertainty_methods": uncertainty_methods(dnn, main, data, scores, config, contact),
         "coverage": coverage_breakdown(dnn, main, data),
         "paper_dnn": PAPER_DNN,
         "models": {
@@ -519,7 +531,6 @@ def evaluate(
             if (data.split == "test").any()
         },
     }
-    contact = _read_contact(truth, data) if truth is not None else {}
     result = EvalResult(
         metrics, data, preds, dnn, contact, Path(out) if out is not None else None, scores
     )

@@ -555,15 +555,16 @@ def _methods_md(metrics: dict[str, Any]) -> list[str]:
         "error that warn; thresholds from the calibration bends. "
         f"Default warning (and `gtkit live`): **{um['default']}**.",
         "",
-        "| score | AUROC OOD vs test | Spearman test | Spearman OOD | recall, all (n) | "
-        "recall, OOD | recall, test | FPR test | warnings OOD |",
-        "|---|---|---|---|---|---|---|---|---|",
+        "| score | AUROC OOD vs test | AUROC OOD in contact | Spearman test | Spearman OOD | "
+        "recall, all (n) | recall, OOD | recall, test | FPR test | warnings OOD |",
+        "|---|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in um["methods"].items():
         label = um["labels"].get(name, name)
         lines.append(
             f"| {label}{' (default)' if name == um['default'] else ''} | "
-            f"{_fmt(r['auroc_ood_vs_test'])} | {_fmt(r['spearman_test'])} | "
+            f"{_fmt(r['auroc_ood_vs_test'])} | {_fmt(r['auroc_ood_in_contact_vs_test'])} | "
+            f"{_fmt(r['spearman_test'])} | "
             f"{_fmt(r['spearman_ood'])} | {_fmt(r['recall_large_all'])} ({r['n_large_all']}) | "
             f"{_fmt(r['recall_large_ood'])} | {_fmt(r['recall_large_test'])} | "
             f"{_fmt(r['fpr_test'])} | {_fmt(r['warning_rate_ood'])} |"

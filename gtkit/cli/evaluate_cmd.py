@@ -60,5 +60,14 @@ def run(args: argparse.Namespace) -> int:
                 f"{group}: DNN shape median {row['DNN']['median']:.3f} mm, max {row['DNN']['max']:.3f} mm",
                 file=sys.stderr,
             )
+    um = res.metrics["uncertainty_methods"]
+    for name, r in um["methods"].items():
+        print(
+            f"{name}{' (default warning)' if name == um['default'] else ''}: AUROC OOD vs test "
+            f"{r['auroc_ood_vs_test']:.3f}, recall of errors > {um['error_threshold_mm']:g} mm "
+            f"{r['recall_large_all']:.3f} (n = {r['n_large_all']}), false positives in "
+            f"distribution {r['fpr_test']:.3f}",
+            file=sys.stderr,
+        )
     print(f"report -> {args.out}/index.md", file=sys.stderr)
     return 0
