@@ -363,11 +363,15 @@ def fig_training(result: EvalResult, path: Path) -> bool:
     ax.plot(ep, h["val_loss"], label="validation (dropout off)")
     ax.axvline(h["best_epoch"] + 1, color="gray", ls="--", lw=1, label="best epoch")
     ax.set_yscale("log")
+    _plain_log_axis(ax.yaxis)
     ax.set_xlabel("epoch")
-    ax.set_ylabel("MSE (normalised)")
+    ax.set_ylabel("MSE (normalised outputs)")
     ax.grid(alpha=0.3)
     ax.legend()
-    ax.set_title(f"training ({result.dnn.variant}), split by {h.get('split', {}).get('unit', '?')}")
+    ax.set_title(
+        f"training ({result.dnn.variant.upper()}, recipe {h.get('recipe', '?')}), "
+        f"validation on held-out {h.get('split', {}).get('unit', '?')}s"
+    )
     fig.tight_layout()
     _savefig(fig, path)
     plt.close(fig)
