@@ -11,7 +11,7 @@ weights this times, per method:
   batched torch call per member;
 * k-NN distance score (k = 10 neighbours among up to 20 k fit rows): ``distance`` (scipy
   cKDTree) vs a brute-force torch ``cdist`` to the same reference;
-* the combined warning: ``predict`` + ``warning`` (what ``gtkit live`` calls per sample).
+* the default warning: ``predict`` + ``warning`` (what ``gtkit live`` calls per sample).
 
 The networks are trained for a few epochs on a synthetic table (realistic ReLU patterns);
 ``--model`` uses a trained single network for the MC rows.
@@ -154,7 +154,7 @@ def main() -> None:
         _, g = one.predict(x, k=100, num_threads=1)
         one.warning(x[None, :], g[None])
 
-    rows.append(("MC K=100 + combined warning", rate(live_step, args.repeat), float("nan")))
+    rows.append(("MC K=100 + default warning (live)", rate(live_step, args.repeat), float("nan")))
     print(f"torch {torch.__version__}, 1 thread; one sample per call")
     print(f"{'method':<36} {'gtkit':>10} {'batched torch':>14} {'ratio':>7}")
     for name, g, t in rows:
