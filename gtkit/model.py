@@ -16,12 +16,21 @@ sigma is tiny while the labels keep their measurement noise, so one pooled multi
 set by the base markers and make the tip intervals many times too wide.
 
 Splits carved from the table's ``train`` rows (never from ``test``/``ood``): rows are grouped in
-contiguous blocks of ``block_s`` seconds of one run (or whole runs, see :class:`TrainConfig`);
-whole groups go to *fit*, *val* (early stopping) or *calib* (conformal omega and the sigma
-warning threshold). Random frames would leak: neighbouring frames at 15 Hz are near-duplicates.
+whole bends (found from the tip's chord; each bend's loading and unloading sweeps apart on a
+table with few bends), runs or blocks (see :class:`TrainConfig`); whole groups go to *fit*, *val*
+(early stopping and the recipe race) or *calib* (conformal omega and the warning thresholds),
+round-robin over the experiments. Random frames would leak: neighbouring frames at 15 Hz are
+near-duplicates.
 
-A saved model is one ``torch.save`` file holding the weights, the normalisation, the config, the
-training history, the table's FbgProcessor dict, omega and the sigma threshold.
+Beyond MC dropout, :meth:`ShapeEstimator.uncertainty` gives a deep ensemble's spread
+(Lakshminarayanan et al., NeurIPS 2017) when ``ensemble > 1`` and a k-NN distance of the
+standardised inputs to the fit rows; :meth:`ShapeEstimator.warning` (and ``gtkit live``) warns
+on the score ``TrainConfig.warn_method`` names, by default the distance.
+
+A saved model is one ``torch.save`` file holding the weights (every ensemble member), the
+normalisation, the config (the chosen recipe), the training history (every raced recipe's
+validation scores), the table's FbgProcessor dict, omega, the warning thresholds and the k-NN
+reference rows.
 """
 
 from __future__ import annotations
