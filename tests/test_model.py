@@ -355,3 +355,19 @@ def test_recipe_search_keeps_the_best_validation_recipe_and_records_all(table):
     best = min(runs, key=lambda r: r["val_median_mm"])
     assert e.history["recipe"] == best["recipe"]
     assert e.config.dropout == (0.1 if best["recipe"] == "low_dropout" else FAST.dropout)
+
+
+def test_rig_family_draws_are_seeded_in_range_and_keep_validation_apart_from_test():
+    from gtkit.sim.family import TEST_SEEDS, VALIDATION_SEEDS, draw_rig
+    from gtkit.sim.recording import SimConfig
+
+    assert not set(VALIDATION_SEEDS) & set(TEST_SEEDS)
+    a, b = draw_rig(101), draw_rig(101)
+    assert a == b and draw_rig(102).config != a.config
+    for seed in (*VALIDATION_SEEDS, *TEST_SEEDS):
+        d = draw_rig(seed)
+        cfg = SimConfig.from_source(d.config)  # every drawn value is a valid simulator setting
+        assert 0.5 <= cfg.mechanics.thickness_base_mm <= 0.7
+        assert 0.05 <= cfg.fbg.delta_mm <= 0.15
+        assert cfg.fbg.centres_mm[-1] + cfg.fbg.grating_length_mm / 2 < cfg.mechanics.length_mm
+        assert len(d.ood) == 2 and 1e4 <= d.train_rows <= 6e4
