@@ -43,6 +43,7 @@ correction). ``docs/live.md`` documents it for users of other languages.
 
 from __future__ import annotations
 
+import base64
 import json
 import os
 from pathlib import Path
@@ -123,7 +124,26 @@ def onnx_metadata(est: Any, n_members: int) -> dict[str, Any]:
         "interval_mode": str(getattr(cfg, "interval_mode", "per_marker")),
         "fbg_processor": est.fbg_processor,
         "units": {"features": "nm", "shape_mm": "mm", "sigma_mm": "mm"},
+        **_warning_metadata(est),
     }
+
+
+def _warning_metadata(est: Any) -> dict[str, Any]:
+    """The model's warning (method, calibrated thresholds, the k-NN reference of its distance
+    score as base64 little-endian float32 ``(R, F)`` nm), so ONNX warns as the torch path."""
+    out: dict[str, Any] = {
+        "warn_method": str(getattr(est.config, "warn_method", "sigma")),
+        "warn_thresholds": {
+            k: float(v) for k, v in sorted(getattr(est, "warn_thresholds", {}).items())
+        },
+    }
+    ref = getattr(est, "knn_ref", None)
+    if ref is not None:
+        ref = np.ascontiguousarray(np.asarray(ref, dtype="<f4"))
+        out["knn_k"] = int(est.config.knn_k)
+        out["knn_ref_shape"] = [int(n) for n in ref.shape]
+        out["knn_ref_b64"] = base64.b64encode(ref.tobytes()).decode("ascii")
+    return out
 
 
 def build_onnx_graph(
@@ -317,6 +337,14 @@ class OnnxEstimator:
         self.omega_markers = np.asarray(meta["omega_markers"], dtype=np.float64)
         self.fbg_processor = meta.get("fbg_processor")
         self.variant = str(meta.get("variant", "dse"))
+        self.warn_method = str(meta.get("warn_method", "sigma"))
+        self.warn_thresholds = {k: float(v) for k, v in meta.get("warn_thresholds", {}).items()}
+        self._distance = None
+        if "knn_ref_b64" in meta:
+            from .model import DistanceScore
+
+            ref = np.frombuffer(base64.b64decode(meta["knn_ref_b64"]), dtype="<f4")
+            self._distance = DistanceScore(ref.reshape(meta["knn_ref_shape"]), meta["knn_k"])
         self._mask_names = [
             (e, i, f"mask_e{e}_h{i}")
             for e in range(self.members)
@@ -437,6 +465,25 @@ class OnnxEstimator:
     def warn(self, sigma: np.ndarray) -> np.ndarray:
         """``(N,)`` bool: sigma above the calibrated threshold (do not trust)."""
         return self.sample_sigma(sigma) > self.sigma_threshold_mm
+
+    def distance(self, features: np.ndarray) -> np.ndarray:
+        """k-NN distance score of ``(N, F)`` nm features to the training rows, ``(N,)``
+        (as :meth:`gtkit.model.ShapeEstimator.distance`)."""
+        if self._distance is None:
+            raise ConfigError(f"{self.path}: this ONNX model carries no k-NN reference")
+        return self._distance(features)
+
+    def warning(self, features: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+        """``(N,)`` bool: do not trust these estimates, by the model's warning method (as
+        :meth:`gtkit.model.ShapeEstimator.warning`)."""
+        from .model import warning_flags
+
+        sig = self.sample_sigma(np.asarray(sigma).reshape(-1, self.n_markers, 2))
+        needs = self.warn_thresholds and self.warn_method != "sigma" and self._distance is not None
+        dist = self._distance(features) if needs else None
+        return warning_flags(
+            sig, dist, self.warn_method, self.warn_thresholds, self.sigma_threshold_mm
+        )
 
     def interval(self, sigma: np.ndarray) -> np.ndarray:
         """Conformal half-widths ``omega * sigma``, same shape as sigma, mm."""

@@ -59,10 +59,13 @@ def test_mc_with_the_same_masks_matches_a_float64_reference(est, onnx_path):
     o = OnnxEstimator(onnx_path)
     x = _features(est, 7, 1)
     masks = o.masks(7, 40, seed=3)
-    # inverted dropout: kept units scaled by 1/(1-p), about 1-p of them kept
+    # inverted dropout: kept units scaled by 1/(1-p), about 1-p of them kept (p is the
+    # recipe's, which the training race may have chosen)
+    p = est.config.dropout
+    assert o.dropout == pytest.approx(p) and 0.0 < p < 1.0
     m1 = masks["mask_e0_h1"]
-    assert set(np.unique(m1)) == {0.0, np.float32(1 / 0.7)}
-    assert abs((m1 > 0).mean() - 0.7) < 0.01
+    assert set(np.unique(m1)) == {0.0, np.float32(1 / (1 - p))}
+    assert abs((m1 > 0).mean() - (1 - p)) < 0.01
     shape, sigma = o.run(x, masks)
     y = reference_forward(
         member_weights(est)[0], (x - est.x_min) / est.x_range, [masks[k] for k in sorted(masks)]
@@ -107,12 +110,18 @@ def test_metadata_carries_what_inference_needs(est, onnx_path):
     np.testing.assert_allclose(meta["x_min"], est.x_min)
     np.testing.assert_allclose(meta["x_range"], est.x_range)
     np.testing.assert_allclose(meta["y_scale"], est.y_scale)
-    assert meta["n_markers"] == 30 and meta["dropout"] == pytest.approx(0.3)
+    assert meta["n_markers"] == 30 and meta["dropout"] == pytest.approx(est.config.dropout)
+    assert meta["warn_method"] == est.config.warn_method
     assert meta["sigma_threshold_mm"] == pytest.approx(est.sigma_threshold_mm)
     assert meta["feature_names"] == est.feature_names
     o = OnnxEstimator(onnx_path)
     assert o.sigma_threshold_mm == pytest.approx(est.sigma_threshold_mm)
     np.testing.assert_allclose(o.interval(np.ones((30, 2))), est.interval(np.ones((30, 2))))
+    # the warning (by default the k-NN distance to the training rows) is the torch path's
+    x = _features(est, 200, 5)
+    _, sigma = est.predict(x, k=20, seed=0)
+    np.testing.assert_allclose(o.distance(x), est.distance(x), rtol=1e-5)
+    np.testing.assert_array_equal(o.warning(x, sigma), est.warning(x, sigma))
 
 
 def test_bad_files_are_one_line_errors(tmp_path, est):
