@@ -42,7 +42,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
 #: ``(frame name, left image path or None, right image path or None)``.
 Pair = tuple[str, str | None, str | None]
-FORMAT_VERSION = 1  # bump when the part-file layout or the columns change
+FORMAT_VERSION = 2  # bump when the part-file layout or the columns change
 
 
 @dataclass(frozen=True)
@@ -88,7 +88,21 @@ class ExtractParams:
         continuity_floor_mm, continuity_k: a marker farther from the constant-curvature arc
             through its neighbours than ``max(floor, k * robust sigma)`` is an outlier (mm).
         spacing_tol: largest relative deviation of a marker spacing from the frame's median.
-        max_substituted: outliers a frame may have and still be kept by substitution (1).
+        max_substituted: outliers a frame may have and still be kept by substitution (3);
+            outside strict mode no two substituted markers may be adjacent and each needs
+            measured neighbours, so its arc is fixed by measured markers.
+        strict: the paper's rule, at most one substituted marker per frame.
+        targeted_search: look for a marker missing in one view in a window of
+            ``targeted_radius`` spacings around its predicted position (chain neighbours and
+            the other view's epipolar line) with relaxed colour thresholds.
+    Colour:
+        marker_colour: ``"auto"`` (learn the markers' colour from the recording, hue found
+            automatically), a named colour (``red``, ``orange``, ``yellow``, ``green``,
+            ``cyan``, ``blue``, ``magenta``) or ``#rrggbb`` (learn, at that hue), or
+            ``"fixed"`` (no learning: the fixed thresholds above). The learned model (per
+            camera white balance and thresholds, ``gtkit.colour_model`` in the Parquet
+            metadata) replaces the fixed thresholds; when it cannot be fitted (no marker
+            chain in the sampled frames) they apply, at the named colour's hue.
     Driving:
         chunk_size: pairs per parallel chunk, part file and Parquet row group.
     """
@@ -125,8 +139,12 @@ class ExtractParams:
     continuity_floor_mm: float = 0.15
     continuity_k: float = 6.0
     spacing_tol: float = 0.35
-    max_substituted: int = 1
+    max_substituted: int = 3
+    strict: bool = False
+    targeted_search: bool = True
+    targeted_radius: float = 0.5
     anchor_frames: int = 24
+    marker_colour: str = "auto"
     base_left: tuple[float, float] | None = None
     base_right: tuple[float, float] | None = None
     chunk_size: int = 256
@@ -146,6 +164,7 @@ class ExtractParams:
             raise ConfigError("base_left and base_right must be given together")
         if int(self.chunk_size) < 1:
             raise ConfigError(f"chunk_size must be >= 1, got {self.chunk_size}")
+        marker_hue(self.marker_colour)  # raises ConfigError naming the value
         from . import _gtkit
 
         try:
@@ -155,12 +174,16 @@ class ExtractParams:
 
     def core_dict(self) -> dict[str, float]:
         """The parameters the Rust core takes, ``name -> float`` (booleans as 0/1)."""
-        skip = {"base_left", "base_right", "chunk_size"}
-        return {
+        skip = {"base_left", "base_right", "chunk_size", "marker_colour"}
+        d = {
             f.name: float(getattr(self, f.name))
             for f in dataclasses.fields(self)
             if f.name not in skip
         }
+        hue = marker_hue(self.marker_colour)
+        if hue is not None:
+            d["hue_centre"] = hue  # the fixed fallback looks for the named colour too
+        return d
 
     def to_dict(self) -> dict[str, Any]:
         """All fields as plain JSON-able values."""
@@ -193,6 +216,47 @@ class ExtractParams:
         if not isinstance(data, dict):
             raise ConfigError(f"{p}: expected a mapping of parameters")
         return cls.from_dict(data, source=str(p))
+
+
+NAMED_HUES = {
+    "red": 0.0,
+    "orange": 15.0,
+    "yellow": 30.0,
+    "green": 60.0,
+    "cyan": 90.0,
+    "blue": 120.0,
+    "magenta": 150.0,
+}
+
+
+def marker_hue(colour: str) -> float | None:
+    """The hue (OpenCV units, 0..180) of a ``marker_colour``: None for ``auto``/``fixed``.
+
+    Raises ConfigError for an unknown name or a malformed ``#rrggbb``."""
+    c = str(colour).strip().lower()
+    if c in ("auto", "fixed"):
+        return None
+    if c in NAMED_HUES:
+        return NAMED_HUES[c]
+    if len(c) == 7 and c.startswith("#"):
+        try:
+            r, g, b = (int(c[i : i + 2], 16) for i in (1, 3, 5))
+        except ValueError:
+            pass
+        else:
+            mx, mn = max(r, g, b), min(r, g, b)
+            if mx == mn:
+                raise ConfigError(f"marker_colour {colour!r} is grey: it has no hue")
+            d = mx - mn
+            if mx == r:
+                h = 60.0 * (g - b) / d
+            elif mx == g:
+                h = 120.0 + 60.0 * (b - r) / d
+            else:
+                h = 240.0 + 60.0 * (r - g) / d
+            return (h % 360.0) / 2.0 % 180.0
+    names = ", ".join(["auto", "fixed", *NAMED_HUES])
+    raise ConfigError(f"marker_colour must be one of {names} or #rrggbb, got {colour!r}")
 
 
 def _load_yaml(text: str, path: Path) -> dict[str, Any]:
@@ -246,8 +310,14 @@ class ExtractSummary:
         anchors: ``{"left": (u, v), "right": (u, v)}`` px of marker 1 used for every frame.
         anchor_source: "params", "estimated" or "none" (no chain in the sampled frames).
         anchor_ambiguous: the estimated base could not be told from the tip (no motion).
-        worth_looking: ``(frame, why)`` frames to inspect: rejected, substituted, highest
-            reprojection error.
+        worth_looking: ``(frame, why)`` frames to inspect: rejected, substituted, with
+            searched markers, highest reprojection error.
+        colour_model: the learned per-camera colour model and its statistics (see
+            ``gtkit.colour_model`` in docs/formats.md), or None (fixed thresholds).
+        recovered: frames kept thanks to a recovery, by cause: ``searched`` (a marker found
+            by the targeted search), ``split`` (a marker from a split merged blob),
+            ``substituted`` (a marker placed on the arc); markers by cause in
+            ``recovered_markers``.
     """
 
     markers_path: Path
@@ -265,6 +335,9 @@ class ExtractSummary:
     anchor_source: str
     anchor_ambiguous: bool
     worth_looking: list[tuple[str, str]] = field(default_factory=list)
+    colour_model: dict[str, Any] | None = None
+    recovered: dict[str, int] = field(default_factory=dict)
+    recovered_markers: dict[str, int] = field(default_factory=dict)
 
     def format(self) -> str:
         """Human-readable multi-line summary."""
@@ -276,6 +349,24 @@ class ExtractSummary:
         ]
         for reason, n in sorted(self.rejected_by_reason.items(), key=lambda kv: (-kv[1], kv[0])):
             lines.append(f"  rejected {reason}: {n}")
+        for cause, n in sorted(self.recovered.items()):
+            if n:
+                m = self.recovered_markers.get(cause, 0)
+                lines.append(f"  recovered ({cause}): {n} frames, {m} markers")
+        if self.colour_model:
+            for side in ("left", "right"):
+                c = self.colour_model[side]
+                st = c["stats"]
+                g = ", ".join(f"{x:.3f}" for x in c["gains"])
+                lines.append(
+                    f"colour model {side}: hue {c['hue_centre']:.1f} +- {c['hue_tol']:.1f}, "
+                    f"chroma >= {c['chroma_min']:.1f} (seed {c['seed_chroma']:.1f}), "
+                    f"sat >= {c['sat_min']:.2f}, gains rgb ({g}); from {st['markers_used']} "
+                    f"markers in {st['frames_used']} frames, marker peak chroma p2 "
+                    f"{st['peak_chroma_p02']:.0f}, background p99.9 {st['background_chroma_p999']:.0f}"
+                )
+        else:
+            lines.append("colour model: fixed thresholds")
         lines.append(
             f"speed: {self.pairs_per_s:.1f} pairs/s ({self.elapsed_s:.1f} s"
             + (
@@ -337,6 +428,7 @@ class PairAnalysis:
     markers: dict[str, np.ndarray] | None
     outliers: list[int]
     anchors: dict[str, tuple[float, float]]
+    colour_model: dict[str, Any] | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -455,29 +547,58 @@ def _complete(pairs: list[Pair]) -> list[tuple[str, str, str]]:
     return [(n, lp, rp) for n, lp, rp in pairs if lp is not None and rp is not None]
 
 
+def _sample(pairs: list[Pair], k: int) -> list[tuple[str, str, str]]:
+    full = _complete(pairs)
+    if not full:
+        return []
+    k = max(1, min(k, len(full)))
+    # Evenly spread (deterministic) so the sample sees the tip move.
+    idx = sorted({round(i * (len(full) - 1) / max(k - 1, 1)) for i in range(k)})
+    return [full[i] for i in idx]
+
+
+COLOUR_FRAMES = 12  # sampled pairs the colour model is fitted on
+
+
+def _colour_model(pairs: list[Pair], params: ExtractParams, threads: int) -> dict[str, Any] | None:
+    """The recording's learned colour model (Rust core, ``colour.rs``), or None."""
+    if str(params.marker_colour).strip().lower() == "fixed":
+        return None
+    from . import _gtkit
+
+    sample = _sample(pairs, min(COLOUR_FRAMES, params.anchor_frames))
+    if not sample:
+        return None
+    return _gtkit.fit_colour(
+        [str(s[1]) for s in sample],
+        [str(s[2]) for s in sample],
+        params.core_dict(),
+        marker_hue(params.marker_colour),
+        threads,
+    )
+
+
 def _anchors(
     pairs: list[Pair],
     calib_d: dict[str, Any],
     params: ExtractParams,
     threads: int,
+    colour: dict[str, Any] | None = None,
 ) -> tuple[dict[str, tuple[float, float]], str, bool]:
     if params.base_left is not None and params.base_right is not None:
         return {"left": params.base_left, "right": params.base_right}, "params", False
     from . import _gtkit
 
-    full = _complete(pairs)
-    if not full:
+    sample = _sample(pairs, params.anchor_frames)
+    if not sample:
         return {}, "none", False
-    k = max(1, min(params.anchor_frames, len(full)))
-    # Evenly spread (deterministic) so the sample sees the tip move.
-    idx = sorted({round(i * (len(full) - 1) / max(k - 1, 1)) for i in range(k)})
-    sample = [full[i] for i in idx]
     est = _gtkit.estimate_anchors(
         [str(s[1]) for s in sample],
         [str(s[2]) for s in sample],
         calib_d,
         params.core_dict(),
         threads,
+        colour,
     )
     if est is None:
         return {}, "none", False
@@ -518,6 +639,7 @@ def markers_schema() -> Any:
             ("v_right", f64),
             ("reproj_err", f64),
             ("status", pa.string()),
+            ("source", pa.string()),
         ]
     )
 
@@ -536,6 +658,8 @@ def frames_schema() -> Any:
             ("n_right", pa.int32()),
             ("n_outliers", pa.int32()),
             ("max_reproj_err", pa.float64()),
+            ("n_searched", pa.int32()),
+            ("n_split", pa.int32()),
         ]
     )
 
@@ -568,6 +692,7 @@ def _chunk_tables(
                 for c in ("x", "y", "z", "u_left", "v_left", "u_right", "v_right", "reproj_err")
             ),
             _names(cols["marker_status"], ["ok", "substituted"]),
+            _names(cols["marker_source"], _gtkit.source_names()),
         ],
         schema=markers_schema(),
     )
@@ -581,6 +706,8 @@ def _chunk_tables(
             pa.array(cols["n_right"], pa.int32()),
             pa.array(cols["n_outliers"], pa.int32()),
             pa.array(cols["max_reproj_err"], pa.float64()),
+            pa.array(cols["n_searched"], pa.int32()),
+            pa.array(cols["n_split"], pa.int32()),
         ],
         schema=frames_schema(),
     )
@@ -621,6 +748,9 @@ class _FrameTally:
         self.rejected: list[tuple[str, str]] = []
         self.substituted: list[tuple[str, str]] = []
         self.worst: list[tuple[float, int, str]] = []  # (-max reprojection error, order, frame)
+        self.searched: list[tuple[str, str]] = []
+        self.recovered: Counter[str] = Counter()
+        self.recovered_markers: Counter[str] = Counter()
         self.seen = 0
 
     def add(self, ft: Any) -> None:
@@ -631,6 +761,14 @@ class _FrameTally:
         reason = ft.column("reason").to_pylist()
         nout = ft.column("n_outliers").to_numpy()
         err = ft.column("max_reproj_err").to_numpy(zero_copy_only=False)
+        nsearch = ft.column("n_searched").to_numpy()
+        nsplit = ft.column("n_split").to_numpy()
+        kept = np.array([st != "rejected" for st in status], dtype=bool)
+        for cause, counts in (("searched", nsearch), ("split", nsplit), ("substituted", nout)):
+            self.recovered[cause] += int(((counts > 0) & kept).sum())
+            self.recovered_markers[cause] += int(counts[kept].sum())
+        for i in np.flatnonzero((nsearch > 0) & kept)[: max(0, self.limit - len(self.searched))]:
+            self.searched.append((frame[i], f"{nsearch[i]} marker(s) found by the targeted search"))
         self.status.update(status)
         self.reasons.update(r for r in reason if r)
         for i, st in enumerate(status):
@@ -652,6 +790,7 @@ class _FrameTally:
         if self.status["substituted"] > self.limit:
             n = self.status["substituted"] - self.limit
             out.append(("...", f"{n} more substituted frames"))
+        out += self.searched
         out += [(f, f"max reprojection error {-e:.3f} px") for e, _, f in self.worst]
         return out
 
@@ -734,7 +873,8 @@ def extract(
     ts_path = root / "timestamps.csv"
     stamps = read_timestamps(ts_path) if ts_path.is_file() else {}
     _check_sizes(pairs, cal, cal_name)
-    anchors, anchor_source, ambiguous = _anchors(pairs, calib_d, p, threads)
+    colour = _colour_model(pairs, p, threads)
+    anchors, anchor_source, ambiguous = _anchors(pairs, calib_d, p, threads, colour)
 
     out_path = Path(out)
     frames_out = frames_path_for(out_path)
@@ -744,6 +884,7 @@ def extract(
         "core": _gtkit.core_version(),
         "params": p.to_dict(),
         "anchors": {k: list(v) for k, v in anchors.items()},
+        "colour": colour,
         "calib": {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in calib_d.items()},
         "timestamps": hashlib.sha256(json.dumps(stamps, sort_keys=True).encode()).hexdigest(),
     }
@@ -775,6 +916,7 @@ def extract(
             core,
             a4,
             threads,
+            colour,
         )
 
     todo = []
@@ -811,6 +953,7 @@ def extract(
         b"gtkit.anchors": json.dumps(
             {k: list(v) for k, v in anchors.items()}, sort_keys=True
         ).encode(),
+        b"gtkit.colour_model": json.dumps(colour, sort_keys=True).encode(),
     }
     tally = _FrameTally()
     with atomic_path(out_path) as tmp_m, atomic_path(frames_out) as tmp_f:
@@ -846,6 +989,9 @@ def extract(
         anchor_source=anchor_source,
         anchor_ambiguous=ambiguous,
         worth_looking=tally.worth_looking(),
+        colour_model=colour,
+        recovered=dict(tally.recovered),
+        recovered_markers=dict(tally.recovered_markers),
     )
 
 
@@ -870,21 +1016,30 @@ def analyze_pair(
     lp = Path(left_path) if left_path is not None else None
     rp = Path(right_path) if right_path is not None else None
     frame = (lp or rp).stem if (lp or rp) else ""
+    folder = lp.parent.parent if lp is not None else None
+    in_folder = folder is not None and (folder / "left").is_dir() and (folder / "right").is_dir()
+    pair_ok = lp is not None and rp is not None and lp.is_file() and rp.is_file()
+    # The colour model and the anchors are those extract() would find for the whole folder.
+    folder_pairs: list[Pair] = []
+    if in_folder:
+        try:
+            folder_pairs = list_pairs(folder)
+        except InputError:
+            folder_pairs = []
+    if not folder_pairs and pair_ok:
+        folder_pairs = [(frame, str(lp), str(rp))]
+    colour = _colour_model(folder_pairs, p, _threads(None)) if folder_pairs else None
     if p.base_left is not None and p.base_right is not None:
         anchors = {"left": p.base_left, "right": p.base_right}
     else:
         anchors = {}
-        folder = lp.parent.parent if lp is not None else None
-        if folder is not None and (folder / "left").is_dir() and (folder / "right").is_dir():
-            try:
-                anchors, _, _ = _anchors(list_pairs(folder), calib_d, p, _threads(None))
-            except InputError:
-                anchors = {}
-        if not anchors and lp is not None and rp is not None and lp.is_file() and rp.is_file():
-            anchors, _, _ = _anchors([(frame, str(lp), str(rp))], calib_d, p, 1)
+        if folder_pairs:
+            anchors, _, _ = _anchors(folder_pairs, calib_d, p, _threads(None), colour)
     lb = lp.read_bytes() if lp is not None and lp.is_file() else None
     rb = rp.read_bytes() if rp is not None and rp.is_file() else None
-    res = _gtkit.analyze_pair_bytes(lb, rb, calib_d, p.core_dict(), _anchor_tuple(anchors))
+    res = _gtkit.analyze_pair_bytes(
+        lb, rb, calib_d, p.core_dict(), _anchor_tuple(anchors), colour
+    )
     status = _gtkit.status_names()[int(res["status"][0])]
     markers = None
     if status != "rejected":
@@ -903,6 +1058,7 @@ def analyze_pair(
             )
         }
         markers["status"] = np.where(np.asarray(res["marker_status"]) == 1, "substituted", "ok")
+        markers["source"] = np.asarray(_gtkit.source_names())[np.asarray(res["marker_source"])]
     return PairAnalysis(
         frame=frame,
         status=status,
@@ -915,4 +1071,5 @@ def analyze_pair(
         markers=markers,
         outliers=[int(k) for k in res["outliers"]],
         anchors=anchors,
+        colour_model=colour,
     )

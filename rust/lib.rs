@@ -6,6 +6,7 @@
 //! only module that knows about Python.
 
 pub mod chain;
+pub mod colour;
 pub mod curve;
 pub mod discfit;
 pub mod error;
@@ -13,6 +14,7 @@ pub mod imageio;
 pub mod mc_dropout; // MC-dropout kernel (shape-network engineer)
 pub mod params;
 pub mod pipeline;
+pub mod search;
 pub mod segment;
 pub mod stereo;
 

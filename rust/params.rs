@@ -165,13 +165,31 @@ define_params! {
     continuity_k: f64 = 6.0,
     /// Largest relative deviation of a marker spacing from the frame's median spacing.
     spacing_tol: f64 = 0.35,
-    /// Outliers a frame may have and still be kept by substitution (the paper: one).
-    max_substituted: usize = 1,
+    /// Outliers a frame may have and still be kept by substitution. Outside `strict` mode each
+    /// substituted marker must have measured neighbours (both sides, or three on one side at
+    /// an end) and no two may be adjacent: their arc is then fixed by measured markers.
+    max_substituted: usize = 3,
+    /// The paper's rule: at most one substituted marker per frame (overrides `max_substituted`).
+    strict: bool = false,
+    /// Look for a marker missing in one view in a small window around its predicted position
+    /// (chain neighbours, other view's epipolar line) with relaxed colour thresholds.
+    targeted_search: bool = true,
+    /// Radius of that window, as a fraction of the marker spacing.
+    targeted_radius: f64 = 0.5,
     /// Frames sampled (evenly) to locate the base anchor when none is given.
     anchor_frames: usize = 24,
 }
 
 impl Params {
+    /// Substitutions a frame may have: one in strict mode, else `max_substituted`.
+    pub fn substitution_limit(&self) -> usize {
+        if self.strict {
+            self.max_substituted.min(1)
+        } else {
+            self.max_substituted
+        }
+    }
+
     /// Check ranges; the message names the parameter.
     pub fn validate(&self) -> Result<()> {
         let bad =
@@ -205,6 +223,9 @@ impl Params {
         }
         if self.undistort_iters == 0 {
             return bad("undistort_iters", "must be >= 1");
+        }
+        if self.targeted_radius <= 0.0 || self.targeted_radius > 1.0 {
+            return bad("targeted_radius", "must be in (0, 1]");
         }
         if self.epipolar_tol_px <= 0.0
             || self.reproj_tol_px <= 0.0

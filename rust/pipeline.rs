@@ -11,12 +11,14 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use crate::chain::{find_ends, order_chain};
+use crate::chain::{estimate_spacing, find_ends, order_chain};
+use crate::colour::ColourModel;
 use crate::curve::{continuity_flags, predict};
 use crate::error::{Error, Result};
 use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
 use crate::params::Params;
-use crate::segment::{median, segment};
+use crate::search::{onto_epipolar, predict_slot, relaxed, search_marker};
+use crate::segment::{median, segment_with, Segmentation};
 use crate::stereo::{StereoRig, Vec3};
 
 /// Frame status codes (`markers.frames.parquet` column `status`).
@@ -70,6 +72,24 @@ pub struct Anchors {
     pub right: [f64; 2],
 }
 
+/// How a marker of a kept frame was obtained (`markers.parquet` column `source`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[repr(u8)]
+pub enum MarkerSource {
+    /// Triangulated from two blobs of the main segmentation.
+    Measured = 0,
+    /// As measured, but at least one view's blob is a part of a merged blob split in k.
+    Split = 1,
+    /// At least one view's centroid came from the targeted search.
+    Searched = 2,
+    /// Placed on the constant-curvature arc through its neighbours (not measured).
+    Substituted = 3,
+}
+
+impl MarkerSource {
+    pub const NAMES: [&'static str; 4] = ["measured", "split", "searched", "substituted"];
+}
+
 /// One marker of a kept frame.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct MarkerRow {
@@ -81,6 +101,7 @@ pub struct MarkerRow {
     /// RMS reprojection error over both views, px (NaN when substituted).
     pub reproj_err: f64,
     pub substituted: bool,
+    pub source: MarkerSource,
 }
 
 /// Everything known about one frame pair.
@@ -104,6 +125,10 @@ pub struct FrameResult {
     pub chain_right: Vec<i64>,
     /// 1-based markers judged outliers.
     pub outliers: Vec<usize>,
+    /// Markers found by the targeted search (either view) and kept as measured.
+    pub n_searched: usize,
+    /// Markers measured from a part of a split merged blob (either view).
+    pub n_split: usize,
 }
 
 impl FrameResult {
@@ -122,17 +147,106 @@ impl FrameResult {
             chain_left: Vec::new(),
             chain_right: Vec::new(),
             outliers: Vec::new(),
+            n_searched: 0,
+            n_split: 0,
         }
     }
 }
 
-/// Process one decoded pair.
+/// Fill the empty slots of one view's chain by the targeted search; returns which slots were
+/// filled so. `other`: the other view's chain positions (normalised coordinates) for the
+/// epipolar constraint.
+#[allow(clippy::too_many_arguments)]
+fn fill_by_search(
+    img: &RgbImage,
+    p: &Params,
+    gains: Option<[f64; 3]>,
+    seg: &Segmentation,
+    slots: &mut [i64],
+    blobs: &mut Vec<[f64; 2]>,
+    split: &mut Vec<bool>,
+    other: &[Option<[f64; 2]>],
+    rig: &StereoRig,
+    is_left: bool,
+) -> Vec<bool> {
+    let n = slots.len();
+    let mut found = vec![false; n];
+    if !slots.iter().any(|&s| s < 0) {
+        return found;
+    }
+    let pos: Vec<Option<[f64; 2]>> = slots
+        .iter()
+        .map(|&s| (s >= 0).then(|| blobs[s as usize]))
+        .collect();
+    let chain_pts: Vec<[f64; 2]> = pos.iter().flatten().copied().collect();
+    let Some(spacing) = estimate_spacing(&chain_pts) else {
+        return found;
+    };
+    let q = relaxed(p);
+    let e = rig.essential();
+    let cam = if is_left { &rig.left } else { &rig.right };
+    let mut filled = pos.clone();
+    for k in 0..n {
+        if slots[k] >= 0 {
+            continue;
+        }
+        let Some(mut pred) = predict_slot(&pos, k) else {
+            continue;
+        };
+        if let Some(o) = other[k] {
+            pred = onto_epipolar(cam, pred, o, &e, is_left, p.undistort_iters);
+        }
+        let others: Vec<[f64; 2]> = filled
+            .iter()
+            .enumerate()
+            .filter(|(j, _)| *j != k)
+            .filter_map(|(_, q)| *q)
+            .collect();
+        if let Some(f) = search_marker(
+            img,
+            &q,
+            gains,
+            pred,
+            p.targeted_radius * spacing,
+            &others,
+            seg.median_area,
+        ) {
+            slots[k] = blobs.len() as i64;
+            blobs.push([f.u, f.v]);
+            split.push(false);
+            filled[k] = Some([f.u, f.v]);
+            found[k] = true;
+        }
+    }
+    found
+}
+
+/// Substituted markers are trustworthy when the arc through them is fixed by measured
+/// markers: none adjacent to another, each with measured neighbours on both sides or (at an
+/// end) three in a row on its one side.
+fn substitutions_trustworthy(flags: &[bool]) -> bool {
+    let n = flags.len();
+    for k in (0..n).filter(|&k| flags[k]) {
+        let ok = |j: usize| j < n && !flags[j];
+        let inner = k > 0 && k + 1 < n && ok(k - 1) && ok(k + 1);
+        let head = k == 0 && ok(1) && ok(2) && ok(3);
+        let tail = k + 1 == n && k >= 3 && ok(k - 1) && ok(k - 2) && ok(k - 3);
+        if !(inner || head || tail) {
+            return false;
+        }
+    }
+    true
+}
+
+/// Process one decoded pair. `colour`: the recording's learned colour model (None: the fixed
+/// thresholds of `p`).
 pub fn process_images(
     left: &RgbImage,
     right: &RgbImage,
     rig: &StereoRig,
     anchors: &Anchors,
     p: &Params,
+    colour: Option<&ColourModel>,
 ) -> FrameResult {
     for (img, name) in [(left, "left"), (right, "right")] {
         if img.width != rig.width || img.height != rig.height {
@@ -145,13 +259,29 @@ pub fn process_images(
             );
         }
     }
-    let sl = segment(left, p);
-    let sr = segment(right, p);
+    let (pl, gl) = match colour {
+        Some(c) => {
+            let (q, g) = c.for_camera(0, p);
+            (q, Some(g))
+        }
+        None => (p.clone(), None),
+    };
+    let (pr, gr) = match colour {
+        Some(c) => {
+            let (q, g) = c.for_camera(1, p);
+            (q, Some(g))
+        }
+        None => (p.clone(), None),
+    };
+    let sl = segment_with(left, &pl, gl);
+    let sr = segment_with(right, &pr, gr);
     let mut out = FrameResult::rejected(Reason::None, String::new());
     out.n_left = sl.blobs.len();
     out.n_right = sr.blobs.len();
     out.blobs_left = sl.blobs.iter().map(|b| [b.u, b.v]).collect();
     out.blobs_right = sr.blobs.iter().map(|b| [b.u, b.v]).collect();
+    let mut split_l: Vec<bool> = sl.blobs.iter().map(|b| b.split).collect();
+    let mut split_r: Vec<bool> = sr.blobs.iter().map(|b| b.split).collect();
     if sl.too_many || sr.too_many {
         out.reason = Reason::TooManyBlobs;
         out.detail = format!("more than {} candidate blobs", p.max_blobs);
@@ -168,9 +298,53 @@ pub fn process_images(
         out.reason = Reason::ChainNotFound;
         return out;
     };
-    out.chain_left = cl.slots.clone();
-    out.chain_right = cr.slots.clone();
     let n = p.n_markers;
+    let mut slots_l = cl.slots.clone();
+    let mut slots_r = cr.slots.clone();
+    let mut searched_l = vec![false; n];
+    let mut searched_r = vec![false; n];
+    if p.targeted_search {
+        let norm_of = |slots: &[i64], blobs: &[[f64; 2]], left_cam: bool| -> Vec<Option<[f64; 2]>> {
+            let cam = if left_cam { &rig.left } else { &rig.right };
+            slots
+                .iter()
+                .map(|&s| {
+                    (s >= 0).then(|| {
+                        let b = blobs[s as usize];
+                        cam.undistort(b[0], b[1], p.undistort_iters)
+                    })
+                })
+                .collect()
+        };
+        let nr = norm_of(&slots_r, &out.blobs_right, false);
+        searched_l = fill_by_search(
+            left,
+            &pl,
+            gl,
+            &sl,
+            &mut slots_l,
+            &mut out.blobs_left,
+            &mut split_l,
+            &nr,
+            rig,
+            true,
+        );
+        let nl = norm_of(&slots_l, &out.blobs_left, true);
+        searched_r = fill_by_search(
+            right,
+            &pr,
+            gr,
+            &sr,
+            &mut slots_r,
+            &mut out.blobs_right,
+            &mut split_r,
+            &nl,
+            rig,
+            false,
+        );
+    }
+    out.chain_left = slots_l.clone();
+    out.chain_right = slots_r.clone();
     let e = rig.essential();
     let obs = |chain: &[i64], blobs: &[[f64; 2]], k: usize| {
         (chain[k] >= 0).then(|| blobs[chain[k] as usize])
@@ -182,8 +356,8 @@ pub fn process_images(
     let mut uvr = vec![[f64::NAN; 2]; n];
     for k in 0..n {
         let (ol, or) = (
-            obs(&cl.slots, &out.blobs_left, k),
-            obs(&cr.slots, &out.blobs_right, k),
+            obs(&slots_l, &out.blobs_left, k),
+            obs(&slots_r, &out.blobs_right, k),
         );
         if let Some(u) = ol {
             uvl[k] = u;
@@ -210,21 +384,30 @@ pub fn process_images(
             _ => flags[k] = true,
         }
     }
-    if flags.iter().filter(|f| **f).count() <= p.max_substituted {
+    let limit = p.substitution_limit();
+    if flags.iter().filter(|f| **f).count() <= limit {
         continuity_flags(
             &pts,
             &mut flags,
             p.continuity_floor_mm,
             p.continuity_k,
             p.spacing_tol,
-            p.max_substituted,
+            limit,
         );
     }
     out.outliers = (0..n).filter(|&k| flags[k]).map(|k| k + 1).collect();
     out.n_outliers = out.outliers.len();
-    if out.n_outliers > p.max_substituted {
+    if out.n_outliers > limit {
         out.reason = Reason::TooManyOutliers;
         out.detail = format!("{} outlier markers", out.n_outliers);
+        return out;
+    }
+    if out.n_outliers > 1 && !substitutions_trustworthy(&flags) {
+        out.reason = Reason::TooManyOutliers;
+        out.detail = format!(
+            "{} outlier markers, some adjacent or without measured neighbours",
+            out.n_outliers
+        );
         return out;
     }
     let mut markers = Vec::with_capacity(n);
@@ -241,14 +424,26 @@ pub fn process_images(
                 uv_right: uvr[k],
                 reproj_err: f64::NAN,
                 substituted: true,
+                source: MarkerSource::Substituted,
             });
         } else {
+            let is_split = split_l[slots_l[k] as usize] || split_r[slots_r[k] as usize];
+            let source = if searched_l[k] || searched_r[k] {
+                out.n_searched += 1;
+                MarkerSource::Searched
+            } else if is_split {
+                out.n_split += 1;
+                MarkerSource::Split
+            } else {
+                MarkerSource::Measured
+            };
             markers.push(MarkerRow {
                 xyz: pts[k].unwrap(),
                 uv_left: uvl[k],
                 uv_right: uvr[k],
                 reproj_err: reproj[k],
                 substituted: false,
+                source,
             });
         }
     }
@@ -282,6 +477,7 @@ fn process_loaded<'a, 'b>(
     rig: &StereoRig,
     anchors: &Anchors,
     p: &Params,
+    colour: Option<&ColourModel>,
 ) -> FrameResult {
     let Some(load_left) = left else {
         return FrameResult::rejected(Reason::MissingLeftImage, String::new());
@@ -297,7 +493,7 @@ fn process_loaded<'a, 'b>(
         Ok(i) => i,
         Err(f) => return failure(Reason::None, f),
     };
-    process_images(&l, &r, rig, anchors, p)
+    process_images(&l, &r, rig, anchors, p, colour)
 }
 
 /// Process one pair given as encoded bytes (`None` = that image is missing).
@@ -307,6 +503,7 @@ pub fn process_bytes(
     rig: &StereoRig,
     anchors: &Anchors,
     p: &Params,
+    colour: Option<&ColourModel>,
 ) -> FrameResult {
     process_loaded(
         left.map(|b| move || decode(b).map_err(|f| prefix(f, "left"))),
@@ -314,6 +511,7 @@ pub fn process_bytes(
         rig,
         anchors,
         p,
+        colour,
     )
 }
 
@@ -348,6 +546,7 @@ pub fn process_paths(
     rig: &StereoRig,
     anchors: &Anchors,
     p: &Params,
+    colour: Option<&ColourModel>,
 ) -> FrameResult {
     let [lb, rb] = buffers;
     process_loaded(
@@ -356,6 +555,7 @@ pub fn process_paths(
         rig,
         anchors,
         p,
+        colour,
     )
 }
 
@@ -383,6 +583,7 @@ pub fn run_paths(
     rig: &StereoRig,
     anchors: &Anchors,
     p: &Params,
+    colour: Option<&ColourModel>,
     threads: usize,
 ) -> Result<Vec<FrameResult>> {
     p.validate()?;
@@ -390,7 +591,7 @@ pub fn run_paths(
         pairs
             .par_iter()
             .map_init(<[FrameBuffer; 2]>::default, |buffers, (l, r)| {
-                process_paths(l.as_deref(), r.as_deref(), buffers, rig, anchors, p)
+                process_paths(l.as_deref(), r.as_deref(), buffers, rig, anchors, p, colour)
             })
             .collect()
     }))
@@ -402,13 +603,14 @@ pub fn run_images(
     rig: &StereoRig,
     anchors: &Anchors,
     p: &Params,
+    colour: Option<&ColourModel>,
     threads: usize,
 ) -> Result<Vec<FrameResult>> {
     p.validate()?;
     Ok(pool(threads)?.install(|| {
         pairs
             .par_iter()
-            .map(|(l, r)| process_images(l, r, rig, anchors, p))
+            .map(|(l, r)| process_images(l, r, rig, anchors, p, colour))
             .collect()
     }))
 }
@@ -469,6 +671,7 @@ pub fn estimate_anchors(
     pairs: &[(PathBuf, PathBuf)],
     rig: &StereoRig,
     p: &Params,
+    colour: Option<&ColourModel>,
     threads: usize,
 ) -> Result<Option<AnchorEstimate>> {
     p.validate()?;
@@ -478,7 +681,7 @@ pub fn estimate_anchors(
             .map_init(<[FrameBuffer; 2]>::default, |[lb, rb], (l, r)| {
                 let li = lb.read(l).ok()?;
                 let ri = rb.read(r).ok()?;
-                frame_ends(&li, &ri, p)
+                frame_ends(&li, &ri, p, colour)
             })
             .collect()
     });
@@ -491,10 +694,11 @@ pub fn estimate_anchors_images(
     pairs: &[(&RgbImage, &RgbImage)],
     rig: &StereoRig,
     p: &Params,
+    colour: Option<&ColourModel>,
 ) -> Option<AnchorEstimate> {
     let frames: Vec<FrameEnds> = pairs
         .iter()
-        .filter_map(|(l, r)| frame_ends(l, r, p))
+        .filter_map(|(l, r)| frame_ends(l, r, p, colour))
         .collect();
     anchors_from_ends(&frames, rig, p)
 }
@@ -506,9 +710,63 @@ struct FrameEnds {
     ends_r: ([f64; 2], [f64; 2], Vec<i64>),
 }
 
-fn frame_ends(l: &RgbImage, r: &RgbImage, p: &Params) -> Option<FrameEnds> {
-    let bl: Vec<[f64; 2]> = segment(l, p).blobs.iter().map(|b| [b.u, b.v]).collect();
-    let br: Vec<[f64; 2]> = segment(r, p).blobs.iter().map(|b| [b.u, b.v]).collect();
+fn segment_camera(
+    img: &RgbImage,
+    cam: usize,
+    p: &Params,
+    colour: Option<&ColourModel>,
+) -> Segmentation {
+    match colour {
+        Some(c) => {
+            let (q, g) = c.for_camera(cam, p);
+            segment_with(img, &q, Some(g))
+        }
+        None => segment_with(img, p, None),
+    }
+}
+
+/// Fit the recording's colour model ([`crate::colour`]) from a sample of pairs (paths),
+/// decoded in parallel. `hue`: the markers' hue when named, None for `auto`.
+pub fn fit_colour_paths(
+    pairs: &[(PathBuf, PathBuf)],
+    p: &Params,
+    hue: Option<f64>,
+    threads: usize,
+) -> Result<Option<ColourModel>> {
+    p.validate()?;
+    let pool = pool(threads)?;
+    let decoded: Vec<Option<(RgbImage<'static>, RgbImage<'static>)>> = pool.install(|| {
+        pairs
+            .par_iter()
+            .map(|(l, r)| {
+                let li = crate::imageio::read_image(l).ok()?;
+                let ri = crate::imageio::read_image(r).ok()?;
+                Some((li, ri))
+            })
+            .collect()
+    });
+    let frames: Vec<(RgbImage, RgbImage)> = decoded.into_iter().flatten().collect();
+    let left: Vec<&RgbImage> = frames.iter().map(|f| &f.0).collect();
+    let right: Vec<&RgbImage> = frames.iter().map(|f| &f.1).collect();
+    Ok(pool.install(|| crate::colour::fit_model(&left, &right, p, hue)))
+}
+
+fn frame_ends(
+    l: &RgbImage,
+    r: &RgbImage,
+    p: &Params,
+    colour: Option<&ColourModel>,
+) -> Option<FrameEnds> {
+    let bl: Vec<[f64; 2]> = segment_camera(l, 0, p, colour)
+        .blobs
+        .iter()
+        .map(|b| [b.u, b.v])
+        .collect();
+    let br: Vec<[f64; 2]> = segment_camera(r, 1, p, colour)
+        .blobs
+        .iter()
+        .map(|b| [b.u, b.v])
+        .collect();
     let (a, b, cl) = find_ends(&bl, p)?;
     let (c, d, cr) = find_ends(&br, p)?;
     Some(FrameEnds {
@@ -681,7 +939,7 @@ mod tests {
         let p = Params::default();
         let truth = markers_3d(30, 0.03);
         let (l, r) = render(&rig, &truth, &[]);
-        let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &p);
+        let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &p, None);
         assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
         assert_eq!(res.markers.len(), 30);
         for (m, t) in res.markers.iter().zip(truth.iter()) {
@@ -698,7 +956,7 @@ mod tests {
         let truth = markers_3d(30, 0.035);
         for hidden in [0usize, 12, 29] {
             let (l, r) = render(&rig, &truth, &[hidden]);
-            let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &p);
+            let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &p, None);
             assert_eq!(
                 res.status,
                 FrameStatus::Substituted,
@@ -724,7 +982,7 @@ mod tests {
         let rig = test_rig();
         let truth = markers_3d(30, 0.02);
         let (l, r) = render(&rig, &truth, &[5, 20]);
-        let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &Params::default());
+        let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &Params::default(), None);
         assert_eq!(
             (res.status, res.reason),
             (FrameStatus::Rejected, Reason::TooManyOutliers)
@@ -742,24 +1000,24 @@ mod tests {
         };
         let blank = RgbImage::filled(rig.width, rig.height, GREY);
         assert_eq!(
-            process_images(&blank, &blank, &rig, &a, &p).reason,
+            process_images(&blank, &blank, &rig, &a, &p, None).reason,
             Reason::NoMarkers
         );
         let small = RgbImage::filled(64, 48, GREY);
         assert_eq!(
-            process_images(&small, &blank, &rig, &a, &p).reason,
+            process_images(&small, &blank, &rig, &a, &p, None).reason,
             Reason::WrongImageSize
         );
         assert_eq!(
-            process_bytes(None, Some(b"x"), &rig, &a, &p).reason,
+            process_bytes(None, Some(b"x"), &rig, &a, &p, None).reason,
             Reason::MissingLeftImage
         );
         assert_eq!(
-            process_bytes(Some(b"x"), None, &rig, &a, &p).reason,
+            process_bytes(Some(b"x"), None, &rig, &a, &p, None).reason,
             Reason::MissingRightImage
         );
         assert_eq!(
-            process_bytes(Some(b"x"), Some(b"y"), &rig, &a, &p).reason,
+            process_bytes(Some(b"x"), Some(b"y"), &rig, &a, &p, None).reason,
             Reason::DecodeError
         );
         let missing = process_paths(
@@ -769,6 +1027,7 @@ mod tests {
             &rig,
             &a,
             &p,
+            None,
         );
         assert_eq!(missing.reason, Reason::ReadError);
     }
@@ -782,7 +1041,7 @@ mod tests {
             .map(|&k| render(&rig, &markers_3d(30, k), &[]))
             .collect();
         let refs: Vec<(&RgbImage, &RgbImage)> = frames.iter().map(|(l, r)| (l, r)).collect();
-        let est = estimate_anchors_images(&refs, &rig, &p).unwrap();
+        let est = estimate_anchors_images(&refs, &rig, &p, None).unwrap();
         let truth = anchors_of(&rig, &markers_3d(30, 0.0));
         assert!(
             d2(est.anchors.left, truth.left) < 0.5 && d2(est.anchors.right, truth.right) < 0.5,
@@ -802,10 +1061,10 @@ mod tests {
             .collect();
         let refs: Vec<(&RgbImage, &RgbImage)> = frames.iter().map(|(l, r)| (l, r)).collect();
         let a = anchors_of(&rig, &markers_3d(30, 0.0));
-        let par = run_images(&refs, &rig, &a, &p, 2).unwrap();
+        let par = run_images(&refs, &rig, &a, &p, None, 2).unwrap();
         let ser: Vec<FrameResult> = refs
             .iter()
-            .map(|(l, r)| process_images(l, r, &rig, &a, &p))
+            .map(|(l, r)| process_images(l, r, &rig, &a, &p, None))
             .collect();
         // Debug text compares NaN fields too.
         assert_eq!(format!("{par:?}"), format!("{ser:?}"));

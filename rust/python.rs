@@ -16,10 +16,11 @@ use pyo3::exceptions::{PyFileNotFoundError, PyOSError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyBytes, PyDict, PyList};
 
+use crate::colour::{CameraColour, ColourModel, ColourStats};
 use crate::error::Error;
 use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
 use crate::params::Params;
-use crate::pipeline::{self, Anchors, FrameResult, FrameStatus, Reason};
+use crate::pipeline::{self, Anchors, FrameResult, FrameStatus, MarkerSource, Reason};
 use crate::stereo::{triangulate_dlt, Camera, Mat3, StereoRig};
 
 impl From<Error> for PyErr {
@@ -110,6 +111,92 @@ fn params_from(params: Option<&Bound<'_, PyDict>>) -> PyResult<Params> {
     )?)
 }
 
+const CAMERA_FIELDS: [&str; 7] = [
+    "hue_centre",
+    "hue_tol",
+    "sat_min",
+    "val_min",
+    "chroma_min",
+    "seed_chroma",
+    "edge_chroma",
+];
+
+fn camera_to_dict<'py>(py: Python<'py>, c: &CameraColour) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("gains", c.gains.to_vec())?;
+    let vals = [
+        c.hue_centre,
+        c.hue_tol,
+        c.sat_min,
+        c.val_min,
+        c.chroma_min,
+        c.seed_chroma,
+        c.edge_chroma,
+    ];
+    for (k, v) in CAMERA_FIELDS.iter().zip(vals) {
+        d.set_item(*k, v)?;
+    }
+    let st = PyDict::new(py);
+    let s = &c.stats;
+    st.set_item("frames_used", s.frames_used)?;
+    st.set_item("markers_used", s.markers_used)?;
+    st.set_item("peak_chroma_p02", s.peak_chroma_p02)?;
+    st.set_item("peak_chroma_median", s.peak_chroma_median)?;
+    st.set_item("saturation_p02", s.saturation_p02)?;
+    st.set_item("value_p02", s.value_p02)?;
+    st.set_item("background_chroma_p999", s.background_chroma_p999)?;
+    st.set_item("noise_dn", s.noise_dn)?;
+    st.set_item("hue_spread_p995", s.hue_spread_p995)?;
+    st.set_item("saddle_chroma_p90", s.saddle_chroma_p90)?;
+    d.set_item("stats", st)?;
+    Ok(d)
+}
+
+fn camera_from(d: &Bound<'_, PyAny>, side: &str) -> PyResult<CameraColour> {
+    let get = |k: &str| -> PyResult<f64> {
+        d.get_item(k)
+            .and_then(|v| v.extract::<f64>())
+            .map_err(|_| PyValueError::new_err(format!("colour model {side}: missing or bad {k:?}")))
+    };
+    let gains: Vec<f64> = d
+        .get_item("gains")
+        .and_then(|v| v.extract())
+        .map_err(|_| PyValueError::new_err(format!("colour model {side}: missing or bad \"gains\"")))?;
+    if gains.len() != 3 || gains.iter().any(|g| !(g.is_finite() && *g > 0.0)) {
+        return Err(PyValueError::new_err(format!(
+            "colour model {side}: gains must be 3 positive numbers"
+        )));
+    }
+    let c = CameraColour {
+        gains: [gains[0], gains[1], gains[2]],
+        hue_centre: get("hue_centre")?,
+        hue_tol: get("hue_tol")?,
+        sat_min: get("sat_min")?,
+        val_min: get("val_min")?,
+        chroma_min: get("chroma_min")?,
+        seed_chroma: get("seed_chroma")?,
+        edge_chroma: get("edge_chroma")?,
+        stats: ColourStats::default(),
+    };
+    c.apply(&Params::default()).validate()?;
+    Ok(c)
+}
+
+/// `{"left": {...}, "right": {...}}` (see `fit_colour`) or None.
+fn colour_from(d: Option<&Bound<'_, PyDict>>) -> PyResult<Option<ColourModel>> {
+    let Some(d) = d else { return Ok(None) };
+    let side = |k: &str| -> PyResult<CameraColour> {
+        let v = d
+            .get_item(k)?
+            .ok_or_else(|| PyValueError::new_err(format!("colour model: no {k:?} camera")))?;
+        camera_from(&v, k)
+    };
+    Ok(Some(ColourModel {
+        left: side("left")?,
+        right: side("right")?,
+    }))
+}
+
 fn anchors_from(a: (f64, f64, f64, f64)) -> Anchors {
     Anchors {
         left: [a.0, a.1],
@@ -153,6 +240,14 @@ fn columns<'py>(py: Python<'py>, results: &[FrameResult]) -> PyResult<Bound<'py,
         PyArray1::from_vec(py, results.iter().map(|r| r.max_reproj_err).collect()),
     )?;
     d.set_item(
+        "n_searched",
+        PyArray1::from_vec(py, results.iter().map(|r| r.n_searched as i32).collect()),
+    )?;
+    d.set_item(
+        "n_split",
+        PyArray1::from_vec(py, results.iter().map(|r| r.n_split as i32).collect()),
+    )?;
+    d.set_item(
         "detail",
         PyList::new(py, results.iter().map(|r| r.detail.as_str()))?,
     )?;
@@ -187,6 +282,10 @@ fn columns<'py>(py: Python<'py>, results: &[FrameResult]) -> PyResult<Bound<'py,
             rows.iter().map(|(_, _, m)| m.substituted as u8).collect(),
         ),
     )?;
+    d.set_item(
+        "marker_source",
+        PyArray1::from_vec(py, rows.iter().map(|(_, _, m)| m.source as u8).collect()),
+    )?;
     Ok(d)
 }
 
@@ -213,6 +312,36 @@ fn status_names() -> Vec<&'static str> {
     FrameStatus::NAMES.to_vec()
 }
 
+/// Per-marker source names indexed by code (`markers.parquet` column `source`).
+#[pyfunction]
+fn source_names() -> Vec<&'static str> {
+    MarkerSource::NAMES.to_vec()
+}
+
+/// Fit the recording's colour model from a sample of pairs (paths): `{"left": cam, "right":
+/// cam}` with per camera `gains` [r, g, b], the colour thresholds (`hue_centre`, `hue_tol`,
+/// `sat_min`, `val_min`, `chroma_min`, `seed_chroma`, `edge_chroma`) and `stats`; None when no
+/// marker chain was found (the fixed thresholds then apply). `hue`: OpenCV units, None = auto.
+#[pyfunction]
+#[pyo3(signature = (left, right, params=None, hue=None, num_threads=0))]
+fn fit_colour<'py>(
+    py: Python<'py>,
+    left: Vec<PathBuf>,
+    right: Vec<PathBuf>,
+    params: Option<&Bound<'py, PyDict>>,
+    hue: Option<f64>,
+    num_threads: usize,
+) -> PyResult<Option<Bound<'py, PyDict>>> {
+    let p = params_from(params)?;
+    let pairs: Vec<(PathBuf, PathBuf)> = left.into_iter().zip(right).collect();
+    let m = py.detach(|| pipeline::fit_colour_paths(&pairs, &p, hue, num_threads))?;
+    let Some(m) = m else { return Ok(None) };
+    let d = PyDict::new(py);
+    d.set_item("left", camera_to_dict(py, &m.left)?)?;
+    d.set_item("right", camera_to_dict(py, &m.right)?)?;
+    Ok(Some(d))
+}
+
 /// Rejection reason names indexed by code ("" = not rejected).
 #[pyfunction]
 fn reason_names() -> Vec<&'static str> {
@@ -228,7 +357,8 @@ fn check_params(params: Option<&Bound<'_, PyDict>>) -> PyResult<()> {
 
 /// Run the pipeline over a chunk of pairs given as paths (None = missing image).
 #[pyfunction]
-#[pyo3(signature = (left, right, calib, params, anchors, num_threads=0))]
+#[pyo3(signature = (left, right, calib, params, anchors, num_threads=0, colour=None))]
+#[allow(clippy::too_many_arguments)]
 fn extract_chunk<'py>(
     py: Python<'py>,
     left: Vec<Option<PathBuf>>,
@@ -237,6 +367,7 @@ fn extract_chunk<'py>(
     params: Option<&Bound<'py, PyDict>>,
     anchors: (f64, f64, f64, f64),
     num_threads: usize,
+    colour: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     if left.len() != right.len() {
         return Err(PyValueError::new_err(format!(
@@ -248,8 +379,10 @@ fn extract_chunk<'py>(
     let rig = rig_from(calib)?;
     let p = params_from(params)?;
     let a = anchors_from(anchors);
+    let cm = colour_from(colour)?;
     let pairs: Vec<pipeline::PathPair> = left.into_iter().zip(right).collect();
-    let results = py.detach(|| pipeline::run_paths(&pairs, &rig, &a, &p, num_threads))?;
+    let results =
+        py.detach(|| pipeline::run_paths(&pairs, &rig, &a, &p, cm.as_ref(), num_threads))?;
     columns(py, &results)
 }
 
@@ -270,7 +403,8 @@ fn rgb_from<'a>(a: &'a PyReadonlyArray3<'_, u8>) -> PyResult<RgbImage<'a>> {
 
 /// Run the pipeline over decoded pairs ((H, W, 3) uint8 RGB arrays).
 #[pyfunction]
-#[pyo3(signature = (left, right, calib, params, anchors, num_threads=0))]
+#[pyo3(signature = (left, right, calib, params, anchors, num_threads=0, colour=None))]
+#[allow(clippy::too_many_arguments)]
 fn extract_images<'py>(
     py: Python<'py>,
     left: Vec<PyReadonlyArray3<'py, u8>>,
@@ -279,6 +413,7 @@ fn extract_images<'py>(
     params: Option<&Bound<'py, PyDict>>,
     anchors: (f64, f64, f64, f64),
     num_threads: usize,
+    colour: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     if left.len() != right.len() {
         return Err(PyValueError::new_err(
@@ -288,18 +423,19 @@ fn extract_images<'py>(
     let rig = rig_from(calib)?;
     let p = params_from(params)?;
     let a = anchors_from(anchors);
+    let cm = colour_from(colour)?;
     let li: Vec<RgbImage> = left.iter().map(rgb_from).collect::<PyResult<_>>()?;
     let ri: Vec<RgbImage> = right.iter().map(rgb_from).collect::<PyResult<_>>()?;
     let results = py.detach(|| {
         let pairs: Vec<(&RgbImage, &RgbImage)> = li.iter().zip(ri.iter()).collect();
-        pipeline::run_images(&pairs, &rig, &a, &p, num_threads)
+        pipeline::run_images(&pairs, &rig, &a, &p, cm.as_ref(), num_threads)
     })?;
     columns(py, &results)
 }
 
 /// Locate marker 1 in both views from a sample of pairs; None when no frame gives a chain.
 #[pyfunction]
-#[pyo3(signature = (left, right, calib, params=None, num_threads=0))]
+#[pyo3(signature = (left, right, calib, params=None, num_threads=0, colour=None))]
 fn estimate_anchors<'py>(
     py: Python<'py>,
     left: Vec<PathBuf>,
@@ -307,11 +443,15 @@ fn estimate_anchors<'py>(
     calib: &Bound<'py, PyDict>,
     params: Option<&Bound<'py, PyDict>>,
     num_threads: usize,
+    colour: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Option<Bound<'py, PyDict>>> {
     let rig = rig_from(calib)?;
     let p = params_from(params)?;
+    let cm = colour_from(colour)?;
     let pairs: Vec<(PathBuf, PathBuf)> = left.into_iter().zip(right).collect();
-    let est = py.detach(|| pipeline::estimate_anchors(&pairs, &rig, &p, num_threads))?;
+    let est = py.detach(|| {
+        pipeline::estimate_anchors(&pairs, &rig, &p, cm.as_ref(), num_threads)
+    })?;
     let Some(est) = est else { return Ok(None) };
     let d = PyDict::new(py);
     d.set_item("left", (est.anchors.left[0], est.anchors.left[1]))?;
@@ -324,7 +464,7 @@ fn estimate_anchors<'py>(
 
 /// Everything about one pair given as encoded bytes (None = missing image), for inspection.
 #[pyfunction]
-#[pyo3(signature = (left, right, calib, params, anchors))]
+#[pyo3(signature = (left, right, calib, params, anchors, colour=None))]
 fn analyze_pair_bytes<'py>(
     py: Python<'py>,
     left: Option<&Bound<'py, PyBytes>>,
@@ -332,13 +472,17 @@ fn analyze_pair_bytes<'py>(
     calib: &Bound<'py, PyDict>,
     params: Option<&Bound<'py, PyDict>>,
     anchors: (f64, f64, f64, f64),
+    colour: Option<&Bound<'py, PyDict>>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let rig = rig_from(calib)?;
     let p = params_from(params)?;
+    let cm = colour_from(colour)?;
     let a = anchors_from(anchors);
     let lb: Option<Vec<u8>> = left.map(|b| b.as_bytes().to_vec());
     let rb: Option<Vec<u8>> = right.map(|b| b.as_bytes().to_vec());
-    let res = py.detach(|| pipeline::process_bytes(lb.as_deref(), rb.as_deref(), &rig, &a, &p));
+    let res = py.detach(|| {
+        pipeline::process_bytes(lb.as_deref(), rb.as_deref(), &rig, &a, &p, cm.as_ref())
+    });
     let d = columns(py, std::slice::from_ref(&res))?;
     d.set_item("blobs_left", points2(py, &res.blobs_left)?)?;
     d.set_item("blobs_right", points2(py, &res.blobs_right)?)?;
@@ -354,15 +498,24 @@ fn analyze_pair_bytes<'py>(
 /// Segment one (H, W, 3) uint8 RGB image: blob columns u, v (px), area (px), weight, major,
 /// minor (px), split (bool), sorted by (v, u); plus too_many (bool) and n_components.
 #[pyfunction]
-#[pyo3(signature = (image, params=None))]
+#[pyo3(signature = (image, params=None, colour=None, camera=0))]
 fn segment_image<'py>(
     py: Python<'py>,
     image: PyReadonlyArray3<'py, u8>,
     params: Option<&Bound<'py, PyDict>>,
+    colour: Option<&Bound<'py, PyDict>>,
+    camera: usize,
 ) -> PyResult<Bound<'py, PyDict>> {
     let p = params_from(params)?;
+    let cm = colour_from(colour)?;
     let img = rgb_from(&image)?;
-    let seg = py.detach(|| crate::segment::segment(&img, &p));
+    let seg = py.detach(|| match &cm {
+        Some(c) => {
+            let (q, g) = c.for_camera(camera.min(1), &p);
+            crate::segment::segment_with(&img, &q, Some(g))
+        }
+        None => crate::segment::segment(&img, &p),
+    });
     let d = PyDict::new(py);
     let b = &seg.blobs;
     d.set_item("u", PyArray1::from_vec(py, b.iter().map(|x| x.u).collect()))?;
@@ -613,6 +766,8 @@ fn _gtkit(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(default_params, m)?)?;
     m.add_function(wrap_pyfunction!(status_names, m)?)?;
     m.add_function(wrap_pyfunction!(reason_names, m)?)?;
+    m.add_function(wrap_pyfunction!(source_names, m)?)?;
+    m.add_function(wrap_pyfunction!(fit_colour, m)?)?;
     m.add_function(wrap_pyfunction!(check_params, m)?)?;
     m.add_function(wrap_pyfunction!(extract_chunk, m)?)?;
     m.add_function(wrap_pyfunction!(extract_images, m)?)?;

@@ -35,21 +35,35 @@ pub struct Segmentation {
     pub n_components: usize,
     /// More candidates than `max_blobs`: the frame is unusable (blobs is empty).
     pub too_many: bool,
+    /// Median area of the compact blobs (the marker size in this image), px (0 if none).
+    pub median_area: f64,
 }
 
 /// Precomputed membership test (kept in integers where possible: this runs per pixel).
 #[derive(Clone, Copy)]
-struct Classifier {
+pub(crate) struct Classifier {
     chroma_min: i32,
     edge: i32,
     val_min: i32,
     sat_min: f32,
     hue_centre: f32,
     hue_tol: f32,
+    /// Per-channel white-balance gains in 8.8 fixed point (None: the raw bytes are used).
+    gain: Option<[u32; 3]>,
 }
 
+/// Gains this close to one are not applied (the bytes would barely change).
+const GAIN_EPS: f64 = 0.004;
+
 impl Classifier {
-    fn new(p: &Params) -> Self {
+    pub(crate) fn new(p: &Params) -> Self {
+        Self::with_gains(p, None)
+    }
+
+    pub(crate) fn with_gains(p: &Params, gains: Option<[f64; 3]>) -> Self {
+        let gain = gains
+            .filter(|g| g.iter().any(|x| (x - 1.0).abs() > GAIN_EPS))
+            .map(|g| g.map(|x| (x.clamp(0.0, 16.0) * 256.0).round() as u32));
         Self {
             chroma_min: p.chroma_min.ceil() as i32,
             edge: p.edge_chroma.max(0.0).round() as i32,
@@ -57,12 +71,59 @@ impl Classifier {
             sat_min: p.sat_min as f32,
             hue_centre: p.hue_centre as f32,
             hue_tol: p.hue_tol as f32,
+            gain,
         }
+    }
+
+    /// The pixel at byte offset `i`, white-balanced.
+    #[inline(always)]
+    pub(crate) fn px(&self, data: &[u8], i: usize) -> (u8, u8, u8) {
+        let (r, g, b) = (data[i], data[i + 1], data[i + 2]);
+        match self.gain {
+            None => (r, g, b),
+            Some(k) => (gained(r, k[0]), gained(g, k[1]), gained(b, k[2])),
+        }
+    }
+
+    /// White-balance one row of packed RGB bytes into `out`.
+    fn balance_row(&self, row: &[u8], out: &mut [u8]) {
+        let Some(k) = self.gain else {
+            out.copy_from_slice(row);
+            return;
+        };
+        for (o, px) in out.chunks_exact_mut(3).zip(row.chunks_exact(3)) {
+            o[0] = gained(px[0], k[0]);
+            o[1] = gained(px[1], k[1]);
+            o[2] = gained(px[2], k[2]);
+        }
+    }
+
+    /// Hue of a pixel, OpenCV units (0..180), and its chroma.
+    #[inline]
+    pub(crate) fn hue_chroma(r: u8, g: u8, b: u8) -> (f32, i32) {
+        let (ri, gi, bi) = (r as i32, g as i32, b as i32);
+        let mx = ri.max(gi).max(bi);
+        let c = mx - ri.min(gi).min(bi);
+        if c == 0 {
+            return (0.0, 0);
+        }
+        let cf = c as f32;
+        let mut h = if mx == ri {
+            60.0 * (gi - bi) as f32 / cf
+        } else if mx == gi {
+            120.0 + 60.0 * (bi - ri) as f32 / cf
+        } else {
+            240.0 + 60.0 * (ri - gi) as f32 / cf
+        };
+        if h < 0.0 {
+            h += 360.0;
+        }
+        (h * 0.5, c)
     }
 
     /// Centroid weight of any pixel near a blob: hue-gated chroma above the edge floor.
     #[inline]
-    fn edge_weight(&self, r: u8, g: u8, b: u8) -> f64 {
+    pub(crate) fn edge_weight(&self, r: u8, g: u8, b: u8) -> f64 {
         let (ri, gi, bi) = (r as i32, g as i32, b as i32);
         let mx = ri.max(gi).max(bi);
         let c = mx - ri.min(gi).min(bi);
@@ -109,7 +170,7 @@ impl Classifier {
     /// Chroma of a member pixel, 0 for a non-member. Chroma is linear in the marker's coverage of
     /// a pixel blended with a grey background, which makes it the right centroid weight.
     #[inline(always)]
-    fn weight(&self, r: u8, g: u8, b: u8) -> u16 {
+    pub(crate) fn weight(&self, r: u8, g: u8, b: u8) -> u16 {
         let (r, g, b) = (r as i32, g as i32, b as i32);
         let mx = r.max(g).max(b);
         let mn = r.min(g).min(b);
@@ -127,6 +188,11 @@ impl Classifier {
             0
         }
     }
+}
+
+#[inline(always)]
+fn gained(x: u8, k: u32) -> u8 {
+    ((x as u32 * k + 128) >> 8).min(255) as u8
 }
 
 /// Member-pixel weight map of an image (0 = background), for inspection and tests.
@@ -314,7 +380,13 @@ fn union(parent: &mut [u32], a: u32, b: u32) {
 /// are split into two touching markers by 2-means along the major axis; other elongated blobs
 /// (streaks, edges of a red object) are dropped -> chroma-weighted centroids.
 pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
-    let cl = Classifier::new(p);
+    segment_with(img, p, None)
+}
+
+/// [`segment`] with per-channel white-balance `gains` (RGB multipliers of a learned colour
+/// model, [`crate::colour`]) applied to every pixel before the membership test.
+pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segmentation {
+    let cl = Classifier::with_gains(p, gains);
     let (w, h) = (img.width, img.height);
     let mut runs: Vec<Run> = Vec::new();
     let mut weights: Vec<u16> = Vec::new();
@@ -322,8 +394,21 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
     let mut prev = 0..0usize;
     let cmin = cl.chroma_min.clamp(1, 255) as u8;
     let mut flags = vec![0u8; w * 3];
+    let mut balanced = if cl.gain.is_some() {
+        vec![0u8; w * 3]
+    } else {
+        Vec::new()
+    };
     for y in 0..h {
-        let row = &img.data[y * w * 3..(y + 1) * w * 3];
+        let raw = &img.data[y * w * 3..(y + 1) * w * 3];
+        // A per-row white balance (one multiply per byte, vectorised) keeps the chroma bound
+        // of the row filter exact under the learned gains.
+        let row: &[u8] = if cl.gain.is_some() {
+            cl.balance_row(raw, &mut balanced);
+            &balanced
+        } else {
+            raw
+        };
         let cur_start = runs.len();
         let mut open = false;
         // Nearly all pixels are grey: a branch-free bound on the chroma of every pixel of the
@@ -422,6 +507,7 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
             blobs: Vec::new(),
             n_components,
             too_many: true,
+            median_area: 0.0,
         };
     }
     // The median area of compact candidates is the marker size in this image (most blobs are
@@ -463,13 +549,13 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
         let elong = major / minor;
         if a.n >= p.split_area_ratio * median_area
             && elong >= p.split_elong_min
-            && a.n <= 3.0 * median_area
+            && a.n <= (MAX_SPLIT as f64 + 0.5) * median_area
         {
-            if let Some((b1, b2)) =
-                split_two(a, dir, &runs, &weights, &next_run, p.elong_max.min(2.0))
+            let k = split_count(a.n, median_area, major, minor);
+            if let Some(parts) =
+                split_k(a, dir, k, &runs, &weights, &next_run, p.elong_max.min(2.0))
             {
-                blobs.push(b1);
-                blobs.push(b2);
+                blobs.extend(parts);
                 continue;
             }
         }
@@ -503,6 +589,7 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
         blobs,
         n_components,
         too_many: false,
+        median_area,
     }
 }
 
@@ -537,7 +624,7 @@ fn rim_centroid(
             .collect();
         for x in x0..=x1 {
             let i = (y * img.width + x) * 3;
-            let (rr, gg, bb) = (img.data[i], img.data[i + 1], img.data[i + 2]);
+            let (rr, gg, bb) = cl.px(&img.data, i);
             let mine = own.iter().any(|&(s, e)| x as u32 >= s && x as u32 <= e);
             if !mine && cl.weight(rr, gg, bb) > 0 {
                 continue; // a member pixel of another component
@@ -592,7 +679,7 @@ fn disc_samples(
     for y in y0..=y1 {
         for x in x0..=x1 {
             let i = (y * img.width + x) * 3;
-            let (rr, gg, bb) = (img.data[i], img.data[i + 1], img.data[i + 2]);
+            let (rr, gg, bb) = cl.px(&img.data, i);
             if !own[(y - y0) * bw + x - x0] && cl.weight(rr, gg, bb) > 0 {
                 continue;
             }
@@ -629,57 +716,104 @@ fn disc_shape(
     })
 }
 
-/// Split a component into two by weighted 2-means of its pixels' projections on the major axis
-/// (Lloyd's algorithm in one dimension: converges in a few iterations on two touching discs).
-fn split_two(
+/// Most markers one merged blob is split into (a strong bend seen foreshortened runs three
+/// or four neighbours together).
+pub const MAX_SPLIT: usize = 5;
+
+/// How many touching markers a merged blob of `area` px holds, given the image's median marker
+/// area and the blob's principal standard deviations (px).
+///
+/// The area says it best (touching discs overlap little); where it is ambiguous (fraction
+/// near one half) the length decides: k discs of radius r in a row, d apart, have a major
+/// variance of d^2 (k^2 - 1) / 12 + r^2 / 4, taken at d = 2r (touching).
+pub fn split_count(area: f64, median_area: f64, major: f64, minor: f64) -> usize {
+    let ka = area / median_area.max(1e-9);
+    let mut k = ka.round();
+    let frac = ka - ka.floor();
+    if (0.3..0.7).contains(&frac) {
+        let r = (median_area / std::f64::consts::PI).sqrt().max(minor.min(major));
+        let d = 2.0 * r;
+        let kl = (12.0 * (major * major - r * r / 4.0).max(0.0) / (d * d) + 1.0).sqrt();
+        k = if kl >= ka { ka.ceil() } else { ka.floor() };
+    }
+    (k as usize).clamp(2, MAX_SPLIT)
+}
+
+/// Split a component into `k` markers by weighted k-means of its pixels' projections on the
+/// major axis (Lloyd's algorithm in one dimension, started from k equal slices of the extent:
+/// converges in a few iterations on touching discs in a row). `None` when a part does not
+/// look like one marker (a streak, the edge of a red object).
+fn split_k(
     a: &Acc,
     dir: [f64; 2],
+    k: usize,
     runs: &[Run],
     weights: &[u16],
     next_run: &[u32],
-    max_half_elong: f64,
-) -> Option<(Blob, Blob)> {
+    max_part_elong: f64,
+) -> Option<Vec<Blob>> {
     let (cx, cy) = (a.sx / a.n, a.sy / a.n);
     let mut px: Vec<(f64, f64, f64, f64)> = Vec::with_capacity(a.n as usize);
     let mut r = a.first_run;
     while r != u32::MAX {
         let run = &runs[r as usize];
-        for (k, x) in (run.x0..=run.x1).enumerate() {
+        for (j, x) in (run.x0..=run.x1).enumerate() {
             let (xf, yf) = (x as f64, run.y as f64);
             let t = (xf - cx) * dir[0] + (yf - cy) * dir[1];
-            px.push((xf, yf, weights[run.start as usize + k] as f64, t));
+            px.push((xf, yf, weights[run.start as usize + j] as f64, t));
         }
         r = next_run[r as usize];
     }
-    let mut thr = 0.0;
-    for _ in 0..20 {
-        let (mut s1, mut w1, mut s2, mut w2) = (0.0, 0.0, 0.0, 0.0);
-        for &(_, _, w, t) in &px {
-            if t < thr {
-                s1 += w * t;
-                w1 += w;
-            } else {
-                s2 += w * t;
-                w2 += w;
+    let (tmin, tmax) = px
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| {
+            (lo.min(q.3), hi.max(q.3))
+        });
+    if !(tmax > tmin) || k < 2 {
+        return None;
+    }
+    let mut centres: Vec<f64> = (0..k)
+        .map(|i| tmin + (tmax - tmin) * (i as f64 + 0.5) / k as f64)
+        .collect();
+    let nearest = |c: &[f64], t: f64| {
+        let mut best = 0;
+        for (i, ci) in c.iter().enumerate() {
+            if (t - ci).abs() < (t - c[best]).abs() {
+                best = i;
             }
         }
-        if w1 == 0.0 || w2 == 0.0 {
+        best
+    };
+    for _ in 0..30 {
+        let mut s = vec![0.0; k];
+        let mut w = vec![0.0; k];
+        for &(_, _, wt, t) in &px {
+            let i = nearest(&centres, t);
+            s[i] += wt * t;
+            w[i] += wt;
+        }
+        if w.iter().any(|&x| x == 0.0) {
             return None;
         }
-        let next = 0.5 * (s1 / w1 + s2 / w2);
-        if (next - thr).abs() < 1e-9 {
+        let next: Vec<f64> = s.iter().zip(&w).map(|(a, b)| a / b).collect();
+        let moved = next
+            .iter()
+            .zip(&centres)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        centres = next;
+        if moved < 1e-9 {
             break;
         }
-        thr = next;
     }
-    let mut halves = [Acc::default(), Acc::default()];
-    for &(x, y, w, t) in &px {
-        halves[(t >= thr) as usize].add(x, y, w);
+    let mut parts = vec![Acc::default(); k];
+    for &(x, y, wt, t) in &px {
+        parts[nearest(&centres, t)].add(x, y, wt);
     }
-    let (b1, b2) = (halves[0].blob(true), halves[1].blob(true));
-    // Each half must look like one marker, not a piece of a streak.
-    let compact = |b: &Blob| b.area >= 3.0 && b.major / b.minor <= max_half_elong;
-    (compact(&b1) && compact(&b2)).then_some((b1, b2))
+    let blobs: Vec<Blob> = parts.iter().map(|p| p.blob(true)).collect();
+    // Each part must look like one marker, not a piece of a streak.
+    let compact = |b: &Blob| b.area >= 3.0 && b.major / b.minor <= max_part_elong;
+    blobs.iter().all(compact).then_some(blobs)
 }
 
 pub(crate) fn median(v: &mut [f64]) -> Option<f64> {

@@ -203,6 +203,12 @@ class Scene:
         hard_case: ``""`` | ``"glare"`` | ``"hidden"`` | ``"distractor"`` | ``"noise"``.
         hard_marker: 1-based marker that ``glare``/``hidden`` target (0: the renderer picks a
             marker seen in both views, from the seed).
+        marker_bgr: ``(N, 3)`` reflectance of each marker (BGR, 0..1), or None for
+            ``RenderStyle.marker_bgr`` on all (hand-painted markers differ in hue and
+            saturation: the domain-randomised preset of :mod:`gtkit.sim.appearance`).
+        marker_scale: ``(N,)`` diameter of each marker relative to
+            ``RenderStyle.marker_diameter_mm``, or None (all 1): scales > 1 make neighbours
+            touch, as at a strong bend seen foreshortened.
     """
 
     centreline: np.ndarray
@@ -211,6 +217,8 @@ class Scene:
     obstacle_radius_mm: float = 10.0
     hard_case: str = ""
     hard_marker: int = 0
+    marker_bgr: np.ndarray | None = None
+    marker_scale: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         c = np.asarray(self.centreline, dtype=np.float64)
@@ -238,6 +246,16 @@ class Scene:
             raise InputError(
                 f"Scene.hard_marker must be in 0..{m.shape[0]}, got {self.hard_marker}"
             )
+        for name, want in (("marker_bgr", (m.shape[0], 3)), ("marker_scale", (m.shape[0],))):
+            v = getattr(self, name)
+            if v is None:
+                continue
+            a = np.asarray(v, dtype=np.float64)
+            if a.shape != want or not np.isfinite(a).all() or (a < 0).any():
+                raise InputError(
+                    f"Scene.{name} must be a finite non-negative {want} array, got shape {a.shape}"
+                )
+            object.__setattr__(self, name, a)
 
 
 @dataclass(frozen=True)
@@ -1498,7 +1516,7 @@ def _render_view(
     boxes = [
         (uv[:, 0].min() - pad, uv[:, 1].min() - pad, uv[:, 0].max() + pad, uv[:, 1].max() + pad)
     ]
-    flats = _marker_flats(view, scene.markers, style)
+    flats = _marker_flats(view, scene.markers, style, scene.marker_bgr, scene.marker_scale)
     if distractor is not None:
         flats.append(distractor)
         duv = view.project(distractor.centre[None])[0]
@@ -1551,23 +1569,32 @@ def _render_view(
     return out, sigma
 
 
-def _marker_flats(view: _View, markers: np.ndarray, style: RenderStyle) -> list[_Flat]:
+def _marker_flats(
+    view: _View,
+    markers: np.ndarray,
+    style: RenderStyle,
+    bgr: np.ndarray | None = None,
+    scale: np.ndarray | None = None,
+) -> list[_Flat]:
     """Red dots on the tube top; each is shaded as a whole (a 0.8 mm dot on a 6 mm tube is
-    nearly flat), which keeps the shading gradient from biasing its centroid."""
+    nearly flat), which keeps the shading gradient from biasing its centroid. ``bgr`` (N, 3)
+    and ``scale`` (N,) give each marker its own colour and diameter (None: the style's)."""
     if len(markers) == 0:
         return []
     up = np.zeros_like(markers)
     up[:, 2] = 1.0
     e = _irradiance(markers, up, style)
+    cols = np.broadcast_to(np.asarray(style.marker_bgr), markers.shape) if bgr is None else bgr
+    sc = np.ones(len(markers)) if scale is None else scale
     return [
         _Flat(
             centre=m,
             kind="disc",
-            size=(0.5 * style.marker_diameter_mm, 0.0),
+            size=(0.5 * style.marker_diameter_mm * float(sk), 0.0),
             angle=0.0,
-            radiance=style.white_dn * np.asarray(style.marker_bgr) * ek,
+            radiance=style.white_dn * np.asarray(ck) * ek,
         )
-        for m, ek in zip(markers, e, strict=True)
+        for m, ek, ck, sk in zip(markers, e, cols, sc, strict=True)
     ]
 
 
