@@ -71,6 +71,22 @@ pub struct CameraColour {
 }
 
 impl CameraColour {
+    /// The fixed thresholds of `p` (at `hue` when given), no white balance; `frames_used` 0
+    /// marks it as not learned.
+    pub fn fixed(p: &Params, hue: Option<f64>) -> Self {
+        Self {
+            gains: [1.0; 3],
+            hue_centre: hue.unwrap_or(p.hue_centre),
+            hue_tol: p.hue_tol,
+            sat_min: p.sat_min,
+            val_min: p.val_min,
+            chroma_min: p.chroma_min,
+            seed_chroma: p.seed_chroma,
+            edge_chroma: p.edge_chroma,
+            stats: ColourStats::default(),
+        }
+    }
+
     /// `p` with this camera's colour thresholds.
     pub fn apply(&self, p: &Params) -> Params {
         let mut q = p.clone();
@@ -507,9 +523,14 @@ pub fn fit_model(
     hue: Option<f64>,
 ) -> Option<ColourModel> {
     let (l, r) = rayon::join(|| fit_camera(left, p, hue), || fit_camera(right, p, hue));
+    if l.is_none() && r.is_none() {
+        return None;
+    }
+    // A camera whose model could not be fitted keeps the fixed thresholds (at the named hue).
+    let fixed = |h: Option<f64>| CameraColour::fixed(p, h);
     Some(ColourModel {
-        left: l?,
-        right: r?,
+        left: l.unwrap_or_else(|| fixed(hue)),
+        right: r.unwrap_or_else(|| fixed(hue)),
     })
 }
 

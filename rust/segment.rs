@@ -718,7 +718,7 @@ fn disc_shape(
 
 /// Most markers one merged blob is split into (a strong bend seen foreshortened runs three
 /// or four neighbours together).
-pub const MAX_SPLIT: usize = 5;
+pub const MAX_SPLIT: usize = 8;
 
 /// How many touching markers a merged blob of `area` px holds, given the image's median marker
 /// area and the blob's principal standard deviations (px).
@@ -729,11 +729,16 @@ pub const MAX_SPLIT: usize = 5;
 pub fn split_count(area: f64, median_area: f64, major: f64, minor: f64) -> usize {
     let ka = area / median_area.max(1e-9);
     let mut k = ka.round();
+    // The length with the blob's own width: a disc's minor std is r / 2, so touching discs
+    // (d = 2r = 4 minor) in a row have a major variance of d^2 (k^2 - 1) / 12 + minor^2.
+    let d = 4.0 * minor;
+    let kl = (12.0 * (major * major - minor * minor).max(0.0) / (d * d) + 1.0).sqrt();
     let frac = ka - ka.floor();
-    if (0.3..0.7).contains(&frac) {
-        let r = (median_area / std::f64::consts::PI).sqrt().max(minor.min(major));
-        let d = 2.0 * r;
-        let kl = (12.0 * (major * major - r * r / 4.0).max(0.0) / (d * d) + 1.0).sqrt();
+    if (ka - kl).abs() >= 1.5 {
+        // Markers larger than the image's median (nearer the camera, or bigger): the area
+        // overcounts, the length does not.
+        k = kl.round();
+    } else if (0.3..0.7).contains(&frac) {
         k = if kl >= ka { ka.ceil() } else { ka.floor() };
     }
     (k as usize).clamp(2, MAX_SPLIT)
@@ -810,7 +815,48 @@ fn split_k(
     for &(x, y, wt, t) in &px {
         parts[nearest(&centres, t)].add(x, y, wt);
     }
-    let blobs: Vec<Blob> = parts.iter().map(|p| p.blob(true)).collect();
+    let mut blobs: Vec<Blob> = parts.iter().map(|p| p.blob(true)).collect();
+    // Centroids from each part's core above the saddle(s) it shares with its neighbours: the
+    // colour bleeding across a touching boundary (blur, subsampled chroma) is cut off
+    // symmetrically, where slab centroids would be pulled towards the neighbour.
+    let mut order: Vec<usize> = (0..k).collect();
+    order.sort_by(|&a, &b| centres[a].total_cmp(&centres[b]));
+    let nb = ((tmax - tmin).ceil() as usize + 1).max(1);
+    let mut prof = vec![0.0f64; nb];
+    for &(_, _, wt, t) in &px {
+        let b = ((t - tmin) as usize).min(nb - 1);
+        prof[b] = prof[b].max(wt);
+    }
+    let bin = |t: f64| ((t - tmin).max(0.0) as usize).min(nb - 1);
+    let mut level = vec![0.0f64; k];
+    for w2 in order.windows(2) {
+        let (a, b) = (w2[0], w2[1]);
+        let (lo, hi) = (bin(centres[a]), bin(centres[b]));
+        let saddle = prof[lo..=hi.max(lo)]
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min);
+        if saddle.is_finite() {
+            level[a] = level[a].max(saddle);
+            level[b] = level[b].max(saddle);
+        }
+    }
+    let mut core = vec![(0.0f64, 0.0f64, 0.0f64); k];
+    for &(x, y, wt, t) in &px {
+        let i = nearest(&centres, t);
+        let w = wt - level[i];
+        if w > 0.0 {
+            core[i].0 += w;
+            core[i].1 += w * x;
+            core[i].2 += w * y;
+        }
+    }
+    for (b, c) in blobs.iter_mut().zip(&core) {
+        if c.0 > 0.0 {
+            b.u = c.1 / c.0;
+            b.v = c.2 / c.0;
+        }
+    }
     // Each part must look like one marker, not a piece of a streak.
     let compact = |b: &Blob| b.area >= 3.0 && b.major / b.minor <= max_part_elong;
     blobs.iter().all(compact).then_some(blobs)
