@@ -39,15 +39,18 @@ from test_extract import cc_scene  # noqa: E402
 
 from gtkit.camera import save_stereo  # noqa: E402
 from gtkit.extract import ExtractParams, extract  # noqa: E402
-from gtkit.sim.appearance import (  # noqa: E402
-    TEST_SEED,
-    VALIDATION_SEED,
-    CameraLook,
-    apply_camera,
-    draw_appearance,
-    hsv_to_bgr,
-    merge_scale,
-)
+try:  # grading only (an older gtkit without the preset, as the "before" run) needs no renderer
+    from gtkit.sim.appearance import (  # noqa: E402
+        TEST_SEED,
+        VALIDATION_SEED,
+        CameraLook,
+        apply_camera,
+        draw_appearance,
+        hsv_to_bgr,
+        merge_scale,
+    )
+except ImportError:
+    VALIDATION_SEED, TEST_SEED = 1401, 2402
 from gtkit.sim.render import RenderStyle, render_pair  # noqa: E402
 from gtkit.sim.rig import make_rig  # noqa: E402
 

@@ -548,14 +548,16 @@ mod tests {
         n: usize,
     ) -> RgbImage<'static> {
         let grey = [110.0 * cast[0], 110.0 * cast[1], 110.0 * cast[2]].map(|x| x.round() as u8);
-        let mut img = RgbImage::filled(320, 200, grey);
+        let mut img = RgbImage::filled(640, 480, grey);
+        // A constant-curvature arc: 10 px steps turning by 0.04 rad.
+        let (mut u, mut v, mut hd) = (40.0, 40.0 + 20.0 * shift, 0.3);
         for k in 0..n {
-            let a = 0.05 * k as f64 + shift;
-            let u = 40.0 + 9.5 * k as f64 * a.cos();
-            let v = 30.0 + 9.5 * k as f64 * a.sin();
             let c = col(k);
             let cc = [0, 1, 2].map(|i| (c[i] as f64 * cast[i]).round().min(255.0) as u8);
             draw_disc(&mut img, u, v, 3.4, cc);
+            u += 10.0 * f64::cos(hd);
+            v += 10.0 * f64::sin(hd);
+            hd += 0.04;
         }
         img
     }
@@ -608,7 +610,7 @@ mod tests {
         let imgs: Vec<RgbImage> = (0..3)
             .map(|i| {
                 let mut f = frame(0.1 * i as f64, [1.0, 1.0, 1.0], &green, 20);
-                draw_disc(&mut f, 280.0, 170.0, 9.0, [210, 30, 30]); // a red distractor
+                draw_disc(&mut f, 560.0, 400.0, 9.0, [210, 30, 30]); // a red distractor
                 f
             })
             .collect();

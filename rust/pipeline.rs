@@ -978,16 +978,56 @@ mod tests {
     }
 
     #[test]
-    fn two_hidden_markers_reject_the_frame() {
+    fn two_hidden_markers_are_substituted_by_default_and_reject_in_strict_mode() {
         let rig = test_rig();
         let truth = markers_3d(30, 0.02);
         let (l, r) = render(&rig, &truth, &[5, 20]);
-        let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &Params::default(), None);
+        let a = anchors_of(&rig, &truth);
+        let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        assert_eq!(res.status, FrameStatus::Substituted, "{res:?}");
+        assert_eq!(res.outliers, vec![6, 21]);
+        for k in [5usize, 20] {
+            let m = res.markers[k];
+            assert_eq!(m.source, MarkerSource::Substituted);
+            assert!(norm(&crate::stereo::sub(&m.xyz, &truth[k])) < 0.3, "{m:?}");
+        }
+        let strict = Params {
+            strict: true,
+            ..Params::default()
+        };
+        let res = process_images(&l, &r, &rig, &a, &strict, None);
         assert_eq!(
             (res.status, res.reason),
             (FrameStatus::Rejected, Reason::TooManyOutliers)
         );
         assert!(res.markers.is_empty());
+        // Two adjacent hidden markers: their arc is not fixed by measured neighbours.
+        let (l, r) = render(&rig, &truth, &[5, 6]);
+        let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        assert_eq!(
+            (res.status, res.reason),
+            (FrameStatus::Rejected, Reason::TooManyOutliers)
+        );
+    }
+
+    #[test]
+    fn a_dim_marker_is_found_by_the_targeted_search_and_kept_as_measured() {
+        let rig = test_rig();
+        let truth = markers_3d(30, 0.03);
+        let (mut l, r) = render(&rig, &truth, &[12]);
+        // Marker 13 in the left view: dim and brownish (below the fixed seed chroma).
+        let (pl, _) = rig.project(&truth[12]);
+        draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
+        let mut p = Params::default();
+        p.chroma_min = 25.0;
+        p.seed_chroma = 60.0;
+        p.sat_min = 0.25;
+        let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &p, None);
+        assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
+        assert_eq!(res.n_searched, 1);
+        let m = res.markers[12];
+        assert_eq!(m.source, MarkerSource::Searched);
+        assert!(norm(&crate::stereo::sub(&m.xyz, &truth[12])) < 0.15, "{m:?}");
     }
 
     #[test]
