@@ -1037,9 +1037,7 @@ def analyze_pair(
             anchors, _, _ = _anchors(folder_pairs, calib_d, p, _threads(None), colour)
     lb = lp.read_bytes() if lp is not None and lp.is_file() else None
     rb = rp.read_bytes() if rp is not None and rp.is_file() else None
-    res = _gtkit.analyze_pair_bytes(
-        lb, rb, calib_d, p.core_dict(), _anchor_tuple(anchors), colour
-    )
+    res = _gtkit.analyze_pair_bytes(lb, rb, calib_d, p.core_dict(), _anchor_tuple(anchors), colour)
     status = _gtkit.status_names()[int(res["status"][0])]
     markers = None
     if status != "rejected":

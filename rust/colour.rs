@@ -363,8 +363,14 @@ fn collect(images: &[&RgbImage], p: &Params, gains: [f64; 3], hue: f64, window: 
 }
 
 fn fill_disc(mask: &mut [bool], w: usize, h: usize, u: f64, v: f64, r: f64) {
-    let (x0, x1) = ((u - r).floor().max(0.0) as usize, ((u + r).ceil() as usize).min(w - 1));
-    let (y0, y1) = ((v - r).floor().max(0.0) as usize, ((v + r).ceil() as usize).min(h - 1));
+    let (x0, x1) = (
+        (u - r).floor().max(0.0) as usize,
+        ((u + r).ceil() as usize).min(w - 1),
+    );
+    let (y0, y1) = (
+        (v - r).floor().max(0.0) as usize,
+        ((v + r).ceil() as usize).min(h - 1),
+    );
     for y in y0..=y1 {
         for x in x0..=x1 {
             if (x as f64 - u).powi(2) + (y as f64 - v).powi(2) <= r * r {
@@ -492,7 +498,10 @@ pub fn fit_camera(images: &[&RgbImage], p: &Params, hue: Option<f64>) -> Option<
             if debug {
                 eprintln!(
                     "hue {h:.1} floor {:.1} seed {:.1}: {} frames, {} markers",
-                    q.chroma_min, q.seed_chroma, c.frames, c.peaks.len()
+                    q.chroma_min,
+                    q.seed_chroma,
+                    c.frames,
+                    c.peaks.len()
                 );
             }
             if best.as_ref().is_none_or(|b| score > (b.0, b.1)) {
@@ -507,7 +516,13 @@ pub fn fit_camera(images: &[&RgbImage], p: &Params, hue: Option<f64>) -> Option<
     let first = fit(&mut c, p, gains, bg_median)?;
     // Second round: segment with the first fit, so markers only it finds enter the statistics.
     let q = first.apply(p);
-    let mut c2 = collect(images, &q, gains, first.hue_centre, (first.hue_tol + 5.0).max(30.0));
+    let mut c2 = collect(
+        images,
+        &q,
+        gains,
+        first.hue_centre,
+        (first.hue_tol + 5.0).max(30.0),
+    );
     let _ = h;
     match fit(&mut c2, p, gains, bg_median) {
         Some(m) if c2.frames >= c.frames => Some(m),
@@ -591,9 +606,15 @@ mod tests {
             .map(|i| frame(0.1 * i as f64, [1.1, 1.0, 0.9], &dim_red, 20))
             .collect();
         let refs: Vec<&RgbImage> = imgs.iter().collect();
-        assert!(segment(&imgs[0], &p).blobs.len() < 16, "fixed path must miss the dim ones");
+        assert!(
+            segment(&imgs[0], &p).blobs.len() < 16,
+            "fixed path must miss the dim ones"
+        );
         let m = fit_camera(&refs, &p, None).expect("a model");
-        assert!(m.stats.frames_used >= 1 && m.stats.markers_used >= 14, "{m:?}");
+        assert!(
+            m.stats.frames_used >= 1 && m.stats.markers_used >= 14,
+            "{m:?}"
+        );
         assert!(hue_dist(m.hue_centre, 0.0) < 8.0, "{m:?}");
         let q = m.apply(&p);
         let seg = segment_with(&imgs[0], &q, Some(m.gains));

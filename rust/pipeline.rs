@@ -304,18 +304,19 @@ pub fn process_images(
     let mut searched_l = vec![false; n];
     let mut searched_r = vec![false; n];
     if p.targeted_search {
-        let norm_of = |slots: &[i64], blobs: &[[f64; 2]], left_cam: bool| -> Vec<Option<[f64; 2]>> {
-            let cam = if left_cam { &rig.left } else { &rig.right };
-            slots
-                .iter()
-                .map(|&s| {
-                    (s >= 0).then(|| {
-                        let b = blobs[s as usize];
-                        cam.undistort(b[0], b[1], p.undistort_iters)
+        let norm_of =
+            |slots: &[i64], blobs: &[[f64; 2]], left_cam: bool| -> Vec<Option<[f64; 2]>> {
+                let cam = if left_cam { &rig.left } else { &rig.right };
+                slots
+                    .iter()
+                    .map(|&s| {
+                        (s >= 0).then(|| {
+                            let b = blobs[s as usize];
+                            cam.undistort(b[0], b[1], p.undistort_iters)
+                        })
                     })
-                })
-                .collect()
-        };
+                    .collect()
+            };
         let nr = norm_of(&slots_r, &out.blobs_right, false);
         searched_l = fill_by_search(
             left,
@@ -1027,7 +1028,10 @@ mod tests {
         assert_eq!(res.n_searched, 1);
         let m = res.markers[12];
         assert_eq!(m.source, MarkerSource::Searched);
-        assert!(norm(&crate::stereo::sub(&m.xyz, &truth[12])) < 0.15, "{m:?}");
+        assert!(
+            norm(&crate::stereo::sub(&m.xyz, &truth[12])) < 0.15,
+            "{m:?}"
+        );
     }
 
     #[test]

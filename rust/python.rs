@@ -154,14 +154,13 @@ fn camera_to_dict<'py>(py: Python<'py>, c: &CameraColour) -> PyResult<Bound<'py,
 
 fn camera_from(d: &Bound<'_, PyAny>, side: &str) -> PyResult<CameraColour> {
     let get = |k: &str| -> PyResult<f64> {
-        d.get_item(k)
-            .and_then(|v| v.extract::<f64>())
-            .map_err(|_| PyValueError::new_err(format!("colour model {side}: missing or bad {k:?}")))
+        d.get_item(k).and_then(|v| v.extract::<f64>()).map_err(|_| {
+            PyValueError::new_err(format!("colour model {side}: missing or bad {k:?}"))
+        })
     };
-    let gains: Vec<f64> = d
-        .get_item("gains")
-        .and_then(|v| v.extract())
-        .map_err(|_| PyValueError::new_err(format!("colour model {side}: missing or bad \"gains\"")))?;
+    let gains: Vec<f64> = d.get_item("gains").and_then(|v| v.extract()).map_err(|_| {
+        PyValueError::new_err(format!("colour model {side}: missing or bad \"gains\""))
+    })?;
     if gains.len() != 3 || gains.iter().any(|g| !(g.is_finite() && *g > 0.0)) {
         return Err(PyValueError::new_err(format!(
             "colour model {side}: gains must be 3 positive numbers"
@@ -449,9 +448,8 @@ fn estimate_anchors<'py>(
     let p = params_from(params)?;
     let cm = colour_from(colour)?;
     let pairs: Vec<(PathBuf, PathBuf)> = left.into_iter().zip(right).collect();
-    let est = py.detach(|| {
-        pipeline::estimate_anchors(&pairs, &rig, &p, cm.as_ref(), num_threads)
-    })?;
+    let est =
+        py.detach(|| pipeline::estimate_anchors(&pairs, &rig, &p, cm.as_ref(), num_threads))?;
     let Some(est) = est else { return Ok(None) };
     let d = PyDict::new(py);
     d.set_item("left", (est.anchors.left[0], est.anchors.left[1]))?;

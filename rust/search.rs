@@ -292,7 +292,10 @@ mod tests {
             seg.median_area,
         )
         .expect("found");
-        assert!((f.u - 50.3).abs() < 0.15 && (f.v - 30.4).abs() < 0.15, "{f:?}");
+        assert!(
+            (f.u - 50.3).abs() < 0.15 && (f.v - 30.4).abs() < 0.15,
+            "{f:?}"
+        );
         // Nothing there: nothing found (grey window, or only a neighbour's pixels).
         assert!(search_marker(&img, &relaxed(&q), None, [95.0, 30.0], 8.0, &[], 40.0).is_none());
         assert!(search_marker(

@@ -226,6 +226,13 @@ def test_output_schemas_are_exact(clean, tmp_path):
         ("v_right", "double"),
         ("reproj_err", "double"),
         ("status", "string"),
+        ("source", "string"),
+    ]
+    t = pq.read_table(out)
+    assert set(t.column("source").to_pylist()) <= {"measured", "split", "searched", "substituted"}
+    # status and source agree: a substituted marker is exactly one not measured.
+    assert [s == "substituted" for s in t.column("status").to_pylist()] == [
+        s == "substituted" for s in t.column("source").to_pylist()
     ]
     f = pq.read_table(frames_path_for(out))
     assert frames_path_for(out).name == "m.frames.parquet"
@@ -238,6 +245,8 @@ def test_output_schemas_are_exact(clean, tmp_path):
         ("n_right", "int32"),
         ("n_outliers", "int32"),
         ("max_reproj_err", "double"),
+        ("n_searched", "int32"),
+        ("n_split", "int32"),
     ]
     assert f.column("frame").to_pylist() == [f"{i:06d}" for i in range(10)]
     assert f.column("t").to_pylist()[3] == pytest.approx(3 / 15, abs=1e-6)
@@ -529,3 +538,85 @@ def test_chunk_entry_point_handles_missing_and_odd_paths(rig, tmp_path):
     d["R"] = np.eye(3) * 2
     with pytest.raises(ValueError, match="rotation"):
         _gtkit.extract_chunk([], [], d, None, (0, 0, 0, 0), 1)
+
+
+# --- learned colour model ---------------------------------------------------------------------
+
+
+def test_green_markers_extract_with_only_marker_colour_changed(tmp_path, rig):
+    from gtkit.sim.appearance import hsv_to_bgr
+
+    angles = 1.2 * np.sin(np.linspace(0, 2 * np.pi, 8, endpoint=False))
+    root = tmp_path / "frames"
+    (root / "left").mkdir(parents=True)
+    (root / "right").mkdir(parents=True)
+    green = np.broadcast_to(hsv_to_bgr(np.array([60.0]), [0.8], [0.7]), (N, 3)).copy()
+    truth = []
+    for i, a in enumerate(angles):
+        sc = dataclasses.replace(cc_scene(a), marker_bgr=green)
+        left, right, _ = render_pair(rig, sc, seed=i)
+        cv2.imwrite(str(root / "left" / f"{i:06d}.png"), left)
+        cv2.imwrite(str(root / "right" / f"{i:06d}.png"), right)
+        truth.append(rig.bench_to_left(sc.markers))
+    save_stereo(tmp_path / "stereo.yaml", rig.calib)
+    fixed = extract(
+        root,
+        tmp_path / "f.parquet",
+        calib=tmp_path / "stereo.yaml",
+        params={"marker_colour": "fixed"},
+        num_threads=2,
+        progress=False,
+    )
+    assert fixed.n_ok + fixed.n_substituted == 0  # red thresholds see no green marker
+    for colour in ("green", "auto"):
+        s = extract(
+            root,
+            tmp_path / f"{colour}.parquet",
+            calib=tmp_path / "stereo.yaml",
+            params={"marker_colour": colour},
+            num_threads=2,
+            progress=False,
+        )
+        assert s.n_ok + s.n_substituted == len(angles), s.format()
+        assert abs(s.colour_model["left"]["hue_centre"] - 60) < 10
+        xyz, t = read_xyz(tmp_path / f"{colour}.parquet")
+        fr = np.array([int(f) for f in t.column("frame").to_pylist()])
+        err = np.linalg.norm(xyz - np.array(truth)[fr, t.column("marker").to_numpy() - 1], axis=1)
+        assert np.median(err) < 0.05
+        meta = pq.read_schema(tmp_path / f"{colour}.parquet").metadata
+        assert b"gtkit.colour_model" in meta and b"stats" in meta[b"gtkit.colour_model"]
+
+
+def test_marker_colour_names_and_hex_map_to_hues():
+    from gtkit.extract import marker_hue
+
+    assert marker_hue("auto") is None and marker_hue("fixed") is None
+    assert marker_hue("green") == 60.0
+    assert marker_hue("#00ff00") == pytest.approx(60.0)
+    assert marker_hue("#ff0000") == pytest.approx(0.0)
+    with pytest.raises(ConfigError, match="marker_colour"):
+        ExtractParams(marker_colour="chartreuse-ish")
+    with pytest.raises(ConfigError, match="grey"):
+        ExtractParams(marker_colour="#808080")
+
+
+@settings(
+    max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture]
+)
+@given(
+    st.integers(0, 2**31 - 1),
+    st.floats(0, 179.9),
+    st.booleans(),
+)
+def test_fit_colour_and_segmentation_never_crash_on_random_images(tmp_path, seed, hue, named):
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 256, (60, 80, 3), dtype=np.uint8)
+    paths = []
+    for side in ("l", "r"):
+        p = tmp_path / f"{side}{seed}.png"
+        cv2.imwrite(str(p), img)
+        paths.append(str(p))
+    m = _gtkit.fit_colour([paths[0]], [paths[1]], None, hue if named else None, 1)
+    assert m is None or set(m) == {"left", "right"}
+    seg = _gtkit.segment_image(img, None, m, 1)
+    assert len(seg["u"]) == len(seg["v"])

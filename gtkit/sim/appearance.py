@@ -134,9 +134,9 @@ def draw_appearance(seed: int, n_markers: int = 30, *, hue: float | None = None)
     )
 
 
-def merge_scale(markers_bench: np.ndarray, k: int, count: int = 3, gap_mm: float = -0.02) -> (
-    np.ndarray
-):
+def merge_scale(
+    markers_bench: np.ndarray, k: int, count: int = 3, gap_mm: float = -0.02
+) -> np.ndarray:
     """Per-marker diameter factors making ``count`` neighbours from ``k`` (0-based) touch: their
     diameter becomes their spacing plus ``gap_mm`` (negative: overlapping by that much), relative
     to the renderer's 0.8 mm, ``(N,)``."""
