@@ -482,8 +482,8 @@ pub fn fit_camera(images: &[&RgbImage], p: &Params, hue: Option<f64>) -> Option<
         q.sat_min = 0.15;
         q.val_min = 10.0;
         q.chroma_min = floor.clamp(4.0, p.chroma_min);
-        q.seed_chroma =
-            (1.5 * q.chroma_min).clamp(q.chroma_min + 1.0, p.seed_chroma.max(q.chroma_min + 1.0));
+        // No seed beyond the floor: specks are rejected by the area filters and the chain.
+        q.seed_chroma = q.chroma_min + 2.0;
         q.edge_chroma = (0.5 * q.chroma_min).min(p.edge_chroma);
         q
     };

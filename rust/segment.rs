@@ -560,6 +560,14 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
             }
         }
         if a.n > p.area_rel_max * median_area || elong > p.elong_max {
+            // A run of markers bled together (blur, subsampled chroma): cut it at the lowest
+            // chroma level that leaves marker-sized pieces; a streak or a red object stays one
+            // piece or breaks into non-markers and is dropped.
+            if a.n <= 40.0 * median_area {
+                if let Some(parts) = rethreshold(a, &runs, &weights, &next_run, median_area, p) {
+                    blobs.extend(parts);
+                }
+            }
             continue;
         }
         let mut b = a.blob(false);
@@ -860,6 +868,113 @@ fn split_k(
     // Each part must look like one marker, not a piece of a streak.
     let compact = |b: &Blob| b.area >= 3.0 && b.major / b.minor <= max_part_elong;
     blobs.iter().all(compact).then_some(blobs)
+}
+
+/// Split a merged run of markers by raising the chroma threshold step by step (x1.15) until
+/// the component breaks into pieces that each look like one marker (a threshold
+/// decomposition, as in MSER or a watershed by flooding). Each piece's centre is the centroid
+/// of its chroma above the cutting level, which is symmetric about a marker's centre. `None`
+/// when no level gives at least two marker-like pieces covering most of the component's
+/// weight.
+fn rethreshold(
+    a: &Acc,
+    runs: &[Run],
+    weights: &[u16],
+    next_run: &[u32],
+    median_area: f64,
+    p: &Params,
+) -> Option<Vec<Blob>> {
+    let mut px: Vec<(u32, u32, u16)> = Vec::with_capacity(a.n as usize);
+    let mut r = a.first_run;
+    while r != u32::MAX {
+        let run = &runs[r as usize];
+        for (j, x) in (run.x0..=run.x1).enumerate() {
+            px.push((x, run.y, weights[run.start as usize + j]));
+        }
+        r = next_run[r as usize];
+    }
+    let x0 = px.iter().map(|q| q.0).min()?;
+    let x1 = px.iter().map(|q| q.0).max()?;
+    let y0 = px.iter().map(|q| q.1).min()?;
+    let y1 = px.iter().map(|q| q.1).max()?;
+    let (bw, bh) = ((x1 - x0 + 1) as usize, (y1 - y0 + 1) as usize);
+    let mut grid = vec![0u16; bw * bh];
+    for &(x, y, w) in &px {
+        grid[(y - y0) as usize * bw + (x - x0) as usize] = w;
+    }
+    let total: f64 = px.iter().map(|q| q.2 as f64).sum();
+    let peak = a.maxw as f64;
+    let mut t = p.chroma_min.max(1.0) * 1.15;
+    let mut label = vec![0u32; bw * bh];
+    let mut stack = Vec::new();
+    while t < 0.9 * peak {
+        label.fill(0);
+        let mut pieces: Vec<Acc> = Vec::new();
+        let mut cores: Vec<(f64, f64, f64)> = Vec::new();
+        for start in 0..bw * bh {
+            if (grid[start] as f64) < t || label[start] != 0 {
+                continue;
+            }
+            let id = pieces.len() as u32 + 1;
+            label[start] = id;
+            stack.push(start);
+            let mut acc = Acc::default();
+            let mut core = (0.0, 0.0, 0.0);
+            while let Some(i) = stack.pop() {
+                let (xx, yy) = ((i % bw) as i64, (i / bw) as i64);
+                let w = grid[i] as f64;
+                let (fx, fy) = ((x0 as i64 + xx) as f64, (y0 as i64 + yy) as f64);
+                acc.add(fx, fy, w);
+                core.0 += w - t;
+                core.1 += (w - t) * fx;
+                core.2 += (w - t) * fy;
+                for dy in -1..=1i64 {
+                    for dx in -1..=1i64 {
+                        let (nx, ny) = (xx + dx, yy + dy);
+                        if nx < 0 || ny < 0 || nx >= bw as i64 || ny >= bh as i64 {
+                            continue;
+                        }
+                        let j = ny as usize * bw + nx as usize;
+                        if grid[j] as f64 >= t && label[j] == 0 {
+                            label[j] = id;
+                            stack.push(j);
+                        }
+                    }
+                }
+            }
+            pieces.push(acc);
+            cores.push(core);
+        }
+        // Specks at the cut level are not pieces; marker-sized ones are.
+        let big: Vec<usize> = (0..pieces.len())
+            .filter(|&i| pieces[i].n >= (0.15 * median_area).max(3.0))
+            .collect();
+        let marker_like = |acc: &Acc| {
+            let (ma, mi, _) = acc.shape();
+            acc.n <= 1.6 * median_area && ma / mi <= p.elong_max.min(2.0)
+        };
+        if big.len() >= 2 && big.iter().all(|&i| marker_like(&pieces[i])) {
+            let covered: f64 = big.iter().map(|&i| pieces[i].sw).sum();
+            if covered < 0.3 * total {
+                return None;
+            }
+            return Some(
+                big.iter()
+                    .map(|&i| {
+                        let mut b = pieces[i].blob(true);
+                        let c = cores[i];
+                        if c.0 > 0.0 {
+                            b.u = c.1 / c.0;
+                            b.v = c.2 / c.0;
+                        }
+                        b
+                    })
+                    .collect(),
+            );
+        }
+        t *= 1.15;
+    }
+    None
 }
 
 pub(crate) fn median(v: &mut [f64]) -> Option<f64> {
