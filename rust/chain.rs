@@ -285,20 +285,27 @@ pub fn find_ends(pts: &[[f64; 2]], p: &Params) -> Option<([f64; 2], [f64; 2], Ch
         .collect();
     starts.sort();
     starts.truncate(12);
-    let mut best: Option<([f64; 2], [f64; 2], Chain)> = None;
-    for (_, i) in starts {
-        let Some(ch) = order_chain_with(pts, pts[i], p, 1) else {
-            continue;
-        };
-        if ch.slots[0] != i as i64 {
-            continue;
+    // One skipped marker at most; only when no start gives such a chain, as many as a chain
+    // may skip (several markers lost in one view, e.g. a merged run the split could not cut).
+    for allowed in [1, p.max_missing.max(1)] {
+        let mut best: Option<([f64; 2], [f64; 2], Chain)> = None;
+        for &(_, i) in &starts {
+            let Some(ch) = order_chain_with(pts, pts[i], p, allowed) else {
+                continue;
+            };
+            if ch.slots[0] != i as i64 {
+                continue;
+            }
+            let last = *ch.slots.iter().rev().find(|&&s| s >= 0).unwrap() as usize;
+            if best.as_ref().is_none_or(|b| ch.cost < b.2.cost) {
+                best = Some((pts[i], pts[last], ch));
+            }
         }
-        let last = *ch.slots.iter().rev().find(|&&s| s >= 0).unwrap() as usize;
-        if best.as_ref().is_none_or(|b| ch.cost < b.2.cost) {
-            best = Some((pts[i], pts[last], ch));
+        if best.is_some() || allowed == p.max_missing.max(1) {
+            return best;
         }
     }
-    best
+    None
 }
 
 #[cfg(test)]
