@@ -6,6 +6,7 @@ markers at s = 0.6 + 1.2 (k - 1) mm lifted to the tube top (z = +3 mm).
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import cv2
@@ -436,3 +437,44 @@ def test_calibration_set_recovers_the_true_cameras(rig, tmp_path):
     assert abs(np.linalg.norm(T) / c.baseline_mm - 1) < 0.002
     angle = np.degrees(np.arccos(np.clip((np.trace(R @ c.R.T) - 1) / 2, -1, 1)))
     assert angle < 0.05
+
+
+# Domain-randomised appearance (gtkit.sim.appearance)
+
+
+def test_per_marker_colour_and_size_are_rendered(rig):
+    from gtkit.sim.appearance import hsv_to_bgr
+
+    scene = arc_scene(30)
+    n = len(scene.markers)
+    cols = hsv_to_bgr(np.full(n, 60.0), np.full(n, 0.8), np.full(n, 0.7))  # green
+    green = dataclasses.replace(scene, marker_bgr=cols)
+    left, _, _ = render_pair(rig, green, seed=1)
+    uv = projections(rig, scene)[0]
+    u, v = np.round(uv[n // 2]).astype(int)
+    b, g, r = left[v, u].astype(int)
+    assert g > r + 40 and g > b + 40, (b, g, r)
+    big = dataclasses.replace(scene, marker_scale=np.where(np.arange(n) == 10, 1.5, 1.0))
+    l0, _, _ = render_pair(rig, scene, seed=1)
+    l1, _, _ = render_pair(rig, big, seed=1)
+    red0 = (l0[:, :, 2].astype(int) - l0[:, :, 1]) > 40
+    red1 = (l1[:, :, 2].astype(int) - l1[:, :, 1]) > 40
+    assert red1.sum() > red0.sum() + 10  # the one enlarged marker covers more pixels
+    with pytest.raises(InputError, match="marker_bgr"):
+        dataclasses.replace(scene, marker_bgr=np.ones((3, 3)))
+
+
+def test_camera_look_applies_gain_cast_and_jpeg_deterministically():
+    from gtkit.sim.appearance import CameraLook, apply_camera, draw_appearance
+
+    img = np.full((64, 96, 3), 100, np.uint8)
+    look = CameraLook(gain_bgr=(1.1, 1.0, 0.8), jpeg_quality=85, jpeg_subsampling="422")
+    a, b = apply_camera(img, look), apply_camera(img, look)
+    assert np.array_equal(a, b)
+    med = np.median(a.reshape(-1, 3), axis=0)
+    assert abs(med[0] - 110) <= 2 and abs(med[2] - 80) <= 2
+    app1, app2 = draw_appearance(5), draw_appearance(5)
+    assert np.array_equal(app1.marker_bgr, app2.marker_bgr) and app1.cameras == app2.cameras
+    assert not np.array_equal(draw_appearance(6).marker_bgr, app1.marker_bgr)
+    with pytest.raises(InputError, match="jpeg_subsampling"):
+        CameraLook(jpeg_subsampling="411")
