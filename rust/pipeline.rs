@@ -1019,10 +1019,12 @@ mod tests {
         // Marker 13 in the left view: dim and brownish (below the fixed seed chroma).
         let (pl, _) = rig.project(&truth[12]);
         draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
-        let mut p = Params::default();
-        p.chroma_min = 25.0;
-        p.seed_chroma = 60.0;
-        p.sat_min = 0.25;
+        let p = Params {
+            chroma_min: 25.0,
+            seed_chroma: 60.0,
+            sat_min: 0.25,
+            ..Params::default()
+        };
         let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &p, None);
         assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
         assert_eq!(res.n_searched, 1);

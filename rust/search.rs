@@ -278,10 +278,12 @@ mod tests {
         draw_disc(&mut img, 70.0, 30.0, 3.4, [200, 30, 35]);
         let seg = crate::segment::segment(&img, &p);
         assert_eq!(seg.blobs.len(), 2, "the fixed thresholds miss the dim one");
-        let mut q = p.clone();
-        q.chroma_min = 25.0;
-        q.seed_chroma = 30.0;
-        q.sat_min = 0.2;
+        let q = Params {
+            chroma_min: 25.0,
+            seed_chroma: 30.0,
+            sat_min: 0.2,
+            ..p.clone()
+        };
         let f = search_marker(
             &img,
             &relaxed(&q),

@@ -782,7 +782,7 @@ fn split_k(
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| {
             (lo.min(q.3), hi.max(q.3))
         });
-    if !(tmax > tmin) || k < 2 {
+    if tmax.partial_cmp(&tmin) != Some(std::cmp::Ordering::Greater) || k < 2 {
         return None;
     }
     let mut centres: Vec<f64> = (0..k)
@@ -805,7 +805,7 @@ fn split_k(
             s[i] += wt * t;
             w[i] += wt;
         }
-        if w.iter().any(|&x| x == 0.0) {
+        if w.contains(&0.0) {
             return None;
         }
         let next: Vec<f64> = s.iter().zip(&w).map(|(a, b)| a / b).collect();
