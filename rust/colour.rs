@@ -453,7 +453,17 @@ pub fn fit_camera(images: &[&RgbImage], p: &Params, hue: Option<f64>) -> Option<
     if images.is_empty() {
         return None;
     }
-    let gains = white_balance(images);
+    let mut gains = white_balance(images);
+    // A cast that leaves the background's chroma below the rim-weight floor changes no
+    // membership and no centroid weight: skip the per-row balance then (it costs time).
+    let cast_dn = {
+        let g = gains;
+        let lvl = [128.0 / g[0], 128.0 / g[1], 128.0 / g[2]];
+        lvl.iter().cloned().fold(f64::MIN, f64::max) - lvl.iter().cloned().fold(f64::MAX, f64::min)
+    };
+    if cast_dn < p.edge_chroma {
+        gains = [1.0; 3];
+    }
     let grey = Classifier::with_gains(p, Some(gains));
     let mut all = [0u64; 256];
     for img in images {

@@ -48,8 +48,10 @@ pub(crate) struct Classifier {
     sat_min: f32,
     hue_centre: f32,
     hue_tol: f32,
-    /// Per-channel white-balance gains in 8.8 fixed point (None: the raw bytes are used).
-    gain: Option<[u32; 3]>,
+    /// Per-channel white-balance gains in 1.7 fixed point, at most 255/128 (None: the raw
+    /// bytes are used). Seven fraction bits keep byte x gain in 16 bits, so a row is balanced
+    /// with 16 lanes per AVX2 instruction; the 0.4 % step moves a chroma by at most 1 DN.
+    gain: Option<[u16; 3]>,
 }
 
 /// Gains this close to one are not applied (the bytes would barely change).
@@ -63,7 +65,7 @@ impl Classifier {
     pub(crate) fn with_gains(p: &Params, gains: Option<[f64; 3]>) -> Self {
         let gain = gains
             .filter(|g| g.iter().any(|x| (x - 1.0).abs() > GAIN_EPS))
-            .map(|g| g.map(|x| (x.clamp(0.0, 16.0) * 256.0).round() as u32));
+            .map(|g| g.map(|x| (x.clamp(0.0, 255.0 / 128.0) * 128.0).round() as u16));
         Self {
             chroma_min: p.chroma_min.ceil() as i32,
             edge: p.edge_chroma.max(0.0).round() as i32,
@@ -85,16 +87,11 @@ impl Classifier {
         }
     }
 
-    /// White-balance one row of packed RGB bytes into `out`.
-    fn balance_row(&self, row: &[u8], out: &mut [u8]) {
-        let Some(k) = self.gain else {
-            out.copy_from_slice(row);
-            return;
-        };
-        for (o, px) in out.chunks_exact_mut(3).zip(row.chunks_exact(3)) {
-            o[0] = gained(px[0], k[0]);
-            o[1] = gained(px[1], k[1]);
-            o[2] = gained(px[2], k[2]);
+    /// The per-byte gain pattern of a row of `w` pixels (empty without gains).
+    fn gain_row(&self, w: usize) -> Vec<u16> {
+        match self.gain {
+            None => Vec::new(),
+            Some(k) => (0..3 * w).map(|i| k[i % 3]).collect(),
         }
     }
 
@@ -191,8 +188,33 @@ impl Classifier {
 }
 
 #[inline(always)]
-fn gained(x: u8, k: u32) -> u8 {
-    ((x as u32 * k + 128) >> 8).min(255) as u8
+fn gained(x: u8, k: u16) -> u8 {
+    ((x as u16 * k).saturating_add(64) >> 7).min(255) as u8
+}
+
+/// White-balance one row of packed RGB bytes into `out` with the per-byte gains `g`.
+fn balance_row(row: &[u8], g: &[u16], out: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { balance_row_avx2(row, g, out) };
+        }
+    }
+    balance_row_generic(row, g, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn balance_row_avx2(row: &[u8], g: &[u16], out: &mut [u8]) {
+    balance_row_generic(row, g, out)
+}
+
+#[inline(always)]
+fn balance_row_generic(row: &[u8], g: &[u16], out: &mut [u8]) {
+    for ((o, &x), &k) in out.iter_mut().zip(row).zip(g) {
+        *o = gained(x, k);
+    }
 }
 
 /// Member-pixel weight map of an image (0 = background), for inspection and tests.
@@ -399,12 +421,13 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
     } else {
         Vec::new()
     };
+    let gain_row = cl.gain_row(w);
     for y in 0..h {
         let raw = &img.data[y * w * 3..(y + 1) * w * 3];
         // A per-row white balance (one multiply per byte, vectorised) keeps the chroma bound
         // of the row filter exact under the learned gains.
         let row: &[u8] = if cl.gain.is_some() {
-            cl.balance_row(raw, &mut balanced);
+            balance_row(raw, &gain_row, &mut balanced);
             &balanced
         } else {
             raw
