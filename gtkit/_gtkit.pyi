@@ -20,6 +20,15 @@ def core_version() -> str: ...
 def default_params() -> dict[str, float]: ...
 def status_names() -> list[str]: ...
 def reason_names() -> list[str]: ...
+def source_names() -> list[str]: ...
+def fit_colour(
+    left: list[_Path],
+    right: list[_Path],
+    params: _Params = None,
+    hue: float | None = None,
+    num_threads: int = 0,
+) -> dict[str, Any] | None:
+    """The learned colour model ``{"left": cam, "right": cam}`` (gains, thresholds, stats)."""
 def check_params(params: _Params = None) -> None: ...
 def extract_chunk(
     left: list[_Path | None],
@@ -28,6 +37,7 @@ def extract_chunk(
     params: _Params,
     anchors: _Anchors,
     num_threads: int = 0,
+    colour: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Frame columns (status, reason: uint8 codes; n_left, n_right, n_outliers: int32;
     max_reproj_err: float64 px; detail: list[str]) and marker columns (frame_index: int64 into
@@ -41,6 +51,7 @@ def extract_images(
     params: _Params,
     anchors: _Anchors,
     num_threads: int = 0,
+    colour: dict[str, Any] | None = None,
 ) -> dict[str, Any]: ...
 def estimate_anchors(
     left: list[_Path],
@@ -48,11 +59,22 @@ def estimate_anchors(
     calib: _Calib,
     params: _Params = None,
     num_threads: int = 0,
+    colour: dict[str, Any] | None = None,
 ) -> dict[str, Any] | None: ...
 def analyze_pair_bytes(
-    left: bytes | None, right: bytes | None, calib: _Calib, params: _Params, anchors: _Anchors
+    left: bytes | None,
+    right: bytes | None,
+    calib: _Calib,
+    params: _Params,
+    anchors: _Anchors,
+    colour: dict[str, Any] | None = None,
 ) -> dict[str, Any]: ...
-def segment_image(image: npt.NDArray[np.uint8], params: _Params = None) -> dict[str, Any]: ...
+def segment_image(
+    image: npt.NDArray[np.uint8],
+    params: _Params = None,
+    colour: dict[str, Any] | None = None,
+    camera: int = 0,
+) -> dict[str, Any]: ...
 def order_chain(
     points: npt.NDArray[np.float64], anchor: tuple[float, float], params: _Params = None
 ) -> npt.NDArray[np.int64] | None: ...
