@@ -35,21 +35,37 @@ pub struct Segmentation {
     pub n_components: usize,
     /// More candidates than `max_blobs`: the frame is unusable (blobs is empty).
     pub too_many: bool,
+    /// Median area of the compact blobs (the marker size in this image), px (0 if none).
+    pub median_area: f64,
 }
 
 /// Precomputed membership test (kept in integers where possible: this runs per pixel).
 #[derive(Clone, Copy)]
-struct Classifier {
+pub(crate) struct Classifier {
     chroma_min: i32,
     edge: i32,
     val_min: i32,
     sat_min: f32,
     hue_centre: f32,
     hue_tol: f32,
+    /// Per-channel white-balance gains in 1.7 fixed point, at most 255/128 (None: the raw
+    /// bytes are used). Seven fraction bits keep byte x gain in 16 bits, so a row is balanced
+    /// with 16 lanes per AVX2 instruction; the 0.4 % step moves a chroma by at most 1 DN.
+    gain: Option<[u16; 3]>,
 }
 
+/// Gains this close to one are not applied (the bytes would barely change).
+const GAIN_EPS: f64 = 0.004;
+
 impl Classifier {
-    fn new(p: &Params) -> Self {
+    pub(crate) fn new(p: &Params) -> Self {
+        Self::with_gains(p, None)
+    }
+
+    pub(crate) fn with_gains(p: &Params, gains: Option<[f64; 3]>) -> Self {
+        let gain = gains
+            .filter(|g| g.iter().any(|x| (x - 1.0).abs() > GAIN_EPS))
+            .map(|g| g.map(|x| (x.clamp(0.0, 255.0 / 128.0) * 128.0).round() as u16));
         Self {
             chroma_min: p.chroma_min.ceil() as i32,
             edge: p.edge_chroma.max(0.0).round() as i32,
@@ -57,12 +73,54 @@ impl Classifier {
             sat_min: p.sat_min as f32,
             hue_centre: p.hue_centre as f32,
             hue_tol: p.hue_tol as f32,
+            gain,
         }
+    }
+
+    /// The pixel at byte offset `i`, white-balanced.
+    #[inline(always)]
+    pub(crate) fn px(&self, data: &[u8], i: usize) -> (u8, u8, u8) {
+        let (r, g, b) = (data[i], data[i + 1], data[i + 2]);
+        match self.gain {
+            None => (r, g, b),
+            Some(k) => (gained(r, k[0]), gained(g, k[1]), gained(b, k[2])),
+        }
+    }
+
+    /// The per-byte gain pattern of a row of `w` pixels (empty without gains).
+    fn gain_row(&self, w: usize) -> Vec<u16> {
+        match self.gain {
+            None => Vec::new(),
+            Some(k) => (0..3 * w).map(|i| k[i % 3]).collect(),
+        }
+    }
+
+    /// Hue of a pixel, OpenCV units (0..180), and its chroma.
+    #[inline]
+    pub(crate) fn hue_chroma(r: u8, g: u8, b: u8) -> (f32, i32) {
+        let (ri, gi, bi) = (r as i32, g as i32, b as i32);
+        let mx = ri.max(gi).max(bi);
+        let c = mx - ri.min(gi).min(bi);
+        if c == 0 {
+            return (0.0, 0);
+        }
+        let cf = c as f32;
+        let mut h = if mx == ri {
+            60.0 * (gi - bi) as f32 / cf
+        } else if mx == gi {
+            120.0 + 60.0 * (bi - ri) as f32 / cf
+        } else {
+            240.0 + 60.0 * (ri - gi) as f32 / cf
+        };
+        if h < 0.0 {
+            h += 360.0;
+        }
+        (h * 0.5, c)
     }
 
     /// Centroid weight of any pixel near a blob: hue-gated chroma above the edge floor.
     #[inline]
-    fn edge_weight(&self, r: u8, g: u8, b: u8) -> f64 {
+    pub(crate) fn edge_weight(&self, r: u8, g: u8, b: u8) -> f64 {
         let (ri, gi, bi) = (r as i32, g as i32, b as i32);
         let mx = ri.max(gi).max(bi);
         let c = mx - ri.min(gi).min(bi);
@@ -109,7 +167,7 @@ impl Classifier {
     /// Chroma of a member pixel, 0 for a non-member. Chroma is linear in the marker's coverage of
     /// a pixel blended with a grey background, which makes it the right centroid weight.
     #[inline(always)]
-    fn weight(&self, r: u8, g: u8, b: u8) -> u16 {
+    pub(crate) fn weight(&self, r: u8, g: u8, b: u8) -> u16 {
         let (r, g, b) = (r as i32, g as i32, b as i32);
         let mx = r.max(g).max(b);
         let mn = r.min(g).min(b);
@@ -126,6 +184,36 @@ impl Classifier {
         } else {
             0
         }
+    }
+}
+
+#[inline(always)]
+fn gained(x: u8, k: u16) -> u8 {
+    ((x as u16 * k).saturating_add(64) >> 7).min(255) as u8
+}
+
+/// White-balance one row of packed RGB bytes into `out` with the per-byte gains `g`.
+fn balance_row(row: &[u8], g: &[u16], out: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU supports AVX2 (checked just above).
+            return unsafe { balance_row_avx2(row, g, out) };
+        }
+    }
+    balance_row_generic(row, g, out)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn balance_row_avx2(row: &[u8], g: &[u16], out: &mut [u8]) {
+    balance_row_generic(row, g, out)
+}
+
+#[inline(always)]
+fn balance_row_generic(row: &[u8], g: &[u16], out: &mut [u8]) {
+    for ((o, &x), &k) in out.iter_mut().zip(row).zip(g) {
+        *o = gained(x, k);
     }
 }
 
@@ -314,7 +402,13 @@ fn union(parent: &mut [u32], a: u32, b: u32) {
 /// are split into two touching markers by 2-means along the major axis; other elongated blobs
 /// (streaks, edges of a red object) are dropped -> chroma-weighted centroids.
 pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
-    let cl = Classifier::new(p);
+    segment_with(img, p, None)
+}
+
+/// [`segment`] with per-channel white-balance `gains` (RGB multipliers of a learned colour
+/// model, [`crate::colour`]) applied to every pixel before the membership test.
+pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segmentation {
+    let cl = Classifier::with_gains(p, gains);
     let (w, h) = (img.width, img.height);
     let mut runs: Vec<Run> = Vec::new();
     let mut weights: Vec<u16> = Vec::new();
@@ -322,8 +416,22 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
     let mut prev = 0..0usize;
     let cmin = cl.chroma_min.clamp(1, 255) as u8;
     let mut flags = vec![0u8; w * 3];
+    let mut balanced = if cl.gain.is_some() {
+        vec![0u8; w * 3]
+    } else {
+        Vec::new()
+    };
+    let gain_row = cl.gain_row(w);
     for y in 0..h {
-        let row = &img.data[y * w * 3..(y + 1) * w * 3];
+        let raw = &img.data[y * w * 3..(y + 1) * w * 3];
+        // A per-row white balance (one multiply per byte, vectorised) keeps the chroma bound
+        // of the row filter exact under the learned gains.
+        let row: &[u8] = if cl.gain.is_some() {
+            balance_row(raw, &gain_row, &mut balanced);
+            &balanced
+        } else {
+            raw
+        };
         let cur_start = runs.len();
         let mut open = false;
         // Nearly all pixels are grey: a branch-free bound on the chroma of every pixel of the
@@ -422,6 +530,7 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
             blobs: Vec::new(),
             n_components,
             too_many: true,
+            median_area: 0.0,
         };
     }
     // The median area of compact candidates is the marker size in this image (most blobs are
@@ -463,17 +572,25 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
         let elong = major / minor;
         if a.n >= p.split_area_ratio * median_area
             && elong >= p.split_elong_min
-            && a.n <= 3.0 * median_area
+            && a.n <= (MAX_SPLIT as f64 + 0.5) * median_area
         {
-            if let Some((b1, b2)) =
-                split_two(a, dir, &runs, &weights, &next_run, p.elong_max.min(2.0))
+            let k = split_count(a.n, median_area, major, minor);
+            if let Some(parts) =
+                split_k(a, dir, k, &runs, &weights, &next_run, p.elong_max.min(2.0))
             {
-                blobs.push(b1);
-                blobs.push(b2);
+                blobs.extend(parts);
                 continue;
             }
         }
         if a.n > p.area_rel_max * median_area || elong > p.elong_max {
+            // A run of markers bled together (blur, subsampled chroma): cut it at the lowest
+            // chroma level that leaves marker-sized pieces; a streak or a red object stays one
+            // piece or breaks into non-markers and is dropped.
+            if a.n <= 40.0 * median_area {
+                if let Some(parts) = rethreshold(a, &runs, &weights, &next_run, median_area, p) {
+                    blobs.extend(parts);
+                }
+            }
             continue;
         }
         let mut b = a.blob(false);
@@ -503,6 +620,7 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
         blobs,
         n_components,
         too_many: false,
+        median_area,
     }
 }
 
@@ -537,7 +655,7 @@ fn rim_centroid(
             .collect();
         for x in x0..=x1 {
             let i = (y * img.width + x) * 3;
-            let (rr, gg, bb) = (img.data[i], img.data[i + 1], img.data[i + 2]);
+            let (rr, gg, bb) = cl.px(&img.data, i);
             let mine = own.iter().any(|&(s, e)| x as u32 >= s && x as u32 <= e);
             if !mine && cl.weight(rr, gg, bb) > 0 {
                 continue; // a member pixel of another component
@@ -592,7 +710,7 @@ fn disc_samples(
     for y in y0..=y1 {
         for x in x0..=x1 {
             let i = (y * img.width + x) * 3;
-            let (rr, gg, bb) = (img.data[i], img.data[i + 1], img.data[i + 2]);
+            let (rr, gg, bb) = cl.px(&img.data, i);
             if !own[(y - y0) * bw + x - x0] && cl.weight(rr, gg, bb) > 0 {
                 continue;
             }
@@ -629,57 +747,257 @@ fn disc_shape(
     })
 }
 
-/// Split a component into two by weighted 2-means of its pixels' projections on the major axis
-/// (Lloyd's algorithm in one dimension: converges in a few iterations on two touching discs).
-fn split_two(
+/// Most markers one merged blob is split into (a strong bend seen foreshortened runs three
+/// or four neighbours together).
+pub const MAX_SPLIT: usize = 8;
+
+/// How many touching markers a merged blob of `area` px holds, given the image's median marker
+/// area and the blob's principal standard deviations (px).
+///
+/// The area says it best (touching discs overlap little); where it is ambiguous (fraction
+/// near one half) the length decides: k discs of radius r in a row, d apart, have a major
+/// variance of d^2 (k^2 - 1) / 12 + r^2 / 4, taken at d = 2r (touching).
+pub fn split_count(area: f64, median_area: f64, major: f64, minor: f64) -> usize {
+    let ka = area / median_area.max(1e-9);
+    let mut k = ka.round();
+    // The length with the blob's own width: a disc's minor std is r / 2, so touching discs
+    // (d = 2r = 4 minor) in a row have a major variance of d^2 (k^2 - 1) / 12 + minor^2.
+    let d = 4.0 * minor;
+    let kl = (12.0 * (major * major - minor * minor).max(0.0) / (d * d) + 1.0).sqrt();
+    let frac = ka - ka.floor();
+    if (ka - kl).abs() >= 1.5 {
+        // Markers larger than the image's median (nearer the camera, or bigger): the area
+        // overcounts, the length does not.
+        k = kl.round();
+    } else if (0.3..0.7).contains(&frac) {
+        k = if kl >= ka { ka.ceil() } else { ka.floor() };
+    }
+    (k as usize).clamp(2, MAX_SPLIT)
+}
+
+/// Split a component into `k` markers by weighted k-means of its pixels' projections on the
+/// major axis (Lloyd's algorithm in one dimension, started from k equal slices of the extent:
+/// converges in a few iterations on touching discs in a row). `None` when a part does not
+/// look like one marker (a streak, the edge of a red object).
+fn split_k(
     a: &Acc,
     dir: [f64; 2],
+    k: usize,
     runs: &[Run],
     weights: &[u16],
     next_run: &[u32],
-    max_half_elong: f64,
-) -> Option<(Blob, Blob)> {
+    max_part_elong: f64,
+) -> Option<Vec<Blob>> {
     let (cx, cy) = (a.sx / a.n, a.sy / a.n);
     let mut px: Vec<(f64, f64, f64, f64)> = Vec::with_capacity(a.n as usize);
     let mut r = a.first_run;
     while r != u32::MAX {
         let run = &runs[r as usize];
-        for (k, x) in (run.x0..=run.x1).enumerate() {
+        for (j, x) in (run.x0..=run.x1).enumerate() {
             let (xf, yf) = (x as f64, run.y as f64);
             let t = (xf - cx) * dir[0] + (yf - cy) * dir[1];
-            px.push((xf, yf, weights[run.start as usize + k] as f64, t));
+            px.push((xf, yf, weights[run.start as usize + j] as f64, t));
         }
         r = next_run[r as usize];
     }
-    let mut thr = 0.0;
-    for _ in 0..20 {
-        let (mut s1, mut w1, mut s2, mut w2) = (0.0, 0.0, 0.0, 0.0);
-        for &(_, _, w, t) in &px {
-            if t < thr {
-                s1 += w * t;
-                w1 += w;
-            } else {
-                s2 += w * t;
-                w2 += w;
+    let (tmin, tmax) = px
+        .iter()
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| {
+            (lo.min(q.3), hi.max(q.3))
+        });
+    if tmax.partial_cmp(&tmin) != Some(std::cmp::Ordering::Greater) || k < 2 {
+        return None;
+    }
+    let mut centres: Vec<f64> = (0..k)
+        .map(|i| tmin + (tmax - tmin) * (i as f64 + 0.5) / k as f64)
+        .collect();
+    let nearest = |c: &[f64], t: f64| {
+        let mut best = 0;
+        for (i, ci) in c.iter().enumerate() {
+            if (t - ci).abs() < (t - c[best]).abs() {
+                best = i;
             }
         }
-        if w1 == 0.0 || w2 == 0.0 {
+        best
+    };
+    for _ in 0..30 {
+        let mut s = vec![0.0; k];
+        let mut w = vec![0.0; k];
+        for &(_, _, wt, t) in &px {
+            let i = nearest(&centres, t);
+            s[i] += wt * t;
+            w[i] += wt;
+        }
+        if w.contains(&0.0) {
             return None;
         }
-        let next = 0.5 * (s1 / w1 + s2 / w2);
-        if (next - thr).abs() < 1e-9 {
+        let next: Vec<f64> = s.iter().zip(&w).map(|(a, b)| a / b).collect();
+        let moved = next
+            .iter()
+            .zip(&centres)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        centres = next;
+        if moved < 1e-9 {
             break;
         }
-        thr = next;
     }
-    let mut halves = [Acc::default(), Acc::default()];
-    for &(x, y, w, t) in &px {
-        halves[(t >= thr) as usize].add(x, y, w);
+    let mut parts = vec![Acc::default(); k];
+    for &(x, y, wt, t) in &px {
+        parts[nearest(&centres, t)].add(x, y, wt);
     }
-    let (b1, b2) = (halves[0].blob(true), halves[1].blob(true));
-    // Each half must look like one marker, not a piece of a streak.
-    let compact = |b: &Blob| b.area >= 3.0 && b.major / b.minor <= max_half_elong;
-    (compact(&b1) && compact(&b2)).then_some((b1, b2))
+    let mut blobs: Vec<Blob> = parts.iter().map(|p| p.blob(true)).collect();
+    // Centroids from each part's core above the saddle(s) it shares with its neighbours: the
+    // colour bleeding across a touching boundary (blur, subsampled chroma) is cut off
+    // symmetrically, where slab centroids would be pulled towards the neighbour.
+    let mut order: Vec<usize> = (0..k).collect();
+    order.sort_by(|&a, &b| centres[a].total_cmp(&centres[b]));
+    let nb = ((tmax - tmin).ceil() as usize + 1).max(1);
+    let mut prof = vec![0.0f64; nb];
+    for &(_, _, wt, t) in &px {
+        let b = ((t - tmin) as usize).min(nb - 1);
+        prof[b] = prof[b].max(wt);
+    }
+    let bin = |t: f64| ((t - tmin).max(0.0) as usize).min(nb - 1);
+    let mut level = vec![0.0f64; k];
+    for w2 in order.windows(2) {
+        let (a, b) = (w2[0], w2[1]);
+        let (lo, hi) = (bin(centres[a]), bin(centres[b]));
+        let saddle = prof[lo..=hi.max(lo)]
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min);
+        if saddle.is_finite() {
+            level[a] = level[a].max(saddle);
+            level[b] = level[b].max(saddle);
+        }
+    }
+    let mut core = vec![(0.0f64, 0.0f64, 0.0f64); k];
+    for &(x, y, wt, t) in &px {
+        let i = nearest(&centres, t);
+        let w = wt - level[i];
+        if w > 0.0 {
+            core[i].0 += w;
+            core[i].1 += w * x;
+            core[i].2 += w * y;
+        }
+    }
+    for (b, c) in blobs.iter_mut().zip(&core) {
+        if c.0 > 0.0 {
+            b.u = c.1 / c.0;
+            b.v = c.2 / c.0;
+        }
+    }
+    // Each part must look like one marker, not a piece of a streak.
+    let compact = |b: &Blob| b.area >= 3.0 && b.major / b.minor <= max_part_elong;
+    blobs.iter().all(compact).then_some(blobs)
+}
+
+/// Split a merged run of markers by raising the chroma threshold step by step (x1.15) until
+/// the component breaks into pieces that each look like one marker (a threshold
+/// decomposition, as in MSER or a watershed by flooding). Each piece's centre is the centroid
+/// of its chroma above the cutting level, which is symmetric about a marker's centre. `None`
+/// when no level gives at least two marker-like pieces covering most of the component's
+/// weight.
+fn rethreshold(
+    a: &Acc,
+    runs: &[Run],
+    weights: &[u16],
+    next_run: &[u32],
+    median_area: f64,
+    p: &Params,
+) -> Option<Vec<Blob>> {
+    let mut px: Vec<(u32, u32, u16)> = Vec::with_capacity(a.n as usize);
+    let mut r = a.first_run;
+    while r != u32::MAX {
+        let run = &runs[r as usize];
+        for (j, x) in (run.x0..=run.x1).enumerate() {
+            px.push((x, run.y, weights[run.start as usize + j]));
+        }
+        r = next_run[r as usize];
+    }
+    let x0 = px.iter().map(|q| q.0).min()?;
+    let x1 = px.iter().map(|q| q.0).max()?;
+    let y0 = px.iter().map(|q| q.1).min()?;
+    let y1 = px.iter().map(|q| q.1).max()?;
+    let (bw, bh) = ((x1 - x0 + 1) as usize, (y1 - y0 + 1) as usize);
+    let mut grid = vec![0u16; bw * bh];
+    for &(x, y, w) in &px {
+        grid[(y - y0) as usize * bw + (x - x0) as usize] = w;
+    }
+    let total: f64 = px.iter().map(|q| q.2 as f64).sum();
+    let peak = a.maxw as f64;
+    let mut t = p.chroma_min.max(1.0) * 1.15;
+    let mut label = vec![0u32; bw * bh];
+    let mut stack = Vec::new();
+    while t < 0.9 * peak {
+        label.fill(0);
+        let mut pieces: Vec<Acc> = Vec::new();
+        let mut cores: Vec<(f64, f64, f64)> = Vec::new();
+        for start in 0..bw * bh {
+            if (grid[start] as f64) < t || label[start] != 0 {
+                continue;
+            }
+            let id = pieces.len() as u32 + 1;
+            label[start] = id;
+            stack.push(start);
+            let mut acc = Acc::default();
+            let mut core = (0.0, 0.0, 0.0);
+            while let Some(i) = stack.pop() {
+                let (xx, yy) = ((i % bw) as i64, (i / bw) as i64);
+                let w = grid[i] as f64;
+                let (fx, fy) = ((x0 as i64 + xx) as f64, (y0 as i64 + yy) as f64);
+                acc.add(fx, fy, w);
+                core.0 += w - t;
+                core.1 += (w - t) * fx;
+                core.2 += (w - t) * fy;
+                for dy in -1..=1i64 {
+                    for dx in -1..=1i64 {
+                        let (nx, ny) = (xx + dx, yy + dy);
+                        if nx < 0 || ny < 0 || nx >= bw as i64 || ny >= bh as i64 {
+                            continue;
+                        }
+                        let j = ny as usize * bw + nx as usize;
+                        if grid[j] as f64 >= t && label[j] == 0 {
+                            label[j] = id;
+                            stack.push(j);
+                        }
+                    }
+                }
+            }
+            pieces.push(acc);
+            cores.push(core);
+        }
+        // Specks at the cut level are not pieces; marker-sized ones are.
+        let big: Vec<usize> = (0..pieces.len())
+            .filter(|&i| pieces[i].n >= (0.15 * median_area).max(3.0))
+            .collect();
+        let marker_like = |acc: &Acc| {
+            let (ma, mi, _) = acc.shape();
+            acc.n <= 1.6 * median_area && ma / mi <= p.elong_max.min(2.0)
+        };
+        if big.len() >= 2 && big.iter().all(|&i| marker_like(&pieces[i])) {
+            let covered: f64 = big.iter().map(|&i| pieces[i].sw).sum();
+            if covered < 0.3 * total {
+                return None;
+            }
+            return Some(
+                big.iter()
+                    .map(|&i| {
+                        let mut b = pieces[i].blob(true);
+                        let c = cores[i];
+                        if c.0 > 0.0 {
+                            b.u = c.1 / c.0;
+                            b.v = c.2 / c.0;
+                        }
+                        b
+                    })
+                    .collect(),
+            );
+        }
+        t *= 1.15;
+    }
+    None
 }
 
 pub(crate) fn median(v: &mut [f64]) -> Option<f64> {
