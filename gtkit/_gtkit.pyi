@@ -29,6 +29,7 @@ def fit_colour(
     num_threads: int = 0,
 ) -> dict[str, Any] | None:
     """The learned colour model ``{"left": cam, "right": cam}`` (gains, thresholds, stats)."""
+
 def check_params(params: _Params = None) -> None: ...
 def extract_chunk(
     left: list[_Path | None],

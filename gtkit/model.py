@@ -63,6 +63,20 @@ _TARGET_RE = re.compile(r"^([xy])_(\d+)$")
 _RANGE_FLOOR = 1e-9  # a feature or coordinate with a smaller training range is treated as constant
 
 
+class SigmaSummary:
+    """Per-marker and per-sample summaries of a predicted sigma, shared by every estimator
+    (:class:`ShapeEstimator`, the model-based and the ONNX one)."""
+
+    @staticmethod
+    def marker_sigma(sigma: np.ndarray) -> np.ndarray:
+        """Radial sigma per marker ``sqrt(sx^2 + sy^2)``: ``(..., M, 2)`` -> ``(..., M)`` mm."""
+        return np.sqrt(np.sum(np.square(sigma), axis=-1))
+
+    def sample_sigma(self, sigma: np.ndarray) -> np.ndarray:
+        """One uncertainty per sample, the largest radial marker sigma: ``(N, M, 2)`` -> ``(N,)`` mm."""
+        return self.marker_sigma(np.asarray(sigma)).max(axis=-1)
+
+
 class DistanceScore:
     """k-NN distance score: mean Euclidean distance of standardised inputs to their ``k``
     nearest reference rows (z-scored with the reference's own mean and std).
@@ -700,7 +714,7 @@ def _rust_kernel() -> Any:
     return getattr(_gtkit, "McDropoutMlp", None)
 
 
-class ShapeEstimator:
+class ShapeEstimator(SigmaSummary):
     """A trained shape network with its normalisation, uncertainty calibration and metadata.
 
     Use :func:`train` to make one and :meth:`load` to read one. :meth:`predict` maps
@@ -1033,15 +1047,6 @@ class ShapeEstimator:
         return warning_flags(
             sig, dist, self.config.warn_method, self.warn_thresholds, self.sigma_threshold_mm
         )
-
-    @staticmethod
-    def marker_sigma(sigma: np.ndarray) -> np.ndarray:
-        """Radial sigma per marker ``sqrt(sx^2 + sy^2)``: ``(..., M, 2)`` -> ``(..., M)`` mm."""
-        return np.sqrt(np.sum(np.square(sigma), axis=-1))
-
-    def sample_sigma(self, sigma: np.ndarray) -> np.ndarray:
-        """One uncertainty per sample, the largest radial marker sigma: ``(N, M, 2)`` -> ``(N,)`` mm."""
-        return self.marker_sigma(np.asarray(sigma)).max(axis=-1)
 
     def warn(self, sigma: np.ndarray) -> np.ndarray:
         """``(N,)`` bool: the sample's sigma is above :attr:`sigma_threshold_mm` (do not trust)."""

@@ -51,6 +51,7 @@ import numpy as np
 
 from .config import as_dict, from_mapping
 from .errors import ConfigError, InputError
+from .model import SigmaSummary
 
 KIND = "model"
 # rows per block: small products stay below OpenBLAS's threading threshold (multithreaded
@@ -382,7 +383,7 @@ def _layout_from_metadata(
     return layout, (np.asarray(ref, dtype=np.float64) if ref is not None else None), unit
 
 
-class ModelBasedEstimator:
+class ModelBasedEstimator(SigmaSummary):
     """The fitted model-based reconstruction; interface as the baselines and the network.
 
     Attributes:
@@ -674,15 +675,6 @@ class ModelBasedEstimator:
         if single:
             return shape[0], sigma[0]
         return shape, sigma
-
-    @staticmethod
-    def marker_sigma(sigma: np.ndarray) -> np.ndarray:
-        """Radial sigma per marker ``sqrt(sx^2 + sy^2)``: ``(..., M, 2)`` -> ``(..., M)`` mm."""
-        return np.sqrt(np.sum(np.square(sigma), axis=-1))
-
-    def sample_sigma(self, sigma: np.ndarray) -> np.ndarray:
-        """The largest radial marker sigma per sample: ``(N, M, 2)`` -> ``(N,)`` mm."""
-        return self.marker_sigma(np.asarray(sigma)).max(axis=-1)
 
     def interval_omega(self) -> np.ndarray:
         """The conformal multiplier applied to each marker's sigma, ``(M,)``."""

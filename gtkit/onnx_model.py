@@ -54,6 +54,7 @@ import numpy as np
 from .errors import ConfigError, InputError
 from .extras import require
 from .io import write_bytes_atomic
+from .model import SigmaSummary
 
 ONNX_FORMAT = "gtkit.onnx_estimator"
 ONNX_FORMAT_VERSION = 1
@@ -286,7 +287,7 @@ def export_onnx(est: Any, path: str | os.PathLike[str]) -> Path:
 # inference (no torch)
 
 
-class OnnxEstimator:
+class OnnxEstimator(SigmaSummary):
     """An exported model run with onnxruntime; the same ``predict`` as ``ShapeEstimator``.
 
     Attributes (from the file's metadata): ``feature_names``, ``markers`` ``(M,)``,
@@ -452,15 +453,6 @@ class OnnxEstimator:
         if single:
             return shape[0], sigma[0]
         return shape, sigma
-
-    @staticmethod
-    def marker_sigma(sigma: np.ndarray) -> np.ndarray:
-        """Radial sigma per marker: ``(..., M, 2)`` -> ``(..., M)`` mm."""
-        return np.sqrt(np.sum(np.square(sigma), axis=-1))
-
-    def sample_sigma(self, sigma: np.ndarray) -> np.ndarray:
-        """Largest radial marker sigma per sample: ``(N, M, 2)`` -> ``(N,)`` mm."""
-        return self.marker_sigma(np.asarray(sigma)).max(axis=-1)
 
     def warn(self, sigma: np.ndarray) -> np.ndarray:
         """``(N,)`` bool: sigma above the calibrated threshold (do not trust)."""
