@@ -1,4 +1,4 @@
-"""Detection + calibration time of ``gtkit.calibrate`` vs the plain sequential OpenCV recipe.
+"""Detection + calibration time of ``gtkit.calibration.pipeline`` vs the plain sequential OpenCV recipe.
 
 The recipe is what OpenCV's C++ stereo sample does: for each image in turn, ``imread``,
 ``findChessboardCorners``, ``cornerSubPix`` with a fixed 11x11 window; then ``calibrateCamera``
@@ -23,7 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from gtkit.calibrate import CalibrateOptions, as_board, calibrate, pair_images
+from gtkit.calibration.pipeline import CalibrateOptions, as_board, calibrate, pair_images
 
 CALTECH = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "stereo_caltech"
 
@@ -80,7 +80,7 @@ def bench(label: str, directory: Path, board, repeat: int, threads: int | None) 
         f"  {'plain OpenCV (11x11, sequential)':32s} {t_plain:9.3f} {pl:7.3f} {pr:7.3f} {ps:7.3f} {n_pairs:6d}"
     )
     print(
-        f"  {'gtkit.calibrate':32s} {t_gt:9.3f} {res.rms_left:7.3f} {res.rms_right:7.3f} {res.rms_stereo:7.3f} {len(res.used):6d}"
+        f"  {'gtkit.calibration.pipeline':32s} {t_gt:9.3f} {res.rms_left:7.3f} {res.rms_right:7.3f} {res.rms_stereo:7.3f} {len(res.used):6d}"
     )
     print(
         f"  gtkit detect {res.timings_s['detect']:.3f} s + calibrate {res.timings_s['calibrate']:.3f} s; "

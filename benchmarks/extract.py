@@ -9,7 +9,7 @@ The same rendered frames (gtkit.sim.render, cached under --cache) go through
   triangulatePoints, in a 2-process pool,
 printed side by side as pairs/s and their ratio: end to end on PNG files, after decoding (the
 frames pre-decoded in memory on both sides), and decode only. Then the peak RSS of whole
-`gtkit.extract` runs over 1 k and 10 k frames (the same files listed repeatedly through
+`gtkit.extraction.pipeline` runs over 1 k and 10 k frames (the same files listed repeatedly through
 symlinks), and the accuracy against the simulator's truth (clean sweep, hard cases, and
 frames where the obstacle cylinder's silhouette cuts markers in one view).
 """
@@ -38,7 +38,7 @@ from test_extract import (  # noqa: E402  (scene builder shared with the tests)
 
 from gtkit import _gtkit  # noqa: E402
 from gtkit.camera import load_stereo, save_stereo  # noqa: E402
-from gtkit.extract import ExtractParams, extract  # noqa: E402
+from gtkit.extraction.pipeline import ExtractParams, extract  # noqa: E402
 from gtkit.sim.render import RenderStyle, render_pair  # noqa: E402
 from gtkit.sim.rig import make_rig  # noqa: E402
 
@@ -202,7 +202,7 @@ def peak_rss_mb(frames_dir: Path, calib: Path, n: int, out_dir: Path) -> tuple[f
             if not link.exists():
                 link.symlink_to(frames_dir / side / src[i % len(src)].name)
     code = (
-        "import time; from gtkit.extract import extract; t=time.perf_counter(); "
+        "import time; from gtkit.extraction.pipeline import extract; t=time.perf_counter(); "
         f"extract({str(d)!r}, {str(out_dir / f'm{n}.parquet')!r}, calib={str(calib)!r}, num_threads=2, progress=False); "
         # VmHWM, not ru_maxrss: Linux carries ru_maxrss across fork + exec, so the child would
         # report this (frame-holding) benchmark's own peak.
@@ -314,7 +314,7 @@ def main() -> None:
         f"gtkit end to end / gtkit decode only: {t_g / t_g_dec:.2f}x the decode time "
         f"(best of 5 interleaved rounds each; per-round ratios median {np.median(ratios):.2f}, "
         f"range {min(ratios):.2f}-{max(ratios):.2f})\n"
-        f"full gtkit.extract (anchor search, Parquet parts and merge): {n / t_api:.1f} pairs/s, "
+        f"full gtkit.extraction.pipeline (anchor search, Parquet parts and merge): {n / t_api:.1f} pairs/s, "
         f"{t_api / t_g_dec:.2f}x the decode time"
     )
     print(f"OpenCV baseline complete frames: {cv_ok}/{n} (no chain, outlier or epipolar handling)")
@@ -324,7 +324,7 @@ def main() -> None:
         for count in (int(c) for c in args.rss.split(",") if c):
             rss, wall = peak_rss_mb(frames, calib_path, count, tmp)
             print(
-                f"peak RSS of gtkit.extract over {count:>6} frames: {rss:7.1f} MiB ({count / wall:.1f} pairs/s)"
+                f"peak RSS of gtkit.extraction.pipeline over {count:>6} frames: {rss:7.1f} MiB ({count / wall:.1f} pairs/s)"
             )
 
     print("\naccuracy against the simulator's truth:")

@@ -38,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_extract import cc_scene  # noqa: E402
 
 from gtkit.camera import save_stereo  # noqa: E402
-from gtkit.extract import ExtractParams, extract  # noqa: E402
+from gtkit.extraction.pipeline import ExtractParams, extract  # noqa: E402
 
 try:  # grading only (an older gtkit without the preset, as the "before" run) needs no renderer
     from gtkit.sim.appearance import (  # noqa: E402

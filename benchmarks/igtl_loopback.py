@@ -1,7 +1,7 @@
 """OpenIGTLink out of the live loop on the loopback: messages sent and received, and latency.
 
 The sm130 emulator streams a recorded ``fbg.csv`` at its rate; ``run_live`` estimates every
-sample (MC dropout, K passes) and hands it to :class:`gtkit.igtl.IgtlSink` (serving, as for 3D
+sample (MC dropout, K passes) and hands it to :class:`gtkit.live.igtl.IgtlSink` (serving, as for 3D
 Slicer); a pyigtl client records every message with its arrival time. Latency is arrival minus
 the sample's acquisition stamp (same clock: the emulator stamps with this machine's time), the
 JSON line's latency (written minus acquired) beside it.
@@ -22,9 +22,9 @@ import numpy as np
 import pyigtl
 
 from gtkit.errors import InputError
-from gtkit.igtl import IgtlSink
-from gtkit.live import LiveStats, Sm130Source, run_live
-from gtkit.onnx_model import load_estimator
+from gtkit.live.igtl import IgtlSink
+from gtkit.live.stream import LiveStats, Sm130Source, run_live
+from gtkit.shape.onnx_model import load_estimator
 from gtkit.sim.sm130_emulator import Sm130Emulator
 
 LOG = Path(__file__).resolve().parents[1] / "sample_data" / "freespace_02" / "fbg.csv"

@@ -23,7 +23,7 @@ import time
 import numpy as np
 import torch
 
-from gtkit.model import (
+from gtkit.shape.network import (
     ShapeEstimator,
     TrainConfig,
     _rust_kernel,

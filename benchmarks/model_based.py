@@ -35,7 +35,7 @@ def best_of(fn, repeat: int) -> tuple[float, float]:
 def plain_loop(est, features: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The model written per sample, straight from its equations (the fitted profile on a
     0.05 mm grid, trapezoids, sigma by finite differences along the noise's principal axes)."""
-    from gtkit.model_based import basis_ppoly
+    from gtkit.shape.model_based import basis_ppoly
 
     s0 = est.config.base_offset_mm
     grid = np.arange(0.0, s0 + est.marker_s[-1] + 0.05, 0.05)
@@ -77,13 +77,13 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
 
-    from gtkit.baselines import RegressionBaseline
-    from gtkit.model import load_table
-    from gtkit.model_based import ModelBasedEstimator
+    from gtkit.shape.baselines import RegressionBaseline
+    from gtkit.shape.model_based import ModelBasedEstimator
+    from gtkit.shape.network import load_table
 
     table = args.table
     if table is None:
-        from gtkit.dataset import build_dataset
+        from gtkit.dataset.builder import build_dataset
         from gtkit.sim import simulate
 
         tmp = Path(tempfile.mkdtemp(prefix="gtkit_mb_"))

@@ -27,11 +27,11 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from gtkit.baselines import baselines_path, fit_table_baselines, save_baselines
-    from gtkit.dataset import build_dataset
-    from gtkit.evaluate import EvalConfig, evaluate
-    from gtkit.model import TrainConfig, load_table, train
-    from gtkit.report import table_rows
+    from gtkit.dataset.builder import build_dataset
+    from gtkit.evaluation.metrics import EvalConfig, evaluate
+    from gtkit.evaluation.report import table_rows
+    from gtkit.shape.baselines import baselines_path, fit_table_baselines, save_baselines
+    from gtkit.shape.network import TrainConfig, load_table, train
     from gtkit.sim import simulate
 
     rec = args.work / f"paper_s{args.seed}"
@@ -77,8 +77,8 @@ def main() -> None:
     # the classical curvature-only calibration, and every model in and out of contact
     import numpy as np
 
-    from gtkit.evaluate import experiment_groups
-    from gtkit.model_based import ModelBasedConfig, ModelBasedEstimator
+    from gtkit.evaluation.metrics import experiment_groups
+    from gtkit.shape.model_based import ModelBasedConfig, ModelBasedEstimator
 
     data = res.data
     classic = ModelBasedEstimator.fit(table, ModelBasedConfig(refine_iterations=0))

@@ -21,8 +21,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from gtkit.model import ShapeEstimator, TrainConfig, load_table, make_synthetic_table, train
-from gtkit.onnx_model import OnnxEstimator, export_onnx
+from gtkit.shape.network import ShapeEstimator, TrainConfig, load_table, make_synthetic_table, train
+from gtkit.shape.onnx_model import OnnxEstimator, export_onnx
 
 
 def rate(fn, repeat: int, rounds: int = 5) -> float:

@@ -2,7 +2,7 @@
 
 Run: ``python benchmarks/pairing.py [--frames 100000] [--samples 700000] [--subset 2000]``
 
-Prints the time of :func:`gtkit.pairing.pair_times` (searchsorted, nearest and interpolated) on
+Prints the time of :func:`gtkit.dataset.pairing.pair_times` (searchsorted, nearest and interpolated) on
 the full data, and of two obvious per-frame Python loops on the same data: ``bisect`` per frame
 (run on all frames) and ``argmin(|t - t_frame|)`` per frame (run on a subset and scaled, as it is
 O(N M)). Results of all methods are checked to agree.
@@ -16,7 +16,7 @@ import time
 
 import numpy as np
 
-from gtkit.pairing import PairingParams, pair_times
+from gtkit.dataset.pairing import PairingParams, pair_times
 
 
 def naive_bisect(tc: np.ndarray, tf: list[float], tol: float) -> np.ndarray:

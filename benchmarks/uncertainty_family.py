@@ -4,7 +4,7 @@ Rigs come from :mod:`gtkit.sim.family` (device parameters drawn per seed: stiffn
 notch pattern, fibre offsets, grating positions and gains, obstacle placements, table size).
 ``--role val`` uses the validation seeds (where defaults are chosen), ``--role test`` the test
 seeds (only reported). Each recipe is trained on the rig's train rows and graded by
-``gtkit.evaluate`` on its test and OOD rows; one JSON line per (rig, recipe) goes to ``--out``.
+``gtkit.evaluation.metrics`` on its test and OOD rows; one JSON line per (rig, recipe) goes to ``--out``.
 
 Recipes:
 
@@ -12,7 +12,7 @@ Recipes:
   60 s hold-out blocks).
 * ``plain``: the plain recipe of the paper's method (standardised outputs, Adam 1e-3, batch
   256, early stopping on random rows with patience 10, no schedule).
-* ``default``: the current :class:`gtkit.model.TrainConfig` (held-out bends, k-NN + sigma
+* ``default``: the current :class:`gtkit.shape.network.TrainConfig` (held-out bends, k-NN + sigma
   warning).
 * ``ensemble5``: the default with a 5-member deep ensemble.
 
@@ -29,9 +29,9 @@ from pathlib import Path
 
 import numpy as np
 
-from gtkit.baselines import fit_table_baselines
-from gtkit.evaluate import EvalConfig, evaluate
-from gtkit.model import TrainConfig, train
+from gtkit.evaluation.metrics import EvalConfig, evaluate
+from gtkit.shape.baselines import fit_table_baselines
+from gtkit.shape.network import TrainConfig, train
 from gtkit.sim.family import TEST_SEEDS, VALIDATION_SEEDS, family_table
 
 OLD_DEFAULT = dict(

@@ -28,7 +28,7 @@ import time
 import numpy as np
 import torch
 
-from gtkit.model import ShapeEstimator, TrainConfig, load_table, make_synthetic_table, train
+from gtkit.shape.network import ShapeEstimator, TrainConfig, load_table, make_synthetic_table, train
 
 
 def rate(fn, repeat: int, rounds: int = 5) -> float:

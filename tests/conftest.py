@@ -13,7 +13,7 @@ SAMPLE = ROOT / "sample_data"
 @pytest.fixture(scope="session")
 def sample_results(tmp_path_factory):
     """``gtkit run sample_data`` into a temporary folder (about 20 s); returns (results, RunResult)."""
-    from gtkit.run import run
+    from gtkit.workflow import run
 
     out = tmp_path_factory.mktemp("results")
     res = run(SAMPLE, out, progress=False, log=lambda msg: None)

@@ -212,7 +212,7 @@ def test_bad_timestamps_csv_is_one_line_error(case, tmp_path):
 
 
 def test_timestamps_with_a_byte_order_mark_are_read(tmp_path):
-    from gtkit.extract import read_timestamps
+    from gtkit.extraction.pipeline import read_timestamps
 
     ts = tmp_path / "timestamps.csv"
     ts.write_bytes(b"\xef\xbb\xbf" + (FRAMES / "timestamps.csv").read_bytes())
@@ -481,7 +481,7 @@ HYP = settings(
 @HYP
 @given(st.binary(max_size=400))
 def test_sm130_parser_rejects_arbitrary_bytes_only_with_protocol_error(payload):
-    from gtkit.sm130 import ProtocolError, parse_peaks
+    from gtkit.live.sm130 import ProtocolError, parse_peaks
 
     try:
         reply = parse_peaks(payload)
@@ -493,7 +493,7 @@ def test_sm130_parser_rejects_arbitrary_bytes_only_with_protocol_error(payload):
 @HYP
 @given(st.binary(max_size=64))
 def test_sm130_framing_rejects_arbitrary_prefixes(prefix):
-    from gtkit.sm130 import ProtocolError, read_reply
+    from gtkit.live.sm130 import ProtocolError, read_reply
 
     a, b = socket.socketpair()
     try:
@@ -515,9 +515,9 @@ def test_sm130_framing_rejects_arbitrary_prefixes(prefix):
 def _reader_cases() -> list[tuple[str, str, Callable[[Path], object]]]:
     from gtkit.camera import load_stereo
     from gtkit.config import load_toml
-    from gtkit.dataset import _read_run_json
-    from gtkit.extract import read_timestamps
-    from gtkit.fbg import read_fbg_csv
+    from gtkit.dataset.builder import _read_run_json
+    from gtkit.extraction.pipeline import read_timestamps
+    from gtkit.fbg.processing import read_fbg_csv
 
     return [
         ("fbg.csv", "fbg", read_fbg_csv),

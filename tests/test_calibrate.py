@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from gtkit.calibrate import (
+from gtkit.calibration.pipeline import (
     CalibrateOptions,
     CharucoSpec,
     ChessboardSpec,
@@ -214,7 +214,7 @@ def test_report_has_table_and_pngs_next_to_the_yaml(caltech):
 
 
 def test_rectification_puts_corners_on_the_same_row(caltech):
-    from gtkit.calibrate_report import rectified_row_error
+    from gtkit.calibration.report import rectified_row_error
 
     rms, worst = rectified_row_error(caltech[0])
     assert rms < 0.25 and worst < 1.0  # px; a wrong R or T shows as several px
@@ -292,7 +292,7 @@ def test_subpix_window_is_sized_from_the_local_square():
 def test_a_pair_whose_right_view_came_back_rotated_is_fixed_not_fitted(monkeypatch, caltech):
     # A 9x8 board is symmetric under 180 degrees (no colour cue); emulate a detector that returns
     # pair 03's right view turned around: the pose-consistency check must re-order it.
-    import gtkit.calibrate as cal
+    import gtkit.calibration.pipeline as cal
 
     original = cal._detect_one
 
@@ -400,7 +400,7 @@ def test_too_few_pairs_is_an_error(tmp_path):
 
 
 def test_an_outlier_view_is_rejected_and_the_rest_refitted(monkeypatch, caltech):
-    import gtkit.calibrate as cal
+    import gtkit.calibration.pipeline as cal
 
     original = cal._detect_one
 

@@ -1,4 +1,4 @@
-"""Specifications of gtkit.dataset and `gtkit pair`: the training table from a recording folder."""
+"""Specifications of gtkit.dataset.builder and `gtkit pair`: the training table from a recording folder."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import pyarrow.parquet as pq
 import pytest
 
 from gtkit.cli import main
-from gtkit.dataset import (
+from gtkit.dataset.builder import (
     DatasetConfig,
     build_dataset,
     dataset_metadata,
@@ -24,7 +24,7 @@ from gtkit.dataset import (
     tip_angle_deg,
 )
 from gtkit.errors import ConfigError, InputError
-from gtkit.fbg import read_fbg_csv
+from gtkit.fbg.processing import read_fbg_csv
 from gtkit.sim.rig import rotation
 
 BRAGG = np.array([1530.0, 1545.0, 1560.0, 1575.0])

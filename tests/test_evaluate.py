@@ -11,8 +11,8 @@ import pytest
 
 from gtkit.cli import main
 from gtkit.errors import InputError
-from gtkit.evaluate import EvalConfig, auroc, error_stats, evaluate, spearman
-from gtkit.model import TrainConfig, make_synthetic_table, train
+from gtkit.evaluation.metrics import EvalConfig, auroc, error_stats, evaluate, spearman
+from gtkit.shape.network import TrainConfig, make_synthetic_table, train
 
 FAST = TrainConfig(
     hidden=(64, 32),
@@ -138,7 +138,7 @@ def test_contact_is_read_from_the_truth_folder(result, table, tmp_path):
         pa.table({"frame": pa.array(frames.tolist()), "in_contact": pa.array(contact)}),
         tmp_path / "truth" / run / "frames.parquet",
     )
-    from gtkit.evaluate import _read_contact
+    from gtkit.evaluation.metrics import _read_contact
 
     got = _read_contact(tmp_path / "truth", result.data)
     assert list(got) == [run]
@@ -218,7 +218,7 @@ class _ShiftedPoly:
 
 
 def test_a_further_baseline_gets_its_own_column(result, table, tmp_path):
-    from gtkit.baselines import fit_table_baselines
+    from gtkit.shape.baselines import fit_table_baselines
 
     base = fit_table_baselines(table)
     assert "model" in base  # the model-based reconstruction is fitted with the baselines

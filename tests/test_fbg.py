@@ -1,4 +1,4 @@
-"""Specifications of gtkit.fbg: log validation, reference state, mode correction, features."""
+"""Specifications of gtkit.fbg.processing: log validation, reference state, mode correction, features."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from gtkit.errors import ConfigError, InputError
-from gtkit.fbg import (
+from gtkit.fbg.processing import (
     FbgCheckParams,
     FbgFlag,
     FbgLayout,

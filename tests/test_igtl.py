@@ -15,8 +15,8 @@ import pytest
 pyigtl = pytest.importorskip("pyigtl")
 
 from gtkit.errors import ConfigError, InputError  # noqa: E402
-from gtkit.igtl import IgtlSink, parse_address, tip_transform  # noqa: E402
-from gtkit.live import LiveStats, Sm130Source, run_live  # noqa: E402
+from gtkit.live.igtl import IgtlSink, parse_address, tip_transform  # noqa: E402
+from gtkit.live.stream import LiveStats, Sm130Source, run_live  # noqa: E402
 from gtkit.sim.sm130_emulator import Sm130Emulator  # noqa: E402
 
 LOG = Path(__file__).resolve().parents[1] / "sample_data" / "freespace_02" / "fbg.csv"
@@ -78,7 +78,7 @@ def test_address_and_tip_frame():
 
 
 def test_live_loop_against_the_emulator_reaches_a_pyigtl_client(sample_results):
-    from gtkit.model import ShapeEstimator
+    from gtkit.shape.network import ShapeEstimator
 
     out, _ = sample_results
     est = ShapeEstimator.load(out / "model" / "dse.pt")

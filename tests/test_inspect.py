@@ -14,9 +14,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from gtkit import inspect as gi
 from gtkit.camera import save_stereo
 from gtkit.errors import ConfigError, GtkitError, InputError
+from gtkit.inspection import inspector as gi
 from gtkit.sim.rig import make_rig
 
 o3d = pytest.importorskip("open3d")  # the dependency users get; its absence is tested below
@@ -551,7 +551,7 @@ def rendered(tmp_path_factory, rig):
     ("frame", "expected"), [("000000", "ok"), ("000001", "substituted"), ("2", "rejected")]
 )
 def test_overlay_frame_on_rendered_frames(rendered, rig, tmp_path, frame, expected):
-    import gtkit.extract as extract
+    import gtkit.extraction.pipeline as extract
 
     left, right = gi.find_pair(rendered, frame)
     analysis = extract.analyze_pair(left, right, rig.calib)

@@ -11,8 +11,8 @@ import pytest
 
 from gtkit.cli import main
 from gtkit.errors import InputError
-from gtkit.live import LiveStats, ReplaySource, Sm130Source, processor_of, run_live
-from gtkit.model import ShapeEstimator
+from gtkit.live.stream import LiveStats, ReplaySource, Sm130Source, processor_of, run_live
+from gtkit.shape.network import ShapeEstimator
 from gtkit.sim.sm130_emulator import Sm130Emulator
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"

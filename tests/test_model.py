@@ -7,15 +7,15 @@ import math
 import numpy as np
 import pytest
 
-from gtkit.baselines import (
+from gtkit.errors import ConfigError, InputError
+from gtkit.shape.baselines import (
     RegressionBaseline,
     baselines_path,
     fit_baselines,
     load_baselines,
     save_baselines,
 )
-from gtkit.errors import ConfigError, InputError
-from gtkit.model import (
+from gtkit.shape.network import (
     ShapeEstimator,
     TrainConfig,
     bend_labels,
@@ -62,7 +62,7 @@ def test_table_columns_follow_the_contract(table):
     assert d.shapes.shape == (table.num_rows, 30, 2)
     np.testing.assert_array_equal(d.shapes[:, 0, :], 0.0)  # marker 1 is the origin
     try:  # the dataset builder's helpers, where present, must agree with ours
-        from gtkit import dataset
+        from gtkit.dataset import builder as dataset
     except ImportError:
         return
     assert dataset.feature_columns(table) == feature_columns(table)

@@ -1,4 +1,4 @@
-"""Specifications of the model-based FBG shape reconstruction (gtkit.model_based)."""
+"""Specifications of the model-based FBG shape reconstruction (gtkit.shape.model_based)."""
 
 from __future__ import annotations
 
@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gtkit.baselines import baselines_path, load_baselines, save_baselines
 from gtkit.errors import ConfigError, InputError
-from gtkit.fbg import mode_correct
-from gtkit.model_based import ModelBasedConfig, ModelBasedEstimator, basis_ppoly
+from gtkit.fbg.processing import mode_correct
+from gtkit.shape.baselines import baselines_path, load_baselines, save_baselines
+from gtkit.shape.model_based import ModelBasedConfig, ModelBasedEstimator, basis_ppoly
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
 NAMES = [f"dl_ch{c}_p{g}" for c in (1, 2) for g in (1, 2, 3, 4)]
@@ -256,7 +256,7 @@ def test_shape_refinement_lowers_the_error_of_a_mismatched_profile():
 
 
 def test_save_load_round_trip_is_exact_and_kinds_are_dispatched(tmp_path):
-    from gtkit.baselines import fit_baselines
+    from gtkit.shape.baselines import fit_baselines
 
     x, y = arc_rows(TRAIN_K)
     models = dict(fit_baselines(x, y, feature_names=NAMES))
@@ -291,7 +291,7 @@ def test_bad_inputs_give_one_line_errors():
 
 
 def test_pairing_stores_the_reference_noise_and_the_layout_for_the_model(tmp_path):
-    from gtkit.dataset import build_dataset, dataset_metadata
+    from gtkit.dataset.builder import build_dataset, dataset_metadata
 
     res = build_dataset(SAMPLE, tmp_path / "ds.parquet", progress=False)
     meta = dataset_metadata(res.table)
@@ -310,7 +310,7 @@ def test_pairing_stores_the_reference_noise_and_the_layout_for_the_model(tmp_pat
     test = res.table.filter(
         __import__("pyarrow.compute", fromlist=["equal"]).equal(res.table["split"], "test")
     )
-    from gtkit.model import load_table
+    from gtkit.shape.network import load_table
 
     d = load_table(test)
     err = np.linalg.norm(est.predict(d.features)[0] - d.shapes, axis=-1)
@@ -318,8 +318,8 @@ def test_pairing_stores_the_reference_noise_and_the_layout_for_the_model(tmp_pat
 
 
 def test_evaluate_reports_the_model_column_and_its_uncertainty_row(tmp_path):
-    from gtkit.evaluate import EvalConfig, evaluate
-    from gtkit.model import TrainConfig, make_synthetic_table, train
+    from gtkit.evaluation.metrics import EvalConfig, evaluate
+    from gtkit.shape.network import TrainConfig, make_synthetic_table, train
 
     table = make_synthetic_table(runs_per_experiment=2, bends_per_run=2, bend_s=8.0, seed=3)
     fast = TrainConfig(

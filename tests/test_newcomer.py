@@ -73,7 +73,7 @@ def _recording_without_calib(tmp_path: Path) -> Path:
 
 
 def test_run_without_calibration_images_says_what_to_do(tmp_path):
-    from gtkit.run import run
+    from gtkit.workflow import run
 
     rec = _recording_without_calib(tmp_path)
     # Before: TypeError "Object of type NoneType is not TOML serializable" (no board known).
@@ -87,7 +87,7 @@ def test_run_without_calibration_images_says_what_to_do(tmp_path):
 def test_run_config_without_a_board_is_valid_toml(tmp_path):
     import tomllib
 
-    from gtkit.run import parse_config
+    from gtkit.workflow import parse_config
 
     cfg = parse_config(_recording_without_calib(tmp_path), {}, "defaults")
     assert cfg.board is None
@@ -97,7 +97,7 @@ def test_run_config_without_a_board_is_valid_toml(tmp_path):
 
 def test_run_with_a_given_calibration_skips_calibrating(tmp_path, monkeypatch):
     """`gtkit run --calib` copies the file and goes on (stopped here after the first stage)."""
-    import gtkit.run as gr
+    import gtkit.workflow as gr
 
     rec = _recording_without_calib(tmp_path)
     out = tmp_path / "out"
@@ -183,7 +183,7 @@ def test_inspect_overlay_without_frames_folder_names_the_option(tmp_path, capsys
 
 
 def test_worth_a_look_keeps_to_the_frame_selection():
-    from gtkit.inspect import select_frames, worth_inspecting
+    from gtkit.inspection.inspector import select_frames, worth_inspecting
 
     ft = SAMPLE / "base_right_01" / "markers.frames.parquet"
     every = worth_inspecting(ft)

@@ -15,8 +15,8 @@ pytest.importorskip("onnx")
 
 from gtkit.cli import main  # noqa: E402
 from gtkit.errors import ConfigError, InputError  # noqa: E402
-from gtkit.model import TrainConfig, make_synthetic_table, train  # noqa: E402
-from gtkit.onnx_model import (  # noqa: E402
+from gtkit.shape.network import TrainConfig, make_synthetic_table, train  # noqa: E402
+from gtkit.shape.onnx_model import (  # noqa: E402
     OnnxEstimator,
     export_onnx,
     load_estimator,

@@ -1,13 +1,12 @@
-"""Specifications of gtkit.pairing: nearest / interpolated pairing and the clock-offset estimator."""
+"""Specifications of gtkit.dataset.pairing: nearest / interpolated pairing and the clock-offset estimator."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from gtkit.dataset import tip_angle_deg
-from gtkit.errors import ConfigError, InputError
-from gtkit.pairing import (
+from gtkit.dataset.builder import tip_angle_deg
+from gtkit.dataset.pairing import (
     OffsetEstimate,
     OffsetParams,
     PairingParams,
@@ -15,6 +14,7 @@ from gtkit.pairing import (
     pair_times,
     pool_offsets,
 )
+from gtkit.errors import ConfigError, InputError
 
 RATE = 100.0
 

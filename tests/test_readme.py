@@ -219,7 +219,7 @@ def test_readme_block_runs(readme_run, block):
 def test_toml_blocks_parse_and_run_configs_are_valid():
     import tomllib
 
-    from gtkit.run import STAGES, parse_config
+    from gtkit.workflow import STAGES, parse_config
 
     stage_tables = {*STAGES, "dataset", "train_tpe", "run"}
     for b in BLOCKS:
@@ -273,7 +273,7 @@ def test_own_rig_walkthrough_runs_from_an_empty_folder(readme_run):
     import pyarrow.parquet as pq
 
     from gtkit.camera import load_stereo
-    from gtkit.model import ShapeEstimator
+    from gtkit.shape.network import ShapeEstimator
 
     work, outcomes = readme_run
     rig = work / "my_rig"
@@ -310,7 +310,7 @@ def test_own_rig_walkthrough_runs_from_an_empty_folder(readme_run):
     rel = err - err[:, :1]
     assert np.median(np.linalg.norm(rel, axis=2)) < 0.05 and np.abs(rel).max() < 0.2
 
-    from gtkit.dataset import feature_columns, target_columns
+    from gtkit.dataset.builder import feature_columns, target_columns
 
     table = pq.read_table(rig / "dataset.parquet")
     assert table.num_rows == 16 and set(table.column("split").to_pylist()) == {"train"}

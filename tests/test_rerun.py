@@ -12,7 +12,7 @@ import pytest
 pytest.importorskip("rerun")
 
 from gtkit.cli import main  # noqa: E402
-from gtkit.rerun_log import entity_rows, resolve_inputs, summarise_rrd  # noqa: E402
+from gtkit.inspection.rerun_log import entity_rows, resolve_inputs, summarise_rrd  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "sample_data"

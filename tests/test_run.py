@@ -17,7 +17,7 @@ from pathlib import Path
 
 from gtkit.cli import main
 from gtkit.errors import ConfigError
-from gtkit.run import STAGES, run
+from gtkit.workflow import STAGES, run
 
 SAMPLE = Path(__file__).resolve().parents[1] / "sample_data"
 

@@ -8,9 +8,16 @@ import numpy as np
 import pytest
 
 from gtkit.errors import InputError
-from gtkit.live import Sm130Source
+from gtkit.live.sm130 import (
+    HEADER_SIZE,
+    ProtocolError,
+    encode_reply,
+    frame,
+    parse_peaks,
+    read_reply,
+)
+from gtkit.live.stream import Sm130Source
 from gtkit.sim.sm130_emulator import Sm130Emulator
-from gtkit.sm130 import HEADER_SIZE, ProtocolError, encode_reply, frame, parse_peaks, read_reply
 
 
 def test_reply_round_trip_quantises_to_granularity():
@@ -159,7 +166,7 @@ def test_buffer_count_and_flush():
 
 
 def test_data_and_levels():
-    from gtkit.sm130 import parse_peaks_and_levels
+    from gtkit.live.sm130 import parse_peaks_and_levels
 
     peaks = _peaks(10)
     with Sm130Emulator(peaks, rate_hz=500.0) as emu, _connect(emu) as s:
@@ -207,7 +214,7 @@ def test_any_granularity_is_read_from_the_header(granularity):
 
 
 def test_sample_rate_is_measured_from_the_stamps_at_1_khz():
-    from gtkit.live_sources import MeasuredRate
+    from gtkit.live.sources import MeasuredRate
 
     with Sm130Emulator(_peaks(300), rate_hz=1000.0) as emu:
         src = MeasuredRate(Sm130Source(port=emu.port, reconnect_timeout_s=0.5))
@@ -219,8 +226,8 @@ def test_sample_rate_is_measured_from_the_stamps_at_1_khz():
 
 
 def test_measured_rate_ignores_lost_samples():
-    from gtkit.live import LiveSample
-    from gtkit.live_sources import MeasuredRate
+    from gtkit.live.sources import MeasuredRate
+    from gtkit.live.stream import LiveSample
 
     t = np.delete(np.arange(100) * 0.002, [10, 11, 12, 40])  # 500 Hz with two gaps
     samples = [LiveSample(i, float(v), np.zeros((2, 4)), 0.0) for i, v in enumerate(t)]

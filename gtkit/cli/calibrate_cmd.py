@@ -1,4 +1,4 @@
-"""`gtkit calibrate` (argument definitions only; the work is in :mod:`gtkit.calibrate`)."""
+"""`gtkit calibrate` (argument definitions only; the work is in :mod:`gtkit.calibration.pipeline`)."""
 
 from __future__ import annotations
 
@@ -60,7 +60,7 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def _parse_board(args: argparse.Namespace):  # -> BoardLike
-    from gtkit.calibrate import CharucoSpec, ChessboardSpec
+    from gtkit.calibration.pipeline import CharucoSpec, ChessboardSpec
     from gtkit.errors import ConfigError
 
     if args.board is None and args.charuco is None:
@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from dataclasses import replace
 
-    from gtkit.calibrate import CalibrateOptions, calibrate
+    from gtkit.calibration.pipeline import CalibrateOptions, calibrate
 
     opts = CalibrateOptions.from_file(args.config) if args.config else CalibrateOptions()
     overrides = {

@@ -38,7 +38,7 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
     import sys
 
-    from gtkit.evaluate import EvalConfig, evaluate
+    from gtkit.evaluation.metrics import EvalConfig, evaluate
 
     cfg = EvalConfig.from_file(args.config) if args.config else EvalConfig()
     changes = {k: v for k, v in (("k", args.k), ("seed", args.seed)) if v is not None}

@@ -1,5 +1,5 @@
 """`gtkit export`: a trained model file to ONNX (argument definitions; the work is in
-:mod:`gtkit.onnx_model`)."""
+:mod:`gtkit.shape.onnx_model`)."""
 
 from __future__ import annotations
 
@@ -25,7 +25,7 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import sys
 
-    from gtkit.model import ShapeEstimator
+    from gtkit.shape.network import ShapeEstimator
 
     est = ShapeEstimator.load(args.model)
     print(export_model(est, args.out), file=sys.stderr)
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
 def export_model(est, out) -> str:
     """Export by suffix (.onnx: ONNX; else TorchScript); returns a one-line description."""
     if str(out).lower().endswith(".onnx"):
-        from gtkit.onnx_model import export_onnx
+        from gtkit.shape.onnx_model import export_onnx
 
         export_onnx(est, out)
         return f"ONNX -> {out}"

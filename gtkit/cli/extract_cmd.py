@@ -1,4 +1,4 @@
-"""`gtkit extract` (argument definitions only; the work is in :mod:`gtkit.extract`)."""
+"""`gtkit extract` (argument definitions only; the work is in :mod:`gtkit.extraction.pipeline`)."""
 
 from __future__ import annotations
 
@@ -46,7 +46,7 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from gtkit.extract import ExtractParams, extract, find_calibration
+    from gtkit.extraction.pipeline import ExtractParams, extract, find_calibration
 
     params = ExtractParams.from_file(args.params) if args.params else ExtractParams()
     if args.markers is not None:

@@ -1,5 +1,5 @@
 """`gtkit inspect`: look at extracted ground truth (argument definitions; the work is in
-:mod:`gtkit.inspect`)."""
+:mod:`gtkit.inspection.inspector`)."""
 
 from __future__ import annotations
 
@@ -93,8 +93,8 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from gtkit import inspect as gi
     from gtkit.errors import GtkitError
+    from gtkit.inspection import inspector as gi
 
     if args.rerun is not None or args.rerun_spawn:
         return _run_rerun(args)
@@ -111,7 +111,7 @@ def run(args: argparse.Namespace) -> int:
         )
         extract_params = None
         if args.extract_params is not None:
-            from gtkit.extract import ExtractParams
+            from gtkit.extraction.pipeline import ExtractParams
 
             extract_params = ExtractParams.from_file(args.extract_params)
         png = gi.overlay_frame(
@@ -150,7 +150,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _run_rerun(args: argparse.Namespace) -> int:
-    from gtkit import rerun_log
+    from gtkit.inspection import rerun_log
 
     out = args.rerun if args.rerun is not None else Path("inspect.rrd")
     inputs = rerun_log.resolve_inputs(

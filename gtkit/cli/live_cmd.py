@@ -1,4 +1,4 @@
-"""`gtkit live` (argument definitions only; the work is in gtkit.live)."""
+"""`gtkit live` (argument definitions only; the work is in gtkit.live.stream)."""
 
 from __future__ import annotations
 
@@ -79,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
     from gtkit.cli import live_extras
     from gtkit.errors import InputError
     from gtkit.io import write_json_atomic
-    from gtkit.live import LiveStats, ReplaySource, Sm130Source, processor_of, run_live
+    from gtkit.live.stream import LiveStats, ReplaySource, Sm130Source, processor_of, run_live
 
     def log(msg: str) -> None:
         print(f"gtkit live: {msg}", file=sys.stderr, flush=True)

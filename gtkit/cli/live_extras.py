@@ -53,19 +53,19 @@ def add(p: argparse.ArgumentParser) -> None:
 
 
 def load_model(args: argparse.Namespace) -> Any:
-    from gtkit.onnx_model import load_estimator
+    from gtkit.shape.onnx_model import load_estimator
 
     return load_estimator(args.model, backend=args.backend)
 
 
 def sm130_kwargs(args: argparse.Namespace) -> dict[str, Any]:
-    """Extra keyword arguments for :class:`gtkit.live.Sm130Source`."""
+    """Extra keyword arguments for :class:`gtkit.live.stream.Sm130Source`."""
     return {"clock_synced": args.interrogator_clock == "local"}
 
 
 def wrap_sm130(source: Any) -> Any:
     """The sm130 source with its sample period measured from its own time stamps."""
-    from gtkit.live_sources import MeasuredRate
+    from gtkit.live.sources import MeasuredRate
 
     return MeasuredRate(source)
 
@@ -76,7 +76,7 @@ def open_sink(args: argparse.Namespace) -> Any:
         return None
     import sys
 
-    from gtkit.igtl import IgtlSink
+    from gtkit.live.igtl import IgtlSink
 
     sink = IgtlSink(args.igtl, mode=args.igtl_mode, shape=args.igtl_shape)
     print(f"gtkit live: OpenIGTLink {args.igtl_mode} on {sink.host}:{sink.port}", file=sys.stderr)

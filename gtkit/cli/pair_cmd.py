@@ -52,7 +52,7 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from gtkit.dataset import DatasetConfig, build_dataset
+    from gtkit.dataset.builder import DatasetConfig, build_dataset
 
     cfg = DatasetConfig.from_file(args.config) if args.config else DatasetConfig()
     pairing = cfg.pairing

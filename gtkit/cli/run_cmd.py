@@ -1,4 +1,4 @@
-"""`gtkit run` (argument definitions only; the work is in gtkit.run)."""
+"""`gtkit run` (argument definitions only; the work is in gtkit.workflow)."""
 
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 
 
 def run(args: argparse.Namespace) -> int:
-    from gtkit.run import run as run_pipeline
+    from gtkit.workflow import run as run_pipeline
 
     res = run_pipeline(
         args.recording,

@@ -57,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
     import sys
     import time
 
-    from gtkit.baselines import baselines_path, fit_table_baselines, save_baselines
-    from gtkit.model import TrainConfig, load_table, train
+    from gtkit.shape.baselines import baselines_path, fit_table_baselines, save_baselines
+    from gtkit.shape.network import TrainConfig, load_table, train
 
     cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
     changes = {}

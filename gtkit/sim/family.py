@@ -124,8 +124,8 @@ def family_table(
     The recording goes to ``out_dir/rig_<seed>/`` and the table to
     ``out_dir/rig_<seed>.parquet`` (reused when it exists). Returns the table path.
     """
-    from ..dataset import DatasetConfig, SplitConfig, build_dataset
-    from ..fbg import ReferenceParams
+    from ..dataset.builder import DatasetConfig, SplitConfig, build_dataset
+    from ..fbg.processing import ReferenceParams
     from .recording import simulate
 
     draw = draw_rig(seed, train_rows)

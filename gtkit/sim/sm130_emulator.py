@@ -38,7 +38,7 @@ from typing import Any
 
 import numpy as np
 
-from ..sm130 import DEFAULT_GRANULARITY, encode_levels, encode_reply, frame
+from ..live.sm130 import DEFAULT_GRANULARITY, encode_levels, encode_reply, frame
 
 
 @dataclass

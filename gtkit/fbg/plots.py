@@ -8,7 +8,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from .io import atomic_path
+from ..io import atomic_path
 
 __all__ = ["plot_run_signals"]
 

@@ -3,13 +3,13 @@
 :func:`build_dataset` walks a recording folder (``REC/<run>/run.json`` + ``fbg.csv`` + a
 ``markers.parquet`` from extraction or the recording's own simulated one), and for each run:
 
-1. reads and validates the FBG log (:mod:`gtkit.fbg`), takes the run's reference state at its
-   quiet start and computes the mode-corrected features with one :class:`~gtkit.fbg.FbgProcessor`;
+1. reads and validates the FBG log (:mod:`gtkit.fbg.processing`), takes the run's reference state at its
+   quiet start and computes the mode-corrected features with one :class:`~gtkit.fbg.processing.FbgProcessor`;
 2. reads the markers; frames rejected by extraction are absent, frames missing a marker are
    dropped and counted, substituted markers are kept and flagged;
 3. expresses the shape as (x, y) of each marker relative to marker 1 in the left camera frame
    (the paper's frame), or in the run's fitted bending plane;
-4. optionally estimates the camera/FBG clock offset from the tip angle (:mod:`gtkit.pairing`);
+4. optionally estimates the camera/FBG clock offset from the tip angle (:mod:`gtkit.dataset.pairing`);
 5. pairs each frame with the FBG log (nearest within tolerance, or interpolated).
 
 The table's schema is documented in ``docs/formats.md`` ("Training table"); its key/value
@@ -31,9 +31,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import from_mapping, load_toml
-from .errors import ConfigError, InputError, text_of_file
-from .fbg import (
+from ..config import from_mapping, load_toml
+from ..errors import ConfigError, InputError, text_of_file
+from ..fbg.processing import (
     FbgCheckParams,
     FbgFlag,
     FbgLayout,
@@ -45,7 +45,7 @@ from .fbg import (
     read_fbg_csv,
     reference_state,
 )
-from .io import write_json_atomic, write_parquet_atomic
+from ..io import write_json_atomic, write_parquet_atomic
 from .pairing import OffsetParams, PairingParams, estimate_clock_offset, pair_times, pool_offsets
 
 __all__ = [
@@ -145,12 +145,12 @@ class DatasetConfig:
         freespace_03 = "test"
 
     Attributes:
-        layout: :class:`~gtkit.fbg.FbgLayout` (fibres, gratings, column names).
-        checks: :class:`~gtkit.fbg.FbgCheckParams` (log validation).
-        reference: :class:`~gtkit.fbg.ReferenceParams` (reference state per run).
-        features: :class:`~gtkit.fbg.FbgOptions` (mode correction, normalisation, strain).
-        pairing: :class:`~gtkit.pairing.PairingParams`.
-        offset: :class:`~gtkit.pairing.OffsetParams` (clock-offset estimation).
+        layout: :class:`~gtkit.fbg.processing.FbgLayout` (fibres, gratings, column names).
+        checks: :class:`~gtkit.fbg.processing.FbgCheckParams` (log validation).
+        reference: :class:`~gtkit.fbg.processing.ReferenceParams` (reference state per run).
+        features: :class:`~gtkit.fbg.processing.FbgOptions` (mode correction, normalisation, strain).
+        pairing: :class:`~gtkit.dataset.pairing.PairingParams`.
+        offset: :class:`~gtkit.dataset.pairing.OffsetParams` (clock-offset estimation).
         splits: :class:`SplitConfig`.
         plane: shapes in the run's fitted bending plane instead of the left camera's (x, y).
         tip_fit_markers: markers in the line fits of base and tip direction for the plotted tip
@@ -658,7 +658,7 @@ def build_dataset(
     """
     import pyarrow as pa
 
-    from .progress import tqdm
+    from ..progress import tqdm
 
     rec = Path(recording)
     run_dirs = _discover_runs(rec)
@@ -887,7 +887,7 @@ def _pair_run(
     summ.mean_abs_dt_s, summ.max_abs_dt_s = pr.mean_abs_dt_s, pr.max_abs_dt_s
 
     if plot_dir is not None:
-        from .plots_fbg import plot_run_signals
+        from ..fbg.plots import plot_run_signals
 
         v = log.valid
         plot_run_signals(
@@ -995,7 +995,7 @@ def dataset_metadata(table: Any) -> dict[str, Any]:
 
 
 def processor_from_table(table: Any) -> FbgProcessor:
-    """The :class:`~gtkit.fbg.FbgProcessor` stored in a training table's metadata."""
+    """The :class:`~gtkit.fbg.processing.FbgProcessor` stored in a training table's metadata."""
     meta = dataset_metadata(table)
     if "fbg_processor" not in meta:
         raise InputError(f"training table has no {META_PROCESSOR} metadata")

@@ -49,9 +49,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import as_dict, from_mapping
-from .errors import ConfigError, InputError
-from .model import SigmaSummary
+from ..config import as_dict, from_mapping
+from ..errors import ConfigError, InputError
+from .network import SigmaSummary
 
 KIND = "model"
 # rows per block: small products stay below OpenBLAS's threading threshold (multithreaded
@@ -93,7 +93,7 @@ class ModelBasedConfig:
         ridge: Tikhonov weight (relative) of the per-grating calibration fit.
         gauss_points: Gauss-Legendre nodes per integration interval.
         coverage, interval_mode, sigma_quantile: split-conformal calibration of sigma on the
-            training rows, as :class:`gtkit.model.TrainConfig`.
+            training rows, as :class:`gtkit.shape.network.TrainConfig`.
         select_rows: at most this many training rows (evenly strided) for the ``auto`` choice.
         refine_iterations: Gauss-Newton steps that refine each grating's gain and offset (and
             the base angle) on the marker positions of those rows instead of the curvature at
@@ -474,8 +474,8 @@ class ModelBasedEstimator(SigmaSummary):
     @classmethod
     def fit(cls, table: Any, config: ModelBasedConfig = ModelBasedConfig()) -> ModelBasedEstimator:
         """Fit on the ``train`` rows of a training table (path, ``pyarrow.Table`` or
-        :class:`gtkit.model.TableData`; rows with a missing value are left out)."""
-        from .model import load_table
+        :class:`gtkit.shape.network.TableData`; rows with a missing value are left out)."""
+        from .network import load_table
 
         data = load_table(table)
         tr = data.subset(data.split == "train")
@@ -525,7 +525,7 @@ class ModelBasedEstimator(SigmaSummary):
         for the physical calibration; ``feature_cov (F*G, F*G)``: the FBG noise at rest (else
         estimated from the rows, which then need ``runs`` and ``t`` in time order per run).
         """
-        from .model import conformal_quantile, conformal_scores
+        from .network import conformal_quantile, conformal_scores
 
         x = np.asarray(features, dtype=np.float64)
         y = np.asarray(shapes, dtype=np.float64)
@@ -646,7 +646,7 @@ class ModelBasedEstimator(SigmaSummary):
         """``features (N, F*G) or (F*G,)`` -> ``(shape, sigma)``, each ``(N, M, 2)`` (or
         ``(M, 2)``) mm, relative to marker 1; sigma is the per-axis 1-sigma of the FBG noise
         propagated through the linearised model. Extra arguments (k, seed, backend) are
-        accepted and ignored so the call matches :meth:`gtkit.model.ShapeEstimator.predict`."""
+        accepted and ignored so the call matches :meth:`gtkit.shape.network.ShapeEstimator.predict`."""
         f = np.asarray(features, dtype=np.float64)
         single = f.ndim == 1
         if single:
@@ -736,7 +736,7 @@ class ModelBasedEstimator(SigmaSummary):
 def _positions(
     config: ModelBasedConfig, layout: dict[str, Any], ng: int, source: str
 ) -> np.ndarray:
-    from .fbg import FbgLayout
+    from ..fbg.processing import FbgLayout
 
     if config.positions_mm:
         p = np.asarray(config.positions_mm, dtype=np.float64)

@@ -37,9 +37,9 @@ from typing import Any
 
 import numpy as np
 
-from .camera import StereoCalib, imread, save_stereo
-from .camera import _visible as visible_name
-from .errors import CalibrationError, ConfigError, InputError
+from ..camera import StereoCalib, imread, save_stereo
+from ..camera import _visible as visible_name
+from ..errors import CalibrationError, ConfigError, InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
 
@@ -1374,7 +1374,7 @@ def calibrate(
 def _detect_all(
     pairs: list[tuple[str, Path, Path]], spec: BoardLike, opts: CalibrateOptions, root: Path
 ) -> list[tuple[Any, Any]]:
-    from .progress import tqdm
+    from ..progress import tqdm
 
     paths = [p for _, lp, rp in pairs for p in (lp, rp)]
     n_threads = opts.threads or os.cpu_count() or 1
@@ -1736,7 +1736,7 @@ def _write(result: CalibrationResult, out: Path) -> None:
     save_stereo(out, result.calib)
     result.yaml_path = out
     if result.options.report:
-        from .calibrate_report import write_report
+        from .report import write_report
 
         t = time.perf_counter()
         result.report_files = write_report(result, out)

@@ -38,9 +38,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import from_mapping
-from .errors import ConfigError, InputError, visible
-from .io import write_json_atomic
+from ..config import from_mapping
+from ..errors import ConfigError, InputError, visible
+from ..io import write_json_atomic
 
 if sys.version_info >= (3, 11):
     pass
@@ -98,7 +98,7 @@ class FbgLayout:
         first_grating_mm: arc length of grating 1's centre from the base (marker 1), mm. The
             paper does not state it; 5.0 is the simulator's estimate (``shared/rig-model.md``
             [E]): set it (or ``positions_mm``) for a real rig. Used by the model-based
-            reconstruction (:mod:`gtkit.model_based`).
+            reconstruction (:mod:`gtkit.shape.model_based`).
         positions_mm: explicit arc lengths of the G grating centres from the base, mm;
             overrides ``first_grating_mm`` and ``spacing_mm`` (unequal spacing).
     """

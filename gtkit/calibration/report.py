@@ -15,11 +15,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .camera import imread
-from .io import atomic_path, write_text_atomic
+from ..camera import imread
+from ..io import atomic_path, write_text_atomic
 
 if TYPE_CHECKING:
-    from .calibrate import CalibrationResult
+    from .pipeline import CalibrationResult
 
 _PNG_META = {"Software": None}  # no matplotlib version in the file: same inputs, same bytes
 

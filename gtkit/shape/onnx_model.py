@@ -3,7 +3,7 @@
 :func:`export_onnx` (needs ``gtkit[train]``: torch to read the ``.pt``, ``onnx`` to build the
 graph) writes a **deterministic** graph; :class:`OnnxEstimator` (needs only ``onnxruntime``,
 part of the core install) runs it with the same ``predict`` interface as
-:class:`gtkit.model.ShapeEstimator`, so ``gtkit live --backend onnx`` works on a machine without
+:class:`gtkit.shape.network.ShapeEstimator`, so ``gtkit live --backend onnx`` works on a machine without
 torch.
 
 Why the dropout masks are graph *inputs* (and not ONNX ``Dropout`` with ``training_mode``):
@@ -37,7 +37,7 @@ Everything inference needs is also in the file's ``metadata_props`` under the ke
 ``version``, ``feature_names``, ``markers``, ``n_markers``, ``hidden``, ``dropout``, ``members``,
 ``x_min``, ``x_range`` (nm), ``y_offset``, ``y_scale`` (mm), ``mc_samples``, ``seed``,
 ``sigma_threshold_mm``, ``omega``, ``omega_markers``, ``interval_mode``, ``variant`` and
-``fbg_processor`` (the :class:`gtkit.fbg.FbgProcessor` dict live uses for reference and mode
+``fbg_processor`` (the :class:`gtkit.fbg.processing.FbgProcessor` dict live uses for reference and mode
 correction). ``docs/live.md`` documents it for users of other languages.
 """
 
@@ -51,10 +51,10 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, InputError
-from .extras import require
-from .io import write_bytes_atomic
-from .model import SigmaSummary
+from ..errors import ConfigError, InputError
+from ..extras import require
+from ..io import write_bytes_atomic
+from .network import SigmaSummary
 
 ONNX_FORMAT = "gtkit.onnx_estimator"
 ONNX_FORMAT_VERSION = 1
@@ -263,7 +263,7 @@ def build_onnx_graph(
 
 
 def export_onnx(est: Any, path: str | os.PathLike[str]) -> Path:
-    """Write ``est`` (a :class:`gtkit.model.ShapeEstimator`) as an ONNX file, atomically.
+    """Write ``est`` (a :class:`gtkit.shape.network.ShapeEstimator`) as an ONNX file, atomically.
 
     Same model, same bytes (no time stamps; initialisers in a fixed order).
     """
@@ -342,7 +342,7 @@ class OnnxEstimator(SigmaSummary):
         self.warn_thresholds = {k: float(v) for k, v in meta.get("warn_thresholds", {}).items()}
         self._distance = None
         if "knn_ref_b64" in meta:
-            from .model import DistanceScore
+            from .network import DistanceScore
 
             ref = np.frombuffer(base64.b64decode(meta["knn_ref_b64"]), dtype="<f4")
             self._distance = DistanceScore(ref.reshape(meta["knn_ref_shape"]), meta["knn_k"])
@@ -414,7 +414,7 @@ class OnnxEstimator(SigmaSummary):
         backend: str = "onnx",
         num_threads: int | None = None,
     ) -> tuple[np.ndarray, np.ndarray]:
-        """Shape and MC-dropout sigma, as :meth:`gtkit.model.ShapeEstimator.predict`.
+        """Shape and MC-dropout sigma, as :meth:`gtkit.shape.network.ShapeEstimator.predict`.
 
         Args:
             features: ``(N, F)`` or ``(F,)`` nm, mode-corrected shifts.
@@ -460,15 +460,15 @@ class OnnxEstimator(SigmaSummary):
 
     def distance(self, features: np.ndarray) -> np.ndarray:
         """k-NN distance score of ``(N, F)`` nm features to the training rows, ``(N,)``
-        (as :meth:`gtkit.model.ShapeEstimator.distance`)."""
+        (as :meth:`gtkit.shape.network.ShapeEstimator.distance`)."""
         if self._distance is None:
             raise ConfigError(f"{self.path}: this ONNX model carries no k-NN reference")
         return self._distance(features)
 
     def warning(self, features: np.ndarray, sigma: np.ndarray) -> np.ndarray:
         """``(N,)`` bool: do not trust these estimates, by the model's warning method (as
-        :meth:`gtkit.model.ShapeEstimator.warning`)."""
-        from .model import warning_flags
+        :meth:`gtkit.shape.network.ShapeEstimator.warning`)."""
+        from .network import warning_flags
 
         sig = self.sample_sigma(np.asarray(sigma).reshape(-1, self.n_markers, 2))
         needs = self.warn_thresholds and self.warn_method != "sigma" and self._distance is not None
@@ -507,7 +507,7 @@ def reference_forward(
 
 def load_estimator(path: str | os.PathLike[str], backend: str = "auto") -> Any:
     """Load a model for inference: an ``.onnx`` file (or ``backend="onnx"``) with onnxruntime,
-    anything else as a torch :class:`~gtkit.model.ShapeEstimator` (``backend`` rust/torch/auto
+    anything else as a torch :class:`~gtkit.shape.network.ShapeEstimator` (``backend`` rust/torch/auto
     then picks its MC kernel).
 
     Raises:
@@ -523,7 +523,7 @@ def load_estimator(path: str | os.PathLike[str], backend: str = "auto") -> Any:
         return OnnxEstimator(p)
     if is_onnx:
         raise ConfigError(f"{p}: an ONNX model runs only with --backend onnx (or auto)")
-    from .model import ShapeEstimator
+    from .network import ShapeEstimator
 
     est = ShapeEstimator.load(p)
     return est if backend == "auto" else _WithBackend(est, backend)

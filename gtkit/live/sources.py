@@ -19,7 +19,7 @@ class MeasuredRate:
     """Pass samples through unchanged; learn the sample period from their ``t`` stamps.
 
     Args:
-        source: an iterable of :class:`gtkit.live.LiveSample` with ``stats``,
+        source: an iterable of :class:`gtkit.live.stream.LiveSample` with ``stats``,
             ``wall_clock_stamps`` and ``expected_period_s`` attributes (e.g. ``Sm130Source``).
         window: number of intervals whose median fixes the period. The median ignores the
             long intervals of a few lost samples; until ``window`` intervals have arrived the

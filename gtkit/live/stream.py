@@ -4,7 +4,7 @@ Sources: :class:`ReplaySource` (an ``fbg.csv`` at its own rate, or as fast as po
 :class:`Sm130Source` (a Micron Optics sm130 over TCP, reconnecting after a dropped connection,
 counting and skipping malformed replies). :func:`run_live` reads the source on a thread, and on
 the main thread drains everything that has arrived, applies the same reference and mode
-correction as training (:class:`gtkit.fbg.FbgProcessor`), runs the Monte-Carlo-dropout estimate
+correction as training (:class:`gtkit.fbg.processing.FbgProcessor`), runs the Monte-Carlo-dropout estimate
 for the whole batch in one call, and writes one JSON object per sample.
 
 Output standard: **JSON Lines** (one UTF-8 JSON object per line, ``\\n``-terminated) on stdout
@@ -41,7 +41,7 @@ from typing import IO, Any
 
 import numpy as np
 
-from .errors import GtkitError, InputError
+from ..errors import GtkitError, InputError
 from .sm130 import PORT, ProtocolError, parse_peaks, read_reply
 
 
@@ -87,7 +87,7 @@ class ReplaySource:
             wall-clock time of their release instead of the log's ``t``, so latency is measured
             end to end as with a live interrogator. As fast as possible, samples keep the log's
             ``t`` (the reference window and gap checks need it) and latency counts from arrival.
-        layout: the :class:`gtkit.fbg.FbgLayout` whose column names to read (the model's own);
+        layout: the :class:`gtkit.fbg.processing.FbgLayout` whose column names to read (the model's own);
             default: ``fibres x gratings`` with the standard ``t, ch1_p1..`` names.
 
     Raises:
@@ -103,7 +103,7 @@ class ReplaySource:
         clock_stamps: bool = True,
         layout: Any = None,
     ) -> None:
-        from .fbg import FbgLayout, read_fbg_csv
+        from ..fbg.processing import FbgLayout, read_fbg_csv
 
         p = Path(path)
         # The one FBG log reader (header by name, BOM, empty files, non-numeric cells: one-line
@@ -336,13 +336,13 @@ class LiveStats:
 
 
 def processor_of(estimator: Any) -> Any:
-    """The :class:`gtkit.fbg.FbgProcessor` a model was trained with (layout, mode correction,
+    """The :class:`gtkit.fbg.processing.FbgProcessor` a model was trained with (layout, mode correction,
     normalisation), rebuilt from the dict the model file stores.
 
     Raises:
         InputError: the model was trained on a table without FBG processing metadata.
     """
-    from .fbg import FbgProcessor
+    from ..fbg.processing import FbgProcessor
 
     d = getattr(estimator, "fbg_processor", None)
     if not d:
@@ -367,7 +367,7 @@ class UdpSink:
 
 
 def _invalid_reason(flags: int) -> str:
-    from .fbg import FbgFlag
+    from ..fbg.processing import FbgFlag
 
     return "nan_peak" if flags & int(FbgFlag.NAN_PEAK) else "out_of_band"
 
@@ -389,16 +389,16 @@ def run_live(
 ) -> LiveStats:
     """Estimate shape and sigma for every sample of ``source`` until it ends (or ``duration_s``).
 
-    Every sample is checked first (:meth:`gtkit.fbg.FbgProcessor.check`: NaN or absent peaks,
+    Every sample is checked first (:meth:`gtkit.fbg.processing.FbgProcessor.check`: NaN or absent peaks,
     a peak outside its band, peaks out of order): an invalid sample is never estimated; it is
     written as a gap record ``{"seq", "t", "gap": true, "reason": "nan_peak" | "out_of_band",
     "shape_mm": null, "sigma_mm": null, "warning": true}``, counted in :attr:`LiveStats.invalid`,
     and left out of the reference.
 
     Args:
-        estimator: a :class:`gtkit.model.ShapeEstimator`.
+        estimator: a :class:`gtkit.shape.network.ShapeEstimator`.
         source: an iterable of :class:`LiveSample` (:class:`ReplaySource`, :class:`Sm130Source`).
-        processor: the :class:`gtkit.fbg.FbgProcessor` to use. ``None``: the model's own
+        processor: the :class:`gtkit.fbg.processing.FbgProcessor` to use. ``None``: the model's own
             processor with its reference replaced by the mean of this stream's first
             ``reference_s`` seconds (the CDM straight and at rest, as in the paper's protocol).
         k: Monte-Carlo dropout passes per sample.

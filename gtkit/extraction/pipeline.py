@@ -34,10 +34,10 @@ from typing import Any
 
 import numpy as np
 
-from .camera import StereoCalib, load_stereo
-from .config import from_mapping, load_toml
-from .errors import ConfigError, InputError, visible
-from .io import atomic_path
+from ..camera import StereoCalib, load_stereo
+from ..config import from_mapping, load_toml
+from ..errors import ConfigError, InputError, visible
+from ..io import atomic_path
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
 
@@ -166,7 +166,7 @@ class ExtractParams:
         if int(self.chunk_size) < 1:
             raise ConfigError(f"chunk_size must be >= 1, got {self.chunk_size}")
         marker_hue(self.marker_colour)  # raises ConfigError naming the value
-        from . import _gtkit
+        from .. import _gtkit
 
         try:
             _gtkit.check_params(self.core_dict())
@@ -494,7 +494,7 @@ def read_timestamps(path: Path) -> dict[str, float]:
         InputError: naming the file (and line): unreadable, binary or not UTF-8, a wrong
             header, a row without a time, a time that is not a finite number.
     """
-    from .errors import text_of_file
+    from ..errors import text_of_file
 
     out: dict[str, float] = {}
     text = text_of_file(path, "timestamps file")
@@ -601,7 +601,7 @@ def _resolve_calib(
 def _check_sizes(pairs: list[Pair], calib: StereoCalib, calib_name: str) -> None:
     """The first readable pair must match the calibration's image size (a whole recording at
     the wrong size is an input error, not thousands of rejections)."""
-    from . import _gtkit
+    from .. import _gtkit
 
     for _, lp, rp in pairs:
         if lp is None or rp is None:
@@ -640,7 +640,7 @@ def _colour_model(pairs: list[Pair], params: ExtractParams, threads: int) -> dic
     """The recording's learned colour model (Rust core, ``colour.rs``), or None."""
     if str(params.marker_colour).strip().lower() == "fixed":
         return None
-    from . import _gtkit
+    from .. import _gtkit
 
     sample = _sample(pairs, min(COLOUR_FRAMES, params.anchor_frames))
     if not sample:
@@ -663,7 +663,7 @@ def _anchors(
 ) -> tuple[dict[str, tuple[float, float]], str, bool]:
     if params.base_left is not None and params.base_right is not None:
         return {"left": params.base_left, "right": params.base_right}, "params", False
-    from . import _gtkit
+    from .. import _gtkit
 
     sample = _sample(pairs, params.anchor_frames)
     if not sample:
@@ -753,7 +753,7 @@ def _chunk_tables(
 ) -> tuple[Any, Any]:
     import pyarrow as pa
 
-    from . import _gtkit
+    from .. import _gtkit
 
     fi = cols["frame_index"]
     tarr = pa.array(times, type=pa.float64())
@@ -939,8 +939,8 @@ def extract(
     """
     import pyarrow.parquet as pq
 
-    from . import __version__, _gtkit
-    from .progress import tqdm
+    from .. import __version__, _gtkit
+    from ..progress import tqdm
 
     t0 = time.perf_counter()
     p = _params(params)
@@ -1088,7 +1088,7 @@ def analyze_pair(
     folder's frames exactly as :func:`extract` does; otherwise from this pair alone.
     A missing path (None or not a file) gives a ``missing_*_image`` rejection.
     """
-    from . import _gtkit
+    from .. import _gtkit
 
     p = _params(params)
     cal, _ = _resolve_calib(calib)

@@ -5,7 +5,7 @@ logged at camera time ``t`` corresponds to FBG time ``t + clock_offset_s``. ``dt
 ``t_fbg(sample) − (t + clock_offset_s)``, the residual timing error of the pair (s).
 
 Pairing is vectorised with :func:`numpy.searchsorted` over the valid FBG timestamps (which
-:func:`gtkit.fbg.read_fbg_csv` guarantees are strictly increasing): O((N + M) log M), no loop per
+:func:`gtkit.fbg.processing.read_fbg_csv` guarantees are strictly increasing): O((N + M) log M), no loop per
 frame.
 """
 
@@ -18,8 +18,8 @@ from typing import Any
 
 import numpy as np
 
-from .config import from_mapping
-from .errors import ConfigError, InputError
+from ..config import from_mapping
+from ..errors import ConfigError, InputError
 
 __all__ = [
     "PairingParams",
@@ -202,7 +202,7 @@ def pair_times(
     if tf.size > 1 and not np.all(np.diff(tf) > 0):
         raise InputError(
             "FBG timestamps are not strictly increasing among valid samples; read the log with "
-            "gtkit.fbg.read_fbg_csv so out-of-order samples are flagged"
+            "gtkit.fbg.processing.read_fbg_csv so out-of-order samples are flagged"
         )
     n = tq.size
     keep = np.zeros(n, dtype=bool)
@@ -283,7 +283,7 @@ class OffsetParams:
             offset), the inverse-variance weighted mean of the trusted per-run estimates, which
             beats any single run's marker-noise limit; ``run``: each run its own estimate.
         fit_markers: markers in the line fit of the tip direction for the tip angle (the dataset
-            builder's; more markers, less noise, see :func:`gtkit.dataset.tip_angle_deg`).
+            builder's; more markers, less noise, see :func:`gtkit.dataset.builder.tip_angle_deg`).
     """
 
     estimate: bool = False

@@ -50,9 +50,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import from_mapping, load_toml
-from .errors import ConfigError, InputError
-from .io import atomic_path, write_bytes_atomic
+from ..config import from_mapping, load_toml
+from ..errors import ConfigError, InputError
+from ..io import atomic_path, write_bytes_atomic
 
 MODEL_FORMAT = "gtkit.shape_estimator"
 MODEL_FORMAT_VERSION = 2
@@ -83,7 +83,7 @@ class DistanceScore:
 
     ``ref``: ``(R, F)`` nm, the fit rows kept as reference; ``k``: neighbours. Calling it on
     ``(N, F)`` nm features returns ``(N,)``, unitless (in reference standard deviations).
-    Torch-free, so the ONNX path (:mod:`gtkit.onnx_model`) scores exactly as the torch one.
+    Torch-free, so the ONNX path (:mod:`gtkit.shape.onnx_model`) scores exactly as the torch one.
     """
 
     def __init__(self, ref: np.ndarray, k: int) -> None:
@@ -708,7 +708,7 @@ def mc_forward_torch(
 def _rust_kernel() -> Any:
     """The compiled MC-dropout kernel class ``gtkit._gtkit.McDropoutMlp``, or None if absent."""
     try:
-        from . import _gtkit
+        from .. import _gtkit
     except ImportError:
         return None
     return getattr(_gtkit, "McDropoutMlp", None)
@@ -1327,7 +1327,7 @@ def _fit_network(
 
     import torch
 
-    from .progress import tqdm
+    from ..progress import tqdm
 
     t0 = time.perf_counter()
     torch.manual_seed(seed)

@@ -21,10 +21,10 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from .io import atomic_path, write_json_atomic, write_text_atomic
+from ..io import atomic_path, write_json_atomic, write_text_atomic
 
 if TYPE_CHECKING:
-    from .evaluate import EvalConfig, EvalResult
+    from .metrics import EvalConfig, EvalResult
 
 COLOURS = {
     "truth": "black",
@@ -404,7 +404,7 @@ def _table_md(table: dict[str, Any], which: str) -> str:
     head += " | paper DNN median | paper DNN max |"
     sep = "|" + "---|" * (2 + 2 * len(methods) + 2)
     lines = [head, sep]
-    from .evaluate import PAPER_DNN
+    from .metrics import PAPER_DNN
 
     for name, row in table.items():
         label = name + (" (OOD)" if row["ood"] else "")

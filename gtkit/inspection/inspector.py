@@ -31,8 +31,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, GtkitError, InputError
-from .io import atomic_path, write_json_atomic
+from ..errors import ConfigError, GtkitError, InputError
+from ..io import atomic_path, write_json_atomic
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
 MARKER_COLUMNS = ("frame", "marker", "x", "y", "z", "status")
@@ -154,7 +154,7 @@ def require_open3d() -> Any:
     except ModuleNotFoundError as exc:
         if exc.name != "open3d":
             raise
-        from .extras import MissingExtraError, missing_extra_message
+        from ..extras import MissingExtraError, missing_extra_message
 
         raise MissingExtraError(
             missing_extra_message("open3d", "open3d's PLY writer and window")
@@ -609,7 +609,7 @@ def inspect_markers(
             selection.
     """
     params = params or InspectParams()
-    from .extras import MissingExtraError
+    from ..extras import MissingExtraError
 
     try:
         o3d = require_open3d()
@@ -631,7 +631,7 @@ def inspect_markers(
         order = list(shapes)
         status = {}
     if calib is not None and not hasattr(calib, "project"):
-        from .camera import load_stereo
+        from ..camera import load_stereo
 
         calib = load_stereo(calib)
 
@@ -662,7 +662,7 @@ def inspect_markers(
         else:
             last_good = f
 
-    from .progress import tqdm
+    from ..progress import tqdm
 
     colours = _frame_colours(len(good))
     pts_l: list[np.ndarray] = []
@@ -1182,7 +1182,7 @@ def _render_open3d(
     import subprocess
 
     code = (
-        "import sys; from gtkit.inspect import _render_open3d_child as r; "
+        "import sys; from gtkit.inspection.inspector import _render_open3d_child as r; "
         "sys.exit(r(*sys.argv[1:]))"
     )
     args = [sys.executable, "-c", code, str(png), str(points_ply), str(lines_ply)]
@@ -1429,7 +1429,7 @@ def overlay_frame(
 ) -> Path:
     """Draw one stereo pair as the extraction saw it (PNG).
 
-    Runs :func:`gtkit.extract.analyze_pair` on the pair and draws, on both images (full view
+    Runs :func:`gtkit.extraction.pipeline.analyze_pair` on the pair and draws, on both images (full view
     above, zoom on the markers below): every detected blob, the chain's blobs with their order
     numbers (1 = base), the other view's markers as epipolar curves (through the lens
     distortion, see :func:`epipolar_curves`), the triangulated 3-D points reprojected with
@@ -1443,18 +1443,18 @@ def overlay_frame(
             (what the dataset holds) are reprojected and its recorded status is shown beside
             the fresh analysis'.
         out_png: the PNG to write.
-        params: :class:`gtkit.extract.ExtractParams` for the analysis (None: defaults).
+        params: :class:`gtkit.extraction.pipeline.ExtractParams` for the analysis (None: defaults).
         inspect_params: drawing parameters.
     Returns:
         ``out_png`` as a Path.
     """
-    from .camera import load_stereo
+    from ..camera import load_stereo
 
     if not hasattr(calib, "project"):
         calib = load_stereo(calib)
     left_path, right_path = find_pair(frames_dir, frame_id)
     try:
-        from .extract import analyze_pair
+        from ..extraction.pipeline import analyze_pair
     except ImportError as exc:
         raise GtkitError(f"the extraction engine is not available ({exc})") from None
     analysis = analyze_pair(left_path, right_path, calib, params)
@@ -1499,7 +1499,7 @@ def _read_image(path: Path) -> np.ndarray | None:
 
     if not path.is_file():
         return None
-    from .camera import imread
+    from ..camera import imread
 
     img = imread(path, cv2.IMREAD_COLOR)
     return img
@@ -1518,7 +1518,7 @@ def draw_overlay(
     names: tuple[str, str] = ("left", "right"),
     params: InspectParams | None = None,
 ) -> Path:
-    """Draw the overlay PNG from images and a :class:`gtkit.extract.PairAnalysis`.
+    """Draw the overlay PNG from images and a :class:`gtkit.extraction.pipeline.PairAnalysis`.
 
     Args:
         left_img, right_img: ``(H, W, 3)`` uint8 BGR (or ``(H, W)`` gray), None when the file is

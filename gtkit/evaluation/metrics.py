@@ -13,7 +13,7 @@
   samples, coverage of the conformal intervals ``u = omega * sigma`` on test and OOD rows.
 
 Per-sample quantities: a sample's error is its largest marker error, its sigma the largest
-radial marker sigma (:meth:`ShapeEstimator.sample_sigma`). :mod:`gtkit.report` draws the figures
+radial marker sigma (:meth:`ShapeEstimator.sample_sigma`). :mod:`gtkit.evaluation.report` draws the figures
 and writes ``metrics.json`` and ``index.md``.
 """
 
@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from .config import from_mapping, load_toml
-from .errors import ConfigError, InputError
-from .model import (
+from ..config import from_mapping, load_toml
+from ..errors import ConfigError, InputError
+from ..shape.network import (
     ShapeEstimator,
     TableData,
     conformal_scores,
@@ -127,7 +127,7 @@ class EvalResult:
 def _predict_chunked(
     est: Any, features: np.ndarray, cfg: EvalConfig, desc: str, progress: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
-    from .progress import tqdm
+    from ..progress import tqdm
 
     shapes, sigmas = [], []
     starts = range(0, len(features), cfg.chunk)
@@ -276,7 +276,7 @@ def _uncertainty_chunked(
     est: ShapeEstimator, features: np.ndarray, cfg: EvalConfig, progress: bool
 ) -> tuple[np.ndarray, np.ndarray, dict[str, np.ndarray]]:
     """:meth:`ShapeEstimator.uncertainty` over chunks: shape, sigma ``(N, M, 2)`` mm, scores."""
-    from .progress import tqdm
+    from ..progress import tqdm
 
     shapes, sigmas, scores = [], [], []
     starts = range(0, len(features), cfg.chunk)
@@ -396,7 +396,7 @@ def evaluate(
         model: a DSE (or TPE) model file or :class:`ShapeEstimator`.
         dataset: the training table (path or ``pyarrow.Table``); ``test`` and ``ood`` rows are
             evaluated.
-        out: report folder; when given, :func:`gtkit.report.write_report` writes
+        out: report folder; when given, :func:`gtkit.evaluation.report.write_report` writes
             ``metrics.json``, ``index.md`` and the PNG figures there.
         tpe_model: an optional tip-only model for Table I (else the DSE model's tip is used).
         baselines: the baselines file or ``{kind: model}``; default: the file beside the model
@@ -409,7 +409,7 @@ def evaluate(
     Returns:
         :class:`EvalResult` (``metrics`` holds every table number).
     """
-    from .baselines import baselines_path, fit_table_baselines, load_baselines
+    from ..shape.baselines import baselines_path, fit_table_baselines, load_baselines
 
     models: list[ShapeEstimator] = []
     for m in (model, tpe_model):

@@ -21,9 +21,9 @@ recording's own ``<run>/markers.parquet``; frames of such a run are still extrac
 
 All parameters live in one TOML file (``REC/gtkit.toml`` or ``--config``), one table per stage:
 ``[calibrate]`` (``board = {cols, rows, square_mm}`` or from ``REC/calib/board.json``, plus
-:class:`gtkit.calibrate.CalibrateOptions`), ``[extract]`` (:class:`gtkit.extract.ExtractParams`),
-``[dataset]`` (:class:`gtkit.dataset.DatasetConfig`), ``[train]`` (:class:`gtkit.model.TrainConfig`),
-``[train_tpe]`` (overrides for the tip-only model), ``[evaluate]`` (:class:`gtkit.evaluate.EvalConfig`)
+:class:`gtkit.calibration.pipeline.CalibrateOptions`), ``[extract]`` (:class:`gtkit.extraction.pipeline.ExtractParams`),
+``[dataset]`` (:class:`gtkit.dataset.builder.DatasetConfig`), ``[train]`` (:class:`gtkit.shape.network.TrainConfig`),
+``[train_tpe]`` (overrides for the tip-only model), ``[evaluate]`` (:class:`gtkit.evaluation.metrics.EvalConfig`)
 and ``[run]`` (:class:`RunOptions`). The complete configuration actually used, defaults
 included, is written to ``RESULTS/gtkit.toml``.
 """
@@ -173,12 +173,12 @@ class PipelineConfig:
 
 def parse_config(recording: Path, data: dict[str, Any], source: str) -> PipelineConfig:
     """Turn the TOML tables into the stages' parameter objects, defaults filled in."""
-    from .calibrate import CalibrateOptions, as_board, read_board_json
+    from .calibration.pipeline import CalibrateOptions, as_board, read_board_json
     from .config import from_mapping
-    from .dataset import DatasetConfig
-    from .evaluate import EvalConfig
-    from .extract import ExtractParams
-    from .model import TrainConfig
+    from .dataset.builder import DatasetConfig
+    from .evaluation.metrics import EvalConfig
+    from .extraction.pipeline import ExtractParams
+    from .shape.network import TrainConfig
 
     cal = dict(data.get("calibrate", {}))
     board_spec = cal.pop("board", None)
@@ -415,7 +415,7 @@ def run(
             )
 
         def do_calibrate() -> str:
-            from .calibrate import calibrate
+            from .calibration.pipeline import calibrate
 
             opts = dataclasses.replace(cfg.calibrate, progress=cfg.calibrate.progress and progress)
             res = calibrate(calib_dir, board=cfg.board, out=stereo, options=opts)
@@ -441,7 +441,7 @@ def run(
         dest = (markers_dir if complete else out / "extract_qa") / run_dir.name / "markers.parquet"
 
         def do_extract(frames: Path = frames, dest: Path = dest) -> str:
-            from .extract import extract
+            from .extraction.pipeline import extract
 
             s = extract(
                 frames,
@@ -478,7 +478,7 @@ def run(
             pair_inputs[f"extract/{run_dir.name}"] = file_digest(extracted)
 
     def do_pair() -> str:
-        from .dataset import build_dataset
+        from .dataset.builder import build_dataset
 
         res = build_dataset(
             rec,
@@ -496,13 +496,13 @@ def run(
     # 4. train the DSE (and TPE) networks and the baselines
     model_dir = out / "model"
     dse_path, tpe_path = model_dir / "dse.pt", model_dir / "tpe.pt"
-    from .baselines import baselines_path
+    from .shape.baselines import baselines_path
 
     train_outputs = [dse_path, baselines_path(dse_path)] + ([tpe_path] if cfg.run.tpe else [])
 
     def do_train() -> str:
-        from .baselines import fit_table_baselines, save_baselines
-        from .model import load_table, train
+        from .shape.baselines import fit_table_baselines, save_baselines
+        from .shape.network import load_table, train
 
         table = load_table(dataset)
         est = train(table, cfg.train, out=dse_path, progress=progress)
@@ -533,7 +533,7 @@ def run(
         eval_inputs["truth"] = tree_digest(truth)
 
     def do_evaluate() -> str:
-        from .evaluate import evaluate
+        from .evaluation.metrics import evaluate
 
         evaluate(
             dse_path,
@@ -566,6 +566,6 @@ def summary_rows(metrics_path: Path) -> list[str]:
     if not metrics_path.is_file():
         return []
     m = json.loads(metrics_path.read_text())
-    from .report import table_rows  # the report module knows the metrics layout
+    from .evaluation.report import table_rows  # the report module knows the metrics layout
 
     return table_rows(m)

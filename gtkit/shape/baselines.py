@@ -9,11 +9,11 @@ the non-constant columns, which also tames near-duplicates when fibre noise brea
 antisymmetry. Least squares is separable per output, so one fit of the whole shape gives the
 same tip prediction as a tip-only (TPE) fit.
 
-Interface as :class:`gtkit.model.ShapeEstimator`: ``predict(features) -> (shape (N, M, 2) mm,
+Interface as :class:`gtkit.shape.network.ShapeEstimator`: ``predict(features) -> (shape (N, M, 2) mm,
 sigma (N, M, 2) mm)`` where sigma is zero (a point estimate). Saved as one JSON file per model
 set (floats written with ``repr``, so a load reproduces predictions exactly), by default beside
 the network: ``model.pt`` -> ``model.baselines.json``. The file also holds the model-based
-reconstruction (:mod:`gtkit.model_based`, key ``"model"``), fitted by
+reconstruction (:mod:`gtkit.shape.model_based`, key ``"model"``), fitted by
 :func:`fit_table_baselines` because it needs the table's FBG layout.
 """
 
@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError, InputError
-from .io import write_json_atomic
+from ..errors import ConfigError, InputError
+from ..io import write_json_atomic
 
-BASELINES_FORMAT = "gtkit.baselines"
+BASELINES_FORMAT = "gtkit.shape.baselines"
 KINDS = ("linear", "poly2")
 
 
@@ -226,11 +226,11 @@ def fit_table_baselines(
     model_config: Any = None,
 ) -> dict[str, Any]:
     """Fit both baselines and the model-based reconstruction (key ``"model"``, a
-    :class:`gtkit.model_based.ModelBasedEstimator` with ``model_config`` or its defaults) on the
+    :class:`gtkit.shape.model_based.ModelBasedEstimator` with ``model_config`` or its defaults) on the
     ``train`` rows of a training table (path, ``pyarrow.Table`` or ``TableData``), the same rows
     the network trains on; rows with a missing feature or marker are left out."""
-    from .model import load_table
     from .model_based import ModelBasedConfig, ModelBasedEstimator
+    from .network import load_table
 
     data = load_table(table)
     tr = data.subset(data.split == "train")

@@ -1,8 +1,8 @@
 """One Rerun recording (``.rrd``) of a run, time-aligned on the rig clock (``gtkit[rerun]``).
 
 :func:`log_run` reads what gtkit already wrote (``markers.parquet`` and its frame table through
-:mod:`gtkit.inspect`, ``stereo.yaml`` through :mod:`gtkit.camera`, ``fbg.csv`` through
-:mod:`gtkit.fbg`, a model through :func:`gtkit.onnx_model.load_estimator`) and logs it so a
+:mod:`gtkit.inspection.inspector`, ``stereo.yaml`` through :mod:`gtkit.camera`, ``fbg.csv`` through
+:mod:`gtkit.fbg.processing`, a model through :func:`gtkit.shape.onnx_model.load_estimator`) and logs it so a
 person can scrub through a run in the Rerun viewer: the stereo images, the detections, the
 triangulated chain, the FBG signals and, with a model, the estimate beside the truth.
 
@@ -18,7 +18,7 @@ entity                                  content                                 
 ``world/camera_left``, ``_right``       Transform3D (right: ``-R^T T``, ``R^T``) and   static
                                         Pinhole (K, image size) from stereo.yaml
 ``world/frusta``                        LineStrips3D: both frusta, undistorted corners static
-                                        (:func:`gtkit.inspect.camera_frustum`)
+                                        (:func:`gtkit.inspection.inspector.camera_frustum`)
 ``world/bending_plane``                 Mesh3D: the TLS plane over all good frames     static
 ``world/markers``                       Points3D, 30 per frame, coloured by status:    per frame
                                         green ok, magenta substituted, grey the last
@@ -59,9 +59,9 @@ from typing import Any
 
 import numpy as np
 
-from .errors import GtkitError, InputError
-from .extras import require
-from .inspect import (
+from ..errors import GtkitError, InputError
+from ..extras import require
+from .inspector import (
     COLOUR_GHOST,
     COLOUR_LEFT_CAMERA,
     COLOUR_PLANE,
@@ -212,7 +212,7 @@ def log_run(
     order = sorted(set(shapes) | set(info), key=lambda f: (t_of.get(f, np.inf), f))
     calib = None
     if inputs.calib is not None:
-        from .camera import load_stereo
+        from ..camera import load_stereo
 
         calib = load_stereo(inputs.calib)
     uv = _detections(inputs.markers)
@@ -390,12 +390,12 @@ def _log_static(rr, rec, calib, shapes, info, margin, depth) -> None:
 
 
 def _log_fbg(rr, rec, inputs, order, t_of, shapes, info, reference_s, k, seed, summary) -> None:
-    from .fbg import FbgLayout, FbgProcessor, read_fbg_csv, reference_state
+    from ..fbg.processing import FbgLayout, FbgProcessor, read_fbg_csv, reference_state
 
     est = None
     if inputs.model is not None:
-        from .live import processor_of
-        from .onnx_model import load_estimator
+        from ..live.stream import processor_of
+        from ..shape.onnx_model import load_estimator
 
         est = load_estimator(inputs.model)
         proc = processor_of(est)

@@ -38,8 +38,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import ConfigError
-from .extras import require
+from ..errors import ConfigError
+from ..extras import require
 
 DEFAULT_PORT = 18944  # the IANA-registered OpenIGTLink port
 SHAPE_KINDS = ("polydata", "point")

@@ -1,0 +1,1 @@
+"""The training table: pairing camera frames with FBG samples (``gtkit pair``)."""

@@ -1,0 +1,1 @@
+"""FBG logs: reading, validation, reference state, mode correction, features and plots."""

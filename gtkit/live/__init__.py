@@ -1,0 +1,1 @@
+"""Live shape estimation: FBG sources (replay, sm130), sinks (UDP, OpenIGTLink) (``gtkit live``)."""
