@@ -42,14 +42,14 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError, InputError, text_of_file
+from .formats.recording import discover_runs, read_run_json
+from .formats.vocab import STAGES
 from .io import write_bytes_atomic, write_json_atomic, write_text_atomic
 
 if sys.version_info >= (3, 11):
     import tomllib
 else:  # pragma: no cover
     import tomli as tomllib
-
-STAGES = ("calibrate", "extract", "pair", "train", "evaluate")
 
 
 @dataclass(frozen=True)
@@ -272,16 +272,6 @@ class _Stamps:
 
 
 # -- recording layout -----------------------------------------------------------------------------
-def discover_runs(recording: Path) -> list[Path]:
-    """Run folders of a recording: sub-folders holding a ``run.json``, sorted by name."""
-    runs = sorted(p.parent for p in recording.glob("*/run.json"))
-    if not runs:
-        raise InputError(
-            f"{recording}: no run folders (expected <run>/run.json, see docs/formats.md)"
-        )
-    return runs
-
-
 def frames_complete(run: Path) -> bool:
     """True when every camera frame of ``run`` exists as an image pair (so extraction is the
     source of its markers); False for runs with no frames or only some rendered."""
@@ -290,7 +280,7 @@ def frames_complete(run: Path) -> bool:
         return False
     if not (run / "markers.parquet").is_file():
         return True
-    meta = json.loads((run / "run.json").read_text())
+    meta = read_run_json(run / "run.json")
     n_frames = int(meta.get("n_frames", -1))
     n_images = sum(1 for _ in (frames / "left").iterdir())
     return n_frames >= 0 and n_images >= n_frames

@@ -212,7 +212,7 @@ def test_bad_timestamps_csv_is_one_line_error(case, tmp_path):
 
 
 def test_timestamps_with_a_byte_order_mark_are_read(tmp_path):
-    from gtkit.extraction.pipeline import read_timestamps
+    from gtkit.formats.recording import read_timestamps
 
     ts = tmp_path / "timestamps.csv"
     ts.write_bytes(b"\xef\xbb\xbf" + (FRAMES / "timestamps.csv").read_bytes())
@@ -515,14 +515,13 @@ def test_sm130_framing_rejects_arbitrary_prefixes(prefix):
 def _reader_cases() -> list[tuple[str, str, Callable[[Path], object]]]:
     from gtkit.camera import load_stereo
     from gtkit.config import load_toml
-    from gtkit.dataset.builder import _read_run_json
-    from gtkit.extraction.pipeline import read_timestamps
     from gtkit.fbg.processing import read_fbg_csv
+    from gtkit.formats.recording import read_run_json, read_timestamps
 
     return [
         ("fbg.csv", "fbg", read_fbg_csv),
         ("stereo.yaml", "stereo", load_stereo),
-        ("run.json", "run", _read_run_json),
+        ("run.json", "run", read_run_json),
         ("timestamps.csv", "ts", read_timestamps),
         ("gtkit.toml", "toml", load_toml),
     ]

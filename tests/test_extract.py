@@ -20,7 +20,8 @@ from hypothesis import strategies as st
 from gtkit import _gtkit
 from gtkit.camera import StereoCalib, save_stereo
 from gtkit.errors import ConfigError, InputError
-from gtkit.extraction.pipeline import ExtractParams, analyze_pair, extract, frames_path_for
+from gtkit.extraction.pipeline import ExtractParams, analyze_pair, extract
+from gtkit.formats.markers import frames_path as frames_path_for
 from gtkit.sim.render import RenderStyle, Scene, render_pair
 from gtkit.sim.rig import make_rig
 
@@ -314,6 +315,13 @@ def test_long_glare_over_three_markers_is_rejected_not_wrong(tmp_path, rig):
             < 0.3
         )
     assert s.n_rejected + s.n_substituted + s.n_ok == 2
+    # Three whited-out markers are more than the one outlier the paper's rule substitutes: both
+    # frames are rejected, and the frame table says why.
+    assert s.n_rejected == 2, s.format()
+    ft = pq.read_table(frames_path_for(tmp_path / "m.parquet"))
+    assert ft.column("status").to_pylist() == ["rejected", "rejected"]
+    assert all(r for r in ft.column("reason").to_pylist()), ft.column("reason").to_pylist()
+    assert t.num_rows == 0  # a rejected frame writes no markers
 
 
 # --- bad input ---------------------------------------------------------------------------------

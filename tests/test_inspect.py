@@ -16,10 +16,17 @@ import pytest
 
 from gtkit.camera import save_stereo
 from gtkit.errors import ConfigError, GtkitError, InputError
+from gtkit.formats.markers import frames_path
 from gtkit.inspection import inspector as gi
 from gtkit.sim.rig import make_rig
 
-o3d = pytest.importorskip("open3d")  # the dependency users get; its absence is tested below
+try:  # the dependency users get (gtkit[3d]); its absence is tested below
+    import open3d as o3d
+except (ImportError, OSError):  # not installed, or a system library it links is missing
+    o3d = None
+# Only the tests that read open3d's files or drive its renderer need it; the matplotlib PNG,
+# the numpy PLY writer, the overlay and the readers run on a lean install.
+needs_open3d = pytest.mark.skipif(o3d is None, reason="open3d cannot be imported")
 
 N_MARKERS = 30
 MARKER_Z_MM = 3.0  # dots on top of the 6 mm tube, centreline at bench z = 0
@@ -126,7 +133,7 @@ def write_markers(path: Path, rig, kappas, *, rejected=(), substituted=None, noi
     )
     pq.write_table(
         pa.table({k: pa.array(v, type=FRAME_TYPES[k]) for k, v in fcols.items()}),
-        gi.frames_table_path(path),
+        frames_path(path),
     )
     return truth
 
@@ -152,6 +159,7 @@ def recording(tmp_path_factory, rig):
 # ------------------------------------------------------------------------------ 3-D view
 
 
+@needs_open3d
 def test_ply_of_a_known_frame_holds_exactly_its_30_triangulated_points(recording, tmp_path):
     res = gi.inspect_markers(
         recording.markers, frames=["000004"], calib=recording.calib, out_dir=tmp_path, show=False
@@ -166,6 +174,7 @@ def test_ply_of_a_known_frame_holds_exactly_its_30_triangulated_points(recording
     assert res.frames == ["000004"] and res.rejected == []
 
 
+@needs_open3d
 def test_substituted_markers_get_their_own_colour_and_attribute(recording, tmp_path):
     res = gi.inspect_markers(recording.markers, frames=[3], out_dir=tmp_path, show=False)
     t = o3d.t.io.read_point_cloud(str(res.points_ply)).point
@@ -178,6 +187,7 @@ def test_substituted_markers_get_their_own_colour_and_attribute(recording, tmp_p
     assert res.n_substituted_markers == 1
 
 
+@needs_open3d
 def test_rejected_frames_are_listed_and_drawn_as_their_last_good_shape(recording, tmp_path, rig):
     res = gi.inspect_markers(
         recording.markers, frames=slice(4, 10), calib=recording.calib, out_dir=tmp_path, show=False
@@ -198,6 +208,7 @@ def test_rejected_frames_are_listed_and_drawn_as_their_last_good_shape(recording
     assert pts.shape == (4 * 30, 3)
 
 
+@needs_open3d
 def test_bending_plane_is_the_bench_plane(rig, tmp_path):
     markers = tmp_path / "markers.parquet"
     write_markers(markers, rig, np.linspace(0.0, 0.05, 8), noise_mm=0.02, seed=3)
@@ -205,11 +216,11 @@ def test_bending_plane_is_the_bench_plane(rig, tmp_path):
     bench_z = rig.bench_R[:, 2]  # bench normal in the left camera frame
     # 0.02 mm noise on 240 points spread over ~30 mm tilts the plane by well under 0.1 deg.
     assert abs(abs(res.plane.normal @ bench_z) - 1.0) < 1e-5
-    assert res.plane.normal @ -res.plane.centroid > 0  # oriented toward the left camera
+    assert res.plane.normal[2] > 0  # along +z, away from the camera: the table's convention
     # The residual is the noise's normal component: sigma = 0.02 mm.
     assert 0.014 < res.plane.rms_mm < 0.026
     mesh = o3d.io.read_triangle_mesh(str(res.plane_ply))
-    d = (np.asarray(mesh.vertices) - res.plane.centroid) @ res.plane.normal
+    d = (np.asarray(mesh.vertices) - res.plane.origin) @ res.plane.normal
     np.testing.assert_allclose(d, 0.0, atol=1e-9)
 
 
@@ -284,7 +295,7 @@ def test_unsorted_rows_are_grouped_by_frame_and_marker(rig, tmp_path):
     table = pq.read_table(markers)
     perm = np.random.default_rng(1).permutation(table.num_rows)
     pq.write_table(table.take(pa.array(perm)), markers)
-    shapes = gi.read_markers(markers)
+    shapes = gi.read_shapes(markers)
     assert list(shapes) == sorted(truth)
     for name, pts in truth.items():
         np.testing.assert_array_equal(shapes[name].points, pts)
@@ -295,10 +306,10 @@ def test_bad_markers_file_names_the_file_and_the_problem(tmp_path):
     bad = tmp_path / "m.parquet"
     pq.write_table(pa.table({"frame": ["0"], "marker": pa.array([1], pa.int32())}), bad)
     with pytest.raises(InputError, match=r"m\.parquet: missing column\(s\) x, y, z, status"):
-        gi.read_markers(bad)
+        gi.read_shapes(bad)
     (tmp_path / "junk.parquet").write_text("not parquet")
     with pytest.raises(InputError, match=r"junk\.parquet: not a Parquet file"):
-        gi.read_markers(tmp_path / "junk.parquet")
+        gi.read_shapes(tmp_path / "junk.parquet")
 
 
 def test_params_from_toml(tmp_path):
@@ -314,7 +325,7 @@ def test_params_from_toml(tmp_path):
 
 
 def test_worth_inspecting_names_rejected_substituted_and_worst_frames(recording):
-    w = gi.worth_inspecting(gi.frames_table_path(recording.markers), top=2)
+    w = gi.worth_inspecting(frames_path(recording.markers), top=2)
     assert w == {
         "rejected": ["000005", "000009"],
         "substituted": ["000003"],
@@ -322,6 +333,7 @@ def test_worth_inspecting_names_rejected_substituted_and_worst_frames(recording)
     }
 
 
+@needs_open3d
 def test_open3d_offscreen_renderer_makes_a_png_or_says_what_is_missing(recording, tmp_path):
     params = gi.InspectParams(png_renderer="open3d")
     try:
@@ -339,6 +351,7 @@ def test_open3d_offscreen_renderer_makes_a_png_or_says_what_is_missing(recording
     assert (img.min(axis=2) < 200).sum() > 200
 
 
+@needs_open3d
 def test_a_hung_open3d_renderer_is_killed_with_a_one_line_error(recording, tmp_path):
     # Filament on a software Vulkan driver can hang for good; the renderer runs in a child
     # process killed after open3d_timeout_s (here too short for it even to start).
@@ -389,6 +402,7 @@ def test_cli_reports_missing_open3d_in_one_line(monkeypatch, recording, tmp_path
 # ------------------------------------------------------------------------------ the command
 
 
+@needs_open3d
 def test_command_runs_without_a_display(recording, tmp_path):
     env = {k: v for k, v in os.environ.items() if k not in ("DISPLAY", "WAYLAND_DISPLAY")}
     out = tmp_path / "view"
@@ -584,6 +598,7 @@ def test_find_pair_matches_names_and_numbers(tmp_path):
 # ------------------------------------------------------------------------------ lean install
 
 
+@needs_open3d
 def test_without_open3d_the_numpy_writer_gives_the_same_ply_content(
     monkeypatch, recording, tmp_path
 ):

@@ -94,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     import dataclasses
 
     from gtkit.errors import GtkitError
+    from gtkit.formats.markers import frames_path
     from gtkit.inspection import inspector as gi
 
     if args.rerun is not None or args.rerun_spawn:
@@ -139,7 +140,7 @@ def run(args: argparse.Namespace) -> int:
             f"max {result.plane.max_mm:.3f} mm",
             file=sys.stderr,
         )
-    ft = gi.frames_table_path(args.markers)
+    ft = frames_path(args.markers)
     if ft.is_file():
         worth = gi.worth_inspecting(ft, frames=frames)
         for key, names in worth.items():

@@ -20,11 +20,10 @@ per-run references (``gtkit.fbg_references``) and the summary (``gtkit.dataset_s
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 import os
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -32,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from ..config import from_mapping, load_toml
-from ..errors import ConfigError, InputError, text_of_file
+from ..errors import ConfigError, InputError
 from ..fbg.processing import (
     FbgCheckParams,
     FbgFlag,
@@ -45,6 +44,21 @@ from ..fbg.processing import (
     read_fbg_csv,
     reference_state,
 )
+from ..formats.markers import MarkerTable, read_markers
+from ..formats.recording import discover_runs, read_run_json
+from ..formats.table import (
+    META_CONFIG,
+    META_NOISE,
+    META_PROCESSOR,
+    META_REFERENCES,
+    META_SUMMARY,
+    dataset_metadata,
+    feature_columns,
+    read_dataset,
+    target_columns,
+)
+from ..formats.vocab import PAPER_OOD
+from ..geometry import BendingPlane, fit_bending_plane, tip_angle_deg
 from ..io import write_json_atomic, write_parquet_atomic
 from .pairing import OffsetParams, PairingParams, estimate_clock_offset, pair_times, pool_offsets
 
@@ -54,8 +68,6 @@ __all__ = [
     "BendingPlane",
     "fit_bending_plane",
     "tip_angle_deg",
-    "MarkerFrames",
-    "read_markers",
     "RunSummary",
     "DatasetSummary",
     "DatasetResult",
@@ -68,11 +80,6 @@ __all__ = [
 ]
 
 SPLITS = ("train", "test", "ood")
-META_PROCESSOR = "gtkit.fbg_processor"
-META_CONFIG = "gtkit.dataset_config"
-META_REFERENCES = "gtkit.fbg_references"
-META_SUMMARY = "gtkit.dataset_summary"
-META_NOISE = "gtkit.fbg_reference_noise"
 
 
 # ---------------------------------------------------------------------------------------------
@@ -96,7 +103,7 @@ class SplitConfig:
         exclude_experiments: experiments left out entirely.
     """
 
-    ood_experiments: tuple[str, ...] = ("base_left", "centre_left")
+    ood_experiments: tuple[str, ...] = PAPER_OOD
     ood_train_runs: str = "exclude"
     run_splits: Mapping[str, str] = field(default_factory=dict)
     exclude_runs: tuple[str, ...] = ()
@@ -192,245 +199,8 @@ class DatasetConfig:
 # shapes
 
 
-@dataclass(frozen=True, eq=False)
-class BendingPlane:
-    """A plane fitted to 3-D points (mm, left camera frame).
-
-    Attributes:
-        origin: ``(3,)`` centroid of the points.
-        normal: ``(3,)`` unit normal, oriented along +z of the camera (away from it).
-        axes: ``(2, 3)`` in-plane unit axes (u, v): u = the camera's x projected into the plane,
-            v = normal × u, so for a plane facing the camera (u, v) ≈ (x, y).
-        rms_mm, max_mm: RMS and max out-of-plane distance of the fitted points (mm).
-    """
-
-    origin: np.ndarray
-    normal: np.ndarray
-    axes: np.ndarray
-    rms_mm: float
-    max_mm: float
-
-    def coords(self, points: np.ndarray) -> np.ndarray:
-        """In-plane coordinates ``(..., 2)`` mm of ``(..., 3)`` points (relative to ``origin``)."""
-        return (np.asarray(points, dtype=np.float64) - self.origin) @ self.axes.T
-
-
-def fit_bending_plane(points: np.ndarray) -> BendingPlane:
-    """Least-squares plane through ``(..., 3)`` points (SVD of the centred points; the normal is
-    the right singular vector of the smallest singular value). Needs at least 3 non-collinear points.
-    """
-    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    P = P[np.isfinite(P).all(axis=1)]
-    if P.shape[0] < 3:
-        raise InputError("bending plane: need at least 3 points")
-    origin = P.mean(axis=0)
-    _, s, vt = np.linalg.svd(P - origin, full_matrices=False)
-    if s[1] <= 1e-9 * max(s[0], 1e-300):
-        raise InputError("bending plane: points are collinear")
-    n = vt[2]
-    if n[2] < 0:
-        n = -n
-    ex = np.array([1.0, 0.0, 0.0])
-    u = ex - (ex @ n) * n
-    if np.linalg.norm(u) < 1e-6:  # plane seen edge-on along x: fall back to the main direction
-        u = vt[0] - (vt[0] @ n) * n
-    u /= np.linalg.norm(u)
-    v = np.cross(n, u)
-    r = (P - origin) @ n
-    return BendingPlane(
-        origin, n, np.stack([u, v]), float(np.sqrt(np.mean(r**2))), float(np.abs(r).max())
-    )
-
-
-def tip_angle_deg(points: np.ndarray, n_fit: int = 3, *, base: str = "frame") -> np.ndarray:
-    """Tip angle of each shape: signed angle from the base direction to the tip direction (deg).
-
-    Args:
-        points: ``(N, K, 2)`` in-plane marker coordinates (mm), base first.
-        n_fit: markers in each line fit (the first ``n_fit`` and the last ``n_fit``); a fit over
-            more markers averages their localisation noise (the slope error of a line fit falls
-            as n^-1.5) but measures the direction further from the tip.
-        base: ``frame`` = the base direction of each frame; ``run`` = the median over all frames
-            (the base is clamped, so this removes the base fit's noise at the cost of the small
-            rotation of the first segments).
-
-    Returns:
-        ``(N,)`` deg; the sign follows the in-plane axes (counter-clockwise from u to v positive).
-    """
-    P = np.asarray(points, dtype=np.float64)
-    if P.ndim != 3 or P.shape[2] != 2 or P.shape[1] < 2:
-        raise InputError(f"tip_angle_deg: need (N, K, 2) points, got {P.shape}")
-    if base not in ("frame", "run"):
-        raise ConfigError(f"tip_angle_deg: base must be 'frame' or 'run', got {base!r}")
-    n_fit = int(min(max(n_fit, 2), P.shape[1]))
-    d0 = _direction(P[:, :n_fit])
-    if base == "run":
-        m = np.median(d0, axis=0)
-        d0 = np.broadcast_to(m / np.linalg.norm(m), d0.shape)
-    d1 = _direction(P[:, -n_fit:])
-    cross = d0[:, 0] * d1[:, 1] - d0[:, 1] * d1[:, 0]
-    dot = (d0 * d1).sum(axis=1)
-    return np.degrees(np.arctan2(cross, dot))
-
-
-def _direction(seg: np.ndarray) -> np.ndarray:
-    """Principal direction of ``(N, n, 2)`` point runs, oriented first -> last point."""
-    c = seg - seg.mean(axis=1, keepdims=True)
-    _, _, vt = np.linalg.svd(c, full_matrices=False)
-    d = vt[:, 0, :]
-    flip = ((seg[:, -1] - seg[:, 0]) * d).sum(axis=1) < 0
-    d[flip] *= -1.0
-    return d
-
-
 # ---------------------------------------------------------------------------------------------
 # markers
-
-
-@dataclass(frozen=True, eq=False)
-class MarkerFrames:
-    """Markers of one run pivoted to one row per frame.
-
-    Attributes:
-        frames: ``(N,)`` str frame names, in file order.
-        t: ``(N,)`` float64 s camera time (NaN where unknown).
-        points: ``(N, K, 3)`` float64 mm, left camera frame.
-        substituted: ``(N, K)`` bool, marker substituted by extraction.
-        n_incomplete: frames dropped because a marker was missing or not finite.
-        n_rejected: frames the extraction rejected (from ``markers.frames.parquet``, if present).
-        rejected_reasons: reason -> count for those.
-    """
-
-    frames: np.ndarray
-    t: np.ndarray
-    points: np.ndarray
-    substituted: np.ndarray
-    n_incomplete: int
-    n_rejected: int
-    rejected_reasons: dict[str, int]
-
-
-_MARKER_COLUMNS = ("frame", "t", "marker", "x", "y", "z", "status")
-
-
-def read_markers(
-    path: str | os.PathLike[str], timestamps: str | os.PathLike[str] | None = None
-) -> MarkerFrames:
-    """Read ``markers.parquet`` (the extract schema) into per-frame arrays.
-
-    Args:
-        path: the markers file; ``markers.frames.parquet`` beside it, if present, gives the
-            rejected frames (which are excluded even if they appear in the markers).
-        timestamps: a ``timestamps.csv`` (``frame,t``) used where ``t`` is null.
-
-    Raises:
-        InputError: missing file or columns, marker indices < 1, unknown status values.
-    """
-    import pyarrow.compute as pc
-    import pyarrow.parquet as pq
-
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: markers file not found")
-    try:
-        tab = pq.read_table(p)
-    except Exception as exc:  # pyarrow raises several types for a corrupt file
-        raise InputError(f"{p}: not a Parquet file ({_first_line(exc)})") from None
-    missing = [c for c in _MARKER_COLUMNS if c not in tab.column_names]
-    if missing:
-        raise InputError(f"{p}: missing column(s) {', '.join(missing)}")
-    if tab.column("frame").null_count or tab.column("marker").null_count:
-        raise InputError(f"{p}: null frame or marker values")
-    # Dictionary encoding numbers the frames in order of first appearance, without Python strings
-    # per row (a paper-scale run has ~30 k marker rows).
-    fenc = pc.dictionary_encode(tab.column("frame").cast("string")).combine_chunks()
-    row_all = fenc.indices.to_numpy(zero_copy_only=False).astype(np.int64)
-    names_all = np.asarray(fenc.dictionary.to_pylist(), dtype=object).astype(str)
-    t = tab.column("t").cast("float64").fill_null(np.nan).to_numpy()
-    marker = tab.column("marker").cast("int64").to_numpy()
-    xyz = np.stack(
-        [tab.column(c).cast("float64").fill_null(np.nan).to_numpy() for c in "xyz"], axis=1
-    )
-    status_col = pc.fill_null(tab.column("status").cast("string"), "")
-    bad_status = sorted(set(pc.unique(status_col).to_pylist()) - {"ok", "substituted"})
-    if bad_status:
-        raise InputError(
-            f"{p}: unknown marker status value(s) {bad_status} (expected ok, substituted)"
-        )
-    is_sub = pc.equal(status_col, "substituted").to_numpy(zero_copy_only=False)
-
-    n_rejected, reasons, rejected_names = 0, {}, set()
-    fpath = p.with_name(p.name.replace(".parquet", ".frames.parquet"))
-    if fpath.is_file():
-        try:
-            ft = pq.read_table(fpath, columns=["frame", "status", "reason"])
-        except Exception as exc:  # corrupt file or missing columns: pyarrow raises several types
-            raise InputError(f"{fpath}: not a Parquet file ({_first_line(exc)})") from None
-        fst = np.asarray(ft.column("status").to_pylist(), dtype=object)
-        rej = fst == "rejected"
-        n_rejected = int(rej.sum())
-        rejected_names = set(
-            np.asarray(ft.column("frame").to_pylist(), dtype=object)[rej].astype(str)
-        )
-        r, n = np.unique(
-            np.asarray(ft.column("reason").to_pylist(), dtype=object)[rej].astype(str),
-            return_counts=True,
-        )
-        reasons = {str(a): int(b) for a, b in zip(r, n, strict=True)}
-
-    if tab.num_rows == 0:
-        return MarkerFrames(
-            np.array([], dtype=str),
-            np.array([]),
-            np.zeros((0, 0, 3)),
-            np.zeros((0, 0), bool),
-            0,
-            n_rejected,
-            reasons,
-        )
-    if marker.min() < 1:
-        raise InputError(f"{p}: marker indices must be 1-based, found {marker.min()}")
-    K = int(marker.max())
-    row = row_all
-    nF = names_all.size
-    pts = np.full((nF, K, 3), np.nan)
-    sub = np.zeros((nF, K), dtype=bool)
-    seen = np.zeros((nF, K), dtype=bool)
-    pts[row, marker - 1] = xyz
-    sub[row, marker - 1] = is_sub
-    seen[row, marker - 1] = True
-    tt = np.full(nF, np.nan)
-    has_t = np.isfinite(t)
-    tt[row[has_t]] = t[has_t]
-    fnames = names_all
-    if timestamps is not None and np.isnan(tt).any() and Path(timestamps).is_file():
-        ts = _read_timestamps(Path(timestamps))
-        fill = np.isnan(tt)
-        tt[fill] = [ts.get(f, np.nan) for f in fnames[fill]]
-    complete = seen.all(axis=1) & np.isfinite(pts).all(axis=(1, 2))
-    keep = complete & ~np.isin(fnames, list(rejected_names))
-    return MarkerFrames(
-        frames=fnames[keep],
-        t=tt[keep],
-        points=pts[keep],
-        substituted=sub[keep],
-        n_incomplete=int((~complete).sum()),
-        n_rejected=n_rejected,
-        rejected_reasons=reasons,
-    )
-
-
-def _read_timestamps(path: Path) -> dict[str, float]:
-    import csv
-
-    out: dict[str, float] = {}
-    text = text_of_file(path, "timestamps file")
-    for rec in csv.DictReader(io.StringIO(text, newline="")):
-        try:
-            out[str(rec["frame"])] = float(rec["t"])
-        except (KeyError, TypeError, ValueError):
-            raise InputError(f"{path}: expected header 'frame,t' and numeric t") from None
-    return out
 
 
 # ---------------------------------------------------------------------------------------------
@@ -591,42 +361,6 @@ class DatasetResult:
 # the build
 
 
-def _discover_runs(recording: Path) -> list[Path]:
-    if not recording.is_dir():
-        raise InputError(f"{recording}: recording folder not found")
-    runs = sorted(p for p in recording.iterdir() if p.is_dir() and (p / "run.json").is_file())
-    if not runs:
-        raise InputError(f"{recording}: no run folders (sub-folders with run.json)")
-    return runs
-
-
-def _first_line(exc: BaseException) -> str:
-    """pyarrow's message, first line, without its repeat of the path."""
-    import re
-
-    lines = str(exc).strip().splitlines()
-    line = lines[0] if lines else type(exc).__name__
-    return re.sub(r"Could not open Parquet input source '.*?': ", "", line)
-
-
-def _read_run_json(path: Path) -> dict[str, Any]:
-    text = text_of_file(path, "run.json")
-    try:
-        meta = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: invalid JSON ({exc})") from None
-    except RecursionError:
-        raise InputError(f"{path}: invalid JSON (nested too deeply)") from None
-    if not isinstance(meta, dict):
-        raise InputError(f"{path}: expected a JSON object, got {type(meta).__name__}")
-    for key in ("experiment", "split"):
-        if key not in meta:
-            raise InputError(f"{path}: missing key {key!r}")
-    if meta["split"] not in ("train", "test"):
-        raise InputError(f"{path}: split must be 'train' or 'test', got {meta['split']!r}")
-    return meta
-
-
 def build_dataset(
     recording: str | os.PathLike[str],
     out: str | os.PathLike[str] | None = None,
@@ -661,7 +395,7 @@ def build_dataset(
     from ..progress import tqdm
 
     rec = Path(recording)
-    run_dirs = _discover_runs(rec)
+    run_dirs = discover_runs(rec)
     mdir = Path(markers_dir) if markers_dir is not None else None
     summaries: list[RunSummary] = []
     prepared: list[_RunData] = []
@@ -674,7 +408,7 @@ def build_dataset(
         run_dirs, desc="pair", unit="run", file=sys.stderr, disable=not progress, dynamic_ncols=True
     )
     for run_dir in bar:
-        meta = _read_run_json(run_dir / "run.json")
+        meta = read_run_json(run_dir / "run.json")
         name = str(meta.get("run", run_dir.name))
         experiment = str(meta["experiment"])
         summ = RunSummary(run=name, experiment=experiment)
@@ -778,7 +512,7 @@ class _RunData:
     log: Any
     processor: FbgProcessor
     features: np.ndarray  # (M, F*G)
-    markers: MarkerFrames
+    markers: MarkerTable
     shapes: np.ndarray  # (N, K, 2) mm, the table's frame
     in_plane: np.ndarray  # (N, K, 2) mm, bending plane, for the tip angle
     # covariance (F*G, F*G) of the features over the reference window (the sensor's noise at
@@ -809,7 +543,10 @@ def _prepare_run(run_dir: Path, mpath: Path, config: DatasetConfig, summ: RunSum
             ref_n = int(at_rest.sum())
             ref_cov = np.atleast_2d(np.cov(proc.features(log.peaks[at_rest]), rowvar=False))
 
-    mk = read_markers(mpath, run_dir / "frames" / "timestamps.csv")
+    # A frame without all markers has no target; a frame the extraction rejected is left out
+    # even where its markers were written.
+    mk = read_markers(mpath, incomplete="drop", timestamps=run_dir / "frames" / "timestamps.csv")
+    mk = mk.select(~mk.rejected)
     summ.n_frames = int(mk.frames.size + mk.n_incomplete)
     summ.n_rejected = mk.n_rejected
     summ.n_incomplete = mk.n_incomplete
@@ -918,80 +655,6 @@ def _pair_run(
 
 # ---------------------------------------------------------------------------------------------
 # reading the table
-
-
-def _names(table_or_schema: Any) -> list[str]:
-    if hasattr(table_or_schema, "schema") and hasattr(table_or_schema.schema, "names"):
-        return list(table_or_schema.schema.names)
-    if hasattr(table_or_schema, "names"):
-        return list(table_or_schema.names)
-    if hasattr(table_or_schema, "columns"):
-        return [str(c) for c in table_or_schema.columns]
-    if isinstance(table_or_schema, Sequence):
-        return [str(c) for c in table_or_schema]
-    raise TypeError(
-        f"expected a pyarrow Table/Schema or column names, got {type(table_or_schema).__name__}"
-    )
-
-
-def feature_columns(table_or_schema: Any) -> list[str]:
-    """The feature columns (``dl_ch{c}_p{g}``) in table order, fibre-major."""
-    return [c for c in _names(table_or_schema) if c.startswith("dl_")]
-
-
-def target_columns(table_or_schema: Any) -> list[str]:
-    """The target columns in table order: ``x_1..x_N`` then ``y_1..y_N`` (mm).
-
-    ``table.select(target_columns(t))`` as an ``(R, 2N)`` array reshapes to ``(R, 2, N)``;
-    ``.transpose(0, 2, 1)`` gives ``(R, N, 2)`` shapes.
-    """
-    names = _names(table_or_schema)
-    xs = sorted((int(c[2:]), c) for c in names if c.startswith("x_") and c[2:].isdigit())
-    ys = sorted((int(c[2:]), c) for c in names if c.startswith("y_") and c[2:].isdigit())
-    if [k for k, _ in xs] != [k for k, _ in ys]:
-        raise InputError("training table: x_k and y_k columns do not match")
-    return [c for _, c in xs] + [c for _, c in ys]
-
-
-def read_dataset(path: str | os.PathLike[str]) -> Any:
-    """Read a training table (``pyarrow.Table``), checking the core columns are present."""
-    import pyarrow.parquet as pq
-
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: training table not found")
-    try:
-        table = pq.read_table(p)
-    except Exception as exc:  # pyarrow raises several types for a corrupt file
-        raise InputError(f"{p}: not a Parquet file ({_first_line(exc)})") from None
-    need = [
-        "run",
-        "experiment",
-        "split",
-        "frame",
-        "t",
-        "dt_fbg",
-        "n_substituted",
-        "substituted_marker",
-    ]
-    missing = [c for c in need if c not in table.column_names]
-    if missing or not feature_columns(table) or not target_columns(table):
-        raise InputError(
-            f"{p}: not a gtkit training table (missing {', '.join(missing) or 'feature/target columns'})"
-        )
-    return table
-
-
-def dataset_metadata(table: Any) -> dict[str, Any]:
-    """The table's gtkit metadata, decoded: keys ``fbg_processor``, ``dataset_config``,
-    ``fbg_references``, ``dataset_summary``, ``fbg_reference_noise`` (each absent if missing)."""
-    meta = table.schema.metadata or {}
-    out = {}
-    for key in (META_PROCESSOR, META_CONFIG, META_REFERENCES, META_SUMMARY, META_NOISE):
-        raw = meta.get(key.encode())
-        if raw is not None:
-            out[key.split(".", 1)[1]] = json.loads(raw)
-    return out
 
 
 def processor_from_table(table: Any) -> FbgProcessor:

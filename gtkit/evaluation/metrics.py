@@ -29,22 +29,14 @@ import numpy as np
 
 from ..config import from_mapping, load_toml
 from ..errors import ConfigError, InputError
+from ..formats.vocab import PLACEMENTS
 from ..shape.network import (
     ShapeEstimator,
     TableData,
     conformal_scores,
     load_table,
 )
-
-PLACEMENTS = ("base_left", "base_right", "centre_left", "centre_right", "tip_left", "tip_right")
-# the paper's DNN numbers (Tables I-II), for the side-by-side in the report
-PAPER_DNN = {
-    "shape": {
-        "freespace": {"median": 0.031, "max": 1.021},
-        "obstacles": {"median": 0.058, "max": 2.180},
-    },
-    "tip": {"freespace": {"median": 0.085}},
-}
+from .paper import PAPER_DNN
 
 
 @dataclass(frozen=True)

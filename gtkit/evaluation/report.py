@@ -21,7 +21,9 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from ..formats.vocab import REPORT_ORDER
 from ..io import atomic_path, write_json_atomic, write_text_atomic
+from .paper import PAPER_DNN
 
 if TYPE_CHECKING:
     from .metrics import EvalConfig, EvalResult
@@ -404,7 +406,6 @@ def _table_md(table: dict[str, Any], which: str) -> str:
     head += " | paper DNN median | paper DNN max |"
     sep = "|" + "---|" * (2 + 2 * len(methods) + 2)
     lines = [head, sep]
-    from .metrics import PAPER_DNN
 
     for name, row in table.items():
         label = name + (" (OOD)" if row["ood"] else "")
@@ -645,16 +646,7 @@ def table_rows(metrics: dict[str, Any]) -> list[str]:
                     methods.append(k)
         lines.append(f"{title} (median / max, mm):")
         lines.append(f"  {'experiment':<22}" + "".join(f"{m:>16}" for m in methods))
-        order = [
-            "freespace",
-            "obstacles",
-            "base_left",
-            "base_right",
-            "centre_left",
-            "centre_right",
-            "tip_left",
-            "tip_right",
-        ]
+        order = list(REPORT_ORDER)
         names = sorted(table, key=lambda n: (order.index(n) if n in order else len(order), n))
         for name in names:
             row = table[name]

@@ -14,11 +14,9 @@ original images, one frame-level row per input frame with its status and rejecti
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import hashlib
 import heapq
-import io
 import json
 import math
 import os
@@ -36,7 +34,10 @@ import numpy as np
 
 from ..camera import StereoCalib, load_stereo
 from ..config import from_mapping, load_toml
-from ..errors import ConfigError, InputError, visible
+from ..errors import ConfigError, InputError
+from ..formats.markers import frames_path, frames_schema, markers_schema
+from ..formats.recording import read_timestamps
+from ..formats.vocab import reason_names, source_names, status_names
 from ..io import atomic_path
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -487,36 +488,6 @@ def list_pairs(frames_dir: str | os.PathLike[str]) -> list[Pair]:
     return [(n, sides[0].get(n), sides[1].get(n)) for n in names]
 
 
-def read_timestamps(path: Path) -> dict[str, float]:
-    """``frame -> t`` (s) from a ``frame,t`` CSV (UTF-8, a byte-order mark allowed).
-
-    Raises:
-        InputError: naming the file (and line): unreadable, binary or not UTF-8, a wrong
-            header, a row without a time, a time that is not a finite number.
-    """
-    from ..errors import text_of_file
-
-    out: dict[str, float] = {}
-    text = text_of_file(path, "timestamps file")
-    reader = csv.reader(io.StringIO(text, newline=""))
-    header = next(reader, None)
-    if header is None or [h.strip() for h in header[:2]] != ["frame", "t"]:
-        raise InputError(f"{path}: expected the header 'frame,t', got {visible(header)}")
-    for lineno, row in enumerate(reader, 2):
-        if not row or not "".join(row).strip():
-            continue
-        if len(row) < 2:
-            raise InputError(f"{path}:{lineno}: expected 'frame,t'")
-        try:
-            t = float(row[1])
-        except ValueError:
-            raise InputError(f"{path}:{lineno}: bad time {visible(row[1])}") from None
-        if not math.isfinite(t):
-            raise InputError(f"{path}:{lineno}: time {row[1].strip()!r} is not a finite number")
-        out[row[0].strip()] = t
-    return out
-
-
 def _calib_dict(calib: StereoCalib) -> dict[str, Any]:
     w, h = calib.image_size
     return {
@@ -696,50 +667,6 @@ def _anchor_tuple(anchors: dict[str, tuple[float, float]]) -> tuple[float, float
 # ---------------------------------------------------------------------------------------------
 
 
-def markers_schema() -> Any:
-    """Arrow schema of ``markers.parquet``."""
-    import pyarrow as pa
-
-    f64 = pa.float64()
-    return pa.schema(
-        [
-            ("frame", pa.string()),
-            ("t", f64),
-            ("marker", pa.int32()),
-            ("x", f64),
-            ("y", f64),
-            ("z", f64),
-            ("u_left", f64),
-            ("v_left", f64),
-            ("u_right", f64),
-            ("v_right", f64),
-            ("reproj_err", f64),
-            ("status", pa.string()),
-            ("source", pa.string()),
-        ]
-    )
-
-
-def frames_schema() -> Any:
-    """Arrow schema of ``markers.frames.parquet``."""
-    import pyarrow as pa
-
-    return pa.schema(
-        [
-            ("frame", pa.string()),
-            ("t", pa.float64()),
-            ("status", pa.string()),
-            ("reason", pa.string()),
-            ("n_left", pa.int32()),
-            ("n_right", pa.int32()),
-            ("n_outliers", pa.int32()),
-            ("max_reproj_err", pa.float64()),
-            ("n_searched", pa.int32()),
-            ("n_split", pa.int32()),
-        ]
-    )
-
-
 def _names(codes: np.ndarray, names: list[str]) -> Any:
     import pyarrow as pa
 
@@ -752,8 +679,6 @@ def _chunk_tables(
     cols: dict[str, Any], frames: list[str], times: list[float | None]
 ) -> tuple[Any, Any]:
     import pyarrow as pa
-
-    from .. import _gtkit
 
     fi = cols["frame_index"]
     tarr = pa.array(times, type=pa.float64())
@@ -768,7 +693,7 @@ def _chunk_tables(
                 for c in ("x", "y", "z", "u_left", "v_left", "u_right", "v_right", "reproj_err")
             ),
             _names(cols["marker_status"], ["ok", "substituted"]),
-            _names(cols["marker_source"], _gtkit.source_names()),
+            _names(cols["marker_source"], source_names()),
         ],
         schema=markers_schema(),
     )
@@ -776,8 +701,8 @@ def _chunk_tables(
         [
             frame_arr,
             tarr,
-            _names(cols["status"], _gtkit.status_names()),
-            _names(cols["reason"], _gtkit.reason_names()),
+            _names(cols["status"], status_names()),
+            _names(cols["reason"], reason_names()),
             pa.array(cols["n_left"], pa.int32()),
             pa.array(cols["n_right"], pa.int32()),
             pa.array(cols["n_outliers"], pa.int32()),
@@ -900,12 +825,6 @@ def _params(
     return ExtractParams.from_file(params)
 
 
-def frames_path_for(out: str | os.PathLike[str]) -> Path:
-    """The frame table beside ``out``: ``markers.parquet`` -> ``markers.frames.parquet``."""
-    o = Path(out)
-    return o.with_name(o.stem + ".frames" + (o.suffix or ".parquet"))
-
-
 def extract(
     frames_dir: str | os.PathLike[str],
     out: str | os.PathLike[str],
@@ -922,7 +841,7 @@ def extract(
         frames_dir: folder with ``left/`` and ``right/`` (identical PNG/JPEG names) and
             optionally ``timestamps.csv`` (``frame,t``, s).
         out: ``markers.parquet`` path; the frame table goes beside it
-            (:func:`frames_path_for`).
+            (:func:`gtkit.formats.markers.frames_path`).
         calib: a :class:`~gtkit.camera.StereoCalib` or a ``stereo.yaml`` path; None looks for
             one (:func:`find_calibration`: ``./stereo.yaml``, then the recording's own); the
             file used is ``summary.calib_path``.
@@ -956,7 +875,7 @@ def extract(
     anchors, anchor_source, ambiguous = _anchors(pairs, calib_d, p, threads, colour)
 
     out_path = Path(out)
-    frames_out = frames_path_for(out_path)
+    frames_out = frames_path(out_path)
     work = out_path.parent / f".{out_path.name}.parts"
     base = {
         "format": FORMAT_VERSION,
@@ -1118,7 +1037,7 @@ def analyze_pair(
     lb = lp.read_bytes() if lp is not None and lp.is_file() else None
     rb = rp.read_bytes() if rp is not None and rp.is_file() else None
     res = _gtkit.analyze_pair_bytes(lb, rb, calib_d, p.core_dict(), _anchor_tuple(anchors), colour)
-    status = _gtkit.status_names()[int(res["status"][0])]
+    status = status_names()[int(res["status"][0])]
     markers = None
     if status != "rejected":
         markers = {
@@ -1136,11 +1055,11 @@ def analyze_pair(
             )
         }
         markers["status"] = np.where(np.asarray(res["marker_status"]) == 1, "substituted", "ok")
-        markers["source"] = np.asarray(_gtkit.source_names())[np.asarray(res["marker_source"])]
+        markers["source"] = np.asarray(source_names())[np.asarray(res["marker_source"])]
     return PairAnalysis(
         frame=frame,
         status=status,
-        reason=_gtkit.reason_names()[int(res["reason"][0])],
+        reason=reason_names()[int(res["reason"][0])],
         detail=str(res["detail"][0]),
         blobs_left=np.asarray(res["blobs_left"]).reshape(-1, 2),
         blobs_right=np.asarray(res["blobs_right"]).reshape(-1, 2),

@@ -32,10 +32,17 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, GtkitError, InputError
+from ..formats.markers import (
+    FrameInfo,
+    MarkerTable,
+    frames_path,
+    read_frames_table,
+    read_markers,
+)
+from ..geometry import BendingPlane, camera_frustum, epipolar_curves, fit_bending_plane
 from ..io import atomic_path, write_json_atomic
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff")
-MARKER_COLUMNS = ("frame", "marker", "x", "y", "z", "status")
 
 # RGB in [0, 1]; one colour per meaning, shared by the PLY files, the PNG and the window.
 COLOUR_SUBSTITUTED = (0.85, 0.0, 0.85)
@@ -208,120 +215,33 @@ class FrameShape:
     reproj_err: np.ndarray
 
 
-@dataclass(frozen=True)
-class FrameInfo:
-    """One row of ``markers.frames.parquet``: ``status`` is ok / substituted / rejected."""
-
-    frame: str
-    status: str
-    reason: str = ""
-    max_reproj_err: float = float("nan")
-
-
-def frames_table_path(markers_path: str | os.PathLike[str]) -> Path:
-    """``markers.parquet`` -> ``markers.frames.parquet`` (the frame table beside it)."""
-    p = Path(markers_path)
-    return p.with_name(f"{p.name[: -len(p.suffix)] if p.suffix else p.name}.frames{p.suffix}")
-
-
-def read_markers(markers_path: str | os.PathLike[str]) -> dict[str, FrameShape]:
-    """Read ``markers.parquet`` into one :class:`FrameShape` per frame, in time order
-    (``t``; file order where ``t`` is missing).
+def read_shapes(markers_path: str | os.PathLike[str]) -> dict[str, FrameShape]:
+    """Every frame of ``markers.parquet`` as a :class:`FrameShape` (:func:`shapes_of`).
 
     Raises:
-        InputError: the file is missing, not Parquet, or lacks a required column.
+        InputError: what :func:`gtkit.formats.markers.read_markers` raises.
     """
-    import pyarrow.parquet as pq
+    return shapes_of(read_markers(markers_path, incomplete="keep"))
 
-    p = Path(markers_path)
-    if not p.is_file():
-        raise InputError(f"{p}: markers file not found")
-    try:
-        table = pq.read_table(p)
-    except Exception as exc:  # pyarrow raises several types for a non-Parquet file
-        raise InputError(f"{p}: not a Parquet file ({str(exc).splitlines()[0]})") from None
-    missing = [c for c in MARKER_COLUMNS if c not in table.column_names]
-    if missing:
-        raise InputError(f"{p}: missing column(s) {', '.join(missing)}")
-    frame = np.asarray(table.column("frame").to_pylist(), dtype=object)
-    marker = table.column("marker").to_numpy(zero_copy_only=False).astype(np.int64)
-    xyz = np.stack(
-        [table.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in "xyz"], 1
-    )
-    status = np.asarray(table.column("status").to_pylist(), dtype=object)
-    bad = sorted(set(status.tolist()) - {"ok", "substituted"})
-    if bad:
-        raise InputError(f"{p}: unknown marker status {bad[0]!r} (expected ok or substituted)")
-    if "reproj_err" in table.column_names:
-        err = table.column("reproj_err").to_numpy(zero_copy_only=False).astype(np.float64)
-    else:
-        err = np.full(len(marker), np.nan)
 
-    # Group by frame without assuming the rows are sorted (the schema says they are, but a
-    # merged or hand-edited file should still display correctly).
-    first_seen: dict[str, int] = {}
-    for i, f in enumerate(frame.tolist()):
-        first_seen.setdefault(f, i)
-    order = sorted(first_seen, key=first_seen.__getitem__)
-    if "t" in table.column_names:
-        t = table.column("t").to_numpy(zero_copy_only=False).astype(np.float64)
-        t_of = {f: t[i] for f, i in first_seen.items()}
-        if all(np.isfinite(v) for v in t_of.values()):
-            order = sorted(order, key=lambda f: (t_of[f], first_seen[f]))
-    index = {f: k for k, f in enumerate(order)}
-    codes = np.fromiter((index[f] for f in frame.tolist()), dtype=np.int64, count=len(frame))
-    perm = np.lexsort((marker, codes))
-    bounds = np.searchsorted(codes[perm], np.arange(len(order) + 1))
+def shapes_of(table: MarkerTable) -> dict[str, FrameShape]:
+    """The frames of a marker table as :class:`FrameShape` s, in time order (file order where a
+    time is missing); a frame lacking markers keeps the ones it has."""
+    marker_ids = np.arange(1, table.n_markers + 1)
     shapes: dict[str, FrameShape] = {}
-    for k, f in enumerate(order):
-        rows = perm[bounds[k] : bounds[k + 1]]
-        pts = xyz[rows]
-        if not np.all(np.isfinite(pts)):
-            raise InputError(f"{p}: frame {f} has non-finite x/y/z")
-        if len(np.unique(marker[rows])) != len(rows):
-            raise InputError(f"{p}: frame {f} lists a marker twice")
+    for k in table.time_order():
+        have = table.present[k]
+        if not have.any():
+            continue
+        f = str(table.frames[k])
         shapes[f] = FrameShape(
             frame=f,
-            points=pts,
-            markers=marker[rows],
-            substituted=status[rows] == "substituted",
-            reproj_err=err[rows],
+            points=table.points[k][have],
+            markers=marker_ids[have],
+            substituted=table.substituted[k][have],
+            reproj_err=table.reproj_err[k][have],
         )
     return shapes
-
-
-def read_frames_table(path: str | os.PathLike[str]) -> list[FrameInfo]:
-    """Read ``markers.frames.parquet`` (one :class:`FrameInfo` per input frame, file order)."""
-    import pyarrow.parquet as pq
-
-    p = Path(path)
-    try:
-        table = pq.read_table(p)
-    except FileNotFoundError:
-        raise InputError(f"{p}: frame table not found") from None
-    except Exception as exc:
-        raise InputError(f"{p}: not a Parquet file ({str(exc).splitlines()[0]})") from None
-    missing = [c for c in ("frame", "status") if c not in table.column_names]
-    if missing:
-        raise InputError(f"{p}: missing column(s) {', '.join(missing)}")
-    n = table.num_rows
-    reason = table.column("reason").to_pylist() if "reason" in table.column_names else [""] * n
-    if "max_reproj_err" in table.column_names:
-        err = table.column("max_reproj_err").to_numpy(zero_copy_only=False).astype(np.float64)
-    else:
-        err = np.full(n, np.nan)
-    out = []
-    for f, s, r, e in zip(
-        table.column("frame").to_pylist(),
-        table.column("status").to_pylist(),
-        reason,
-        err,
-        strict=True,
-    ):
-        if s not in ("ok", "substituted", "rejected"):
-            raise InputError(f"{p}: frame {f} has unknown status {s!r}")
-        out.append(FrameInfo(frame=str(f), status=str(s), reason=str(r or ""), max_reproj_err=e))
-    return out
 
 
 def worth_inspecting(
@@ -434,104 +354,6 @@ def _thin(frames: list[str], most: int) -> list[str]:
 
 
 # --------------------------------------------------------------------------------------------
-# geometry
-
-
-@dataclass(frozen=True)
-class BendingPlane:
-    """Total-least-squares plane through a set of markers.
-
-    Attributes:
-        centroid: ``(3,)`` mm, left camera frame.
-        normal: ``(3,)`` unit normal, oriented toward the left camera.
-        axes: ``(2, 3)`` in-plane unit axes; ``axes[0]`` along the largest spread.
-        rms_mm: RMS distance of the points from the plane, mm.
-        max_mm: largest distance, mm.
-        corners: ``(4, 3)`` mm, the quad covering the points plus the margin.
-    """
-
-    centroid: np.ndarray
-    normal: np.ndarray
-    axes: np.ndarray
-    rms_mm: float
-    max_mm: float
-    corners: np.ndarray
-
-
-def fit_bending_plane(
-    points: np.ndarray, *, margin_mm: float = 3.0, min_aspect: float = 0.01
-) -> BendingPlane | None:
-    """Fit the bending plane to ``(P, 3)`` points (mm) by SVD of the centred points.
-
-    The plane through the centroid whose normal is the right singular vector of the smallest
-    singular value minimises the sum of squared orthogonal distances (total least squares;
-    Shakarji 1998, "Least-squares fitting algorithms of the NIST algorithm testing system").
-    Returns None for fewer than 3 points or when the points are (nearly) collinear, i.e.
-    ``s2 / s1 < min_aspect`` (a straight CDM spans a line, not a plane).
-    """
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    if len(pts) < 3:
-        return None
-    centroid = pts.mean(axis=0)
-    _, s, vt = np.linalg.svd(pts - centroid, full_matrices=False)
-    if s[0] <= 0 or s[1] / s[0] < min_aspect:
-        return None
-    normal = vt[2]
-    # Orient toward the left camera (at the origin) so the sign never flips between runs.
-    if np.dot(normal, -centroid) < 0:
-        normal = -normal
-    a0 = vt[0]
-    a1 = np.cross(normal, a0)
-    dist = (pts - centroid) @ normal
-    uv = (pts - centroid) @ np.stack([a0, a1]).T
-    lo = uv.min(axis=0) - margin_mm
-    hi = uv.max(axis=0) + margin_mm
-    corners = np.array(
-        [
-            centroid + u * a0 + v * a1
-            for u, v in ((lo[0], lo[1]), (hi[0], lo[1]), (hi[0], hi[1]), (lo[0], hi[1]))
-        ]
-    )
-    return BendingPlane(
-        centroid=centroid,
-        normal=normal,
-        axes=np.stack([a0, a1]),
-        rms_mm=float(np.sqrt(np.mean(dist**2))),
-        max_mm=float(np.max(np.abs(dist))),
-        corners=corners,
-    )
-
-
-def camera_frustum(calib: Any, which: str, depth_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """Frustum of one camera in the left camera frame.
-
-    The four image corners are undistorted (so a barrel lens gets its true, wider field) and
-    cast to the plane ``z_cam = depth_mm``; the right camera sits at ``C = -R^T T`` with axes
-    ``R^T``.
-
-    Returns:
-        ``(vertices (6, 3) mm, edges (9, 2) int)``: vertex 0 is the optical centre, 1-4 the
-        corners (top-left, top-right, bottom-right, bottom-left), 5 marks the image top (a
-        tick above the top edge) so the view shows which way is up.
-    """
-    import cv2
-
-    K, D, R, T = calib.camera(which)
-    w, h = calib.image_size
-    px = np.array([[-0.5, -0.5], [w - 0.5, -0.5], [w - 0.5, h - 0.5], [-0.5, h - 0.5]])
-    norm = cv2.undistortPoints(px.reshape(-1, 1, 2), K, D).reshape(-1, 2)
-    corners_cam = np.c_[norm, np.ones(4)] * depth_mm
-    top_mid = 0.5 * (corners_cam[0] + corners_cam[1])
-    tick = top_mid + np.array([0.0, -0.15 * np.linalg.norm(corners_cam[0] - corners_cam[3]), 0.0])
-    verts_cam = np.vstack([np.zeros(3), corners_cam, tick])
-    # X_cam = R X_left + T  =>  X_left = R^T (X_cam - T)
-    verts = (verts_cam - T) @ R
-    edges = np.array([[0, 1], [0, 2], [0, 3], [0, 4], [1, 2], [2, 3], [3, 4], [4, 1], [1, 5]])
-    edges = np.vstack([edges, [[5, 2]]])
-    return verts, edges
-
-
-# --------------------------------------------------------------------------------------------
 # the 3-D view
 
 
@@ -620,8 +442,8 @@ def inspect_markers(
         o3d = None
     markers_path = Path(markers_path)
     out = Path(out_dir)
-    shapes = read_markers(markers_path)
-    ftable = frames_table_path(markers_path)
+    shapes = read_shapes(markers_path)
+    ftable = frames_path(markers_path)
     info = read_frames_table(ftable) if ftable.is_file() else None
     if info is not None:
         order = [i.frame for i in info]
@@ -692,9 +514,12 @@ def inspect_markers(
 
     points = np.vstack(pts_l) if pts_l else np.zeros((0, 3))
     colours_pts = np.vstack(col_l) if col_l else np.zeros((0, 3))
-    plane = fit_bending_plane(
-        points, margin_mm=params.plane_margin_mm, min_aspect=params.plane_min_aspect
-    )
+    try:
+        plane: BendingPlane | None = fit_bending_plane(
+            points, margin_mm=params.plane_margin_mm, min_aspect=params.plane_min_aspect
+        )
+    except InputError:  # fewer than 3 markers, or a straight CDM: nothing to draw
+        plane = None
 
     out.mkdir(parents=True, exist_ok=True)
     points_ply = out / "points.ply"
@@ -757,7 +582,7 @@ def inspect_markers(
             "plane": None
             if plane is None
             else {
-                "centroid_mm": plane.centroid.tolist(),
+                "centroid_mm": plane.origin.tolist(),
                 "normal": plane.normal.tolist(),
                 "rms_mm": plane.rms_mm,
                 "max_mm": plane.max_mm,
@@ -1056,7 +881,7 @@ def _render_matplotlib(png: Path, scene: _Scene, params: InspectParams) -> None:
     if scene.plane is not None:
         pl = scene.plane
         axes = pl.axes.copy()
-        base = pl.centroid
+        base = pl.origin
         if scene.shapes:
             # Axis 1 along the base tangent: the base is clamped, so every frame starts along
             # it and the plot reads like the paper's (straight CDM along +x, bending sideways).
@@ -1270,113 +1095,6 @@ def _show_window(o3d: Any, pc: Any, line_set: Any, plane: BendingPlane | None, t
 # the overlay of one frame pair
 
 
-def epipolar_curves(
-    calib: Any, points_px: np.ndarray, *, src: str, n_samples: int = 120
-) -> list[np.ndarray]:
-    """Epipolar curves, in the other (distorted) image, of points seen in view ``src``.
-
-    With lens distortion an epipolar *line* exists only in undistorted pixels: each point is
-    undistorted, its line is ``l = F^T u_r`` in the left image (``l = F u_l`` in the right;
-    Hartley & Zisserman, *Multiple View Geometry*, 2nd ed., sec. 9.2), clipped to the part of
-    the undistorted plane that the image covers, sampled, and redistorted through the full
-    lens model of the other camera, so the curve passes through the true correspondence.
-
-    Args:
-        calib: :class:`~gtkit.camera.StereoCalib`.
-        points_px: ``(N, 2)`` px in the original (distorted) ``src`` image; NaN rows allowed.
-        src: ``"left"`` or ``"right"``: the view the points come from.
-        n_samples: points per curve.
-    Returns:
-        ``N`` arrays of ``(n_samples, 2)`` px in the other image (empty ``(0, 2)`` for a NaN
-        point or a line that misses the image).
-    """
-    import cv2
-
-    if src not in ("left", "right"):
-        raise ValueError(f"src must be 'left' or 'right', got {src!r}")
-    dst = "right" if src == "left" else "left"
-    K_s, D_s, _, _ = calib.camera(src)
-    K_d, D_d, _, _ = calib.camera(dst)
-    F = calib.fundamental()  # u_r^T F u_l = 0, undistorted px
-    pts = np.asarray(points_px, dtype=np.float64).reshape(-1, 2)
-    good = np.all(np.isfinite(pts), axis=1)
-    und = np.full_like(pts, np.nan)
-    if good.any():
-        und[good] = cv2.undistortPoints(pts[good].reshape(-1, 1, 2), K_s, D_s, P=K_s).reshape(-1, 2)
-    lines = np.c_[und, np.ones(len(und))] @ (F if src == "left" else F.T).T
-    box = _undistorted_box(calib, dst)
-    w, h = calib.image_size
-    out: list[np.ndarray] = []
-    for ok, line in zip(good, lines, strict=True):
-        seg = _clip_line(line, box) if ok else None
-        if seg is None:
-            out.append(np.zeros((0, 2)))
-            continue
-        t = np.linspace(0.0, 1.0, n_samples)[:, None]
-        samples = seg[0] + t * (seg[1] - seg[0])
-        # Redistort: undistorted px -> normalised rays -> the lens model of the other camera.
-        rays = np.c_[(samples - K_d[:2, 2]) / np.diag(K_d)[:2], np.ones(n_samples)]
-        rays[:, 0] -= K_d[0, 1] * rays[:, 1] / K_d[0, 0]  # skew, zero for most calibrations
-        uv, _ = cv2.projectPoints(rays.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K_d, D_d)
-        uv = uv.reshape(-1, 2)
-        inside = (
-            (uv[:, 0] >= -0.5) & (uv[:, 0] <= w - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] <= h - 0.5)
-        )
-        uv[~inside] = np.nan  # breaks the drawn polyline outside the image
-        out.append(uv)
-    return out
-
-
-def _undistorted_box(calib: Any, which: str) -> tuple[float, float, float, float]:
-    """Bounding box (u0, v0, u1, v1) of the image border in undistorted px of ``which``."""
-    import cv2
-
-    K, D, _, _ = calib.camera(which)
-    w, h = calib.image_size
-    t = np.linspace(0.0, 1.0, 65)
-    border = np.vstack(
-        [
-            np.c_[t * (w - 1), np.zeros_like(t)],
-            np.c_[t * (w - 1), np.full_like(t, h - 1)],
-            np.c_[np.zeros_like(t), t * (h - 1)],
-            np.c_[np.full_like(t, w - 1), t * (h - 1)],
-        ]
-    )
-    und = cv2.undistortPoints(border.reshape(-1, 1, 2), K, D, P=K).reshape(-1, 2)
-    return (
-        float(und[:, 0].min()),
-        float(und[:, 1].min()),
-        float(und[:, 0].max()),
-        float(und[:, 1].max()),
-    )
-
-
-def _clip_line(line: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray | None:
-    """The segment of ``a u + b v + c = 0`` inside ``box``, ``(2, 2)`` px, or None."""
-    a, b, c = line
-    u0, v0, u1, v1 = box
-    hits = []
-    if abs(b) > 1e-12:
-        for u in (u0, u1):
-            v = -(a * u + c) / b
-            if v0 <= v <= v1:
-                hits.append((u, v))
-    if abs(a) > 1e-12:
-        for v in (v0, v1):
-            u = -(b * v + c) / a
-            if u0 <= u <= u1:
-                hits.append((u, v))
-    if len(hits) < 2:
-        return None
-    hits_arr = np.unique(np.round(np.array(hits), 9), axis=0)
-    if len(hits_arr) < 2:
-        return None
-    # The two hits farthest apart span the segment (a corner can be hit twice).
-    d = np.linalg.norm(hits_arr[:, None] - hits_arr[None], axis=2)
-    i, j = np.unravel_index(np.argmax(d), d.shape)
-    return hits_arr[[i, j]]
-
-
 def find_pair(frames_dir: str | os.PathLike[str], frame_id: str | int) -> tuple[Path, Path]:
     """Paths of the left and right image of ``frame_id`` in ``frames_dir/left|right``.
 
@@ -1462,8 +1180,8 @@ def overlay_frame(
     recorded = None
     markers = getattr(analysis, "markers", None)
     if markers_path is not None:
-        shapes = read_markers(markers_path)
-        ft = frames_table_path(markers_path)
+        shapes = read_shapes(markers_path)
+        ft = frames_path(markers_path)
         if ft.is_file():
             recorded = next((i for i in read_frames_table(ft) if i.frame == frame), None)
         if frame in shapes:

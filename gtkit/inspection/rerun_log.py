@@ -61,6 +61,8 @@ import numpy as np
 
 from ..errors import GtkitError, InputError
 from ..extras import require
+from ..formats.markers import MarkerTable, frames_path, read_frames_table, read_markers
+from ..geometry import BendingPlane, camera_frustum, fit_bending_plane
 from .inspector import (
     COLOUR_GHOST,
     COLOUR_LEFT_CAMERA,
@@ -68,12 +70,8 @@ from .inspector import (
     COLOUR_RIGHT_CAMERA,
     COLOUR_SUBSTITUTED,
     IMAGE_SUFFIXES,
-    camera_frustum,
     display_available,
-    fit_bending_plane,
-    frames_table_path,
-    read_frames_table,
-    read_markers,
+    shapes_of,
 )
 
 COLOUR_OK = (0.15, 0.75, 0.25)
@@ -205,17 +203,18 @@ def log_run(
         )
     out = Path(out_rrd)
     out.parent.mkdir(parents=True, exist_ok=True)
-    shapes = read_markers(inputs.markers)
-    ft = frames_table_path(inputs.markers)
+    table = read_markers(inputs.markers, incomplete="keep")
+    shapes = shapes_of(table)
+    ft = frames_path(inputs.markers)
     info = {i.frame: i for i in read_frames_table(ft)} if ft.is_file() else {}
-    t_of = _frame_times(inputs.markers, ft)
+    t_of = _frame_times(table, info)
     order = sorted(set(shapes) | set(info), key=lambda f: (t_of.get(f, np.inf), f))
     calib = None
     if inputs.calib is not None:
         from ..camera import load_stereo
 
         calib = load_stereo(inputs.calib)
-    uv = _detections(inputs.markers)
+    uv = _detections(table)
 
     rid = hashlib.sha256(f"{inputs.markers.resolve()}:{inputs.run}".encode()).hexdigest()[:32]
     rec = rr.RecordingStream("gtkit", recording_id=rid)
@@ -309,40 +308,28 @@ def log_run(
     return summary
 
 
-def _frame_times(markers: Path, frames_table: Path) -> dict[str, float]:
-    import pyarrow.parquet as pq
-
-    t_of: dict[str, float] = {}
-    for p in (frames_table, markers):
-        if p.is_file():
-            tab = pq.read_table(p, columns=None)
-            if "t" in tab.column_names:
-                for f, t in zip(
-                    tab.column("frame").to_pylist(), tab.column("t").to_pylist(), strict=True
-                ):
-                    if t is not None:
-                        t_of.setdefault(str(f), float(t))
+def _frame_times(table: MarkerTable, info: dict[str, Any]) -> dict[str, float]:
+    """Frame -> t (s): the frame table's time, else the markers' (rejected frames have only
+    the former)."""
+    t_of = {f: float(i.t) for f, i in info.items() if np.isfinite(i.t)}
+    for f, t in zip(table.frames.tolist(), table.t.tolist(), strict=True):
+        if np.isfinite(t):
+            t_of.setdefault(str(f), float(t))
     return t_of
 
 
-def _detections(markers: Path) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
-    """Per frame and view, the chain's markers and their centroids ``(N, 2)`` px (schema
-    columns ``u_left, v_left, u_right, v_right``; empty where the file lacks them)."""
-    import pyarrow.parquet as pq
-
-    tab = pq.read_table(markers)
-    need = ("u_left", "v_left", "u_right", "v_right")
-    if not all(c in tab.column_names for c in need):
+def _detections(table: MarkerTable) -> dict[str, dict[str, tuple[np.ndarray, np.ndarray]]]:
+    """Per frame and view, the chain's markers and their centroids ``(N, 2)`` px (empty where
+    the file lacks the ``u_*, v_*`` columns)."""
+    if np.isnan(table.uv_left).all() and np.isnan(table.uv_right).all():
         return {}
-    frame = np.asarray(tab.column("frame").to_pylist(), dtype=object)
-    mk = tab.column("marker").to_numpy(zero_copy_only=False).astype(np.int64)
-    cols = {c: tab.column(c).to_numpy(zero_copy_only=False).astype(np.float64) for c in need}
+    ids = np.arange(1, table.n_markers + 1)
     out: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {}
-    for f in dict.fromkeys(frame.tolist()):
-        sel = np.flatnonzero(frame == f)
-        sel = sel[np.argsort(mk[sel])]
+    for k, f in enumerate(table.frames.tolist()):
+        have = table.present[k]
         out[str(f)] = {
-            s: (mk[sel], np.c_[cols[f"u_{s}"][sel], cols[f"v_{s}"][sel]]) for s in ("left", "right")
+            "left": (ids[have], table.uv_left[k][have]),
+            "right": (ids[have], table.uv_right[k][have]),
         }
     return out
 
@@ -375,7 +362,11 @@ def _log_static(rr, rec, calib, shapes, info, margin, depth) -> None:
             colours += [_u8(colour)] * len(e)
         rec.log("world/frusta", rr.LineStrips3D(strips, colors=colours, radii=0.1), static=True)
     good = [s.points for f, s in shapes.items() if not (f in info and info[f].status == "rejected")]
-    plane = fit_bending_plane(np.vstack(good), margin_mm=margin) if good else None
+    plane: BendingPlane | None = None
+    try:  # the viewer's threshold: a straight CDM spans a line, not a plane
+        plane = fit_bending_plane(np.vstack(good), margin_mm=margin, min_aspect=0.01)
+    except (InputError, ValueError):  # ValueError: no good frame at all (vstack of nothing)
+        plane = None
     if plane is not None:
         tris = np.array([[0, 1, 2], [0, 2, 3], [0, 2, 1], [0, 3, 2]], dtype=np.uint32)
         rec.log(

@@ -29,11 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from .protocol import EXPERIMENTS
+from ..formats.vocab import PLACEMENTS
 
 VALIDATION_SEEDS = (101, 102, 103)
 TEST_SEEDS = (201, 202, 203)
-PLACEMENTS = tuple(e for e in EXPERIMENTS if e != "freespace")
 ROWS_PER_BEND = 1000  # about one bend at the paper's mean speed, 15 Hz, with rests
 
 

@@ -23,16 +23,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..errors import ConfigError
+from ..formats.vocab import EXPERIMENTS, PAPER_OOD
 
-EXPERIMENTS = (
-    "freespace",
-    "base_left",
-    "base_right",
-    "centre_left",
-    "centre_right",
-    "tip_left",
-    "tip_right",
-)
 PRESETS = ("sample", "paper")
 HARD_CASES = ("glare", "hidden", "distractor", "noise")
 
@@ -145,7 +137,7 @@ class ProtocolParams:
         placement: :class:`PlacementParams`.
     """
 
-    ood_placements: tuple = ("base_left", "centre_left")
+    ood_placements: tuple = PAPER_OOD
     cable_max_mm: float = 5.0
     speed_min_mm_s: float = 0.1
     speed_max_mm_s: float = 0.4

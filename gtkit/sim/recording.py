@@ -34,6 +34,8 @@ import numpy as np
 
 from .. import config as _cfg
 from ..errors import ConfigError, InputError
+from ..formats.markers import frames_path, frames_schema, markers_schema, schema_subset
+from ..formats.recording import TIMESTAMPS_CSV, write_timestamps
 from ..io import write_json_atomic, write_parquet_atomic, write_text_atomic
 from .fbg_model import FbgParams, measure
 from .mechanics import Cdm, MechanicsParams, Obstacle, ShapeTable, effective_cable, place_obstacle
@@ -497,10 +499,14 @@ def _q(values: np.ndarray, bits: int) -> np.ndarray:
     return np.round(np.asarray(values, dtype=np.float64) * scale) / scale
 
 
-def _write_table(path: Path, columns: dict) -> None:
+def _write_table(path: Path, columns: dict, schema: Any = None) -> None:
+    """Write ``columns`` (a subset of ``schema``'s, when one is given: the markers files keep
+    the extraction's column types, :mod:`gtkit.formats.markers`)."""
     import pyarrow as pa
 
-    table = pa.table(columns)
+    if schema is not None:
+        schema = schema_subset(schema, list(columns))
+    table = pa.table(columns, schema=schema)
     floats = [f.name for f in table.schema if pa.types.is_floating(f.type)]
     write_parquet_atomic(path, table, use_byte_stream_split=floats or False, compression_level=9)
 
@@ -560,7 +566,7 @@ def _render_frames(
     s_dense = np.linspace(0.0, cdm.params.length_mm, DENSE_POINTS)
     seeds = rng.integers(0, 2**31 - 1, size=theta.shape[0])
     vis = np.zeros((theta.shape[0], N_MARKERS, 2), dtype=bool)
-    lines = ["frame,t"]
+    names: list[str] = []
     for i in tqdm(
         range(theta.shape[0]),
         desc=f"render {run_dir.name}",
@@ -583,8 +589,8 @@ def _render_frames(
         for which, img in (("left", left), ("right", right)):
             write_image(run_dir / "frames" / which / f"{name}.{fmt}", img, jpeg_quality=quality)
         vis[i] = v
-        lines.append(f"{name},{t_log[i]:.6f}")
-    write_text_atomic(run_dir / "frames" / "timestamps.csv", "\n".join(lines) + "\n")
+        names.append(name)
+    write_timestamps(run_dir / "frames" / TIMESTAMPS_CSV, names, list(t_log[: len(names)]))
     return vis
 
 
@@ -698,6 +704,7 @@ def _simulated_extraction(
             "reproj_err": _q(reproj.ravel()[rows], 12),
             "status": pa.array(status.ravel()[rows], pa.string()),
         },
+        markers_schema(),
     )
 
     f_status = np.where(rejected, "rejected", np.where(substituted, "substituted", "ok"))
@@ -710,7 +717,7 @@ def _simulated_extraction(
             rejected, np.nan, np.nanmax(np.where(status == "ok", reproj, np.nan), axis=1)
         )
     _write_table(
-        run_dir / "markers.frames.parquet",
+        frames_path(run_dir / "markers.parquet"),
         {
             "frame": pa.array(frames, pa.string()),
             "t": t,
@@ -721,6 +728,7 @@ def _simulated_extraction(
             "n_outliers": pa.array(n_out.astype(np.int32)),
             "max_reproj_err": _q(max_err, 12),
         },
+        frames_schema(),
     )
 
 
