@@ -7,7 +7,6 @@ pulls in torch) so that importing gtkit, and ``gtkit --help``, stay fast.
 from __future__ import annotations
 
 import importlib
-from typing import Any
 
 __version__ = "0.1.0"
 
@@ -70,7 +69,7 @@ _API = {
 __all__ = sorted(_API)
 
 
-def __getattr__(name: str) -> Any:
+def __getattr__(name: str) -> object:  # no `typing` import: it costs ~20 ms of --help
     target = _API.get(name)
     if target is None:
         raise AttributeError(f"module 'gtkit' has no attribute {name!r}")

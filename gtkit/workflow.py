@@ -41,6 +41,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .config import STAGE_SECTIONS
 from .errors import ConfigError, InputError, text_of_file
 from .formats.recording import discover_runs, read_run_json
 from .formats.vocab import STAGES
@@ -58,13 +59,25 @@ class RunOptions:
 
     Attributes:
         tpe: also train the tip-only (TPE) network for Table I (else the DSE model's tip is used).
-        threads: worker threads for extraction and calibration (0 = all cores).
+        num_threads: worker threads for extraction and calibration (0 = all cores; the old key
+            ``threads`` is accepted).
         force: stages to rerun even if their fingerprint is unchanged.
     """
 
+    CONFIG_ALIASES = {"threads": "num_threads"}
+
     tpe: bool = True
-    threads: int = 0
+    num_threads: int = 0
     force: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.num_threads < 0:
+            raise ConfigError(f"num_threads must be >= 0 (0 = all cores), got {self.num_threads}")
+        unknown = sorted(set(self.force) - set(STAGES))
+        if unknown:
+            raise ConfigError(
+                f"force: unknown stage(s) {', '.join(unknown)} (stages: {', '.join(STAGES)})"
+            )
 
 
 @dataclass
@@ -103,10 +116,11 @@ def load_run_config(
         data = tomllib.loads(text_of_file(path, "config file"))
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML ({exc})") from None
-    unknown = sorted(set(data) - {*STAGES, "dataset", "train_tpe", "run"} - {"pair"})
+    known = set(STAGE_SECTIONS) | {a for al in STAGE_SECTIONS.values() for a in al}
+    unknown = sorted(set(data) - known)
     if unknown:
         raise ConfigError(
-            f"{path}: unknown table(s) {', '.join(unknown)} (known: calibrate, extract, dataset, train, train_tpe, evaluate, run)"
+            f"{path}: unknown table(s) {', '.join(unknown)} (known: {', '.join(STAGE_SECTIONS)})"
         )
     return data, str(path)
 
@@ -174,7 +188,7 @@ class PipelineConfig:
 def parse_config(recording: Path, data: dict[str, Any], source: str) -> PipelineConfig:
     """Turn the TOML tables into the stages' parameter objects, defaults filled in."""
     from .calibration.pipeline import CalibrateOptions, as_board, read_board_json
-    from .config import from_mapping
+    from .config import from_mapping, section_of
     from .dataset.builder import DatasetConfig
     from .evaluation.metrics import EvalConfig
     from .extraction.pipeline import ExtractParams
@@ -189,12 +203,12 @@ def parse_config(recording: Path, data: dict[str, Any], source: str) -> Pipeline
     else:
         board = None
     run_opts = from_mapping(RunOptions, data.get("run", {}), f"{source} [run]")
-    threads = run_opts.threads or None
-    cal.setdefault("threads", threads)
-    calib_opts = CalibrateOptions.from_dict(cal, source=f"{source} [calibrate]")
-    extract = ExtractParams.from_dict(data.get("extract", {}), source=f"{source} [extract]")
-    dataset = DatasetConfig.from_dict(
-        data.get("dataset", data.get("pair", {})), f"{source} [dataset]"
+    cal.setdefault("threads", run_opts.num_threads or None)
+    calib_opts = from_mapping(CalibrateOptions, cal, f"{source} [calibrate]")
+    extract = from_mapping(ExtractParams, data.get("extract", {}), f"{source} [extract]")
+    dataset_table, dataset_where = section_of(data, "dataset", source)
+    dataset = from_mapping(
+        DatasetConfig, dataset_table if dataset_where != source else {}, dataset_where
     )
     train = from_mapping(
         TrainConfig, {"variant": "dse", **data.get("train", {})}, f"{source} [train]"
@@ -438,7 +452,7 @@ def run(
                 dest,
                 calib=stereo,
                 params=cfg.extract,
-                num_threads=cfg.run.threads or None,
+                num_threads=cfg.run.num_threads or None,
                 progress=progress,
             )
             return getattr(s, "one_line", lambda: str(s))()

@@ -43,12 +43,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _version() -> str:
-    from importlib.metadata import PackageNotFoundError, version
+    # the package's own constant: importlib.metadata alone costs ~40 ms of every --help
+    from gtkit import __version__
 
-    try:
-        return version("gtkit")
-    except PackageNotFoundError:
-        return "unknown"
+    return __version__
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .flags import add_config, add_num_threads, add_quiet
+
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
@@ -47,15 +49,13 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         "--refine", action="store_true", help="joint refinement of all parameters at the end"
     )
     p.add_argument("--min-pairs", type=int, metavar="N", help="fewest usable pairs (default: 6)")
-    p.add_argument(
-        "--threads", type=int, metavar="N", help="detection threads (default: all cores)"
-    )
+    add_num_threads(p, "detection threads (default: all cores)")
     p.add_argument(
         "--reject-k", type=float, metavar="K", help="outlier rule: median + K*MAD (default: 3)"
     )
     p.add_argument("--no-report", action="store_true", help="write only the YAML")
-    p.add_argument("--config", metavar="TOML", help="options file (top level or [calibrate] table)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_config(p, "options: TOML, top level or a [calibrate] table (the gtkit run file works)")
+    add_quiet(p)
     return p
 
 
@@ -88,13 +88,19 @@ def run(args: argparse.Namespace) -> int:
     import sys
     from dataclasses import replace
 
-    from gtkit.calibration.pipeline import CalibrateOptions, calibrate
+    from gtkit.calibration.pipeline import CalibrateOptions, as_board, calibrate
+    from gtkit.config import from_mapping, load_config_file, section_of
 
-    opts = CalibrateOptions.from_file(args.config) if args.config else CalibrateOptions()
+    opts, board_spec = CalibrateOptions(), None
+    if args.config:
+        # one validation path (gtkit.config): wrong types and unknown keys name file and key
+        mapping, where = section_of(load_config_file(args.config), "calibrate", args.config)
+        board_spec = mapping.pop("board", None)  # the board table of the gtkit run file
+        opts = from_mapping(CalibrateOptions, mapping, where)
     overrides = {
         "dist": args.dist,
         "min_pairs": args.min_pairs,
-        "threads": args.threads,
+        "threads": args.num_threads,
         "reject_k": args.reject_k,
     }
     overrides = {k: v for k, v in overrides.items() if v is not None}
@@ -108,6 +114,8 @@ def run(args: argparse.Namespace) -> int:
         overrides["progress"] = False
     opts = replace(opts, **overrides)
     board = _parse_board(args)
+    if board is None and board_spec is not None and args.square is None:
+        board = as_board(board_spec)
     result = calibrate(
         args.dir,
         board=board,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .flags import add_config, add_num_threads, add_quiet
+
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
@@ -32,14 +34,16 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p.add_argument(
         "--markers", type=int, default=None, help="number of markers, base to tip (default 30)"
     )
-    p.add_argument("--params", default=None, help="TOML or YAML file overriding extract parameters")
-    p.add_argument(
-        "--threads", type=int, default=None, help="worker threads (default: all usable cores)"
+    add_config(
+        p,
+        "extraction parameters: TOML (top level or [extract]; the gtkit run file works) or YAML",
+        aliases=("--params",),
     )
+    add_num_threads(p, "worker threads (default: all usable cores)")
     p.add_argument(
         "--no-resume", action="store_true", help="ignore part files of an interrupted run"
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_quiet(p)
     return p
 
 
@@ -48,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
 
     from gtkit.extraction.pipeline import ExtractParams, extract, find_calibration
 
-    params = ExtractParams.from_file(args.params) if args.params else ExtractParams()
+    params = ExtractParams.from_file(args.config) if args.config else ExtractParams()
     if args.markers is not None:
         params = dataclasses.replace(params, n_markers=args.markers)
     calib = args.calib
@@ -60,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         calib=calib,
         params=params,
-        num_threads=args.threads,
+        num_threads=args.num_threads,
         resume=not args.no_resume,
         progress=not args.quiet,
     )

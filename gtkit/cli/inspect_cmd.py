@@ -7,6 +7,8 @@ import argparse
 import sys
 from pathlib import Path
 
+from .flags import add_config
+
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
@@ -42,10 +44,14 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         metavar="DIR",
         help="folder with left/ and right/ images (default: frames/ beside MARKERS)",
     )
-    p.add_argument("--config", type=Path, metavar="TOML", help="inspect parameters (TOML)")
-    p.add_argument(
-        "--extract-params", type=Path, metavar="FILE", help="extraction parameters for --frame"
+    add_config(
+        p,
+        "TOML: drawing parameters (top level or [inspect]) and, for --frame, the extraction's "
+        "[extract] table (the gtkit run file works)",
+        type=Path,
     )
+    # the old, separate file of extraction parameters for --frame (hidden; --config covers it)
+    p.add_argument("--extract-params", type=Path, metavar="FILE", help=argparse.SUPPRESS)
     p.add_argument(
         "--renderer",
         choices=("matplotlib", "open3d"),
@@ -111,10 +117,11 @@ def run(args: argparse.Namespace) -> int:
             args.frames_dir if args.frames_dir is not None else args.markers.parent / "frames"
         )
         extract_params = None
-        if args.extract_params is not None:
+        extract_file = args.extract_params or args.config
+        if extract_file is not None:
             from gtkit.extraction.pipeline import ExtractParams
 
-            extract_params = ExtractParams.from_file(args.extract_params)
+            extract_params = ExtractParams.from_file(extract_file)
         png = gi.overlay_frame(
             frames_dir,
             args.frame,

@@ -59,7 +59,9 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         metavar="HOST:PORT",
         help="also send each JSON object as a UDP datagram",
     )
-    p.add_argument("--quiet", action="store_true", help="no JSON on stdout (stats only)")
+    p.add_argument("--no-json", action="store_true", help="no JSON on stdout (stats only)")
+    # the old spelling: live has no progress bar, so --quiet keeps its meaning here
+    p.add_argument("--quiet", dest="no_json", action="store_true", help=argparse.SUPPRESS)
     from gtkit.cli import live_extras
 
     live_extras.add(p)
@@ -121,7 +123,7 @@ def run(args: argparse.Namespace) -> int:
             source,
             reference_s=args.reference_s,
             k=args.k,
-            out=None if args.quiet else sys.stdout,
+            out=None if args.no_json else sys.stdout,
             udp=args.udp,
             duration_s=args.duration,
             watchdog_s=args.watchdog if args.watchdog and args.watchdog > 0 else None,

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 
+from .flags import add_quiet
+
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
@@ -38,7 +40,7 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         help="use this stereo calibration instead of calibrating from RECORDING/calib/ "
         "(e.g. RECORDING/truth/stereo.yaml of a simulated recording)",
     )
-    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_quiet(p)
     return p
 
 
@@ -50,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         args.out,
         config=args.config,
         force=tuple(args.force),
-        progress=not args.no_progress,
+        progress=not args.quiet,
         calib=args.calib,
     )
     ran = [s.name for s in res.stages if s.status == "ran"]

@@ -5,6 +5,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from .flags import add_quiet
+
 
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
@@ -34,7 +36,7 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
         metavar="TOML",
         help="parameter overrides ([mechanics], [fbg], [timing], [protocol], ...)",
     )
-    p.add_argument("--no-progress", action="store_true", help="hide progress bars")
+    add_quiet(p)
     return p
 
 
@@ -70,7 +72,7 @@ def run(args: argparse.Namespace) -> int:
         seed=args.seed,
         render=args.render,
         config=args.config,
-        progress=not args.no_progress,
+        progress=not args.quiet,
     )
     print(summary_line(Path(out), time.perf_counter() - t0))
     return 0

@@ -30,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import from_mapping, load_toml
+from ..config import from_file, from_mapping
 from ..errors import ConfigError, InputError
 from ..fbg.processing import (
     FbgCheckParams,
@@ -185,8 +185,9 @@ class DatasetConfig:
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> DatasetConfig:
-        """Read a TOML config (see the class docstring)."""
-        return cls.from_dict(load_toml(path), str(path))
+        """Read a TOML config: top-level keys, or the ``[dataset]`` (alias ``[pair]``) table of a
+        whole-pipeline file such as the ``RESULTS/gtkit.toml`` that ``gtkit run`` writes."""
+        return from_file(cls, path, "dataset")
 
     def to_dict(self) -> dict[str, Any]:
         """JSON/TOML-friendly dict (round-trips through :meth:`from_dict`)."""

@@ -27,7 +27,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import from_mapping, load_toml
+from ..config import from_file
 from ..errors import ConfigError, InputError
 from ..formats.vocab import PLACEMENTS
 from ..shape.network import (
@@ -77,10 +77,7 @@ class EvalConfig:
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> EvalConfig:
         """Read a TOML file: top-level keys or an ``[evaluate]`` table."""
-        data = load_toml(path)
-        if isinstance(data.get("evaluate"), dict):
-            data = data["evaluate"]
-        return from_mapping(cls, data, str(path))
+        return from_file(cls, path, "evaluate")
 
 
 @dataclass

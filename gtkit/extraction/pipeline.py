@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from ..camera import StereoCalib, load_stereo
-from ..config import from_mapping, load_toml
+from ..config import from_file, from_mapping, section_of
 from ..errors import ConfigError, InputError
 from ..formats.markers import frames_path, frames_schema, markers_schema
 from ..formats.recording import read_timestamps
@@ -199,25 +199,14 @@ class ExtractParams:
     def from_dict(cls, values: dict[str, Any], *, source: str = "<dict>") -> ExtractParams:
         """Defaults overridden by ``values`` (flat mapping; an ``extract`` sub-table is used when
         present). Raises ConfigError naming ``source`` and the bad key."""
-        if isinstance(values.get("extract"), dict):
-            values = values["extract"]
-        return from_mapping(cls, dict(values), source)
+        mapping, where = section_of(dict(values), "extract", source)
+        return from_mapping(cls, mapping, where)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> ExtractParams:
-        """Read overrides from TOML (``.toml``) or YAML (``.yaml``/``.yml``; flat ``key: value``
-        lines, or PyYAML when installed). Raises ConfigError naming the file."""
-        p = Path(path)
-        if not p.is_file():
-            raise ConfigError(f"{p}: parameter file not found")
-        text = p.read_text(encoding="utf-8", errors="replace")
-        if p.suffix.lower() in (".yaml", ".yml"):
-            data = _load_yaml(text, p)
-        else:
-            data = load_toml(p)
-        if not isinstance(data, dict):
-            raise ConfigError(f"{p}: expected a mapping of parameters")
-        return cls.from_dict(data, source=str(p))
+        """Read overrides from TOML (``.toml``: top level or ``[extract]``) or YAML
+        (``.yaml``/``.yml``). Raises ConfigError naming the file, section and key."""
+        return from_file(cls, path, "extract")
 
 
 NAMED_HUES = {
@@ -259,42 +248,6 @@ def marker_hue(colour: str) -> float | None:
             return (h % 360.0) / 2.0 % 180.0
     names = ", ".join(["auto", "fixed", *NAMED_HUES])
     raise ConfigError(f"marker_colour must be one of {names} or #rrggbb, got {colour!r}")
-
-
-def _load_yaml(text: str, path: Path) -> dict[str, Any]:
-    try:
-        import yaml  # type: ignore[import-untyped]
-    except ModuleNotFoundError:
-        yaml = None
-    if yaml is not None:
-        try:
-            return yaml.safe_load(text) or {}
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"{path}: not valid YAML ({exc})") from None
-    # Without PyYAML: the flat subset parameters need (`key: value`, optional `extract:` header,
-    # numbers, booleans, null, [a, b] lists), parsed with JSON's scalar rules.
-    out: dict[str, Any] = {}
-    for lineno, raw in enumerate(text.splitlines(), 1):
-        line = raw.split("#", 1)[0].rstrip()
-        if not line.strip() or line.strip() == "---":
-            continue
-        key, sep, value = line.strip().partition(":")
-        if not sep:
-            raise ConfigError(f"{path}:{lineno}: expected 'key: value'")
-        value = value.strip()
-        if value == "" and key == "extract":
-            continue
-        low = value.lower()
-        if low in ("true", "false"):
-            out[key] = low == "true"
-        elif low in ("null", "~", "none"):
-            out[key] = None
-        else:
-            try:
-                out[key] = json.loads(value)
-            except json.JSONDecodeError:
-                raise ConfigError(f"{path}:{lineno}: cannot read value {value!r}") from None
-    return out
 
 
 @dataclass

@@ -20,7 +20,6 @@ one-line :class:`~gtkit.errors.GtkitError` naming the missing library. See ``doc
 
 from __future__ import annotations
 
-import dataclasses
 import os
 import re
 import sys
@@ -31,6 +30,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import from_file, from_mapping, section_of
 from ..errors import ConfigError, GtkitError, InputError
 from ..formats.markers import (
     FrameInfo,
@@ -109,40 +109,16 @@ class InspectParams:
 
     @classmethod
     def from_dict(cls, values: dict[str, Any], *, source: str = "config") -> InspectParams:
-        """Defaults overridden by ``values`` (unknown keys raise :class:`ConfigError`)."""
-        values = dict(values.get("inspect", values))
-        known = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(values) - set(known))
-        if unknown:
-            raise ConfigError(f"{source}: unknown inspect parameter(s) {', '.join(unknown)}")
-        typed: dict[str, Any] = {}
-        for key, value in values.items():
-            default = known[key].default
-            try:
-                typed[key] = type(default)(value)
-            except (TypeError, ValueError):
-                raise ConfigError(f"{source}: {key} must be a {type(default).__name__}") from None
-        try:
-            return cls(**typed)
-        except ConfigError as exc:
-            raise ConfigError(f"{source}: {exc}") from None
+        """Defaults overridden by ``values`` (top-level keys or an ``inspect`` table); unknown
+        keys, wrong types (``dpi = 130.9`` is refused, not truncated) and out-of-range values
+        raise :class:`ConfigError` naming ``source`` and the key."""
+        mapping, where = section_of(dict(values), "inspect", source)
+        return from_mapping(cls, mapping, where)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> InspectParams:
-        """Read parameters from a TOML file (see :meth:`from_dict`)."""
-        try:
-            import tomllib
-        except ModuleNotFoundError:  # Python 3.10
-            import tomli as tomllib  # type: ignore[no-redef]
-
-        p = Path(path)
-        try:
-            values = tomllib.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: config file not found") from None
-        except tomllib.TOMLDecodeError as exc:
-            raise ConfigError(f"{p}: not valid TOML ({exc})") from None
-        return cls.from_dict(values, source=str(p))
+        """Read parameters from a TOML file (top level or ``[inspect]``)."""
+        return from_file(cls, path, "inspect")
 
 
 # --------------------------------------------------------------------------------------------
