@@ -112,10 +112,11 @@ def test_a_marker_listed_twice_is_refused_naming_the_frame(tmp_path):
 
 def test_inspector_and_dataset_read_markers_through_the_one_reader():
     from gtkit.dataset import builder
-    from gtkit.inspection import inspector
+    from gtkit.inspection import frames, rerun_log
 
     assert builder.read_markers is fm.read_markers
-    assert inspector.read_markers is fm.read_markers
+    assert frames.read_markers is fm.read_markers
+    assert rerun_log.read_markers is fm.read_markers
     assert not hasattr(builder, "MarkerFrames")
 
 

@@ -318,7 +318,7 @@ def test_params_from_toml(tmp_path):
     p = gi.InspectParams.from_file(f)
     assert (p.frustum_depth_mm, p.max_frames, p.dpi) == (20.0, 50, gi.InspectParams().dpi)
     f.write_text("[inspect]\nfrustrum = 3\n")
-    with pytest.raises(ConfigError, match=r"gtkit\.toml: unknown inspect parameter\(s\) frustrum"):
+    with pytest.raises(ConfigError, match=r"gtkit\.toml \[inspect\]: unknown key 'frustrum'"):
         gi.InspectParams.from_file(f)
     with pytest.raises(ConfigError, match="png_renderer"):
         gi.InspectParams(png_renderer="vtk")
