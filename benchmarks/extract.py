@@ -38,7 +38,8 @@ from test_extract import (  # noqa: E402  (scene builder shared with the tests)
 
 from gtkit import _gtkit  # noqa: E402
 from gtkit.camera import load_stereo, save_stereo  # noqa: E402
-from gtkit.extraction.pipeline import ExtractParams, extract  # noqa: E402
+from gtkit.extraction.params import ExtractParams  # noqa: E402
+from gtkit.extraction.pipeline import extract  # noqa: E402
 from gtkit.sim.render import RenderStyle, render_pair  # noqa: E402
 from gtkit.sim.rig import make_rig  # noqa: E402
 

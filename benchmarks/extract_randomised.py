@@ -38,7 +38,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from test_extract import cc_scene  # noqa: E402
 
 from gtkit.camera import save_stereo  # noqa: E402
-from gtkit.extraction.pipeline import ExtractParams, extract  # noqa: E402
+from gtkit.extraction.params import ExtractParams  # noqa: E402
+from gtkit.extraction.pipeline import extract  # noqa: E402
 
 try:  # grading only (an older gtkit without the preset, as the "before" run) needs no renderer
     from gtkit.sim.appearance import (  # noqa: E402

@@ -55,7 +55,7 @@ _API = {
     "fit_baselines": "gtkit.shape.baselines:fit_baselines",
     "load_baselines": "gtkit.shape.baselines:load_baselines",
     "EvalConfig": "gtkit.evaluation.metrics:EvalConfig",
-    "ExtractParams": "gtkit.extraction.pipeline:ExtractParams",
+    "ExtractParams": "gtkit.extraction.params:ExtractParams",
     "ExtractSummary": "gtkit.extraction.pipeline:ExtractSummary",
     "PairAnalysis": "gtkit.extraction.pipeline:PairAnalysis",
     "analyze_pair": "gtkit.extraction.pipeline:analyze_pair",

@@ -21,7 +21,7 @@ recording's own ``<run>/markers.parquet``; frames of such a run are still extrac
 
 All parameters live in one TOML file (``REC/gtkit.toml`` or ``--config``), one table per stage:
 ``[calibrate]`` (``board = {cols, rows, square_mm}`` or from ``REC/calib/board.json``, plus
-:class:`gtkit.calibration.pipeline.CalibrateOptions`), ``[extract]`` (:class:`gtkit.extraction.pipeline.ExtractParams`),
+:class:`gtkit.calibration.pipeline.CalibrateOptions`), ``[extract]`` (:class:`gtkit.extraction.params.ExtractParams`),
 ``[dataset]`` (:class:`gtkit.dataset.builder.DatasetConfig`), ``[train]`` (:class:`gtkit.shape.network.TrainConfig`),
 ``[train_tpe]`` (overrides for the tip-only model), ``[evaluate]`` (:class:`gtkit.evaluation.metrics.EvalConfig`)
 and ``[run]`` (:class:`RunOptions`). The complete configuration actually used, defaults
@@ -191,7 +191,7 @@ def parse_config(recording: Path, data: dict[str, Any], source: str) -> Pipeline
     from .config import from_mapping, section_of
     from .dataset.builder import DatasetConfig
     from .evaluation.metrics import EvalConfig
-    from .extraction.pipeline import ExtractParams
+    from .extraction.params import ExtractParams
     from .shape.network import TrainConfig
 
     cal = dict(data.get("calibrate", {}))

@@ -27,7 +27,6 @@ OVERSIZED = {
     "gtkit/shape/network.py": "network, training, conformal and synthetic table; split by i12b",
     "gtkit/shape/model_based.py": "one estimator and its fit; split by i12b (issue 12)",
     "gtkit/sim/render.py": "two renderers and the hard cases; split into sim/render/ by i12b",
-    "gtkit/extraction/pipeline.py": "parameters, anchors, chunked Parquet writing; to be split",
     "gtkit/fbg/processing.py": "the FBG chain (read, check, reference, mode correction, features)",
 }
 

@@ -85,7 +85,7 @@ def test_every_stage_accepts_the_file_gtkit_run_writes(run_toml):
     from gtkit.calibration.pipeline import CalibrateOptions
     from gtkit.dataset.builder import DatasetConfig
     from gtkit.evaluation.metrics import EvalConfig
-    from gtkit.extraction.pipeline import ExtractParams
+    from gtkit.extraction.params import ExtractParams
     from gtkit.inspection.inspector import InspectParams
     from gtkit.shape.network import TrainConfig
     from gtkit.workflow import RunOptions, load_run_config, parse_config

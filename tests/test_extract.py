@@ -20,7 +20,8 @@ from hypothesis import strategies as st
 from gtkit import _gtkit
 from gtkit.camera import StereoCalib, save_stereo
 from gtkit.errors import ConfigError, InputError
-from gtkit.extraction.pipeline import ExtractParams, analyze_pair, extract
+from gtkit.extraction.params import ExtractParams
+from gtkit.extraction.pipeline import analyze_pair, extract
 from gtkit.formats.markers import frames_path as frames_path_for
 from gtkit.sim.render import RenderStyle, Scene, render_pair
 from gtkit.sim.rig import make_rig
@@ -481,7 +482,7 @@ def test_cli_extract_prints_summary_and_fails_cleanly(clean, tmp_path, capsys):
 
 
 def test_calibration_is_looked_up_in_the_documented_order(tmp_path, monkeypatch):
-    from gtkit.extraction.pipeline import calibration_candidates, find_calibration
+    from gtkit.extraction.inputs import calibration_candidates, find_calibration
 
     rec = tmp_path / "rec"
     (rec / "run_01" / "frames").mkdir(parents=True)
@@ -651,7 +652,7 @@ def test_green_markers_extract_with_only_marker_colour_changed(tmp_path, rig):
 
 
 def test_marker_colour_names_and_hex_map_to_hues():
-    from gtkit.extraction.pipeline import marker_hue
+    from gtkit.extraction.params import marker_hue
 
     assert marker_hue("auto") is None and marker_hue("fixed") is None
     assert marker_hue("green") == 60.0

@@ -50,7 +50,9 @@ def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
 def run(args: argparse.Namespace) -> int:
     import dataclasses
 
-    from gtkit.extraction.pipeline import ExtractParams, extract, find_calibration
+    from gtkit.extraction.inputs import find_calibration
+    from gtkit.extraction.params import ExtractParams
+    from gtkit.extraction.pipeline import extract
 
     params = ExtractParams.from_file(args.config) if args.config else ExtractParams()
     if args.markers is not None:

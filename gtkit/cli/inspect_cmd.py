@@ -117,11 +117,17 @@ def run(args: argparse.Namespace) -> int:
             args.frames_dir if args.frames_dir is not None else args.markers.parent / "frames"
         )
         extract_params = None
-        extract_file = args.extract_params or args.config
-        if extract_file is not None:
-            from gtkit.extraction.pipeline import ExtractParams
+        if args.extract_params is not None or args.config is not None:
+            from gtkit.config import from_mapping, load_config_file
+            from gtkit.extraction.params import ExtractParams
 
-            extract_params = ExtractParams.from_file(extract_file)
+            if args.extract_params is not None:  # the old flag: a file of extraction parameters
+                extract_params = ExtractParams.from_file(args.extract_params)
+            else:  # --config: its [extract] table (its top level is the drawing parameters)
+                doc = load_config_file(args.config)
+                if isinstance(doc.get("extract"), dict):
+                    where = f"{args.config} [extract]"
+                    extract_params = from_mapping(ExtractParams, doc["extract"], where)
         png = gi.overlay_frame(
             frames_dir,
             args.frame,

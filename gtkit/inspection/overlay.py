@@ -90,7 +90,7 @@ def overlay_frame(
             (what the dataset holds) are reprojected and its recorded status is shown beside
             the fresh analysis'.
         out_png: the PNG to write.
-        params: :class:`gtkit.extraction.pipeline.ExtractParams` for the analysis (None: defaults).
+        params: :class:`gtkit.extraction.params.ExtractParams` for the analysis (None: defaults).
         inspect_params: drawing parameters.
     Returns:
         ``out_png`` as a Path.
