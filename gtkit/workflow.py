@@ -301,6 +301,7 @@ def frames_complete(run: Path) -> bool:
 
 
 # -- the pipeline ---------------------------------------------------------------------------------
+# Long (262 lines) on purpose: the stage list declared once, as stage() calls with their inputs and outputs; each stage body is a nested helper.
 def run(
     recording: str | os.PathLike[str] = "sample_data",
     results: str | os.PathLike[str] = "results",

@@ -10,6 +10,7 @@ from pathlib import Path
 from .flags import add_config
 
 
+# Long (84 lines) on purpose: the argparse definition: a flat list of flags, one block each.
 def add(sub: argparse._SubParsersAction) -> argparse.ArgumentParser:
     p = sub.add_parser(
         "inspect",

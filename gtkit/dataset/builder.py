@@ -362,6 +362,7 @@ class DatasetResult:
 # the build
 
 
+# Long (141 lines) on purpose: the stage's sequence (runs, offsets, pairing, splits, metadata, write) read top to bottom; each step is a helper call.
 def build_dataset(
     recording: str | os.PathLike[str],
     out: str | os.PathLike[str] | None = None,

@@ -166,6 +166,7 @@ class PairResult:
         }
 
 
+# Long (92 lines) on purpose: one vectorised pass over both clocks; splitting it would pass eight arrays between the parts.
 def pair_times(
     t_cam: np.ndarray,
     t_fbg: np.ndarray,

@@ -368,6 +368,7 @@ def coverage_breakdown(dnn: ShapeEstimator, pred: Predictions, data: TableData) 
     return out
 
 
+# Long (166 lines) on purpose: the evaluation's sequence (predict, tables, uncertainty, methods, metrics dict) in the order metrics.json lists it.
 def evaluate(
     model: str | os.PathLike[str] | ShapeEstimator,
     dataset: Any,

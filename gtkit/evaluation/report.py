@@ -94,6 +94,7 @@ def _stage_rows(tip_dist: np.ndarray, stages: int) -> np.ndarray:
     return start + np.array([int(np.argmin(np.abs(rising - lv))) for lv in levels])
 
 
+# Long (81 lines) on purpose: one matplotlib figure, drawn panel by panel.
 def fig_shapes(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
     """Fig. 5: shapes at ``cfg.stages`` bending stages; returns the run drawn (or None)."""
     import matplotlib
@@ -177,6 +178,7 @@ def fig_shapes(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
     return run
 
 
+# Long (97 lines) on purpose: one matplotlib figure, drawn panel by panel.
 def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
     """Fig. 6: tip tracking over time with error and sigma; returns the run drawn (or None)."""
     import matplotlib
@@ -419,6 +421,7 @@ def _table_md(table: dict[str, Any], which: str) -> str:
     return "\n".join(lines)
 
 
+# Long (84 lines) on purpose: index.md's sections in document order.
 def write_report(result: EvalResult, out: Path, cfg: EvalConfig) -> Path:
     """Write ``metrics.json``, the figures and ``index.md`` into ``out``; returns index.md."""
     out.mkdir(parents=True, exist_ok=True)

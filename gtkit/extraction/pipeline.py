@@ -401,6 +401,7 @@ def _params(
     return ExtractParams.from_file(params)
 
 
+# Long (167 lines) on purpose: the chunk loop (resume, Rust call, Parquet parts, progress, Ctrl-C) shares its state; the per-chunk work is in helpers.
 def extract(
     frames_dir: str | os.PathLike[str],
     out: str | os.PathLike[str],

@@ -241,6 +241,7 @@ class MarkerTable:
         return np.arange(len(self.frames))
 
 
+# Long (113 lines) on purpose: the one reader of markers.parquet: column checks, pivot to (N, K, 3) and the frame table, vectorised over all rows.
 def read_markers(
     path: str | os.PathLike[str],
     *,

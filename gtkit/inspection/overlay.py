@@ -152,6 +152,7 @@ def _read_image(path: Path) -> np.ndarray | None:
     return img
 
 
+# Long (251 lines) on purpose: one figure: the two views and their zoomed panels, drawn in order; to split next (issue 12).
 def draw_overlay(
     left_img: np.ndarray | None,
     right_img: np.ndarray | None,

@@ -168,6 +168,7 @@ def _image_index(side_dir: Path) -> dict[str, Path]:
     return {p.stem: p for p in sorted(side_dir.iterdir()) if p.suffix.lower() in IMAGE_SUFFIXES}
 
 
+# Long (138 lines) on purpose: the recording's entity tree logged in timeline order (docs/inspect.md lists it).
 def log_run(
     inputs: RunInputs,
     out_rrd: str | os.PathLike[str],

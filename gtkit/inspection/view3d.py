@@ -69,6 +69,7 @@ class InspectResult:
     ghosts: dict[str, str] = field(default_factory=dict)
 
 
+# Long (219 lines) on purpose: select -> collect -> write PLY/PNG/summary in one pass over the frames; to split next (issue 12).
 def inspect_markers(
     markers_path: str | os.PathLike[str],
     *,

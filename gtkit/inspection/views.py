@@ -55,6 +55,7 @@ def _set_equal_3d(ax: Any, pts: np.ndarray) -> None:
     ax.set_box_aspect((1, 1, 1))
 
 
+# Long (182 lines) on purpose: one figure of three panels (rig, close-up, in-plane); to split next (issue 12).
 def _render_matplotlib(png: Path, scene: _Scene, params: InspectParams) -> None:
     """Three panels: the rig (cameras and CDM), the CDM close-up, the shapes in the plane."""
     import matplotlib

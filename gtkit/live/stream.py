@@ -372,6 +372,7 @@ def _invalid_reason(flags: int) -> str:
     return "nan_peak" if flags & int(FbgFlag.NAN_PEAK) else "out_of_band"
 
 
+# Long (238 lines) on purpose: the real-time loop: source, processor, estimator, sinks and the watchdog share its state.
 def run_live(
     estimator: Any,
     source: Any,

@@ -124,6 +124,7 @@ class SimConfig:
 # --------------------------------------------------------------------------------------- API
 
 
+# Long (132 lines) on purpose: the recording's sequence (rig, protocol, runs, calibration set, truth) top to bottom.
 def simulate(
     out_dir: str | os.PathLike[str],
     preset: str = "sample",
@@ -320,6 +321,7 @@ def _rngs(seed: int, index: int) -> list[np.random.Generator]:
     return [np.random.default_rng(s) for s in ss.spawn(5)]
 
 
+# Long (169 lines) on purpose: one run: mechanics, FBG, timing, rendering and truth tables from one random stream (reordering the draws would change every recording).
 def _simulate_run(
     out: Path,
     index: int,
@@ -636,6 +638,7 @@ def _triangulate(rig: BenchRig, uv_l: np.ndarray, uv_r: np.ndarray) -> np.ndarra
     return (x4[:3] / x4[3]).T
 
 
+# Long (94 lines) on purpose: the extraction's noise model in one place, drawn from one random stream in a fixed order.
 def _simulated_extraction(
     run_dir: Path,
     rig: BenchRig,
