@@ -30,7 +30,7 @@ import numpy as np
 from ..errors import ConfigError, InputError
 from ..io import write_json_atomic
 
-BASELINES_FORMAT = "gtkit.shape.baselines"
+BASELINES_FORMAT = "gtkit.baselines"  # a file-format id, not a module path: never rename
 KINDS = ("linear", "poly2")
 
 
