@@ -1,6 +1,6 @@
 """How long ``gtkit --help`` takes, beside a bare ``python -c pass`` (the floor).
 
-    python benchmarks/cli_help.py [--runs 15]
+    python benchmarks/cli_help.py [--runs 15] [--root CHECKOUT]
 
 Prints the best and median wall time of each over ``--runs`` fresh interpreters, and the CPU
 time of the best run (wall time on a loaded machine mostly measures the scheduler). The target
@@ -21,13 +21,13 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def measure(cmd: list[str], runs: int) -> tuple[float, float, float]:
+def measure(cmd: list[str], runs: int, root: Path) -> tuple[float, float, float]:
     walls, cpus = [], []
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    env = {**os.environ, "PYTHONPATH": str(root)}
     for _ in range(runs):
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t0 = time.perf_counter()
-        subprocess.run(cmd, cwd=ROOT, env=env, stdout=subprocess.DEVNULL, check=True)
+        subprocess.run(cmd, cwd=root, env=env, stdout=subprocess.DEVNULL, check=True)
         walls.append(time.perf_counter() - t0)
         after = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpus.append(after.ru_utime - before.ru_utime + after.ru_stime - before.ru_stime)
@@ -38,6 +38,7 @@ def measure(cmd: list[str], runs: int) -> tuple[float, float, float]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--runs", type=int, default=15)
+    ap.add_argument("--root", type=Path, default=ROOT, help="checkout whose gtkit/ is timed")
     args = ap.parse_args()
     rows = [
         ("python -c pass", [sys.executable, "-c", "pass"]),
@@ -48,7 +49,7 @@ def main() -> None:
         f"{'command':<24}{'best wall s':>12}{'median s':>10}{'CPU s':>8}   (load {os.getloadavg()[0]:.1f})"
     )
     for label, cmd in rows:
-        best, med, cpu = measure(cmd, args.runs)
+        best, med, cpu = measure(cmd, args.runs, args.root)
         print(f"{label:<24}{best:>12.3f}{med:>10.3f}{cpu:>8.3f}")
 
 
