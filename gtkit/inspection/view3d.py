@@ -18,12 +18,13 @@ import numpy as np
 
 from ..errors import InputError
 from ..formats.markers import (
+    FrameInfo,
     frames_path,
     read_frames_table,
 )
 from ..geometry import BendingPlane, camera_frustum, fit_bending_plane
 from ..io import write_json_atomic
-from .frames import _thin, read_shapes, select_frames, worth_inspecting
+from .frames import FrameShape, _thin, read_shapes, select_frames, worth_inspecting
 from .params import (
     COLOUR_GHOST,
     COLOUR_LEFT_CAMERA,
@@ -69,7 +70,7 @@ class InspectResult:
     ghosts: dict[str, str] = field(default_factory=dict)
 
 
-# Long (219 lines) on purpose: select -> collect -> write PLY/PNG/summary in one pass over the frames; to split next (issue 12).
+# Long (~120 lines, 30 of them the docstring) on purpose: the stage's steps in order, each a helper.
 def inspect_markers(
     markers_path: str | os.PathLike[str],
     *,
@@ -106,40 +107,19 @@ def inspect_markers(
             selection.
     """
     params = params or InspectParams()
-    from ..extras import MissingExtraError
-
-    try:
-        o3d = require_open3d()
-    except MissingExtraError:
-        # a lean install: the PLY files come from gtkit's own writer, the PNG from matplotlib
-        if show or params.png_renderer == "open3d":
-            raise
-        o3d = None
+    o3d = _open3d_or_none(show, params)
     markers_path = Path(markers_path)
     out = Path(out_dir)
     shapes = read_shapes(markers_path)
     ftable = frames_path(markers_path)
     info = read_frames_table(ftable) if ftable.is_file() else None
-    if info is not None:
-        order = [i.frame for i in info]
-        order += [f for f in shapes if f not in set(order)]
-        status = {i.frame: i for i in info}
-    else:
-        order = list(shapes)
-        status = {}
+    order, status = _frame_order(shapes, info)
     if calib is not None and not hasattr(calib, "project"):
         from ..camera import load_stereo
 
         calib = load_stereo(calib)
 
-    selected = select_frames(order, frames)
-    shown = _thin(selected, params.max_frames)
-    if len(shown) < len(selected):
-        print(
-            f"gtkit inspect: {len(selected)} frames selected, drawing {len(shown)} evenly spaced "
-            f"(max_frames = {params.max_frames})",
-            file=sys.stderr,
-        )
+    selected, shown = _select(order, frames, params.max_frames)
 
     def is_rejected(f: str) -> bool:
         return (f in status and status[f].status == "rejected") or f not in shapes
@@ -148,17 +128,183 @@ def inspect_markers(
     rejected = [
         (f, status[f].reason if f in status else "no markers") for f in shown if is_rejected(f)
     ]
-    # Last good shape of each rejected frame, looked up over the whole recording.
+    ghosts = _ghosts(order, {f for f, _ in rejected}, is_rejected)
+    geo = _collect(good, shapes, ghosts, calib, params)
+    try:
+        plane: BendingPlane | None = fit_bending_plane(
+            geo.points, margin_mm=params.plane_margin_mm, min_aspect=params.plane_min_aspect
+        )
+    except InputError:  # fewer than 3 markers, or a straight CDM: nothing to draw
+        plane = None
+
+    out.mkdir(parents=True, exist_ok=True)
+    points_ply, lines_ply, plane_ply = out / "points.ply", out / "lines.ply", out / "plane.ply"
+    pc, line_set = _write_plys(o3d, points_ply, lines_ply, plane_ply, geo, plane)
+
+    n_sub = int(sum(int(s.sum()) for s in geo.sub_l))
+    title = _title(markers_path, frames, selected, shown, good, rejected, n_sub)
+    png = out / "view.png"
+    scene = _Scene(
+        shapes=[shapes[f] for f in good],
+        colours=geo.colours,
+        ghosts=ghosts,
+        shapes_by_name=shapes,
+        rejected=rejected,
+        plane=plane,
+        calib=calib,
+        title=title,
+    )
+    if params.png_renderer == "open3d":
+        _render_open3d(png, points_ply, lines_ply, plane_ply if plane is not None else None, params)
+    else:
+        _render_matplotlib(png, scene, params)
+
+    summary = _write_summary(
+        out / "summary.json",
+        markers_path,
+        selected,
+        shown,
+        good,
+        rejected,
+        ghosts,
+        shapes,
+        plane,
+        worth_inspecting(ftable) if info is not None else None,
+        {"points": points_ply, "lines": lines_ply, "plane": plane_ply, "png": png},
+    )
+
+    window = (display_available() if show is None else bool(show)) and o3d is not None
+    if window:
+        _show_window(o3d, pc, line_set, plane, title)
+    return InspectResult(
+        frames=shown,
+        rejected=rejected,
+        n_substituted_markers=n_sub,
+        plane=plane,
+        points_ply=points_ply,
+        lines_ply=lines_ply,
+        plane_ply=plane_ply if plane is not None else None,
+        png=png,
+        summary=summary,
+        window=window,
+        thinned_from=len(selected),
+        ghosts=ghosts,
+    )
+
+
+def _select(
+    order: list[str], frames: slice | Sequence[str | int] | None, most: int
+) -> tuple[list[str], list[str]]:
+    """The selected frames and the ones drawn (thinned evenly to ``most``, said on stderr)."""
+    selected = select_frames(order, frames)
+    shown = _thin(selected, most)
+    if len(shown) < len(selected):
+        print(
+            f"gtkit inspect: {len(selected)} frames selected, drawing {len(shown)} evenly spaced "
+            f"(max_frames = {most})",
+            file=sys.stderr,
+        )
+    return selected, shown
+
+
+def _write_summary(
+    summary: Path,
+    markers_path: Path,
+    selected: list[str],
+    shown: list[str],
+    good: list[str],
+    rejected: list[tuple[str, str]],
+    ghosts: dict[str, str],
+    shapes: dict[str, FrameShape],
+    plane: BendingPlane | None,
+    worth: dict[str, list[str]] | None,
+    files: dict[str, Path],
+) -> Path:
+    """``summary.json``: what was drawn, what was rejected and why, the plane, the files."""
+    names = {k: p.name for k, p in files.items()}
+    if plane is None:
+        names["plane"] = None
+    write_json_atomic(
+        summary,
+        {
+            "markers": str(markers_path),
+            "frames_selected": len(selected),
+            "frames": shown,
+            "frame_index": {f: k for k, f in enumerate(good)},
+            "rejected": [
+                {"frame": f, "reason": r, "last_good": ghosts.get(f)} for f, r in rejected
+            ],
+            "substituted": {
+                s.frame: s.markers[s.substituted].tolist()
+                for s in (shapes[f] for f in good)
+                if s.substituted.any()
+            },
+            "plane": _plane_summary(plane),
+            "worth_inspecting": worth,
+            "files": names,
+        },
+    )
+    return summary
+
+
+def _open3d_or_none(show: bool | None, params: InspectParams) -> Any:
+    """open3d, or None on a lean install when nothing needs it (gtkit's PLY writer and the
+    matplotlib PNG stand in)."""
+    from ..extras import MissingExtraError
+
+    try:
+        return require_open3d()
+    except MissingExtraError:
+        if show or params.png_renderer == "open3d":
+            raise
+        return None
+
+
+def _frame_order(
+    shapes: dict[str, FrameShape], info: list[FrameInfo] | None
+) -> tuple[list[str], dict[str, FrameInfo]]:
+    """The recording's frame order (the frame table's, which lists rejected frames too, then
+    any frame only the markers have) and the frame table by name."""
+    if info is None:
+        return list(shapes), {}
+    order = [i.frame for i in info]
+    listed = set(order)
+    return order + [f for f in shapes if f not in listed], {i.frame: i for i in info}
+
+
+def _ghosts(order: list[str], wanted: set[str], is_rejected: Any) -> dict[str, str]:
+    """Rejected frame -> the last good frame before it, looked up over the whole recording."""
     ghosts: dict[str, str] = {}
     last_good: str | None = None
-    wanted = {f for f, _ in rejected}
     for f in order:
         if is_rejected(f):
             if f in wanted and last_good is not None:
                 ghosts[f] = last_good
         else:
             last_good = f
+    return ghosts
 
+
+@dataclass
+class _Geometry:
+    """The scene's points (marker order within frame order) and line segments."""
+
+    points: np.ndarray  # (P, 3) mm
+    colours_pts: np.ndarray  # (P, 3) RGB in [0, 1]
+    mk_l: list[np.ndarray]
+    fi_l: list[np.ndarray]
+    sub_l: list[np.ndarray]
+    lines: _LineBuilder
+    colours: np.ndarray  # (F, 3) one colour per good frame
+
+
+def _collect(
+    good: list[str],
+    shapes: dict[str, FrameShape],
+    ghosts: dict[str, str],
+    calib: Any,
+    params: InspectParams,
+) -> _Geometry:
     from ..progress import tqdm
 
     colours = _frame_colours(len(good))
@@ -186,109 +332,68 @@ def inspect_markers(
         for which, colour in (("left", COLOUR_LEFT_CAMERA), ("right", COLOUR_RIGHT_CAMERA)):
             v, e = camera_frustum(calib, which, params.frustum_depth_mm)
             lines.edges(v, e, colour)
+    return _Geometry(
+        points=np.vstack(pts_l) if pts_l else np.zeros((0, 3)),
+        colours_pts=np.vstack(col_l) if col_l else np.zeros((0, 3)),
+        mk_l=mk_l,
+        fi_l=fi_l,
+        sub_l=sub_l,
+        lines=lines,
+        colours=colours,
+    )
 
-    points = np.vstack(pts_l) if pts_l else np.zeros((0, 3))
-    colours_pts = np.vstack(col_l) if col_l else np.zeros((0, 3))
-    try:
-        plane: BendingPlane | None = fit_bending_plane(
-            points, margin_mm=params.plane_margin_mm, min_aspect=params.plane_min_aspect
-        )
-    except InputError:  # fewer than 3 markers, or a straight CDM: nothing to draw
-        plane = None
 
-    out.mkdir(parents=True, exist_ok=True)
-    points_ply = out / "points.ply"
-    lines_ply = out / "lines.ply"
-    plane_ply = out / "plane.ply"
+def _write_plys(
+    o3d: Any,
+    points_ply: Path,
+    lines_ply: Path,
+    plane_ply: Path,
+    geo: _Geometry,
+    plane: BendingPlane | None,
+) -> tuple[Any, Any]:
+    """Write the three PLY files (open3d's writers, or gtkit's own on a lean install); returns
+    open3d's point cloud and line set for the window (None, None without open3d)."""
+    pc = line_set = None
     if o3d is None:
         _write_plys_numpy(
-            points_ply, lines_ply, plane_ply, points, colours_pts, mk_l, fi_l, sub_l, lines, plane
+            points_ply,
+            lines_ply,
+            plane_ply,
+            geo.points,
+            geo.colours_pts,
+            geo.mk_l,
+            geo.fi_l,
+            geo.sub_l,
+            geo.lines,
+            plane,
         )
     else:
-        pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points)))
+        pc = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(geo.points)))
         # uchar colours: what MeshLab, CloudCompare and open3d's legacy reader all expect.
-        pc.point.colors = o3d.core.Tensor(_to_u8(colours_pts))
-        pc.point.marker = o3d.core.Tensor(_col(mk_l))
-        pc.point.frame_index = o3d.core.Tensor(_col(fi_l))
-        pc.point.substituted = o3d.core.Tensor(_col(sub_l))
+        pc.point.colors = o3d.core.Tensor(_to_u8(geo.colours_pts))
+        pc.point.marker = o3d.core.Tensor(_col(geo.mk_l))
+        pc.point.frame_index = o3d.core.Tensor(_col(geo.fi_l))
+        pc.point.substituted = o3d.core.Tensor(_col(geo.sub_l))
         _write_o3d(points_ply, lambda tmp: o3d.t.io.write_point_cloud(str(tmp), pc))
-        line_set = lines.build(o3d)
+        line_set = geo.lines.build(o3d)
         _write_o3d(lines_ply, lambda tmp: o3d.io.write_line_set(str(tmp), line_set))
         if plane is not None:
             mesh = _plane_mesh(o3d, plane)
             _write_o3d(plane_ply, lambda tmp: o3d.io.write_triangle_mesh(str(tmp), mesh))
     if plane is None and plane_ply.exists():
         plane_ply.unlink()  # a stale plane from an earlier run would be misleading
+    return pc, line_set
 
-    n_sub = int(sum(int(s.sum()) for s in sub_l))
-    title = _title(markers_path, frames, selected, shown, good, rejected, n_sub)
-    png = out / "view.png"
-    scene = _Scene(
-        shapes=[shapes[f] for f in good],
-        colours=colours,
-        ghosts=ghosts,
-        shapes_by_name=shapes,
-        rejected=rejected,
-        plane=plane,
-        calib=calib,
-        title=title,
-    )
-    if params.png_renderer == "open3d":
-        _render_open3d(png, points_ply, lines_ply, plane_ply if plane is not None else None, params)
-    else:
-        _render_matplotlib(png, scene, params)
 
-    summary = out / "summary.json"
-    write_json_atomic(
-        summary,
-        {
-            "markers": str(markers_path),
-            "frames_selected": len(selected),
-            "frames": shown,
-            "frame_index": {f: k for k, f in enumerate(good)},
-            "rejected": [
-                {"frame": f, "reason": r, "last_good": ghosts.get(f)} for f, r in rejected
-            ],
-            "substituted": {
-                s.frame: s.markers[s.substituted].tolist()
-                for s in (shapes[f] for f in good)
-                if s.substituted.any()
-            },
-            "plane": None
-            if plane is None
-            else {
-                "centroid_mm": plane.origin.tolist(),
-                "normal": plane.normal.tolist(),
-                "rms_mm": plane.rms_mm,
-                "max_mm": plane.max_mm,
-            },
-            "worth_inspecting": worth_inspecting(ftable) if info is not None else None,
-            "files": {
-                "points": points_ply.name,
-                "lines": lines_ply.name,
-                "plane": plane_ply.name if plane is not None else None,
-                "png": png.name,
-            },
-        },
-    )
-
-    window = (display_available() if show is None else bool(show)) and o3d is not None
-    if window:
-        _show_window(o3d, pc, line_set, plane, title)
-    return InspectResult(
-        frames=shown,
-        rejected=rejected,
-        n_substituted_markers=n_sub,
-        plane=plane,
-        points_ply=points_ply,
-        lines_ply=lines_ply,
-        plane_ply=plane_ply if plane is not None else None,
-        png=png,
-        summary=summary,
-        window=window,
-        thinned_from=len(selected),
-        ghosts=ghosts,
-    )
+def _plane_summary(plane: BendingPlane | None) -> dict[str, Any] | None:
+    if plane is None:
+        return None
+    return {
+        "centroid_mm": plane.origin.tolist(),
+        "normal": plane.normal.tolist(),
+        "rms_mm": plane.rms_mm,
+        "max_mm": plane.max_mm,
+    }
 
 
 def _title(
