@@ -4,7 +4,9 @@
 
 Prints the best and median wall time of each over ``--runs`` fresh interpreters, and the CPU
 time of the best run (wall time on a loaded machine mostly measures the scheduler). The target
-of issue 12 is under 0.2 s.
+of issue 12 is under 0.2 s. Run it with bytecode caching on (``env -u PYTHONDONTWRITEBYTECODE``):
+an installed gtkit has its ``.pyc`` files, and compiling every module each time is not what a
+user waits for.
 """
 
 from __future__ import annotations
