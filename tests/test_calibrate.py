@@ -441,7 +441,7 @@ def test_board_descriptions_and_options_validate():
     assert as_board(Spec()) == ChessboardSpec(9, 6, 10.0)
     with pytest.raises(ConfigError, match="lacks 'square_mm'"):
         as_board({"cols": 9, "rows": 6})
-    with pytest.raises(ConfigError, match="unknown calibrate option"):
+    with pytest.raises(ConfigError, match="unknown key 'dsit'"):
         CalibrateOptions.from_dict({"dsit": "k1"})
     with pytest.raises(ConfigError, match="dist must be one of"):
         CalibrateOptions(dist="k1k2k3k4")
@@ -455,6 +455,25 @@ def test_options_come_from_toml(tmp_path):
     opts = CalibrateOptions.from_file(p)
     assert (opts.dist, opts.tangential, opts.min_pairs, opts.reject_k) == ("k1k2k3", False, 10, 3.0)
     assert opts.calib_flags() == cv2.CALIB_ZERO_TANGENT_DIST
+
+
+@pytest.mark.parametrize(
+    ("toml", "where", "problem"),
+    [
+        ('[calibrate]\nmin_pairs = "six"\n', "[calibrate].min_pairs", "expected an integer"),
+        ('tangential = "no"\n', ".tangential", "expected true/false"),
+        ("[calibrate]\nthreads = 2.5\n", "[calibrate]", "threads must be an integer"),
+        ("[calibrate]\nmin_pairs = 2\n", "[calibrate]", "min_pairs must be >= 3"),
+    ],
+)
+def test_bad_option_values_are_refused_naming_file_section_and_key(tmp_path, toml, where, problem):
+    p = tmp_path / "opts.toml"
+    p.write_text(toml)
+    with pytest.raises(ConfigError) as err:
+        CalibrateOptions.from_file(p)
+    msg = str(err.value)
+    assert msg.startswith(f"{p}{' ' if where.startswith('[') else ''}{where}") and problem in msg
+    assert "\n" not in msg
 
 
 def test_cli_reads_board_json_and_reports_errors_in_one_line(tmp_path, capsys):

@@ -2,15 +2,16 @@
 
 from __future__ import annotations
 
+import numbers
 import os
-import sys
 from collections.abc import Mapping
-from dataclasses import dataclass, fields, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from ..config import from_mapping, load_toml
 from ..errors import ConfigError, InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
@@ -269,8 +270,12 @@ class CalibrateOptions:
             raise ConfigError(
                 f"min_pairs must be >= 3 (a planar calibration needs 3 views), got {self.min_pairs}"
             )
-        if self.threads is not None and int(self.threads) < 1:
-            raise ConfigError(f"threads must be >= 1, got {self.threads}")
+        if self.threads is not None and (
+            isinstance(self.threads, bool)
+            or not isinstance(self.threads, numbers.Integral)
+            or self.threads < 1
+        ):
+            raise ConfigError(f"threads must be an integer >= 1, got {self.threads!r}")
         if not 0.0 < float(self.subpix_fraction) <= 1.0:
             raise ConfigError(f"subpix_fraction must be in (0, 1], got {self.subpix_fraction}")
         if not 1 <= int(self.subpix_min) <= int(self.subpix_max):
@@ -286,30 +291,34 @@ class CalibrateOptions:
 
     @classmethod
     def from_dict(cls, data: Mapping[str, Any], *, source: str = "options") -> CalibrateOptions:
-        """Defaults overridden by ``data`` (a dict or a TOML ``[calibrate]`` table)."""
+        """Defaults overridden by ``data`` (a dict, or a TOML file's top level or its
+        ``[calibrate]`` table; other tables beside ``[calibrate]`` are left to their stages).
+
+        Raises:
+            ConfigError: one line naming ``source``, the section and the key: an unknown key, a
+                value of the wrong type (``min_pairs = "six"``, ``tangential = "no"``) or one out
+                of range.
+        """
+        where = source
         if "calibrate" in data and isinstance(data["calibrate"], Mapping):
-            data = data["calibrate"]
-        known = {f.name: f for f in fields(cls)}
-        unknown = sorted(set(data) - set(known))
-        if unknown:
-            raise ConfigError(f"{source}: unknown calibrate option(s) {', '.join(unknown)}")
-        return replace(cls(), **dict(data))
+            data, where = data["calibrate"], f"{source} [calibrate]"
+        try:
+            return from_mapping(cls, dict(data), where)
+        except ConfigError as exc:
+            # The range checks of __post_init__ name the key but cannot know the source.
+            if str(exc).startswith(where):
+                raise
+            raise ConfigError(f"{where}: {exc}") from None
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> CalibrateOptions:
-        """Read options from a TOML file (top level or a ``[calibrate]`` table)."""
-        if sys.version_info >= (3, 11):
-            import tomllib
-        else:  # pragma: no cover
-            import tomli as tomllib
-        p = Path(path)
-        try:
-            data = tomllib.loads(p.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise ConfigError(f"{p}: config file not found") from None
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"{p}: not valid TOML ({exc})") from None
-        return cls.from_dict(data, source=str(p))
+        """Read options from a TOML file (top level or a ``[calibrate]`` table).
+
+        Raises:
+            ConfigError: the file is missing, not TOML, or holds a bad option (see
+                :meth:`from_dict`); the message names the file.
+        """
+        return cls.from_dict(load_toml(path), source=str(Path(path)))
 
     def calib_flags(self) -> int:
         """OpenCV flags for the distortion model."""

@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -154,6 +154,211 @@ def _check_min(
         )
 
 
+# The stopping rule of every OpenCV fit here: 100 iterations or a 1e-12 change.
+def _criteria() -> tuple[int, int, float]:
+    import cv2
+
+    return (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
+
+
+@dataclass
+class _MonoFit:
+    """Both cameras calibrated alone (Zhang) on the pairs in use; index i = ``pairs[i]``."""
+
+    pairs: list[_Pair]
+    rms_left: float  # px
+    K1: np.ndarray
+    D1: np.ndarray
+    rvecs_left: list[np.ndarray]  # board rotation per pair in the left camera
+    errors_left: np.ndarray  # (n,) px, per-view RMS
+    rms_right: float
+    K2: np.ndarray
+    D2: np.ndarray
+    rvecs_right: list[np.ndarray]
+    errors_right: np.ndarray
+
+
+@dataclass
+class _StereoFit:
+    """The stereo solution on ``mono.pairs`` (intrinsics from ``mono``, or refined jointly)."""
+
+    mono: _MonoFit
+    rms: float  # px
+    K1: np.ndarray
+    D1: np.ndarray
+    K2: np.ndarray
+    D2: np.ndarray
+    R: np.ndarray
+    T: np.ndarray  # mm
+    E: np.ndarray
+    F: np.ndarray
+    rvecs: list[np.ndarray]  # board pose per pair in the left camera
+    tvecs: list[np.ndarray]
+    per_view: np.ndarray  # (n, 2) px, RMS error left and right per pair
+    rms_left: float  # px, per-camera RMS going into the YAML
+    rms_right: float
+    obj: list[np.ndarray]  # the fit's inputs, float32 (the joint refinement reuses them)
+    left: list[np.ndarray]
+    right: list[np.ndarray]
+
+    @property
+    def pairs(self) -> list[_Pair]:
+        return self.mono.pairs
+
+
+def _fit_mono(work: list[_Pair], size: tuple[int, int], flags: int) -> _MonoFit:
+    """Calibrate each camera on the pairs still in use; stores the per-view errors."""
+    cur = [w for w in work if w.view.used]
+    obj = [w.obj for w in cur]
+    rl, K1, D1, rvl, _, el = _mono(obj, [w.left for w in cur], size, flags)
+    rr, K2, D2, rvr, _, er = _mono(obj, [w.right for w in cur], size, flags)
+    for w, a, b in zip(cur, el, er, strict=True):
+        w.view.error_left, w.view.error_right = float(a), float(b)
+    return _MonoFit(cur, rl, K1, D1, rvl, el, rr, K2, D2, rvr, er)
+
+
+def _fit_stereo(mono: _MonoFit, size: tuple[int, int], flags: int) -> _StereoFit:
+    """Stereo calibration with the intrinsics of ``mono`` fixed; stores the per-view errors."""
+    import cv2
+
+    cur = mono.pairs
+    obj = [w.obj.astype(np.float32) for w in cur]
+    L = [w.left.astype(np.float32).reshape(-1, 1, 2) for w in cur]
+    Rt = [w.right.astype(np.float32).reshape(-1, 1, 2) for w in cur]
+    rs, _, _, _, _, R, T, E, F, rvs, tvs, pv = cv2.stereoCalibrateExtended(
+        obj,
+        L,
+        Rt,
+        mono.K1,
+        mono.D1,
+        mono.K2,
+        mono.D2,
+        size,
+        None,
+        None,
+        # The model flags too: without CALIB_RATIONAL_MODEL, OpenCV ignores k4..k6 here.
+        flags=flags | cv2.CALIB_FIX_INTRINSIC,
+        criteria=_criteria(),
+    )
+    pv = pv.reshape(-1, 2)
+    for w, e in zip(cur, pv, strict=True):
+        w.view.error_stereo = e.astype(np.float64).copy()
+    return _StereoFit(
+        mono, rs, mono.K1, mono.D1, mono.K2, mono.D2, R, T, E, F, rvs, tvs, pv,
+        mono.rms_left, mono.rms_right, obj, L, Rt,
+    )  # fmt: skip
+
+
+def _refine_jointly(fit: _StereoFit, size: tuple[int, int], flags: int) -> _StereoFit:
+    """All parameters refined together, started from the staged solution ``fit``.
+
+    The per-camera errors are then recomputed with the refined intrinsics (each camera's own
+    best board pose, by PnP), so ``rms_left``/``rms_right`` describe the refined cameras.
+    """
+    import cv2
+
+    rs, K1, D1, K2, D2, R, T, E, F, rvs, tvs, pv = cv2.stereoCalibrateExtended(
+        fit.obj,
+        fit.left,
+        fit.right,
+        fit.K1.copy(),
+        fit.D1.copy(),
+        fit.K2.copy(),
+        fit.D2.copy(),
+        size,
+        fit.R.copy(),
+        fit.T.copy(),
+        flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_USE_EXTRINSIC_GUESS,
+        criteria=_criteria(),
+    )
+    pv = pv.reshape(-1, 2)
+    cur = fit.pairs
+    for w, e in zip(cur, pv, strict=True):
+        w.view.error_stereo = e.astype(np.float64).copy()
+    sq_l, sq_r, n_pts = 0.0, 0.0, 0
+    for w in cur:
+        pl = _solve_pose(w.obj, w.left, K1, D1)
+        pr = _solve_pose(w.obj, w.right, K2, D2)
+        w.view.error_left = _view_rms(w.obj, w.left, K1, D1, *pl)
+        w.view.error_right = _view_rms(w.obj, w.right, K2, D2, *pr)
+        sq_l += w.view.error_left**2 * len(w.obj)
+        sq_r += w.view.error_right**2 * len(w.obj)
+        n_pts += len(w.obj)
+    rl, rr = math.sqrt(sq_l / n_pts), math.sqrt(sq_r / n_pts)
+    return _StereoFit(
+        fit.mono, rs, K1, D1, K2, D2, R, T, E, F, rvs, tvs, pv, rl, rr,
+        fit.obj, fit.left, fit.right,
+    )  # fmt: skip
+
+
+# What a round of rejection looks at: (view index, error, threshold) per view, and the reason
+# written on view i when it is rejected.
+_Scores = tuple[list[tuple[int, float, float]], Callable[[int], str]]
+_Fit = TypeVar("_Fit", _MonoFit, _StereoFit)
+
+
+@dataclass
+class _Rejection:
+    """The reject-and-refit rounds, shared by the per-camera and the stereo stage.
+
+    ``budget`` (the most views still allowed to be rejected) is common to both stages, so
+    ``reject_max_fraction`` bounds the total.
+    """
+
+    work: list[_Pair]
+    opts: CalibrateOptions
+    root: Path
+    skipped: list[SkippedView]
+    budget: int
+
+    def check(self, stage: str) -> None:
+        _check_min(self.work, self.opts, self.root, self.skipped, stage)
+
+    def run(self, fit: _Fit, score: Callable[[_Fit], _Scores], refit: Callable[[], _Fit]) -> _Fit:
+        """Up to ``reject_rounds`` times: reject the views over threshold, then refit."""
+        for _ in range(self.opts.reject_rounds):
+            scores, reason = score(fit)
+            idx = _select_rejections(scores, self.budget)
+            if not idx:
+                break
+            for i in idx:
+                view = fit.pairs[i].view
+                view.used = False
+                view.reason = reason(i)
+            self.budget -= len(idx)
+            self.check("after rejecting outlier views")
+            fit = refit()
+        return fit
+
+
+def _mono_scores(fit: _MonoFit, opts: CalibrateOptions) -> _Scores:
+    el, er = fit.errors_left, fit.errors_right
+    thr_l = robust_threshold(el, opts.reject_k, opts.reject_floor_ratio)
+    thr_r = robust_threshold(er, opts.reject_k, opts.reject_floor_ratio)
+    # A pair is as bad as its worse camera, measured against that camera's threshold.
+    scores = [
+        (i, max(a / thr_l, b / thr_r), 1.0) for i, (a, b) in enumerate(zip(el, er, strict=True))
+    ]
+
+    def reason(i: int) -> str:
+        side, e, t = (
+            ("left", el[i], thr_l) if el[i] / thr_l >= er[i] / thr_r else ("right", er[i], thr_r)
+        )
+        return f"{side} error {e:.3f} px > {t:.3f} px (median + {opts.reject_k:g} MAD)"
+
+    return scores, reason
+
+
+def _stereo_scores(fit: _StereoFit, opts: CalibrateOptions) -> _Scores:
+    es = np.sqrt((fit.per_view**2).mean(axis=1))
+    thr = robust_threshold(es, opts.reject_k, opts.reject_floor_ratio)
+
+    def reason(i: int) -> str:
+        return f"stereo error {es[i]:.3f} px > {thr:.3f} px (median + {opts.reject_k:g} MAD)"
+
+    return [(i, float(e), thr) for i, e in enumerate(es)], reason
+
+
 def _solve(
     work: list[_Pair],
     size: tuple[int, int],
@@ -162,130 +367,57 @@ def _solve(
     root: Path,
     skipped: list[SkippedView],
 ) -> CalibrationResult:
-    import cv2
-
+    """Per-camera fits, pose consistency, rejection, stereo fit, rejection, refinement."""
     flags = opts.calib_flags()
-    budget = int(math.floor(opts.reject_max_fraction * len(work)))
-    _check_min(work, opts, root, skipped, "with a detected board")
+    rejection = _Rejection(
+        work, opts, root, skipped, int(math.floor(opts.reject_max_fraction * len(work)))
+    )
+    rejection.check("with a detected board")
 
-    def active() -> list[_Pair]:
-        return [w for w in work if w.view.used]
+    def refit_mono() -> _MonoFit:
+        return _fit_mono(work, size, flags)
 
-    def fit_mono() -> tuple[Any, ...]:
-        cur = active()
-        obj = [w.obj for w in cur]
-        rl, K1, D1, rvl, _, el = _mono(obj, [w.left for w in cur], size, flags)
-        rr, K2, D2, rvr, _, er = _mono(obj, [w.right for w in cur], size, flags)
-        for w, a, b in zip(cur, el, er, strict=True):
-            w.view.error_left, w.view.error_right = float(a), float(b)
-        return cur, rl, K1, D1, rvl, el, rr, K2, D2, rvr, er
+    def refit_stereo() -> _StereoFit:
+        return _fit_stereo(refit_mono(), size, flags)
 
     # Stage 1: per-camera calibration; pose consistency (flip fix) until every pair agrees.
-    cur, rl, K1, D1, rvl, el, rr, K2, D2, rvr, er = fit_mono()
+    mono = refit_mono()
     for _ in range(3):
-        if not _fix_orientation(cur, spec, opts, K2, D2, rvl, rvr):
+        if not _fix_orientation(
+            mono.pairs, spec, opts, mono.K2, mono.D2, mono.rvecs_left, mono.rvecs_right
+        ):
             break
-        _check_min(work, opts, root, skipped, "after the pose-consistency check")
-        cur, rl, K1, D1, rvl, el, rr, K2, D2, rvr, er = fit_mono()
+        rejection.check("after the pose-consistency check")
+        mono = refit_mono()
+    mono = rejection.run(mono, lambda f: _mono_scores(f, opts), refit_mono)
 
-    # Robust rejection on the per-camera errors, with a refit after each round.
-    for _ in range(opts.reject_rounds):
-        thr_l = robust_threshold(el, opts.reject_k, opts.reject_floor_ratio)
-        thr_r = robust_threshold(er, opts.reject_k, opts.reject_floor_ratio)
-        # A pair is as bad as its worse camera, measured against that camera's threshold.
-        scores = [
-            (i, max(a / thr_l, b / thr_r), 1.0) for i, (a, b) in enumerate(zip(el, er, strict=True))
-        ]
-        idx = _select_rejections(scores, budget)
-        if not idx:
-            break
-        for i in idx:
-            side, e, t = (
-                ("left", el[i], thr_l)
-                if el[i] / thr_l >= er[i] / thr_r
-                else ("right", er[i], thr_r)
-            )
-            cur[i].view.used = False
-            cur[
-                i
-            ].view.reason = f"{side} error {e:.3f} px > {t:.3f} px (median + {opts.reject_k:g} MAD)"
-        budget -= len(idx)
-        _check_min(work, opts, root, skipped, "after rejecting outlier views")
-        cur, rl, K1, D1, rvl, el, rr, K2, D2, rvr, er = fit_mono()
-
-    # Stage 2: stereo calibration with intrinsics fixed, the same rejection on its errors.
-    crit = (cv2.TERM_CRITERIA_COUNT + cv2.TERM_CRITERIA_EPS, 100, 1e-12)
-    for round_ in range(opts.reject_rounds + 1):
-        obj = [w.obj.astype(np.float32) for w in cur]
-        L = [w.left.astype(np.float32).reshape(-1, 1, 2) for w in cur]
-        Rt = [w.right.astype(np.float32).reshape(-1, 1, 2) for w in cur]
-        rs, _, _, _, _, R, T, E, F, rvs, tvs, pv = cv2.stereoCalibrateExtended(
-            obj,
-            L,
-            Rt,
-            K1,
-            D1,
-            K2,
-            D2,
-            size,
-            None,
-            None,
-            # The model flags too: without CALIB_RATIONAL_MODEL, OpenCV ignores k4..k6 here.
-            flags=flags | cv2.CALIB_FIX_INTRINSIC,
-            criteria=crit,
-        )
-        pv = pv.reshape(-1, 2)
-        for w, e in zip(cur, pv, strict=True):
-            w.view.error_stereo = e.astype(np.float64).copy()
-        es = np.sqrt((pv**2).mean(axis=1))
-        thr = robust_threshold(es, opts.reject_k, opts.reject_floor_ratio)
-        idx = _select_rejections([(i, float(e), thr) for i, e in enumerate(es)], budget)
-        if not idx or round_ == opts.reject_rounds:
-            break
-        for i in idx:
-            cur[i].view.used = False
-            cur[
-                i
-            ].view.reason = (
-                f"stereo error {es[i]:.3f} px > {thr:.3f} px (median + {opts.reject_k:g} MAD)"
-            )
-        budget -= len(idx)
-        _check_min(work, opts, root, skipped, "after rejecting outlier views")
-        cur, rl, K1, D1, rvl, el, rr, K2, D2, rvr, er = fit_mono()
+    # Stage 2: stereo calibration with intrinsics fixed, the same rejection on its errors
+    # (each refit re-calibrates both cameras first, on the views left).
+    fit = rejection.run(
+        _fit_stereo(mono, size, flags), lambda f: _stereo_scores(f, opts), refit_stereo
+    )
 
     # Stage 3: optional joint refinement of everything, started from the staged solution.
     if opts.refine:
-        rs, K1, D1, K2, D2, R, T, E, F, rvs, tvs, pv = cv2.stereoCalibrateExtended(
-            obj,
-            L,
-            Rt,
-            K1.copy(),
-            D1.copy(),
-            K2.copy(),
-            D2.copy(),
-            size,
-            R.copy(),
-            T.copy(),
-            flags=flags | cv2.CALIB_USE_INTRINSIC_GUESS | cv2.CALIB_USE_EXTRINSIC_GUESS,
-            criteria=crit,
-        )
-        pv = pv.reshape(-1, 2)
-        for w, e in zip(cur, pv, strict=True):
-            w.view.error_stereo = e.astype(np.float64).copy()
-        # Per-camera errors with the refined intrinsics (each camera's own best board pose).
-        sq_l, sq_r, n_pts = 0.0, 0.0, 0
-        for w in cur:
-            pl = _solve_pose(w.obj, w.left, K1, D1)
-            pr = _solve_pose(w.obj, w.right, K2, D2)
-            w.view.error_left = _view_rms(w.obj, w.left, K1, D1, *pl)
-            w.view.error_right = _view_rms(w.obj, w.right, K2, D2, *pr)
-            sq_l += w.view.error_left**2 * len(w.obj)
-            sq_r += w.view.error_right**2 * len(w.obj)
-            n_pts += len(w.obj)
-        rl, rr = math.sqrt(sq_l / n_pts), math.sqrt(sq_r / n_pts)
+        fit = _refine_jointly(fit, size, flags)
+    return _result(fit, work, size, spec, opts, skipped, flags)
+
+
+def _result(
+    fit: _StereoFit,
+    work: list[_Pair],
+    size: tuple[int, int],
+    spec: BoardLike,
+    opts: CalibrateOptions,
+    skipped: list[SkippedView],
+    flags: int,
+) -> CalibrationResult:
+    """Rectification (Bouguet) and the result with every documented YAML extra."""
+    import cv2
 
     n_coef = 8 if flags & cv2.CALIB_RATIONAL_MODEL else 5
-    D1, D2 = D1.reshape(-1)[:n_coef].copy(), D2.reshape(-1)[:n_coef].copy()
+    D1, D2 = fit.D1.reshape(-1)[:n_coef].copy(), fit.D2.reshape(-1)[:n_coef].copy()
+    K1, K2, R, T = fit.K1, fit.K2, fit.R, fit.T
     R1, R2, P1, P2, Q, roi1, roi2 = cv2.stereoRectify(
         # No CALIB_ZERO_DISPARITY: a close-range, toed-in rig (the bench: 300 mm, f ~ 2400 px)
         # has ~750 px of disparity at the working distance, and forcing equal principal points
@@ -300,16 +432,17 @@ def _solve(
         flags=0,
         alpha=0,
     )
-    poses = np.zeros((len(cur), 4, 4))
-    for i, (rv, tv) in enumerate(zip(rvs, tvs, strict=True)):
+    poses = np.zeros((len(fit.pairs), 4, 4))
+    for i, (rv, tv) in enumerate(zip(fit.rvecs, fit.tvecs, strict=True)):
         poses[i, :3, :3] = _rodrigues(rv)
         poses[i, :3, 3] = np.asarray(tv).reshape(3)
         poses[i, 3, 3] = 1.0
-    used = [w.view for w in cur]
+    used = [w.view for w in fit.pairs]
     rejected = [w.view for w in work if not w.view.used]
+    rl, rr, rs = fit.rms_left, fit.rms_right, fit.rms
     extras: dict[str, Any] = {
-        "E": E,
-        "F": F,
+        "E": fit.E,
+        "F": fit.F,
         "R1": R1,
         "R2": R2,
         "P1": P1,
