@@ -23,10 +23,10 @@ import time
 import numpy as np
 import torch
 
+from gtkit.shape.mlp import _rust_kernel
 from gtkit.shape.network import (
     ShapeEstimator,
     TrainConfig,
-    _rust_kernel,
     load_table,
     make_synthetic_table,
     train,

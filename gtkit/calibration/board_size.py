@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -144,6 +145,42 @@ def measure_board(gray: np.ndarray, max_side: int = 1280) -> tuple[tuple[int, in
         ``((cols, rows) with cols >= rows, note)``, note "" when every side was seen to end,
         else ``"at the image border (top, ...)"``; or ``(None, why)``.
     """
+    seeded = _seed_grid(gray, max_side)
+    if seeded is None:
+        return None, "no chessboard found"
+    img, grid = seeded
+    rows, cols = grid.shape[:2]
+    g32 = img.astype(np.float32)
+    h0 = _ring_harmonics(g32, grid.reshape(-1, 2), _grid_spacing(grid).ravel())
+    sym = h0[:, 0] < 0.5 * h0[:, 1]
+    if sym.sum() < 4:
+        return None, "no chessboard corners found"
+    ref = float(np.median(h0[sym, 1]))
+    grid = _densify(grid, h0[:, 2].reshape(rows, cols))
+
+    def is_x(line: np.ndarray, spacing: np.ndarray) -> np.ndarray:
+        return _x_junctions(g32, line, spacing, ref)
+
+    grid = _drop_outer_lines(grid, is_x)
+    if min(grid.shape[:2]) < 3:
+        return None, "chessboard too small to measure"
+    grown = _grow_to_margin(grid, is_x, img.shape[:2])
+    if isinstance(grown, str):
+        return None, grown
+    grid, open_sides = grown
+    r, c = grid.shape[:2]
+    order = ("left", "top", "right", "bottom")
+    note = (
+        f"at the image border ({', '.join(e for e in order if e in open_sides)})"
+        if open_sides
+        else ""
+    )
+    return (max(r, c), min(r, c)), note
+
+
+def _seed_grid(gray: np.ndarray, max_side: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The grid ``findChessboardCornersSB`` grows, ``(rows, cols, 2)`` px of the image it was
+    found in (returned too: downscaled to ``max_side`` px, or full size), or None."""
     import cv2
 
     h, w = gray.shape[:2]
@@ -158,22 +195,14 @@ def measure_board(gray: np.ndarray, max_side: int = 1280) -> tuple[tuple[int, in
         if found and meta is not None and corners is not None:
             break
     if not found:
-        return None, "no chessboard found"
+        return None
     rows, cols = meta.shape[:2]
-    grid = corners.reshape(rows, cols, 2).astype(np.float64)
-    g32 = img.astype(np.float32)
-    ih, iw = img.shape[:2]
-    h0 = _ring_harmonics(g32, grid.reshape(-1, 2), _grid_spacing(grid).ravel())
-    sym = h0[:, 0] < 0.5 * h0[:, 1]
-    if sym.sum() < 4:
-        return None, "no chessboard corners found"
-    ref = float(np.median(h0[sym, 1]))
-    grid = _densify(grid, h0[:, 2].reshape(rows, cols))
+    return img, corners.reshape(rows, cols, 2).astype(np.float64)
 
-    def is_x(line: np.ndarray, spacing: np.ndarray) -> np.ndarray:
-        return _x_junctions(g32, line, spacing, ref)
 
-    # Drop border lines of the grown grid that are not inner corners (hysteresis: < 50 % X).
+def _drop_outer_lines(grid: np.ndarray, is_x: Callable[..., np.ndarray]) -> np.ndarray:
+    """Drop border lines of the grown grid that are not inner corners (hysteresis: < 50 % X)."""
+    rows, cols = grid.shape[:2]
     for _ in range(rows + cols):
         dropped = False
         for to_b, back in _SIDES.values():
@@ -185,9 +214,18 @@ def measure_board(gray: np.ndarray, max_side: int = 1280) -> tuple[tuple[int, in
                     dropped = True
         if not dropped:
             break
-    if min(grid.shape[:2]) < 3:
-        return None, "chessboard too small to measure"
-    # Grow while the next line is inner corners (>= 80 % X), stop at the margin.
+    return grid
+
+
+def _grow_to_margin(
+    grid: np.ndarray, is_x: Callable[..., np.ndarray], shape: tuple[int, int]
+) -> tuple[np.ndarray, set[str]] | str:
+    """Grow while the next line is inner corners (>= 80 % X), stop at the margin.
+
+    Returns ``(grid, sides left open at the image border)``, or why the board cannot be
+    measured (cut by the image border).
+    """
+    ih, iw = shape
     open_sides: set[str] = set()
     for _ in range(64):
         grown = False
@@ -214,7 +252,7 @@ def measure_board(gray: np.ndarray, max_side: int = 1280) -> tuple[tuple[int, in
                 }
                 where = ", ".join(e for e, out in edges.items() if out.any())
                 if inside.any() and ok[inside].mean() >= 0.5:
-                    return None, f"chessboard cut by the image border ({where})"
+                    return f"chessboard cut by the image border ({where})"
                 open_sides.update(e for e, out in edges.items() if out.any())
                 continue
             if ok.mean() >= 0.8:
@@ -222,14 +260,7 @@ def measure_board(gray: np.ndarray, max_side: int = 1280) -> tuple[tuple[int, in
                 grown = True
         if not grown:
             break
-    r, c = grid.shape[:2]
-    order = ("left", "top", "right", "bottom")
-    note = (
-        f"at the image border ({', '.join(e for e in order if e in open_sides)})"
-        if open_sides
-        else ""
-    )
-    return (max(r, c), min(r, c)), note
+    return grid, open_sides
 
 
 def _contained(small: tuple[int, int], big: tuple[int, int]) -> bool:

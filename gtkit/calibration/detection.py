@@ -145,10 +145,7 @@ def local_square_altitude(grid: np.ndarray) -> np.ndarray:
     return out
 
 
-def subpix_windows(
-    grid: np.ndarray,
-    options: CalibrateOptions = CalibrateOptions(),  # noqa: B008 (frozen: immutable)
-) -> np.ndarray:
+def subpix_windows(grid: np.ndarray, options: CalibrateOptions = CalibrateOptions()) -> np.ndarray:
     """Sub-pixel half-window per corner, px, from the local square size.
 
     Args:
@@ -167,9 +164,7 @@ def subpix_windows(
 
 
 def refine_corners(
-    gray: np.ndarray,
-    grid: np.ndarray,
-    options: CalibrateOptions = CalibrateOptions(),  # noqa: B008 (frozen: immutable)
+    gray: np.ndarray, grid: np.ndarray, options: CalibrateOptions = CalibrateOptions()
 ) -> tuple[np.ndarray, np.ndarray]:
     """Sub-pixel refinement (Förstner-style gradient orthogonality, ``cv2.cornerSubPix``).
 
@@ -304,9 +299,7 @@ class Detection:
 
 
 def detect_board(
-    gray: np.ndarray,
-    board: BoardLike,
-    options: CalibrateOptions = CalibrateOptions(),  # noqa: B008 (frozen: immutable)
+    gray: np.ndarray, board: BoardLike, options: CalibrateOptions = CalibrateOptions()
 ) -> Detection | None:
     """Find and refine the board's corners in one grayscale image.
 

@@ -230,7 +230,7 @@ def fit_table_baselines(
     ``train`` rows of a training table (path, ``pyarrow.Table`` or ``TableData``), the same rows
     the network trains on; rows with a missing feature or marker are left out."""
     from .model_based import ModelBasedConfig, ModelBasedEstimator
-    from .network import load_table
+    from .table import load_table
 
     data = load_table(table)
     tr = data.subset(data.split == "train")

@@ -54,7 +54,7 @@ import numpy as np
 from ..errors import ConfigError, InputError
 from ..extras import require
 from ..io import write_bytes_atomic
-from .network import SigmaSummary
+from .uncertainty import SigmaSummary
 
 ONNX_FORMAT = "gtkit.onnx_estimator"
 ONNX_FORMAT_VERSION = 1
@@ -342,7 +342,7 @@ class OnnxEstimator(SigmaSummary):
         self.warn_thresholds = {k: float(v) for k, v in meta.get("warn_thresholds", {}).items()}
         self._distance = None
         if "knn_ref_b64" in meta:
-            from .network import DistanceScore
+            from .uncertainty import DistanceScore
 
             ref = np.frombuffer(base64.b64decode(meta["knn_ref_b64"]), dtype="<f4")
             self._distance = DistanceScore(ref.reshape(meta["knn_ref_shape"]), meta["knn_k"])
@@ -468,7 +468,7 @@ class OnnxEstimator(SigmaSummary):
     def warning(self, features: np.ndarray, sigma: np.ndarray) -> np.ndarray:
         """``(N,)`` bool: do not trust these estimates, by the model's warning method (as
         :meth:`gtkit.shape.network.ShapeEstimator.warning`)."""
-        from .network import warning_flags
+        from .uncertainty import warning_flags
 
         sig = self.sample_sigma(np.asarray(sigma).reshape(-1, self.n_markers, 2))
         needs = self.warn_thresholds and self.warn_method != "sigma" and self._distance is not None
@@ -523,7 +523,7 @@ def load_estimator(path: str | os.PathLike[str], backend: str = "auto") -> Any:
         return OnnxEstimator(p)
     if is_onnx:
         raise ConfigError(f"{p}: an ONNX model runs only with --backend onnx (or auto)")
-    from .network import ShapeEstimator
+    from .estimator import ShapeEstimator
 
     est = ShapeEstimator.load(p)
     return est if backend == "auto" else _WithBackend(est, backend)

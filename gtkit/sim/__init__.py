@@ -4,8 +4,9 @@ Modules: :mod:`~gtkit.sim.rig` (true cameras and bench), :mod:`~gtkit.sim.mechan
 (tendon-driven pseudo-rigid-body CDM with hysteresis and obstacle contact),
 :mod:`~gtkit.sim.fbg_model` (Eq. 1 FBG peaks), :mod:`~gtkit.sim.timing` (shared clock),
 :mod:`~gtkit.sim.protocol` (experiments and presets), :mod:`~gtkit.sim.render` (frames and
-chessboards) and :mod:`~gtkit.sim.recording` (``simulate()``, which writes it all). Submodules are
-imported on demand so ``import gtkit.sim`` stays light.
+chessboards), :mod:`~gtkit.sim.recording` (``simulate()``, which writes it all) and
+:mod:`~gtkit.sim.tables` (synthetic training tables from a known bending model, for tests and
+benchmarks). Submodules are imported on demand so ``import gtkit.sim`` stays light.
 """
 
 from __future__ import annotations
@@ -23,6 +24,7 @@ _LAZY = {
     "TimingParams": "gtkit.sim.timing",
     "ProtocolParams": "gtkit.sim.protocol",
     "make_rig": "gtkit.sim.rig",
+    "make_synthetic_table": "gtkit.sim.tables",
 }
 
 __all__ = sorted(_LAZY)

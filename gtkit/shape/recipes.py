@@ -1,0 +1,222 @@
+"""The network's configuration: :class:`TrainConfig` and the recipes ``train`` races."""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass
+from typing import Any
+
+from ..config import from_mapping, load_toml
+from ..errors import ConfigError
+
+VARIANTS = ("dse", "tpe")
+
+
+_RANGE_FLOOR = 1e-9  # a feature or coordinate with a smaller training range is treated as constant
+
+
+# --------------------------------------------------------------------------------------------
+# configuration
+
+
+# The recipes `train` chooses among on the table's own held-out bends (TrainConfig.search).
+# Each overrides a few TrainConfig fields; "paper" is the paper's method with standardised
+# outputs. Kept few and different on purpose: a search over many near-duplicates would overfit
+# the validation bends and cost the user's time.
+RECIPES: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "low_dropout": {"dropout": 0.1},
+    "wide": {"hidden": (1024, 512)},
+    "large_batch": {"batch_size": 1024, "lr": 2e-3},
+    "global_norm": {"target_norm": "global"},
+}
+WARN_METHODS = ("sigma", "distance", "combined")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Training recipe of the shape network and its uncertainty (defaults chosen on randomised
+    validation rigs, see ``benchmarks/uncertainty_family.py``).
+
+    Attributes:
+        variant: ``"dse"`` (all markers, output 2M) or ``"tpe"`` (tip only, output 2).
+        hidden: hidden layer widths (paper: 512, 256).
+        dropout: dropout probability after each hidden layer (paper: 0.3); also the MC rate.
+        lr: Adam learning rate.
+        weight_decay: Adam L2 weight decay (0 = none).
+        batch_size: mini-batch size (samples).
+        min_steps_per_epoch: on small tables the batch shrinks (never below 32) so an epoch
+            still takes at least this many optimiser steps.
+        max_epochs: hard cap on epochs.
+        patience: stop after this many epochs without a better validation loss.
+        lr_patience: halve the learning rate after this many epochs without improvement
+            (``ReduceLROnPlateau``; 0 disables).
+        min_lr: floor of the learning-rate schedule.
+        target_norm: ``"standard"`` z-scores every output coordinate on the fit rows (the
+            paper's recipe); ``"global"`` centres every coordinate on its mid-range and divides
+            all by one common scale (loss proportional to mm^2: under-weights the base markers);
+            ``"per_coordinate"`` min-max scales each output to [-1, 1]; ``"none"``: raw mm.
+        holdout_unit: how validation/calibration rows are carved from the ``train`` rows:
+            ``"bend"`` (whole bends, found from the tip's excursion from rest; each bend split
+            into its loading and unloading sweeps when there are fewer than
+            ``min_bends_for_whole`` bends), ``"run"`` (whole runs), ``"block"`` (contiguous
+            ``block_s`` blocks of a run) or ``"auto"`` (= bend).
+        block_s: length of one hold-out block (s) for ``holdout_unit = "block"``.
+        min_bends_for_whole: see ``holdout_unit``.
+        min_runs_for_run_split: kept for old config files; unused.
+        val_fraction: fraction of training rows (by whole groups) for early stopping and the
+            recipe choice.
+        calib_fraction: fraction of training rows (by whole groups) for conformal calibration
+            and the warning thresholds.
+        coverage: target fraction of markers inside ``omega * sigma`` (split conformal).
+        interval_mode: ``"per_marker"`` (one conformal omega per marker, each covering
+            ``coverage`` of its marker) or ``"pooled"`` (one omega over all markers).
+        sigma_quantile: quantile of the per-sample MC sigma on the calibration split used as
+            the MC-only warning threshold (``sigma_threshold_mm``).
+        warn_method: the score behind :meth:`ShapeEstimator.warning` (and ``gtkit live``):
+            ``"sigma"`` (the predictive sigma: MC dropout, pooled over the members of an
+            ensemble), ``"distance"`` (k-NN distance of the standardised inputs to the fit
+            rows) or ``"combined"`` (the larger of the two, each divided by its calibration
+            threshold).
+        warn_quantile: each warning threshold is this quantile of its score on the calibration
+            bends, so about ``1 - warn_quantile`` of in-distribution samples warn.
+        warn_margin: the distance threshold is this multiple of its calibration quantile. Bends
+            of a new run (a new reference state, drift) sit farther from the fit rows than
+            held-out bends of the training runs: on validation rigs 101-103 the test runs'
+            warning rate at the plain quantile was 0.6 / 7.5 / 1.4 % and at 2x 0 / 0 / 0.2 %,
+            while the OOD rows' rate fell by 1-2 points only.
+        The default warning is ``"distance"``: on validation rig 101 it caught every sample
+        with a marker error > 1 mm at 0.6 % false alarms, against 1.8 % for ``"combined"`` and
+        1 % recall for the MC sigma alone (``benchmarks/uncertainty_family.py``).
+        ensemble: members of the deep ensemble (Lakshminarayanan et al., NeurIPS 2017), each
+            trained from its own seed and batch order; 1 = a single network.
+        knn_k: neighbours of the distance score.
+        knn_max_ref: at most this many fit rows (seeded subsample) are kept as its reference.
+        search: recipes from :data:`RECIPES` tried on the held-out validation bends; the best
+            median marker error wins (empty: use this config as it is). The default pair costs
+            the same per epoch, so an equal time share is a fair race; on validation rig 101 a
+            search that also raced ``large_batch`` picked it for its fast start and ended worse
+            than the plain recipe.
+        search_budget_s: wall-clock cap of the search (s); every recipe gets an equal share
+            and keeps its best epoch within it (a safety cap: the race itself is by epochs).
+        search_epochs: epochs each recipe gets in the search. Equal epochs, not equal time:
+            under a loaded CPU a time share gave the first recipe 1 epoch and the second 13.
+        search_rows: the search trains on at most this many fit rows (a seeded subsample; the
+            validation bends stay whole), so that it costs a fraction of the final training.
+        max_train_s: wall-clock budget of the final network(s) after the search (s; shared
+            equally by the members of an ensemble); each keeps its best epoch within it.
+        mc_samples: default K of Monte-Carlo dropout (paper: 100); with an ensemble the K
+            passes are shared among the members.
+        seed: seeds the split, the weight init, the batch order and dropout.
+        num_threads: torch intra-op threads for training. 1 by default: measured on the 2-core
+            box, an epoch of 60 k samples at batch 1024 took 2.2 s with 1 thread and 19 s with 2
+            when other work shares the cores (OpenMP barriers stall on a descheduled thread).
+    """
+
+    variant: str = "dse"
+    hidden: tuple[int, ...] = (512, 256)
+    dropout: float = 0.3
+    lr: float = 1e-3
+    weight_decay: float = 0.0
+    batch_size: int = 256
+    min_steps_per_epoch: int = 32
+    max_epochs: int = 300
+    patience: int = 20
+    lr_patience: int = 8
+    min_lr: float = 1e-5
+    target_norm: str = "standard"
+    holdout_unit: str = "auto"
+    block_s: float = 60.0
+    min_bends_for_whole: int = 10
+    min_runs_for_run_split: int = 30
+    val_fraction: float = 0.15
+    calib_fraction: float = 0.2
+    coverage: float = 0.95
+    interval_mode: str = "per_marker"
+    sigma_quantile: float = 0.99
+    warn_method: str = "distance"
+    warn_quantile: float = 0.98
+    warn_margin: float = 2.0
+    ensemble: int = 1
+    knn_k: int = 10
+    knn_max_ref: int = 20000
+    search: tuple[str, ...] = ("paper", "low_dropout")
+    search_budget_s: float = 120.0
+    search_epochs: int = 40
+    search_rows: int = 8000
+    max_train_s: float = 300.0
+    mc_samples: int = 100
+    seed: int = 0
+    num_threads: int = 1
+
+    def __post_init__(self) -> None:
+        if self.variant not in VARIANTS:
+            raise ConfigError(f"variant must be one of {VARIANTS}, got {self.variant!r}")
+        if not self.hidden or any(int(h) <= 0 for h in self.hidden):
+            raise ConfigError(f"hidden must be positive widths, got {self.hidden!r}")
+        object.__setattr__(self, "hidden", tuple(int(h) for h in self.hidden))
+        object.__setattr__(self, "search", tuple(str(r) for r in self.search))
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.target_norm not in ("standard", "global", "per_coordinate", "none"):
+            raise ConfigError(
+                f"target_norm must be standard|global|per_coordinate|none, got {self.target_norm!r}"
+            )
+        if self.interval_mode not in ("per_marker", "pooled"):
+            raise ConfigError(
+                f"interval_mode must be per_marker|pooled, got {self.interval_mode!r}"
+            )
+        if self.holdout_unit not in ("auto", "bend", "block", "run"):
+            raise ConfigError(
+                f"holdout_unit must be auto|bend|block|run, got {self.holdout_unit!r}"
+            )
+        if self.warn_method not in WARN_METHODS:
+            raise ConfigError(
+                f"warn_method must be one of {WARN_METHODS}, got {self.warn_method!r}"
+            )
+        unknown = [r for r in self.search if r not in RECIPES]
+        if unknown:
+            raise ConfigError(f"search: unknown recipe(s) {unknown} (known: {sorted(RECIPES)})")
+        for name in ("val_fraction", "calib_fraction"):
+            if not 0.0 < getattr(self, name) < 0.5:
+                raise ConfigError(f"{name} must be in (0, 0.5), got {getattr(self, name)}")
+        if not 0.0 < self.coverage < 1.0 or not 0.0 < self.sigma_quantile <= 1.0:
+            raise ConfigError("coverage must be in (0, 1) and sigma_quantile in (0, 1]")
+        if self.warn_margin < 1.0:
+            raise ConfigError(f"warn_margin must be >= 1, got {self.warn_margin}")
+        if not 0.5 <= self.warn_quantile < 1.0:
+            raise ConfigError(f"warn_quantile must be in [0.5, 1), got {self.warn_quantile}")
+        for name in ("batch_size", "max_epochs", "mc_samples", "num_threads", "ensemble", "knn_k"):
+            if getattr(self, name) < 1:
+                raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if min(self.lr, self.block_s, self.search_budget_s, self.max_train_s) <= 0:
+            raise ConfigError("lr, block_s, search_budget_s and max_train_s must be > 0")
+        if self.search_epochs < 1:
+            raise ConfigError(f"search_epochs must be >= 1, got {self.search_epochs}")
+        if self.search_rows < 100:
+            raise ConfigError(f"search_rows must be >= 100, got {self.search_rows}")
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
+        """Build from a dict (e.g. the ``[train]`` table of a TOML file); unknown keys raise."""
+        return from_mapping(cls, dict(data), source)
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike[str]) -> TrainConfig:
+        """Read a TOML file: either top-level keys or a ``[train]`` table."""
+        data = load_toml(path)
+        if "train" in data and isinstance(data["train"], dict):
+            data = data["train"]
+        return cls.from_dict(data, source=str(path))
+
+    def replace(self, **changes: Any) -> TrainConfig:
+        """A copy with some fields changed (validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (tuples as lists) for saving."""
+        d = dataclasses.asdict(self)
+        d["hidden"] = list(self.hidden)
+        d["search"] = list(self.search)
+        return d

@@ -1,0 +1,263 @@
+"""Training: :func:`train` (recipe race, ensemble, conformal calibration) and :func:`calibrate`."""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+
+from ..errors import ConfigError
+from .estimator import ShapeEstimator
+from .mlp import _fit_network, _rows_with_bad_values, _target_normalisation
+from .recipes import _RANGE_FLOOR, RECIPES, TrainConfig
+from .splits import split_roles
+from .table import TableData, load_table
+from .uncertainty import conformal_quantile, conformal_scores
+
+
+def train(
+    table: Any,
+    config: TrainConfig = TrainConfig(),
+    *,
+    out: str | os.PathLike[str] | None = None,
+    progress: bool = True,
+) -> ShapeEstimator:
+    """Train the shape network on the ``train`` rows of a training table.
+
+    Steps: the ``train`` rows are split by whole bends into fit / val / calib
+    (:func:`split_roles`); when ``config.search`` names several recipes, each is trained on
+    (up to ``search_rows`` of) the fit rows within an equal share of ``search_budget_s`` and
+    the lowest median marker error on the val bends wins; ``config.ensemble`` networks of the
+    winning recipe are then trained on all fit rows from their own seeds within
+    ``max_train_s``, early-stopped on the val bends; the k-NN reference of the distance score is taken from the fit rows; finally
+    :func:`calibrate` sets the conformal omegas and the warning thresholds on the calib bends.
+
+    Args:
+        table: a ``pyarrow.Table`` in the training-table schema (docs/formats.md) or its path.
+        config: the recipe (:class:`TrainConfig`).
+        out: if given, the model is saved there.
+        progress: show a tqdm bar over epochs (stderr).
+
+    Returns:
+        The trained :class:`ShapeEstimator`; ``history["search"]`` holds every recipe's
+        validation scores and ``history["recipe"]`` the one chosen.
+    """
+    import time
+
+    import torch
+
+    t_start = time.perf_counter()
+    data = load_table(table)
+    bad = _rows_with_bad_values(data)
+    dropped = {"non_finite_values": int(bad[data.split == "train"].sum())}
+    data = data.subset(~bad)
+    role, split_info = split_roles(data, config)
+    m_all = data.n_markers
+    markers = list(range(1, m_all + 1)) if config.variant == "dse" else [m_all]
+    idx = np.asarray(markers) - 1
+
+    def targets(d: TableData, mask: np.ndarray) -> np.ndarray:
+        s = d.shapes[mask][:, idx, :]
+        return np.concatenate([s[..., 0], s[..., 1]], axis=1)  # x block, y block
+
+    fit, val, cal = (role == "fit"), (role == "val"), (role == "calib")
+    x_fit = data.features[fit]
+    x_min = x_fit.min(axis=0)
+    x_range = x_fit.max(axis=0) - x_min
+    x_range = np.where(x_range > _RANGE_FLOOR, x_range, 1.0)
+    y_fit = targets(data, fit)
+
+    def tens(x: np.ndarray) -> Any:
+        return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+
+    xf = tens((x_fit - x_min) / x_range)
+    xv = tens((data.features[val] - x_min) / x_range)
+    y_val = targets(data, val)
+
+    old_threads = torch.get_num_threads()
+    torch.set_num_threads(config.num_threads)
+    search: list[dict[str, Any]] = []
+    # wall-clock times stay out of the saved model, whose bytes must not depend on them
+    timing: dict[str, float] = {}
+    rng_s = np.random.default_rng([config.seed, 0x5EA2C4])
+    sub = np.arange(len(x_fit))
+    if len(sub) > config.search_rows:
+        sub = np.sort(rng_s.choice(len(sub), config.search_rows, replace=False))
+    try:
+        chosen, cfg = "as_configured", config
+        if len(config.search) > 1:
+            share = config.search_budget_s / len(config.search)
+            best_score = float("inf")
+            for name in config.search:
+                c = config.replace(**RECIPES[name])
+                c_search = c.replace(max_epochs=min(c.max_epochs, config.search_epochs))
+                y_off, y_sc = _target_normalisation(y_fit[sub], c.target_norm)
+                f = _fit_network(
+                    c_search,
+                    xf[sub],
+                    tens((y_fit[sub] - y_off) / y_sc),
+                    xv,
+                    tens((y_val - y_off) / y_sc),
+                    y_sc,
+                    config.seed,
+                    share,
+                    f"search {config.variant} [{name}]",
+                    progress,
+                )
+                search.append(
+                    {
+                        "recipe": name,
+                        "overrides": {
+                            k: list(v) if isinstance(v, tuple) else v
+                            for k, v in RECIPES[name].items()
+                        },
+                        "fit_rows": int(len(sub)),
+                        "val_median_mm": f.val_median_mm,
+                        "val_rmse_mm": f.val_rmse_mm,
+                        "epochs_run": f.history["epochs_run"],
+                        "best_epoch": f.history["best_epoch"],
+                        "stopped_by_budget": f.stopped_by_budget,
+                    }
+                )
+                timing[f"search_{name}_s"] = round(f.seconds, 2)
+                if f.val_median_mm < best_score:
+                    best_score, chosen, cfg = f.val_median_mm, name, c
+        elif len(config.search) == 1:
+            chosen, cfg = config.search[0], config.replace(**RECIPES[config.search[0]])
+        y_offset, y_scale = _target_normalisation(y_fit, cfg.target_norm)
+        yf = tens((y_fit - y_offset) / y_scale)
+        yv = tens((y_val - y_offset) / y_scale)
+        members = []
+        for j in range(config.ensemble):
+            members.append(
+                _fit_network(
+                    cfg,
+                    xf,
+                    yf,
+                    xv,
+                    yv,
+                    y_scale,
+                    config.seed + 7919 * j,
+                    config.max_train_s / config.ensemble,
+                    f"train {config.variant} [{chosen}, {j + 1}/{config.ensemble}]",
+                    progress,
+                )
+            )
+    finally:
+        torch.set_num_threads(old_threads)
+    first = members[0]
+    # the distance score's reference: standardised fit inputs, a seeded subsample when large
+    rng = np.random.default_rng(config.seed)
+    keep = np.arange(len(x_fit))
+    if len(keep) > config.knn_max_ref:
+        keep = np.sort(rng.choice(len(keep), config.knn_max_ref, replace=False))
+    history: dict[str, Any] = {
+        **first.history,
+        "split": split_info,
+        "dropped_rows": dropped,
+        "table": data.source,
+        "recipe": chosen,
+        "search": search,
+        "search_budget_s": config.search_budget_s if len(config.search) > 1 else None,
+        "max_train_s": config.max_train_s,
+        "members": [
+            {
+                "epochs_run": f.history["epochs_run"],
+                "best_epoch": f.history["best_epoch"],
+                "val_rmse_mm": f.val_rmse_mm,
+                "val_median_mm": f.val_median_mm,
+                "stopped_by_budget": f.stopped_by_budget,
+            }
+            for f in members
+        ],
+    }
+    # the stored config is the chosen recipe (the search list kept for the record)
+    est = ShapeEstimator(
+        config=cfg,
+        state_dict=first.state,
+        members=[f.state for f in members[1:]],
+        feature_names=data.feature_names,
+        markers=markers,
+        x_min=x_min,
+        x_range=x_range,
+        y_offset=y_offset,
+        y_scale=y_scale,
+        knn_ref=x_fit[keep],
+        fbg_processor=data.fbg_processor(),
+        history=history,
+    )
+    calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
+    timing["members_s"] = [round(f.seconds, 2) for f in members]  # type: ignore[assignment]
+    timing["total_s"] = round(time.perf_counter() - t_start, 2)
+    est.timing = timing
+    if out is not None:
+        est.save(out)
+    return est
+
+
+def calibrate(
+    est: ShapeEstimator,
+    features: np.ndarray,
+    shapes: np.ndarray,
+    experiment: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """Set the conformal multipliers and the warning thresholds from held-out calibration
+    bends (split conformal, Lei et al. 2018).
+
+    Sets ``est.omega`` (pooled), ``est.omega_markers`` (per marker), ``est.sigma_threshold_mm``
+    (MC sigma at ``sigma_quantile``) and ``est.warn_thresholds`` (every score of
+    :meth:`ShapeEstimator.uncertainty` at ``warn_quantile``; the combined score's threshold
+    last, since it divides the others by theirs).
+
+    Args:
+        est: the estimator (modified in place).
+        features: ``(N, F)`` nm, calibration inputs.
+        shapes: ``(N, M, 2)`` mm, their true marker positions (the estimator's markers).
+        experiment: ``(N,)`` experiment labels (for the per-experiment calib coverage).
+
+    Returns:
+        The calibration numbers (also stored in ``est.history["calibration"]``).
+    """
+    cfg = est.config
+    if len(features) == 0:
+        raise ConfigError("calibration split is empty: raise calib_fraction")
+    est.warn_thresholds = {}
+    res = est.uncertainty(features, k=cfg.mc_samples, seed=cfg.seed + 1)
+    mean, sigma, u = res["shape"], res["sigma"], res["scores"]
+    scores = conformal_scores(mean - shapes, sigma)
+    est.omega = conformal_quantile(scores, cfg.coverage)
+    est.omega_markers = np.array(
+        [conformal_quantile(scores[:, m], cfg.coverage) for m in range(scores.shape[1])]
+    )
+    est.sigma_threshold_mm = float(np.quantile(u["mc"], cfg.sigma_quantile))
+    thr = {}
+    for name in ("sigma", "mc", "ensemble", "distance"):
+        if name in u:
+            thr[name] = float(np.quantile(u[name], cfg.warn_quantile))
+    if "distance" in thr:
+        thr["distance"] *= cfg.warn_margin
+    est.warn_thresholds = thr
+    # the combined score (max of the normalised ones) gets its own quantile, so its false-alarm
+    # rate on the calibration bends is 1 - warn_quantile like the single scores'
+    comb = est._combined(u)
+    thr["combined"] = float(np.quantile(comb, cfg.warn_quantile))
+    est.warn_thresholds = thr
+    inside = scores <= est.interval_omega()[None, :]
+    info: dict[str, Any] = {
+        "n_samples": int(len(features)),
+        "omega": est.omega,
+        "sigma_threshold_mm": est.sigma_threshold_mm,
+        "warn_method": cfg.warn_method,
+        "warn_thresholds": dict(thr),
+        "warn_quantile": cfg.warn_quantile,
+        "coverage_target": cfg.coverage,
+        "coverage_calib": float(np.mean(inside)),
+        "coverage_calib_pooled": float(np.mean(scores <= est.omega)),
+        "omega_markers": [float(v) for v in est.omega_markers],
+        "median_error_mm": float(np.median(np.linalg.norm(mean - shapes, axis=-1))),
+    }
+    if experiment is not None:
+        info["experiments"] = sorted(set(np.asarray(experiment).tolist()))
+    est.history["calibration"] = info
+    return info
