@@ -418,6 +418,31 @@ def test_an_outlier_view_is_rejected_and_the_rest_refitted(monkeypatch, caltech)
     assert result.rms_left < 0.21 and result.rms_stereo < 0.23
 
 
+def test_a_view_off_only_in_stereo_is_rejected_there_and_the_rest_refitted(monkeypatch, tmp_path):
+    # Pair 07's right corners shifted 3 px sideways: each camera alone still fits the view (as a
+    # slightly moved board), only the fixed left->right geometry disagrees. The stereo stage
+    # must reject it, and the refit must be the calibration of the other pairs.
+    import gtkit.calibration.pipeline as cal
+
+    original = cal._detect_one
+
+    def shifted(path, board, options):
+        size, det, reason = original(path, board, options)
+        if path.name == "right07.jpg":
+            det = cal.Detection(det.corners + np.array([3.0, 0.0]), det.ids, det.windows, "")
+        return size, det, reason
+
+    monkeypatch.setattr(cal, "_detect_one", shifted)
+    result = calibrate(CALTECH, board=BOARD, options=QUIET)
+    assert [v.name for v in result.rejected] == ["07"]
+    assert result.rejected[0].reason.startswith("stereo error")
+    monkeypatch.setattr(cal, "_detect_one", original)
+    names = [i for i in range(1, 15) if i != 7]
+    without = calibrate(link_dir(CALTECH, tmp_path / "no07", names), board=BOARD, options=QUIET)
+    assert result.rms_stereo == pytest.approx(without.rms_stereo, abs=1e-9)
+    assert np.allclose(result.calib.T, without.calib.T, atol=1e-9)
+
+
 def test_robust_threshold_ignores_the_outlier_it_judges():
     e = np.r_[np.full(12, 0.2) + np.linspace(-0.02, 0.02, 12), 1.0, 1.0]
     thr = robust_threshold(e)

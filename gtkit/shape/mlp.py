@@ -126,6 +126,8 @@ class _Fitted:
     stopped_by_budget: bool
 
 
+# Over 80 lines, moved whole: issue 15 changes this function on the old layout at the same
+# time (MOVES.md, functions moved); split it once that work is ported.
 def _fit_network(
     cfg: TrainConfig,
     xf: Any,

@@ -188,61 +188,12 @@ def build_onnx_graph(
     inputs = [helper.make_tensor_value_info("features", TensorProto.FLOAT, ["N", n_in])]
     ys = []
     for e, layers in enumerate(weights):
-        p = f"e{e}_"
-        for i, (w, b) in enumerate(layers):
-            # MatMul against W^T: a (.., in) x (in, out) product works for both the (N, F)
-            # first layer and the (N, K, H) later ones.
-            inits.append(numpy_helper.from_array(np.ascontiguousarray(w.T, f32), f"{p}W{i}"))
-            inits.append(numpy_helper.from_array(np.asarray(b, f32), f"{p}b{i}"))
-        nodes += [
-            helper.make_node("MatMul", ["xn", f"{p}W0"], [f"{p}z0"]),
-            helper.make_node("Add", [f"{p}z0", f"{p}b0"], [f"{p}a0"]),
-            helper.make_node("Relu", [f"{p}a0"], [f"{p}r0"]),
-            # (N, H1) -> (N, 1, H1): the first layer does not depend on the masks, so it is
-            # computed once per sample and broadcast against the (N, K, H1) mask.
-            helper.make_node("Unsqueeze", [f"{p}r0", "axis1"], [f"{p}h0"]),
-        ]
-        h = f"{p}h0"
-        for i in range(1, len(layers)):
-            w_prev = layers[i - 1][0]
-            mask = f"mask_e{e}_h{i}"
-            inputs.append(
-                helper.make_tensor_value_info(
-                    mask, TensorProto.FLOAT, ["N", "K", int(w_prev.shape[0])]
-                )
-            )
-            nodes += [
-                helper.make_node("Mul", [h, mask], [f"{p}d{i}"]),
-                helper.make_node("MatMul", [f"{p}d{i}", f"{p}W{i}"], [f"{p}z{i}"]),
-                helper.make_node("Add", [f"{p}z{i}", f"{p}b{i}"], [f"{p}a{i}"]),
-            ]
-            if i < len(layers) - 1:
-                nodes.append(helper.make_node("Relu", [f"{p}a{i}"], [f"{p}r{i}"]))
-                h = f"{p}r{i}"
-            else:
-                h = f"{p}a{i}"
-        ys.append(h)
-    if len(ys) > 1:
-        nodes.append(helper.make_node("Concat", ys, ["y"], axis=1))
-    else:
-        nodes.append(helper.make_node("Identity", ys, ["y"]))
-    nodes += [
-        # Two-pass variance (mean first), as torch's std: no cancellation of E[y^2] - E[y]^2.
-        helper.make_node("ReduceMean", ["y"], ["mean_k"], axes=[1], keepdims=1),
-        helper.make_node("Sub", ["y", "mean_k"], ["dev"]),
-        helper.make_node("Mul", ["dev", "dev"], ["dev2"]),
-        helper.make_node("ReduceMean", ["dev2"], ["var"], axes=[1], keepdims=0),
-        helper.make_node("Sqrt", ["var"], ["std_n"]),
-        helper.make_node("Squeeze", ["mean_k", "axis1"], ["mean_n"]),
-        helper.make_node("Mul", ["mean_n", "y_scale"], ["mean_s"]),
-        helper.make_node("Add", ["mean_s", "y_offset"], ["mean_mm"]),
-        helper.make_node("Mul", ["std_n", "y_scale"], ["std_mm"]),
-        # (N, 2M) with the x block first -> (N, 2, M) -> (N, M, 2)
-        helper.make_node("Reshape", ["mean_mm", "out_shape"], ["mean_r"]),
-        helper.make_node("Transpose", ["mean_r"], ["shape_mm"], perm=[0, 2, 1]),
-        helper.make_node("Reshape", ["std_mm", "out_shape"], ["std_r"]),
-        helper.make_node("Transpose", ["std_r"], ["sigma_mm"], perm=[0, 2, 1]),
-    ]
+        e_inits, e_nodes, e_inputs, y = _member_graph(e, layers)
+        inits += e_inits
+        nodes += e_nodes
+        inputs += e_inputs
+        ys.append(y)
+    nodes += _summary_nodes(ys)
     outputs = [
         helper.make_tensor_value_info("shape_mm", TensorProto.FLOAT, ["N", n_markers, 2]),
         helper.make_tensor_value_info("sigma_mm", TensorProto.FLOAT, ["N", n_markers, 2]),
@@ -260,6 +211,78 @@ def build_onnx_graph(
         helper.set_model_props(model, {METADATA_KEY: json.dumps(metadata, sort_keys=True)})
     onnx.checker.check_model(model)
     return model
+
+
+def _member_graph(
+    e: int, layers: list[tuple[np.ndarray, np.ndarray]]
+) -> tuple[list, list, list, str]:
+    """Initialisers, nodes and mask inputs of ensemble member ``e``'s MLP on ``xn``, and the
+    name of its ``(N, K, 2M)`` output."""
+    from onnx import TensorProto, helper, numpy_helper
+
+    f32 = np.float32
+    inits: list[Any] = []
+    inputs: list[Any] = []
+    p = f"e{e}_"
+    for i, (w, b) in enumerate(layers):
+        # MatMul against W^T: a (.., in) x (in, out) product works for both the (N, F)
+        # first layer and the (N, K, H) later ones.
+        inits.append(numpy_helper.from_array(np.ascontiguousarray(w.T, f32), f"{p}W{i}"))
+        inits.append(numpy_helper.from_array(np.asarray(b, f32), f"{p}b{i}"))
+    nodes = [
+        helper.make_node("MatMul", ["xn", f"{p}W0"], [f"{p}z0"]),
+        helper.make_node("Add", [f"{p}z0", f"{p}b0"], [f"{p}a0"]),
+        helper.make_node("Relu", [f"{p}a0"], [f"{p}r0"]),
+        # (N, H1) -> (N, 1, H1): the first layer does not depend on the masks, so it is
+        # computed once per sample and broadcast against the (N, K, H1) mask.
+        helper.make_node("Unsqueeze", [f"{p}r0", "axis1"], [f"{p}h0"]),
+    ]
+    h = f"{p}h0"
+    for i in range(1, len(layers)):
+        w_prev = layers[i - 1][0]
+        mask = f"mask_e{e}_h{i}"
+        inputs.append(
+            helper.make_tensor_value_info(mask, TensorProto.FLOAT, ["N", "K", int(w_prev.shape[0])])
+        )
+        nodes += [
+            helper.make_node("Mul", [h, mask], [f"{p}d{i}"]),
+            helper.make_node("MatMul", [f"{p}d{i}", f"{p}W{i}"], [f"{p}z{i}"]),
+            helper.make_node("Add", [f"{p}z{i}", f"{p}b{i}"], [f"{p}a{i}"]),
+        ]
+        if i < len(layers) - 1:
+            nodes.append(helper.make_node("Relu", [f"{p}a{i}"], [f"{p}r{i}"]))
+            h = f"{p}r{i}"
+        else:
+            h = f"{p}a{i}"
+    return inits, nodes, inputs, h
+
+
+def _summary_nodes(ys: list[str]) -> list[Any]:
+    """Nodes from the members' ``(N, K, 2M)`` outputs to ``shape_mm`` and ``sigma_mm``
+    ``(N, M, 2)`` mm: the mean and standard deviation over all passes, de-normalised."""
+    from onnx import helper
+
+    if len(ys) > 1:
+        nodes = [helper.make_node("Concat", ys, ["y"], axis=1)]
+    else:
+        nodes = [helper.make_node("Identity", ys, ["y"])]
+    return nodes + [
+        # Two-pass variance (mean first), as torch's std: no cancellation of E[y^2] - E[y]^2.
+        helper.make_node("ReduceMean", ["y"], ["mean_k"], axes=[1], keepdims=1),
+        helper.make_node("Sub", ["y", "mean_k"], ["dev"]),
+        helper.make_node("Mul", ["dev", "dev"], ["dev2"]),
+        helper.make_node("ReduceMean", ["dev2"], ["var"], axes=[1], keepdims=0),
+        helper.make_node("Sqrt", ["var"], ["std_n"]),
+        helper.make_node("Squeeze", ["mean_k", "axis1"], ["mean_n"]),
+        helper.make_node("Mul", ["mean_n", "y_scale"], ["mean_s"]),
+        helper.make_node("Add", ["mean_s", "y_offset"], ["mean_mm"]),
+        helper.make_node("Mul", ["std_n", "y_scale"], ["std_mm"]),
+        # (N, 2M) with the x block first -> (N, 2, M) -> (N, M, 2)
+        helper.make_node("Reshape", ["mean_mm", "out_shape"], ["mean_r"]),
+        helper.make_node("Transpose", ["mean_r"], ["shape_mm"], perm=[0, 2, 1]),
+        helper.make_node("Reshape", ["std_mm", "out_shape"], ["std_r"]),
+        helper.make_node("Transpose", ["std_r"], ["sigma_mm"], perm=[0, 2, 1]),
+    ]
 
 
 def export_onnx(est: Any, path: str | os.PathLike[str]) -> Path:

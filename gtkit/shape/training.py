@@ -16,6 +16,8 @@ from .table import TableData, load_table
 from .uncertainty import conformal_quantile, conformal_scores
 
 
+# Over 80 lines, moved whole: issue 15 changes this function on the old layout at the same
+# time (MOVES.md, functions moved); split it once that work is ported.
 def train(
     table: Any,
     config: TrainConfig = TrainConfig(),

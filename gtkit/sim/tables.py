@@ -18,6 +18,8 @@ SYNTHETIC_EXPERIMENTS = (
 )
 
 
+# Over 80 lines, moved whole: issue 15 changes this function on the old layout at the same
+# time (MOVES.md, functions moved); split it once that work is ported.
 def make_synthetic_table(
     *,
     n_markers: int = 30,
