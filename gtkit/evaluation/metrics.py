@@ -27,24 +27,16 @@ from typing import Any
 
 import numpy as np
 
-from ..config import from_mapping, load_toml
+from ..config import from_file
 from ..errors import ConfigError, InputError
+from ..formats.vocab import PLACEMENTS
 from ..shape.network import (
     ShapeEstimator,
     TableData,
     conformal_scores,
     load_table,
 )
-
-PLACEMENTS = ("base_left", "base_right", "centre_left", "centre_right", "tip_left", "tip_right")
-# the paper's DNN numbers (Tables I-II), for the side-by-side in the report
-PAPER_DNN = {
-    "shape": {
-        "freespace": {"median": 0.031, "max": 1.021},
-        "obstacles": {"median": 0.058, "max": 2.180},
-    },
-    "tip": {"freespace": {"median": 0.085}},
-}
+from .paper import PAPER_DNN
 
 
 @dataclass(frozen=True)
@@ -85,10 +77,7 @@ class EvalConfig:
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> EvalConfig:
         """Read a TOML file: top-level keys or an ``[evaluate]`` table."""
-        data = load_toml(path)
-        if isinstance(data.get("evaluate"), dict):
-            data = data["evaluate"]
-        return from_mapping(cls, data, str(path))
+        return from_file(cls, path, "evaluate")
 
 
 @dataclass
