@@ -67,7 +67,7 @@ def best_of(fn, repeat: int):
 
 def bench(label: str, directory: Path, board, repeat: int, threads: int | None) -> None:
     n_pairs = len(pair_images(directory)[0])
-    opts = CalibrateOptions(progress=False, report=False, threads=threads)
+    opts = CalibrateOptions(progress=False, report=False, num_threads=threads)
     # The plain recipe gets OpenCV's own internal threading, as a user would run it.
     cv2.setNumThreads(os.cpu_count() or 1)
     t_plain, (pl, pr, ps) = best_of(lambda: plain_recipe(directory, board), repeat)

@@ -203,7 +203,7 @@ def parse_config(recording: Path, data: dict[str, Any], source: str) -> Pipeline
     else:
         board = None
     run_opts = from_mapping(RunOptions, data.get("run", {}), f"{source} [run]")
-    cal.setdefault("threads", run_opts.num_threads or None)
+    cal.setdefault("num_threads", run_opts.num_threads or None)
     calib_opts = from_mapping(CalibrateOptions, cal, f"{source} [calibrate]")
     extract = from_mapping(ExtractParams, data.get("extract", {}), f"{source} [extract]")
     dataset_table, dataset_where = section_of(data, "dataset", source)
@@ -505,10 +505,11 @@ def run(
     train_outputs = [dse_path, baselines_path(dse_path)] + ([tpe_path] if cfg.run.tpe else [])
 
     def do_train() -> str:
+        from .formats.table import read_table
         from .shape.baselines import fit_table_baselines, save_baselines
-        from .shape.network import load_table, train
+        from .shape.network import train
 
-        table = load_table(dataset)
+        table = read_table(dataset)
         est = train(table, cfg.train, out=dse_path, progress=progress)
         save_baselines(baselines_path(dse_path), fit_table_baselines(table))
         h = est.history

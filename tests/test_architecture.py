@@ -23,10 +23,6 @@ MAX_LINES = 800
 # Files allowed over MAX_LINES, each with the reason it is still one file. The restructuring of
 # issue 12 splits these next; an entry is removed when its file is split.
 OVERSIZED = {
-    "gtkit/calibration/pipeline.py": "board detection + solve in one file; split by i12b (issue 12)",
-    "gtkit/shape/network.py": "network, training, conformal and synthetic table; split by i12b",
-    "gtkit/shape/model_based.py": "one estimator and its fit; split by i12b (issue 12)",
-    "gtkit/sim/render.py": "two renderers and the hard cases; split into sim/render/ by i12b",
     "gtkit/inspection/inspector.py": "3-D view, open3d child process and overlay; to be split",
     "gtkit/extraction/pipeline.py": "parameters, anchors, chunked Parquet writing; to be split",
     "gtkit/fbg/processing.py": "the FBG chain (read, check, reference, mode correction, features)",

@@ -223,7 +223,9 @@ def test_rectification_puts_corners_on_the_same_row(caltech):
 def test_same_inputs_give_byte_identical_outputs(caltech, tmp_path):
     _, out = caltech
     again = tmp_path / "stereo.yaml"
-    calibrate(CALTECH, board=BOARD, out=again, options=CalibrateOptions(progress=False, threads=1))
+    calibrate(
+        CALTECH, board=BOARD, out=again, options=CalibrateOptions(progress=False, num_threads=1)
+    )
     for name in (
         "stereo.yaml",
         "stereo_report.md",
@@ -487,7 +489,7 @@ def test_options_come_from_toml(tmp_path):
     [
         ('[calibrate]\nmin_pairs = "six"\n', "[calibrate].min_pairs", "expected an integer"),
         ('tangential = "no"\n', ".tangential", "expected true/false"),
-        ("[calibrate]\nthreads = 2.5\n", "[calibrate]", "threads must be an integer"),
+        ("[calibrate]\nthreads = 2.5\n", "[calibrate]", "num_threads must be an integer"),
         ("[calibrate]\nmin_pairs = 2\n", "[calibrate]", "min_pairs must be >= 3"),
     ],
 )

@@ -316,7 +316,7 @@ def detect_board_size(
     square_mm: float,
     *,
     probe: int = 8,
-    threads: int | None = None,
+    num_threads: int | None = None,
 ) -> BoardSizeEstimate:
     """Find a plain chessboard's inner-corner count from the images themselves, as MATLAB's
     Stereo Camera Calibrator does, so only the square size has to be given.
@@ -362,7 +362,7 @@ def detect_board_size(
     old = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
-        with ThreadPoolExecutor(max_workers=threads or os.cpu_count() or 1) as pool:
+        with ThreadPoolExecutor(max_workers=num_threads or os.cpu_count() or 1) as pool:
             measured = list(pool.map(one, [p for _, p in views]))
     finally:
         cv2.setNumThreads(old)

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from ..config import from_mapping, load_toml
+from ..config import from_mapping, load_config_file, section_of
 from ..errors import ConfigError, InputError
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".pgm", ".ppm")
@@ -220,7 +220,8 @@ class CalibrateOptions:
         tangential: estimate p1, p2 (else fixed at 0).
         refine: after the fixed-intrinsics stereo fit, refine intrinsics and extrinsics jointly.
         min_pairs: fewest usable pairs accepted; below it :class:`CalibrationError`.
-        threads: worker threads for corner detection (None: all CPU cores).
+        num_threads: worker threads for corner detection (None: all CPU cores; a config file
+            may still say ``threads``).
         subpix_fraction: sub-pixel half-window = this x the local square altitude (px); 0.3
             keeps the window's diagonal (sqrt(2) x half-window) at 0.42 of the distance to the
             nearest grid line not through the corner (docs/calibrate.md).
@@ -242,11 +243,13 @@ class CalibrateOptions:
         progress: show a tqdm bar on stderr.
     """
 
+    CONFIG_ALIASES = {"threads": "num_threads"}  # the old key, still read from files
+
     dist: str = "k1k2"
     tangential: bool = True
     refine: bool = False
     min_pairs: int = 6
-    threads: int | None = None
+    num_threads: int | None = None
     subpix_fraction: float = 0.3
     subpix_min: int = 2
     subpix_max: int = 25
@@ -270,12 +273,12 @@ class CalibrateOptions:
             raise ConfigError(
                 f"min_pairs must be >= 3 (a planar calibration needs 3 views), got {self.min_pairs}"
             )
-        if self.threads is not None and (
-            isinstance(self.threads, bool)
-            or not isinstance(self.threads, numbers.Integral)
-            or self.threads < 1
+        if self.num_threads is not None and (
+            isinstance(self.num_threads, bool)
+            or not isinstance(self.num_threads, numbers.Integral)
+            or self.num_threads < 1
         ):
-            raise ConfigError(f"threads must be an integer >= 1, got {self.threads!r}")
+            raise ConfigError(f"num_threads must be an integer >= 1, got {self.num_threads!r}")
         if not 0.0 < float(self.subpix_fraction) <= 1.0:
             raise ConfigError(f"subpix_fraction must be in (0, 1], got {self.subpix_fraction}")
         if not 1 <= int(self.subpix_min) <= int(self.subpix_max):
@@ -299,16 +302,11 @@ class CalibrateOptions:
                 value of the wrong type (``min_pairs = "six"``, ``tangential = "no"``) or one out
                 of range.
         """
-        where = source
-        if "calibrate" in data and isinstance(data["calibrate"], Mapping):
-            data, where = data["calibrate"], f"{source} [calibrate]"
-        try:
-            return from_mapping(cls, dict(data), where)
-        except ConfigError as exc:
-            # The range checks of __post_init__ name the key but cannot know the source.
-            if str(exc).startswith(where):
-                raise
-            raise ConfigError(f"{where}: {exc}") from None
+        mapping, where = section_of(dict(data), "calibrate", source)
+        # The board is not an option: `gtkit run` files keep it in [calibrate] (`calibrate()`
+        # takes it as an argument, the CLI reads it from there).
+        mapping.pop("board", None)
+        return from_mapping(cls, mapping, where)
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> CalibrateOptions:
@@ -318,7 +316,7 @@ class CalibrateOptions:
             ConfigError: the file is missing, not TOML, or holds a bad option (see
                 :meth:`from_dict`); the message names the file.
         """
-        return cls.from_dict(load_toml(path), source=str(Path(path)))
+        return cls.from_dict(load_config_file(path), source=str(Path(path)))
 
     def calib_flags(self) -> int:
         """OpenCV flags for the distortion model."""

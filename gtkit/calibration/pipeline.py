@@ -138,7 +138,7 @@ def calibrate(
         if not root.is_dir():
             raise InputError(f"{root}: calibration folder not found")
         t_size = time.perf_counter()
-        estimate = detect_board_size(root, float(square_mm), threads=opts.threads)
+        estimate = detect_board_size(root, float(square_mm), num_threads=opts.num_threads)
         board_size_s = time.perf_counter() - t_size
         spec = estimate.board
         source = "detected"
@@ -186,7 +186,7 @@ def _detect_all(
     from ..progress import tqdm
 
     paths = [p for _, lp, rp in pairs for p in (lp, rp)]
-    n_threads = opts.threads or os.cpu_count() or 1
+    n_threads = opts.num_threads or os.cpu_count() or 1
     results: list[Any] = [None] * len(paths)
     with ThreadPoolExecutor(max_workers=n_threads) as pool:
         futures = {pool.submit(_detect_one, p, spec, opts): i for i, p in enumerate(paths)}

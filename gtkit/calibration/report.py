@@ -19,7 +19,7 @@ from ..camera import imread
 from ..io import atomic_path, write_text_atomic
 
 if TYPE_CHECKING:
-    from .pipeline import CalibrationResult
+    from .results import CalibrationResult
 
 _PNG_META = {"Software": None}  # no matplotlib version in the file: same inputs, same bytes
 

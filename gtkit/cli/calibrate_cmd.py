@@ -100,7 +100,7 @@ def run(args: argparse.Namespace) -> int:
     overrides = {
         "dist": args.dist,
         "min_pairs": args.min_pairs,
-        "threads": args.num_threads,
+        "num_threads": args.num_threads,
         "reject_k": args.reject_k,
     }
     overrides = {k: v for k, v in overrides.items() if v is not None}

@@ -57,8 +57,9 @@ def run(args: argparse.Namespace) -> int:
     import sys
     import time
 
+    from gtkit.formats.table import read_table
     from gtkit.shape.baselines import baselines_path, fit_table_baselines, save_baselines
-    from gtkit.shape.network import TrainConfig, load_table, train
+    from gtkit.shape.network import TrainConfig, train
 
     cfg = TrainConfig.from_file(args.config) if args.config else TrainConfig()
     changes = {}
@@ -75,7 +76,7 @@ def run(args: argparse.Namespace) -> int:
     if args.no_search:
         changes["search"] = ()
     cfg = cfg.replace(**changes)
-    table = load_table(args.dataset)
+    table = read_table(args.dataset)
     t0 = time.perf_counter()
     est = train(table, cfg, out=args.out)
     dt = time.perf_counter() - t0

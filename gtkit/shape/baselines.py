@@ -229,10 +229,10 @@ def fit_table_baselines(
     :class:`gtkit.shape.model_based.ModelBasedEstimator` with ``model_config`` or its defaults) on the
     ``train`` rows of a training table (path, ``pyarrow.Table`` or ``TableData``), the same rows
     the network trains on; rows with a missing feature or marker are left out."""
+    from ..formats.table import read_table
     from .model_based import ModelBasedConfig, ModelBasedEstimator
-    from .table import load_table
 
-    data = load_table(table)
+    data = read_table(table)
     tr = data.subset(data.split == "train")
     ok = np.isfinite(tr.features).all(axis=1) & np.isfinite(tr.shapes).all(axis=(1, 2))
     tr = tr.subset(ok)

@@ -10,8 +10,8 @@ from typing import Any
 
 import numpy as np
 
+from ..formats.table import TableData
 from .recipes import _RANGE_FLOOR, TrainConfig
-from .table import TableData
 
 # --------------------------------------------------------------------------------------------
 # the network

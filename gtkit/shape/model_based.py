@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +50,7 @@ import numpy as np
 
 from ..config import as_dict, from_mapping
 from ..errors import ConfigError, InputError
+from ..formats.table import FEATURE_RE
 from .curvature import (
     _CHUNK,
     _Integrator,
@@ -77,7 +77,6 @@ EXTRAPOLATIONS = ("hold", "linear")
 # grating spacing (by the shape RMS on the training rows, with the profile)
 WINDOW_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
 _SINGLE_WINDOW_MM = 3.0
-_FEATURE = re.compile(r"^dl_ch(\d+)_p(\d+)$")
 
 # The curvature basis moved to .curvature; its public functions stay importable from here.
 __all__ = [
@@ -192,7 +191,7 @@ class ModelBasedConfig:
 
 def _feature_grid(names: list[str]) -> tuple[int, int, np.ndarray]:
     """``(F, G, index (F, G))``: where fibre c, grating g sits among the feature columns."""
-    parsed = [_FEATURE.match(n) for n in names]
+    parsed = [FEATURE_RE.match(n) for n in names]
     if not all(parsed):
         bad = [n for n, m in zip(names, parsed, strict=True) if not m]
         raise InputError(f"model-based: feature columns must be dl_ch<c>_p<g>, got {bad}")
@@ -314,10 +313,10 @@ class ModelBasedEstimator(SigmaSummary):
     @classmethod
     def fit(cls, table: Any, config: ModelBasedConfig = ModelBasedConfig()) -> ModelBasedEstimator:
         """Fit on the ``train`` rows of a training table (path, ``pyarrow.Table`` or
-        :class:`gtkit.shape.network.TableData`; rows with a missing value are left out)."""
-        from .table import load_table
+        :class:`gtkit.formats.table.TableData`; rows with a missing value are left out)."""
+        from ..formats.table import read_table
 
-        data = load_table(table)
+        data = read_table(table)
         tr = data.subset(data.split == "train")
         ok = np.isfinite(tr.features).all(axis=1) & np.isfinite(tr.shapes).all(axis=(1, 2))
         tr = tr.subset(ok)

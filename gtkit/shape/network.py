@@ -32,22 +32,24 @@ normalisation, the config (the chosen recipe), the training history (every raced
 validation scores), the table's FbgProcessor dict, omega, the warning thresholds and the k-NN
 reference rows.
 
-Modules: :mod:`.recipes` (:class:`TrainConfig`, the recipes), :mod:`.table` (the table as
-arrays), :mod:`.splits` (fit/val/calib groups), :mod:`.mlp` (the torch network and its fitting
-loop), :mod:`.estimator` (:class:`ShapeEstimator`, its file, TorchScript), :mod:`.uncertainty`
-(scores, warnings, conformal omega) and :mod:`.training` (:func:`train`, :func:`calibrate`).
+Modules: :mod:`.recipes` (:class:`TrainConfig`, the recipes), :mod:`.splits` (fit/val/calib
+groups), :mod:`.mlp` (the torch network and its fitting loop), :mod:`.estimator`
+(:class:`ShapeEstimator`, its file, TorchScript), :mod:`.uncertainty` (scores, warnings,
+conformal omega) and :mod:`.training` (:func:`train`, :func:`calibrate`); the table as arrays is
+:mod:`gtkit.formats.table`.
 This module re-exports their public names, so ``gtkit.shape.network`` reads as before the split.
 """
 
 from __future__ import annotations
 
-# Synthetic tables live with the simulator; kept importable here for the old layout's callers.
+# The table reader lives in gtkit.formats.table and the synthetic tables with the simulator;
+# both stay importable here for the old layout's callers (``load_table`` is ``read_table``).
+from ..formats.table import TableData, feature_columns, read_table, target_columns
 from ..sim.tables import SYNTHETIC_EXPERIMENTS, make_synthetic_table
 from .estimator import MODEL_FORMAT, MODEL_FORMAT_VERSION, ShapeEstimator, load_torchscript
 from .mlp import mc_forward_torch
 from .recipes import RECIPES, VARIANTS, WARN_METHODS, TrainConfig
 from .splits import bend_labels, holdout_groups, split_roles
-from .table import TableData, feature_columns, load_table, target_columns
 from .training import calibrate, train
 from .uncertainty import (
     DistanceScore,
@@ -57,6 +59,8 @@ from .uncertainty import (
     conformal_scores,
     warning_flags,
 )
+
+load_table = read_table
 
 __all__ = [
     "DistanceScore",
@@ -78,6 +82,7 @@ __all__ = [
     "feature_columns",
     "holdout_groups",
     "load_table",
+    "read_table",
     "load_torchscript",
     "make_synthetic_table",
     "mc_forward_torch",

@@ -7,7 +7,8 @@ import os
 from dataclasses import dataclass
 from typing import Any
 
-from ..config import from_mapping, load_toml
+from ..config import from_file as config_from_file
+from ..config import from_mapping
 from ..errors import ConfigError
 
 VARIANTS = ("dse", "tpe")
@@ -204,11 +205,9 @@ class TrainConfig:
 
     @classmethod
     def from_file(cls, path: str | os.PathLike[str]) -> TrainConfig:
-        """Read a TOML file: either top-level keys or a ``[train]`` table."""
-        data = load_toml(path)
-        if "train" in data and isinstance(data["train"], dict):
-            data = data["train"]
-        return cls.from_dict(data, source=str(path))
+        """Read a config file: its ``[train]`` table, else its top-level keys (the other stage
+        tables of a ``gtkit run`` file are ignored); errors name file, section and key."""
+        return config_from_file(cls, path, "train")
 
     def replace(self, **changes: Any) -> TrainConfig:
         """A copy with some fields changed (validated again)."""

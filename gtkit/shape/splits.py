@@ -7,8 +7,8 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, InputError
+from ..formats.table import TableData
 from .recipes import TrainConfig
-from .table import TableData
 
 
 def bend_labels(data: TableData, halves: bool = False, min_rows: int = 15) -> np.ndarray:

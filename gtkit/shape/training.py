@@ -8,11 +8,12 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError
+from ..formats.table import TableData
+from ..formats.table import read_table as load_table  # the old name, kept in moved bodies
 from .estimator import ShapeEstimator
 from .mlp import _fit_network, _rows_with_bad_values, _target_normalisation
 from .recipes import _RANGE_FLOOR, RECIPES, TrainConfig
 from .splits import split_roles
-from .table import TableData, load_table
 from .uncertainty import conformal_quantile, conformal_scores
 
 

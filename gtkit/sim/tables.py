@@ -7,15 +7,10 @@ from typing import Any
 
 import numpy as np
 
-SYNTHETIC_EXPERIMENTS = (
-    "freespace",
-    "base_left",
-    "base_right",
-    "centre_left",
-    "centre_right",
-    "tip_left",
-    "tip_right",
-)
+from ..formats.vocab import EXPERIMENTS, PAPER_OOD
+
+# The experiments of a synthetic table: the recording vocabulary's list, in its order.
+SYNTHETIC_EXPERIMENTS = EXPERIMENTS
 
 
 # Over 80 lines, moved whole: issue 15 changes this function on the old layout at the same
@@ -28,7 +23,7 @@ def make_synthetic_table(
     bend_s: float = 12.0,
     fps: float = 15.0,
     noise_nm: float = 0.002,
-    ood: tuple[str, ...] = ("base_left", "centre_left"),
+    ood: tuple[str, ...] = PAPER_OOD,
     test_runs: int = 1,
     seed: int = 0,
 ) -> Any:

@@ -33,29 +33,35 @@ static setup, marker dots), :mod:`.hardcases` (occlusion, probe, glare, distract
 
 from __future__ import annotations
 
-from .board import (
-    BoardPoseRange,
-    board_poses,
-    render_board_view,
-    render_calibration_set,
-    write_image,
-    write_png,
-)
-from .optics import clear_caches
-from .params import HARD_CASES, BoardSpec, RenderStyle, Scene
-from .scene import render_pair
+import importlib
+from typing import Any
 
-__all__ = [
-    "HARD_CASES",
-    "BoardPoseRange",
-    "BoardSpec",
-    "RenderStyle",
-    "Scene",
-    "board_poses",
-    "clear_caches",
-    "render_board_view",
-    "render_calibration_set",
-    "render_pair",
-    "write_image",
-    "write_png",
-]
+# Public name -> submodule. Resolved on first use (PEP 562), so importing one submodule does not
+# run the others and the package's __init__ imports none of its submodules at load time.
+_LAZY = {
+    "HARD_CASES": "params",
+    "BoardSpec": "params",
+    "RenderStyle": "params",
+    "Scene": "params",
+    "clear_caches": "optics",
+    "render_pair": "scene",
+    "BoardPoseRange": "board",
+    "board_poses": "board",
+    "render_board_view": "board",
+    "render_calibration_set": "board",
+    "write_image": "board",
+    "write_png": "board",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'gtkit.sim.render' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"{__name__}.{module}"), name)
+
+
+def __dir__() -> list[str]:
+    return sorted(set(globals()) | set(_LAZY))
