@@ -339,8 +339,6 @@ def detect_board_size(
     """
     from collections import Counter
 
-    import cv2
-
     root = Path(directory)
     ChessboardSpec(3, 3, square_mm)  # a bad square size fails before any image is read
     pairs, _ = pair_images(root)
@@ -353,19 +351,7 @@ def detect_board_size(
         (f"{side}/{p.name}", p) for _, lp, rp in picks for side, p in (("left", lp), ("right", rp))
     ]
 
-    def one(path: Path) -> tuple[tuple[int, int] | None, str]:
-        gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
-        if gray is None or gray.size == 0:
-            return None, "unreadable image"
-        return measure_board(gray)
-
-    old = cv2.getNumThreads()
-    cv2.setNumThreads(1)
-    try:
-        with ThreadPoolExecutor(max_workers=num_threads or os.cpu_count() or 1) as pool:
-            measured = list(pool.map(one, [p for _, p in views]))
-    finally:
-        cv2.setNumThreads(old)
+    measured = _measure_views([p for _, p in views], num_threads)
     text: dict[str, str] = {}
     closed: list[tuple[str, tuple[int, int]]] = []
     bounded: list[tuple[str, tuple[int, int]]] = []
@@ -394,17 +380,7 @@ def detect_board_size(
     against = [(nm, sz) for nm, sz in everyone if not _contained(sz, best)]
     tie = len(tally) > 1 and tally[1][1] == tally[0][1] and not _contained(tally[1][0], best)
     if tie or len(against) > len(everyone) // 5:
-        parts = []
-        for size, k in Counter(sz for _, sz in everyone).most_common():
-            names = [nm for nm, sz in everyone if sz == size]
-            parts.append(
-                f"{size[0]}x{size[1]} in {k} ({', '.join(names[:3])}{', ...' if k > 3 else ''})"
-            )
-        raise CalibrationError(
-            f"{root}: the views disagree on the chessboard's inner-corner count: "
-            f"{'; '.join(parts)} of {len(everyone)} measured views; give it with --board "
-            "COLSxROWS (and check that every image shows the same, whole board)"
-        )
+        raise _disagreement(root, everyone)
     return BoardSizeEstimate(
         board=ChessboardSpec(best[0], best[1], square_mm),
         views_agreeing=len(agree),
@@ -413,4 +389,42 @@ def detect_board_size(
         pairs_probed=len(picks),
         lower_bound=not closed,
         views=text,
+    )
+
+
+def _measure_views(
+    paths: list[Path], num_threads: int | None
+) -> list[tuple[tuple[int, int] | None, str]]:
+    """:func:`measure_board` of each image, in a thread pool (OpenCV single-threaded inside)."""
+    import cv2
+
+    def one(path: Path) -> tuple[tuple[int, int] | None, str]:
+        gray = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
+        if gray is None or gray.size == 0:
+            return None, "unreadable image"
+        return measure_board(gray)
+
+    old = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        with ThreadPoolExecutor(max_workers=num_threads or os.cpu_count() or 1) as pool:
+            return list(pool.map(one, paths))
+    finally:
+        cv2.setNumThreads(old)
+
+
+def _disagreement(root: Path, everyone: list[tuple[str, tuple[int, int]]]) -> CalibrationError:
+    """The error listing each measured size with (up to three of) its views."""
+    from collections import Counter
+
+    parts = []
+    for size, k in Counter(sz for _, sz in everyone).most_common():
+        names = [nm for nm, sz in everyone if sz == size]
+        parts.append(
+            f"{size[0]}x{size[1]} in {k} ({', '.join(names[:3])}{', ...' if k > 3 else ''})"
+        )
+    return CalibrationError(
+        f"{root}: the views disagree on the chessboard's inner-corner count: "
+        f"{'; '.join(parts)} of {len(everyone)} measured views; give it with --board "
+        "COLSxROWS (and check that every image shows the same, whole board)"
     )

@@ -6,6 +6,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -145,21 +146,7 @@ def board_poses(
             target[:2] += rng.normal(0, 0.04, 2) * reach * shrink
             t = target - R @ centre_local
             pts = outline @ R.T + t
-            ok = bool((pts[:, 2] > 1.0).all())
-            for which in ("left", "right"):
-                if not ok:
-                    break
-                uv = c.project(pts, which)
-                m = poses.margin_px
-                ok = bool(
-                    (
-                        (uv[:, 0] >= m)
-                        & (uv[:, 0] <= w - 1 - m)
-                        & (uv[:, 1] >= m)
-                        & (uv[:, 1] <= h - 1 - m)
-                    ).all()
-                )
-            if ok:
+            if _card_in_view(c, pts, (w, h), poses.margin_px):
                 out.append((R, t))
                 break
             shrink *= 0.97
@@ -169,6 +156,27 @@ def board_poses(
                 f"inside both views at {z:.0f} mm (use a smaller board or larger distances)"
             )
     return out
+
+
+def _card_in_view(calib: Any, pts: np.ndarray, size: tuple[int, int], margin: float) -> bool:
+    """Whether the card outline ``pts`` ``(N, 3)`` mm (left camera frame) is in front of both
+    cameras and at least ``margin`` px inside both images of ``size`` ``(w, h)`` px."""
+    w, h = size
+    ok = bool((pts[:, 2] > 1.0).all())
+    for which in ("left", "right"):
+        if not ok:
+            break
+        uv = calib.project(pts, which)
+        m = margin
+        ok = bool(
+            (
+                (uv[:, 0] >= m)
+                & (uv[:, 0] <= w - 1 - m)
+                & (uv[:, 1] >= m)
+                & (uv[:, 1] <= h - 1 - m)
+            ).all()
+        )
+    return ok
 
 
 def _board_albedo(
@@ -225,9 +233,6 @@ def render_board_view(
     nrm = R_cb[:, 2]
     ex, ey = R_cb[:, 0], R_cb[:, 1]
     w, h = view.size
-    s, b = board.square_mm, board.border_mm
-    xlo, xhi = -s - b, board.cols * s + b
-    ylo, yhi = -s - b, board.rows * s + b
 
     img = table.gray.copy()
     # Only the card's bounding box (plus blur margin) needs ray casting.
@@ -246,20 +251,7 @@ def render_board_view(
         xn = view.norm[_PAD + y0 : _PAD + y1, _PAD + x0 : _PAD + x1]
         X, Y, lam = board_xy(xn[..., 0], xn[..., 1])
         alb = _board_albedo(X, Y, board, black, white)
-        # Footprint of a pixel on the board (mm): the sum of the neighbour steps is a safe
-        # bound for "an edge may cross this pixel" (the pixel spans half of it each way).
-        fx = np.abs(np.gradient(X, axis=1)) + np.abs(np.gradient(X, axis=0))
-        fy = np.abs(np.gradient(Y, axis=1)) + np.abs(np.gradient(Y, axis=0))
-        dx = np.minimum(
-            np.abs(X - s * np.round(X / s)), np.minimum(np.abs(X - xlo), np.abs(X - xhi))
-        )
-        dy = np.minimum(
-            np.abs(Y - s * np.round(Y / s)), np.minimum(np.abs(Y - ylo), np.abs(Y - yhi))
-        )
-        near_card = (
-            (X >= xlo - 2 * fx) & (X <= xhi + 2 * fx) & (Y >= ylo - 2 * fy) & (Y <= yhi + 2 * fy)
-        )
-        edge = near_card & ((dx < fx) | (dy < fy)) & (lam > 0)
+        edge = _edge_pixels(X, Y, lam, board)
 
         cover = np.where(np.isnan(alb), 0.0, 1.0)
         mean_alb = np.nan_to_num(alb)
@@ -274,24 +266,54 @@ def render_board_view(
             cover[ev, eu] = cnt / ns
             mean_alb[ev, eu] = np.where(cnt > 0, np.nansum(a, axis=1) / np.maximum(cnt, 1), 0.0)
 
-        # Lamp irradiance on the card, at pixel centres: camera frame -> bench in one affine
-        # map, written out per component (a (N, 3) @ (3, 3) matmul is far slower here).
-        M = rig.bench_R.T @ R_cl.T
-        off = -rig.bench_R.T @ (R_cl.T @ t_cl + rig.bench_t)
-        pc = (lam * xn[..., 0], lam * xn[..., 1], lam)
-        pb = [M[i, 0] * pc[0] + M[i, 1] * pc[1] + M[i, 2] * pc[2] + off[i] for i in range(3)]
-        n_b = rig.bench_R.T @ (-R[:, 2])  # the printed face looks at the cameras
-        lamp = np.asarray(style.lamp_mm)
-        dl = [lamp[i] - pb[i] for i in range(3)]
-        r2 = dl[0] ** 2 + dl[1] ** 2 + dl[2] ** 2
-        cos = (dl[0] * n_b[0] + dl[1] * n_b[1] + dl[2] * n_b[2]) / np.sqrt(r2)
-        e = _irradiance_from(cos, r2, style)
+        e = _card_irradiance(rig, R, R_cl, t_cl, (lam * xn[..., 0], lam * xn[..., 1], lam), style)
         card = style.white_dn * mean_alb * e
         img[y0:y1, x0:x1] = cover * card + (1.0 - cover) * img[y0:y1, x0:x1]
     img *= table.vignette
     img = _blur(img, style.blur_sigma_px)
     noise_seed = int(_scene_rng(seed, 0xCA1 + ci).integers(0, 2**31 - 1))
     return _add_noise(img, _noise_sigma(img, style), noise_seed, 1.0)
+
+
+def _edge_pixels(X: np.ndarray, Y: np.ndarray, lam: np.ndarray, board: BoardSpec) -> np.ndarray:
+    """Pixels a square edge or the card's outline may cross, ``(h, w)`` bool, from the board
+    coordinates ``X, Y`` (mm) of the pixel centres and their ray depth ``lam``."""
+    s, b = board.square_mm, board.border_mm
+    xlo, xhi = -s - b, board.cols * s + b
+    ylo, yhi = -s - b, board.rows * s + b
+    # Footprint of a pixel on the board (mm): the sum of the neighbour steps is a safe
+    # bound for "an edge may cross this pixel" (the pixel spans half of it each way).
+    fx = np.abs(np.gradient(X, axis=1)) + np.abs(np.gradient(X, axis=0))
+    fy = np.abs(np.gradient(Y, axis=1)) + np.abs(np.gradient(Y, axis=0))
+    dx = np.minimum(np.abs(X - s * np.round(X / s)), np.minimum(np.abs(X - xlo), np.abs(X - xhi)))
+    dy = np.minimum(np.abs(Y - s * np.round(Y / s)), np.minimum(np.abs(Y - ylo), np.abs(Y - yhi)))
+    near_card = (
+        (X >= xlo - 2 * fx) & (X <= xhi + 2 * fx) & (Y >= ylo - 2 * fy) & (Y <= yhi + 2 * fy)
+    )
+    return near_card & ((dx < fx) | (dy < fy)) & (lam > 0)
+
+
+def _card_irradiance(
+    rig: BenchRig,
+    R: np.ndarray,
+    R_cl: np.ndarray,
+    t_cl: np.ndarray,
+    pc: tuple[np.ndarray, np.ndarray, np.ndarray],
+    style: RenderStyle,
+) -> np.ndarray:
+    """Lamp irradiance on the card at the points ``pc`` (x, y, z arrays, mm, this camera's
+    frame; ``R`` the board's rotation in the left camera frame, ``R_cl, t_cl`` left -> this)."""
+    # Camera frame -> bench in one affine map, written out per component (a (N, 3) @ (3, 3)
+    # matmul is far slower here).
+    M = rig.bench_R.T @ R_cl.T
+    off = -rig.bench_R.T @ (R_cl.T @ t_cl + rig.bench_t)
+    pb = [M[i, 0] * pc[0] + M[i, 1] * pc[1] + M[i, 2] * pc[2] + off[i] for i in range(3)]
+    n_b = rig.bench_R.T @ (-R[:, 2])  # the printed face looks at the cameras
+    lamp = np.asarray(style.lamp_mm)
+    dl = [lamp[i] - pb[i] for i in range(3)]
+    r2 = dl[0] ** 2 + dl[1] ** 2 + dl[2] ** 2
+    cos = (dl[0] * n_b[0] + dl[1] * n_b[1] + dl[2] * n_b[2]) / np.sqrt(r2)
+    return _irradiance_from(cos, r2, style)
 
 
 def write_image(
