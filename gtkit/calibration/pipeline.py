@@ -122,35 +122,8 @@ def calibrate(
         if isinstance(options, CalibrateOptions)
         else CalibrateOptions.from_dict(options or {})
     )
-    estimate: BoardSizeEstimate | None = None
-    if board is None and (root / "board.json").is_file():
-        spec = read_board_json(root / "board.json")
-        if square_mm is not None:
-            spec = replace(spec, square_mm=float(square_mm))
-        source = "board.json"
-    elif board is None:
-        if square_mm is None:
-            raise InputError(
-                f"{root}: no board given and no board.json in the folder: the square size is "
-                "required, it sets the scale (use --square MM; the inner-corner count is then "
-                "detected from the images, or give it with --board COLSxROWS)"
-            )
-        if not root.is_dir():
-            raise InputError(f"{root}: calibration folder not found")
-        t_size = time.perf_counter()
-        estimate = detect_board_size(root, float(square_mm), num_threads=opts.num_threads)
-        board_size_s = time.perf_counter() - t_size
-        spec = estimate.board
-        source = "detected"
-    else:
-        spec = as_board(board)
-        if square_mm is not None and float(square_mm) != spec.square_mm:
-            raise ConfigError(
-                f"square size given twice: {square_mm:g} mm and {spec.square_mm:g} mm in the board"
-            )
-        source = "given"
-
-    timings: dict[str, float] = {} if estimate is None else {"board_size": board_size_s}
+    timings: dict[str, float] = {}
+    spec, source, estimate = _resolve_board(root, board, square_mm, opts, timings)
     t0 = time.perf_counter()
     pairs, skipped = pair_images(root)
     old_threads = cv2.getNumThreads()
@@ -178,6 +151,42 @@ def calibrate(
     if out is not None:
         _write(result, Path(out))
     return result
+
+
+def _resolve_board(
+    root: Path,
+    board: Any,
+    square_mm: float | None,
+    opts: CalibrateOptions,
+    timings: dict[str, float],
+) -> tuple[BoardLike, str, BoardSizeEstimate | None]:
+    """The board of :func:`calibrate`: given, from ``root/board.json``, or detected from the
+    images (then its time goes into ``timings["board_size"]``, s). Returns ``(spec, source,
+    estimate or None)``."""
+    if board is None and (root / "board.json").is_file():
+        spec = read_board_json(root / "board.json")
+        if square_mm is not None:
+            spec = replace(spec, square_mm=float(square_mm))
+        return spec, "board.json", None
+    if board is None:
+        if square_mm is None:
+            raise InputError(
+                f"{root}: no board given and no board.json in the folder: the square size is "
+                "required, it sets the scale (use --square MM; the inner-corner count is then "
+                "detected from the images, or give it with --board COLSxROWS)"
+            )
+        if not root.is_dir():
+            raise InputError(f"{root}: calibration folder not found")
+        t_size = time.perf_counter()
+        estimate = detect_board_size(root, float(square_mm), num_threads=opts.num_threads)
+        timings["board_size"] = time.perf_counter() - t_size
+        return estimate.board, "detected", estimate
+    spec = as_board(board)
+    if square_mm is not None and float(square_mm) != spec.square_mm:
+        raise ConfigError(
+            f"square size given twice: {square_mm:g} mm and {spec.square_mm:g} mm in the board"
+        )
+    return spec, "given", None
 
 
 def _detect_all(
