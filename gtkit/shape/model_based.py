@@ -50,7 +50,7 @@ import numpy as np
 
 from ..config import as_dict, from_mapping
 from ..errors import ConfigError, InputError
-from ..formats.table import FEATURE_RE
+from ..formats.table import FEATURE_RE, META_PROCESSOR
 from .curvature import (
     _CHUNK,
     _Integrator,
@@ -209,7 +209,7 @@ def _layout_from_metadata(
     metadata: dict[str, str],
 ) -> tuple[dict[str, Any], np.ndarray | None, str]:
     """The table's FbgLayout dict, its mean reference ``(F, G)`` nm (or None) and feature unit."""
-    raw = metadata.get("gtkit.fbg_processor")
+    raw = metadata.get(META_PROCESSOR)
     if not raw:
         return {}, None, "nm"
     try:

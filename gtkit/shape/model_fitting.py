@@ -11,6 +11,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import ConfigError, InputError
+from ..formats.table import META_NOISE
 from .curvature import _Integrator, marker_curvature
 
 if TYPE_CHECKING:
@@ -179,7 +180,7 @@ def _row_scatter(kappa: np.ndarray, runs: np.ndarray | None, t: np.ndarray | Non
 def _reference_noise(metadata: dict[str, str], n_features: int) -> np.ndarray | None:
     """Pooled feature covariance at rest ``(F*G, F*G)`` of the training runs, from the table's
     ``gtkit.fbg_reference_noise`` metadata (sample-count weighted), or None."""
-    raw = metadata.get("gtkit.fbg_reference_noise")
+    raw = metadata.get(META_NOISE)
     if not raw:
         return None
     try:
