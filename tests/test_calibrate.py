@@ -223,7 +223,9 @@ def test_rectification_puts_corners_on_the_same_row(caltech):
 def test_same_inputs_give_byte_identical_outputs(caltech, tmp_path):
     _, out = caltech
     again = tmp_path / "stereo.yaml"
-    calibrate(CALTECH, board=BOARD, out=again, options=CalibrateOptions(progress=False, threads=1))
+    calibrate(
+        CALTECH, board=BOARD, out=again, options=CalibrateOptions(progress=False, num_threads=1)
+    )
     for name in (
         "stereo.yaml",
         "stereo_report.md",
@@ -418,6 +420,31 @@ def test_an_outlier_view_is_rejected_and_the_rest_refitted(monkeypatch, caltech)
     assert result.rms_left < 0.21 and result.rms_stereo < 0.23
 
 
+def test_a_view_off_only_in_stereo_is_rejected_there_and_the_rest_refitted(monkeypatch, tmp_path):
+    # Pair 07's right corners shifted 3 px sideways: each camera alone still fits the view (as a
+    # slightly moved board), only the fixed left->right geometry disagrees. The stereo stage
+    # must reject it, and the refit must be the calibration of the other pairs.
+    import gtkit.calibration.pipeline as cal
+
+    original = cal._detect_one
+
+    def shifted(path, board, options):
+        size, det, reason = original(path, board, options)
+        if path.name == "right07.jpg":
+            det = cal.Detection(det.corners + np.array([3.0, 0.0]), det.ids, det.windows, "")
+        return size, det, reason
+
+    monkeypatch.setattr(cal, "_detect_one", shifted)
+    result = calibrate(CALTECH, board=BOARD, options=QUIET)
+    assert [v.name for v in result.rejected] == ["07"]
+    assert result.rejected[0].reason.startswith("stereo error")
+    monkeypatch.setattr(cal, "_detect_one", original)
+    names = [i for i in range(1, 15) if i != 7]
+    without = calibrate(link_dir(CALTECH, tmp_path / "no07", names), board=BOARD, options=QUIET)
+    assert result.rms_stereo == pytest.approx(without.rms_stereo, abs=1e-9)
+    assert np.allclose(result.calib.T, without.calib.T, atol=1e-9)
+
+
 def test_robust_threshold_ignores_the_outlier_it_judges():
     e = np.r_[np.full(12, 0.2) + np.linspace(-0.02, 0.02, 12), 1.0, 1.0]
     thr = robust_threshold(e)
@@ -441,7 +468,7 @@ def test_board_descriptions_and_options_validate():
     assert as_board(Spec()) == ChessboardSpec(9, 6, 10.0)
     with pytest.raises(ConfigError, match="lacks 'square_mm'"):
         as_board({"cols": 9, "rows": 6})
-    with pytest.raises(ConfigError, match="unknown calibrate option"):
+    with pytest.raises(ConfigError, match="unknown key 'dsit'"):
         CalibrateOptions.from_dict({"dsit": "k1"})
     with pytest.raises(ConfigError, match="dist must be one of"):
         CalibrateOptions(dist="k1k2k3k4")
@@ -455,6 +482,25 @@ def test_options_come_from_toml(tmp_path):
     opts = CalibrateOptions.from_file(p)
     assert (opts.dist, opts.tangential, opts.min_pairs, opts.reject_k) == ("k1k2k3", False, 10, 3.0)
     assert opts.calib_flags() == cv2.CALIB_ZERO_TANGENT_DIST
+
+
+@pytest.mark.parametrize(
+    ("toml", "where", "problem"),
+    [
+        ('[calibrate]\nmin_pairs = "six"\n', "[calibrate].min_pairs", "expected an integer"),
+        ('tangential = "no"\n', ".tangential", "expected true/false"),
+        ("[calibrate]\nthreads = 2.5\n", "[calibrate]", "num_threads must be an integer"),
+        ("[calibrate]\nmin_pairs = 2\n", "[calibrate]", "min_pairs must be >= 3"),
+    ],
+)
+def test_bad_option_values_are_refused_naming_file_section_and_key(tmp_path, toml, where, problem):
+    p = tmp_path / "opts.toml"
+    p.write_text(toml)
+    with pytest.raises(ConfigError) as err:
+        CalibrateOptions.from_file(p)
+    msg = str(err.value)
+    assert msg.startswith(f"{p}{' ' if where.startswith('[') else ''}{where}") and problem in msg
+    assert "\n" not in msg
 
 
 def test_cli_reads_board_json_and_reports_errors_in_one_line(tmp_path, capsys):
