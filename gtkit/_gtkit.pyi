@@ -6,10 +6,33 @@ Calibrations cross as a dict ``{"K1", "D1", "K2", "D2", "R", "T": float64 arrays
 """
 
 from os import PathLike
-from typing import Any
+from typing import Any, Self, final
 
 import numpy as np
 import numpy.typing as npt
+
+__all__ = [
+    "core_version",
+    "McDropoutMlp",
+    "default_params",
+    "status_names",
+    "reason_names",
+    "source_names",
+    "fit_colour",
+    "check_params",
+    "extract_chunk",
+    "extract_images",
+    "estimate_anchors",
+    "analyze_pair_bytes",
+    "segment_image",
+    "order_chain",
+    "undistort_points",
+    "project_points",
+    "triangulate_points",
+    "decode_image",
+    "decode_only",
+    "image_size",
+]
 
 _Calib = dict[str, Any]
 _Params = dict[str, float] | None
@@ -102,14 +125,15 @@ def decode_image(data: bytes) -> npt.NDArray[np.uint8]: ...
 def decode_only(paths: list[_Path], num_threads: int = 0) -> int: ...
 def image_size(path: _Path) -> tuple[int, int]: ...
 
-# ==== MC-dropout kernel (owner: shape-network engineer) ====
+# MC-dropout kernel (see rust/mc_dropout.rs), used by the shape network.
+@final
 class McDropoutMlp:
-    def __init__(
-        self,
+    def __new__(
+        cls,
         weights: list[npt.NDArray[np.float32]],
         biases: list[npt.NDArray[np.float32]],
         p: float,
-    ) -> None: ...
+    ) -> Self: ...
     def run(
         self, x: npt.NDArray[np.float32], k: int, seed: int, num_threads: int
     ) -> tuple[npt.NDArray[np.float32], npt.NDArray[np.float32]]: ...

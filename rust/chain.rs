@@ -39,7 +39,7 @@ pub fn estimate_spacing(pts: &[[f64; 2]]) -> Option<f64> {
                 .fold(f64::INFINITY, f64::min)
         })
         .collect();
-    crate::segment::median(&mut nn).filter(|d| *d > 0.0)
+    crate::numerics::median(&mut nn).filter(|d| *d > 0.0)
 }
 
 #[inline]

@@ -28,8 +28,9 @@
 
 use crate::chain::find_ends;
 use crate::imageio::RgbImage;
+use crate::numerics::{median, quantile};
 use crate::params::Params;
-use crate::segment::{median, segment_with, Classifier};
+use crate::segment::{segment_with, Classifier};
 
 /// What a camera's model was fitted from (for the metadata and the summary).
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -148,15 +149,6 @@ pub fn white_balance(images: &[&RgbImage]) -> [f64; 3] {
 fn hue_dist(a: f64, b: f64) -> f64 {
     let d = (a - b).rem_euclid(180.0);
     d.min(180.0 - d)
-}
-
-fn quantile(v: &mut [f64], q: f64) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    let i = ((v.len() - 1) as f64 * q).round() as usize;
-    Some(v[i])
 }
 
 /// Chroma histogram (0..255) of pixels, `hue_window` restricting it to hues within that

@@ -6,23 +6,7 @@
 //! (the paper's substitution rule), so a circle through three neighbours, parametrised by angle
 //! linear in the index, predicts the missing one.
 
-use crate::stereo::{norm, sub, Vec3};
-
-fn cross(a: &Vec3, b: &Vec3) -> Vec3 {
-    [
-        a[1] * b[2] - a[2] * b[1],
-        a[2] * b[0] - a[0] * b[2],
-        a[0] * b[1] - a[1] * b[0],
-    ]
-}
-
-fn dot(a: &Vec3, b: &Vec3) -> f64 {
-    a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-}
-
-fn scale(a: &Vec3, s: f64) -> Vec3 {
-    [a[0] * s, a[1] * s, a[2] * s]
-}
+use crate::numerics::{cross, dot, median, norm, scale, sub, Vec3};
 
 /// Least-squares line `value = alpha + beta * index` through three (index, value) samples.
 fn fit_linear(idx: [f64; 3], val: [f64; 3]) -> (f64, f64) {
@@ -207,7 +191,7 @@ pub fn continuity_flags(
             };
         }
         let mut r: Vec<f64> = resid.iter().copied().filter(|v| v.is_finite()).collect();
-        let Some(med) = crate::segment::median(&mut r) else {
+        let Some(med) = median(&mut r) else {
             break;
         };
         let tol = floor_mm.max(k * 1.4826 * med);
@@ -227,7 +211,7 @@ pub fn continuity_flags(
             }
         }
         let mut gv: Vec<f64> = gaps.iter().map(|g| g.2).collect();
-        let med_gap = crate::segment::median(&mut gv).unwrap_or(0.0);
+        let med_gap = median(&mut gv).unwrap_or(0.0);
         let gap_bad = |a: usize, b: usize| {
             gaps.iter()
                 .find(|g| g.0 == a && g.1 == b)

@@ -14,6 +14,8 @@
 // Small dense normal equations read clearer indexed than as iterator chains.
 #![allow(clippy::needless_range_loop)]
 
+use crate::numerics::solve;
+
 /// One pixel sample: position (px, pixel centres at integers) and observed chroma.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Sample {
@@ -121,31 +123,6 @@ where
         }
     }
     Some((q, cost))
-}
-
-/// Solve `m x = b` by Gaussian elimination with partial pivoting.
-fn solve<const N: usize>(mut m: [[f64; N]; N], mut b: [f64; N]) -> Option<[f64; N]> {
-    for col in 0..N {
-        let piv = (col..N).max_by(|&i, &j| m[i][col].abs().total_cmp(&m[j][col].abs()))?;
-        if m[piv][col].abs() < 1e-300 {
-            return None;
-        }
-        m.swap(col, piv);
-        b.swap(col, piv);
-        for row in col + 1..N {
-            let f = m[row][col] / m[col][col];
-            for k in col..N {
-                m[row][k] -= f * m[col][k];
-            }
-            b[row] -= f * b[col];
-        }
-    }
-    let mut x = [0.0; N];
-    for row in (0..N).rev() {
-        let s: f64 = (row + 1..N).map(|k| m[row][k] * x[k]).sum();
-        x[row] = (b[row] - s) / m[row][row];
-    }
-    x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
 /// The disc factor `sig((R - d) / s)` at a sample and its derivatives by the centre, `R` and

@@ -11,7 +11,8 @@ pub mod curve;
 pub mod discfit;
 pub mod error;
 pub mod imageio;
-pub mod mc_dropout; // MC-dropout kernel (shape-network engineer)
+pub mod mc_dropout;
+pub mod numerics;
 pub mod params;
 pub mod pipeline;
 pub mod search;

@@ -16,9 +16,10 @@ use crate::colour::ColourModel;
 use crate::curve::{continuity_flags, predict};
 use crate::error::{Error, Result};
 use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
+use crate::numerics::median;
 use crate::params::Params;
 use crate::search::{onto_epipolar, predict_slot, relaxed, search_marker};
-use crate::segment::{median, segment_with, Segmentation};
+use crate::segment::{segment_with, Segmentation};
 use crate::stereo::{StereoRig, Vec3};
 
 /// Frame status codes (`markers.frames.parquet` column `status`).
@@ -890,8 +891,8 @@ fn anchors_from_ends(frames: &[FrameEnds], rig: &StereoRig, p: &Params) -> Optio
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::numerics::norm;
     use crate::segment::tests::{draw_disc, GREY, RED};
-    use crate::stereo::norm;
     use crate::stereo::tests::test_rig;
 
     /// Markers on a planar arc in a plane facing the cameras, left-frame mm.
@@ -945,7 +946,10 @@ mod tests {
         assert_eq!(res.markers.len(), 30);
         for (m, t) in res.markers.iter().zip(truth.iter()) {
             // Centroid error of ~0.02 px becomes ~0.01-0.05 mm in depth at 300 mm.
-            assert!(norm(&crate::stereo::sub(&m.xyz, t)) < 0.1, "{m:?} vs {t:?}");
+            assert!(
+                norm(&crate::numerics::sub(&m.xyz, t)) < 0.1,
+                "{m:?} vs {t:?}"
+            );
             assert!(m.reproj_err < 0.2);
         }
     }
@@ -972,7 +976,7 @@ mod tests {
                     && m.uv_right[0].is_finite()
             );
             assert!(
-                norm(&crate::stereo::sub(&m.xyz, &truth[hidden])) < 0.3,
+                norm(&crate::numerics::sub(&m.xyz, &truth[hidden])) < 0.3,
                 "hidden {hidden}: {m:?}"
             );
         }
@@ -990,7 +994,10 @@ mod tests {
         for k in [5usize, 20] {
             let m = res.markers[k];
             assert_eq!(m.source, MarkerSource::Substituted);
-            assert!(norm(&crate::stereo::sub(&m.xyz, &truth[k])) < 0.3, "{m:?}");
+            assert!(
+                norm(&crate::numerics::sub(&m.xyz, &truth[k])) < 0.3,
+                "{m:?}"
+            );
         }
         let strict = Params {
             strict: true,
@@ -1031,7 +1038,7 @@ mod tests {
         let m = res.markers[12];
         assert_eq!(m.source, MarkerSource::Searched);
         assert!(
-            norm(&crate::stereo::sub(&m.xyz, &truth[12])) < 0.15,
+            norm(&crate::numerics::sub(&m.xyz, &truth[12])) < 0.15,
             "{m:?}"
         );
     }

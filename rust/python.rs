@@ -21,7 +21,7 @@ use crate::error::Error;
 use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
 use crate::params::Params;
 use crate::pipeline::{self, Anchors, FrameResult, FrameStatus, MarkerSource, Reason};
-use crate::stereo::{triangulate_dlt, Camera, Mat3, StereoRig};
+use crate::stereo::{self, Camera, Mat3, StereoRig};
 
 impl From<Error> for PyErr {
     fn from(err: Error) -> PyErr {
@@ -566,6 +566,21 @@ fn order_chain<'py>(
     Ok(ch.map(|c| PyArray1::from_vec(py, c.slots)))
 }
 
+/// Rows of an (N, C) float array as fixed arrays, or a ValueError `what`.
+fn rows<const C: usize>(a: &PyReadonlyArray2<'_, f64>, what: &str) -> PyResult<Vec<[f64; C]>> {
+    let v = a.as_array();
+    if v.ncols() != C {
+        return Err(PyValueError::new_err(format!(
+            "{what} must be (N, {C}), got {:?}",
+            v.shape()
+        )));
+    }
+    Ok(v.rows()
+        .into_iter()
+        .map(|r| std::array::from_fn(|j| r[j]))
+        .collect())
+}
+
 /// Undistort pixels (N, 2) to normalised coordinates (N, 2) with the full OpenCV model.
 #[pyfunction]
 #[pyo3(signature = (points, k, d, iters=20))]
@@ -577,15 +592,8 @@ fn undistort_points<'py>(
     iters: usize,
 ) -> PyResult<Py<PyAny>> {
     let cam = Camera::new(&mat3(&k, "K")?, &vec1(&d))?;
-    let v = points.as_array();
-    if v.ncols() != 2 {
-        return Err(PyValueError::new_err("points must be (N, 2)"));
-    }
-    let out: Vec<[f64; 2]> = v
-        .rows()
-        .into_iter()
-        .map(|r| cam.undistort(r[0], r[1], iters.max(1)))
-        .collect();
+    let pts = rows::<2>(&points, "points")?;
+    let out = py.detach(|| stereo::undistort_points(&cam, &pts, iters));
     points2(py, &out)
 }
 
@@ -602,21 +610,12 @@ fn project_points<'py>(
     let cam = Camera::new(&mat3(&k, "K")?, &vec1(&d))?;
     let r = mat3(&r, "R")?;
     let t = vec1(&t);
-    let v = points.as_array();
-    if v.ncols() != 3 || t.len() != 3 {
+    if points.as_array().ncols() != 3 || t.len() != 3 {
         return Err(PyValueError::new_err("points must be (N, 3) and T (3,)"));
     }
-    let out: Vec<[f64; 2]> = v
-        .rows()
-        .into_iter()
-        .map(|x| {
-            let c = crate::stereo::add(
-                &crate::stereo::matvec(&r, &[x[0], x[1], x[2]]),
-                &[t[0], t[1], t[2]],
-            );
-            cam.to_pixel(c[0] / c[2], c[1] / c[2])
-        })
-        .collect();
+    let pts = rows::<3>(&points, "points")?;
+    let t = [t[0], t[1], t[2]];
+    let out = py.detach(|| stereo::project_points(&cam, &r, &t, &pts));
     points2(py, &out)
 }
 
@@ -632,17 +631,14 @@ fn triangulate_points<'py>(
 ) -> PyResult<Py<PyAny>> {
     let p1 = fixed_mat::<3, 4>(&p1, "projection matrix P1")?;
     let p2 = fixed_mat::<3, 4>(&p2, "projection matrix P2")?;
-    let (a, b) = (x1.as_array(), x2.as_array());
-    if a.ncols() != 2 || a.shape() != b.shape() {
+    if x1.as_array().ncols() != 2 || x1.shape() != x2.shape() {
         return Err(PyValueError::new_err("x1 and x2 must both be (N, 2)"));
     }
-    let mut flat = Vec::with_capacity(a.nrows() * 3);
-    for (r1, r2) in a.rows().into_iter().zip(b.rows()) {
-        let x = triangulate_dlt(&p1, &p2, [r1[0], r1[1]], [r2[0], r2[1]]).unwrap_or([f64::NAN; 3]);
-        flat.extend_from_slice(&x);
-    }
+    let (a, b) = (rows::<2>(&x1, "x1")?, rows::<2>(&x2, "x2")?);
+    let out = py.detach(|| stereo::triangulate_dlt_points(&p1, &p2, &a, &b));
+    let flat: Vec<f64> = out.iter().flatten().copied().collect();
     Ok(PyArray1::from_vec(py, flat)
-        .reshape([a.nrows(), 3])?
+        .reshape([out.len(), 3])?
         .into_any()
         .unbind())
 }
@@ -685,9 +681,6 @@ fn decode_only(py: Python<'_>, paths: Vec<PathBuf>, num_threads: usize) -> PyRes
 fn image_size(path: PathBuf) -> PyResult<(usize, usize)> {
     Ok(crate::imageio::image_size(&path)?)
 }
-
-// ==== MC-dropout kernel (owner: shape-network engineer; used by gtkit.model) ================
-// Please keep this section and its `m.add_class::<PyMcDropoutMlp>()` line when editing the file.
 
 /// `(mean (N, O), std (N, O))` float32 arrays.
 type MeanStd<'py> = (
@@ -755,12 +748,10 @@ impl PyMcDropoutMlp {
     }
 }
 
-// ==== end MC-dropout kernel ==================================================================
-
 #[pymodule]
 fn _gtkit(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add_function(wrap_pyfunction!(core_version, m)?)?;
-    m.add_class::<PyMcDropoutMlp>()?; // MC-dropout kernel (shape-network engineer)
+    m.add_class::<PyMcDropoutMlp>()?;
     m.add_function(wrap_pyfunction!(default_params, m)?)?;
     m.add_function(wrap_pyfunction!(status_names, m)?)?;
     m.add_function(wrap_pyfunction!(reason_names, m)?)?;

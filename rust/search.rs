@@ -11,9 +11,10 @@
 //! find is caught like any other outlier.
 
 use crate::imageio::RgbImage;
+use crate::numerics::{matvec, solve3, transpose, Mat3};
 use crate::params::Params;
 use crate::segment::Classifier;
-use crate::stereo::{matvec, transpose, Camera, Mat3};
+use crate::stereo::Camera;
 
 /// A marker found by the targeted search.
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -59,8 +60,8 @@ pub fn predict_slot(pos: &[Option<[f64; 2]>], k: usize) -> Option<[f64; 2]> {
             bv[r] += row[r] * q[1];
         }
     }
-    let su = crate::stereo::solve3(&a, &bu)?;
-    let sv = crate::stereo::solve3(&a, &bv)?;
+    let su = solve3(&a, &bu)?;
+    let sv = solve3(&a, &bv)?;
     (su[0].is_finite() && sv[0].is_finite()).then_some([su[0], sv[0]])
 }
 

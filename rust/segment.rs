@@ -7,6 +7,7 @@
 
 use crate::discfit::{fit_disc_shape, occlusion_aware_centre, DiscShape, Sample};
 use crate::imageio::RgbImage;
+use crate::numerics::median;
 use crate::params::Params;
 
 /// One marker candidate.
@@ -407,8 +408,28 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
 
 /// [`segment`] with per-channel white-balance `gains` (RGB multipliers of a learned colour
 /// model, [`crate::colour`]) applied to every pixel before the membership test.
+///
+/// Three phases: [`scan_runs`] (membership and connectivity), [`collect_components`]
+/// (per-component moments) and [`measure_blobs`] (size filters, splits, centroids).
 pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segmentation {
     let cl = Classifier::with_gains(p, gains);
+    let mut table = scan_runs(img, &cl);
+    let comps = collect_components(&mut table);
+    measure_blobs(img, &cl, p, &table, &comps)
+}
+
+/// Member pixels of one image as runs per row, their weights, and the union-find forest that
+/// joins 8-connected runs.
+struct RunTable {
+    runs: Vec<Run>,
+    /// Membership weight of every member pixel, run after run (`Run::start` indexes it).
+    weights: Vec<u16>,
+    parent: Vec<u32>,
+}
+
+/// Phase 1: per-pixel membership row by row (under the classifier's gains), runs of members,
+/// and 8-connectivity between the runs of consecutive rows by union-find.
+fn scan_runs(img: &RgbImage, cl: &Classifier) -> RunTable {
     let (w, h) = (img.width, img.height);
     let mut runs: Vec<Run> = Vec::new();
     let mut weights: Vec<u16> = Vec::new();
@@ -490,15 +511,35 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
         }
         prev = cur;
     }
+    RunTable {
+        runs,
+        weights,
+        parent,
+    }
+}
 
-    // Accumulate per component; components numbered in order of their first run (scan order).
+/// Connected components with their moments, and each component's runs as a linked list.
+struct Components {
+    /// Numbered in order of their first run (scan order).
+    accs: Vec<Acc>,
+    /// Next run of the same component (`u32::MAX` ends the list), starting at `Acc::first_run`.
+    next_run: Vec<u32>,
+}
+
+/// Phase 2: resolve the union-find roots and accumulate each component's weighted moments.
+fn collect_components(table: &mut RunTable) -> Components {
+    let RunTable {
+        runs,
+        weights,
+        parent,
+    } = table;
     let mut comp_of_root = vec![u32::MAX; runs.len()];
     let mut accs: Vec<Acc> = Vec::new();
     let mut next_run = vec![u32::MAX; runs.len()];
     let mut last_run: Vec<u32> = Vec::new();
     #[allow(clippy::needless_range_loop)] // `i` is also the run id stored in the link lists
     for i in 0..runs.len() {
-        let r = find(&mut parent, i as u32) as usize;
+        let r = find(parent, i as u32) as usize;
         if comp_of_root[r] == u32::MAX {
             comp_of_root[r] = accs.len() as u32;
             accs.push(Acc {
@@ -519,9 +560,23 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
             acc.add(x as f64, run.y as f64, wt as f64);
         }
     }
-    let n_components = accs.len();
+    Components { accs, next_run }
+}
 
-    let candidates: Vec<&Acc> = accs
+/// Phase 3: candidate components (absolute size and seed chroma), the image's marker scale
+/// (median area, disc radius), then per candidate: drop, split into k markers, re-threshold a
+/// bled run, or measure one marker (rim centroid, occlusion-aware centre when partly hidden).
+fn measure_blobs(
+    img: &RgbImage,
+    cl: &Classifier,
+    p: &Params,
+    table: &RunTable,
+    comps: &Components,
+) -> Segmentation {
+    let (runs, weights, next_run) = (&table.runs, &table.weights, &comps.next_run);
+    let n_components = comps.accs.len();
+    let candidates: Vec<&Acc> = comps
+        .accs
         .iter()
         .filter(|a| a.n >= p.area_min_px && a.n <= p.area_max_px && a.maxw as f64 >= p.seed_chroma)
         .collect();
@@ -575,9 +630,7 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
             && a.n <= (MAX_SPLIT as f64 + 0.5) * median_area
         {
             let k = split_count(a.n, median_area, major, minor);
-            if let Some(parts) =
-                split_k(a, dir, k, &runs, &weights, &next_run, p.elong_max.min(2.0))
-            {
+            if let Some(parts) = split_k(a, dir, k, runs, weights, next_run, p.elong_max.min(2.0)) {
                 blobs.extend(parts);
                 continue;
             }
@@ -587,14 +640,14 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
             // chroma level that leaves marker-sized pieces; a streak or a red object stays one
             // piece or breaks into non-markers and is dropped.
             if a.n <= 40.0 * median_area {
-                if let Some(parts) = rethreshold(a, &runs, &weights, &next_run, median_area, p) {
+                if let Some(parts) = rethreshold(a, runs, weights, next_run, median_area, p) {
                     blobs.extend(parts);
                 }
             }
             continue;
         }
         let mut b = a.blob(false);
-        if let Some((u, v, wsum)) = rim_centroid(img, &cl, a, &runs, &next_run) {
+        if let Some((u, v, wsum)) = rim_centroid(img, cl, a, runs, next_run) {
             b.u = u;
             b.v = v;
             b.weight = wsum;
@@ -604,9 +657,9 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
                 || (a.n < median_area && elong > p.partial_elong_min));
         if partial && disc_radius > 0.0 {
             let sh = *shape
-                .get_or_insert_with(|| disc_shape(img, &cl, &whole, &runs, &next_run, disc_radius));
+                .get_or_insert_with(|| disc_shape(img, cl, &whole, runs, next_run, disc_radius));
             if let Some(sh) = sh {
-                let samples = disc_samples(img, &cl, a, &runs, &next_run, DISC_PATCH_GROW);
+                let samples = disc_samples(img, cl, a, runs, next_run, DISC_PATCH_GROW);
                 if let Some([u, v]) = occlusion_aware_centre(&samples, sh, [b.u, b.v]) {
                     b.u = u;
                     b.v = v;
@@ -998,19 +1051,6 @@ fn rethreshold(
         t *= 1.15;
     }
     None
-}
-
-pub(crate) fn median(v: &mut [f64]) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    })
 }
 
 #[cfg(test)]

@@ -7,9 +7,8 @@
 //! `X_right = R X_left + T`.
 
 use crate::error::{Error, Result};
-
-pub type Mat3 = [[f64; 3]; 3];
-pub type Vec3 = [f64; 3];
+use crate::numerics::{add, matmul, matvec, norm, solve3, transpose};
+pub use crate::numerics::{Mat3, Vec3};
 
 /// One camera's intrinsics (OpenCV: skew is not part of the model).
 #[derive(Clone, Copy, Debug, PartialEq)]
@@ -296,6 +295,40 @@ pub fn triangulate_dlt(
     Some([h[0] / h[3], h[1] / h[3], h[2] / h[3]])
 }
 
+/// Undistort pixels (N) to normalised coordinates (N) with `cam`'s full lens model
+/// (`Camera::undistort`, at least one iteration).
+pub fn undistort_points(cam: &Camera, pts: &[[f64; 2]], iters: usize) -> Vec<[f64; 2]> {
+    pts.iter()
+        .map(|p| cam.undistort(p[0], p[1], iters.max(1)))
+        .collect()
+}
+
+/// Project left-frame points (N) mm into the image of a camera with pose `X_cam = R X + T`
+/// (T mm) and lens `cam`: (N) distorted px. A point on the camera plane (Z = 0) gives
+/// non-finite pixels, as `cv2.projectPoints` does.
+pub fn project_points(cam: &Camera, r: &Mat3, t: &Vec3, pts: &[Vec3]) -> Vec<[f64; 2]> {
+    pts.iter()
+        .map(|x| {
+            let c = add(&matvec(r, x), t);
+            cam.to_pixel(c[0] / c[2], c[1] / c[2])
+        })
+        .collect()
+}
+
+/// `triangulate_dlt` over matched pixel lists `x1`, `x2` (same length N): (N) points, NaN for
+/// a point at infinity (as `cv2.triangulatePoints` followed by the homogeneous division).
+pub fn triangulate_dlt_points(
+    p1: &[[f64; 4]; 3],
+    p2: &[[f64; 4]; 3],
+    x1: &[[f64; 2]],
+    x2: &[[f64; 2]],
+) -> Vec<Vec3> {
+    x1.iter()
+        .zip(x2)
+        .map(|(a, b)| triangulate_dlt(p1, p2, *a, *b).unwrap_or([f64::NAN; 3]))
+        .collect()
+}
+
 fn null_vector4(mut u: [[f64; 4]; 4]) -> [f64; 4] {
     let mut v = [[0.0; 4]; 4];
     for (i, row) in v.iter_mut().enumerate() {
@@ -342,77 +375,10 @@ fn null_vector4(mut u: [[f64; 4]; 4]) -> [f64; 4] {
     [v[0][jmin], v[1][jmin], v[2][jmin], v[3][jmin]]
 }
 
-pub fn matmul(a: &Mat3, b: &Mat3) -> Mat3 {
-    let mut c = [[0.0; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            c[i][j] = (0..3).map(|k| a[i][k] * b[k][j]).sum();
-        }
-    }
-    c
-}
-
-pub fn transpose(a: &Mat3) -> Mat3 {
-    let mut c = [[0.0; 3]; 3];
-    for i in 0..3 {
-        for j in 0..3 {
-            c[i][j] = a[j][i];
-        }
-    }
-    c
-}
-
-pub fn matvec(a: &Mat3, x: &Vec3) -> Vec3 {
-    [
-        a[0][0] * x[0] + a[0][1] * x[1] + a[0][2] * x[2],
-        a[1][0] * x[0] + a[1][1] * x[1] + a[1][2] * x[2],
-        a[2][0] * x[0] + a[2][1] * x[1] + a[2][2] * x[2],
-    ]
-}
-
-pub fn add(a: &Vec3, b: &Vec3) -> Vec3 {
-    [a[0] + b[0], a[1] + b[1], a[2] + b[2]]
-}
-
-pub fn sub(a: &Vec3, b: &Vec3) -> Vec3 {
-    [a[0] - b[0], a[1] - b[1], a[2] - b[2]]
-}
-
-pub fn norm(a: &Vec3) -> f64 {
-    (a[0] * a[0] + a[1] * a[1] + a[2] * a[2]).sqrt()
-}
-
-/// Solve a 3x3 system by Cramer's rule (`None` when singular).
-pub fn solve3(a: &Mat3, b: &Vec3) -> Option<Vec3> {
-    let det = |m: &Mat3| {
-        m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
-            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
-            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0])
-    };
-    let d = det(a);
-    let scale = a
-        .iter()
-        .flatten()
-        .map(|v| v.abs())
-        .fold(0.0, f64::max)
-        .powi(3);
-    if d.abs() <= 1e-14 * scale || !d.is_finite() {
-        return None;
-    }
-    let mut out = [0.0; 3];
-    for (c, o) in out.iter_mut().enumerate() {
-        let mut m = *a;
-        for r in 0..3 {
-            m[r][c] = b[r];
-        }
-        *o = det(&m) / d;
-    }
-    Some(out)
-}
-
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use crate::numerics::sub;
 
     pub fn rot_y(a: f64) -> Mat3 {
         let (s, c) = a.sin_cos();
@@ -500,5 +466,35 @@ pub(crate) mod tests {
             10
         )
         .is_err());
+    }
+
+    #[test]
+    fn batch_projection_undistortion_and_triangulation_round_trip() {
+        let rig = test_rig();
+        let pts = [
+            [0.0, 0.0, 300.0],
+            [12.0, -20.0, 290.0],
+            [-30.0, 15.0, 310.0],
+        ];
+        let ident = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+        let pl = project_points(&rig.left, &ident, &[0.0; 3], &pts);
+        let pr = project_points(&rig.right, &rig.r, &rig.t, &pts);
+        for (k, x) in pts.iter().enumerate() {
+            let (el, er) = rig.project(x);
+            assert_eq!((pl[k], pr[k]), (el, er));
+        }
+        let nl = undistort_points(&rig.left, &pl, 50);
+        for (n, x) in nl.iter().zip(&pts) {
+            assert!((n[0] - x[0] / x[2]).abs() < 1e-12 && (n[1] - x[1] / x[2]).abs() < 1e-12);
+        }
+        let nr = undistort_points(&rig.right, &pr, 50);
+        let (p1, p2) = rig.projections();
+        let got = triangulate_dlt_points(&p1, &p2, &nl, &nr);
+        for (g, x) in got.iter().zip(&pts) {
+            assert!(norm(&sub(g, x)) < 1e-8, "{g:?} vs {x:?}");
+        }
+        // A point on the camera plane projects to non-finite pixels instead of panicking.
+        let bad = project_points(&rig.left, &ident, &[0.0; 3], &[[1.0, 1.0, 0.0]]);
+        assert!(!bad[0][0].is_finite());
     }
 }
