@@ -228,7 +228,7 @@ def main() -> None:
     overrides: dict = {}
     for kv in filter(None, args.params.split(",")):
         k, v = kv.split("=")
-        overrides[k] = v if k == "marker_colour" else float(v)
+        overrides[k] = v if k == "marker_colour" else (int(v) if v.isdigit() else float(v))
     params = ExtractParams.from_dict(overrides) if overrides else ExtractParams()
     results = {}
     tmp = Path(tempfile.mkdtemp())

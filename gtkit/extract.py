@@ -317,6 +317,7 @@ class ExtractSummary:
             ``gtkit.colour_model`` in docs/formats.md), or None (fixed thresholds).
         recovered: frames kept thanks to a recovery, by cause: ``searched`` (a marker found
             by the targeted search), ``split`` (a marker from a split merged blob),
+            ``tracked`` (a frame ordered by its solved neighbours' markers),
             ``substituted`` (a marker placed on the arc); markers by cause in
             ``recovered_markers``.
         calib_path: the calibration used (a path; ``<StereoCalib>`` when given as an object).
@@ -736,6 +737,7 @@ def frames_schema() -> Any:
             ("max_reproj_err", pa.float64()),
             ("n_searched", pa.int32()),
             ("n_split", pa.int32()),
+            ("n_tracked", pa.int32()),
         ]
     )
 
@@ -784,6 +786,7 @@ def _chunk_tables(
             pa.array(cols["max_reproj_err"], pa.float64()),
             pa.array(cols["n_searched"], pa.int32()),
             pa.array(cols["n_split"], pa.int32()),
+            pa.array(cols["n_tracked"], pa.int32()),
         ],
         schema=frames_schema(),
     )
@@ -840,8 +843,14 @@ class _FrameTally:
         err = ft.column("max_reproj_err").to_numpy(zero_copy_only=False)
         nsearch = ft.column("n_searched").to_numpy()
         nsplit = ft.column("n_split").to_numpy()
+        ntrack = ft.column("n_tracked").to_numpy()
         kept = np.array([st != "rejected" for st in status], dtype=bool)
-        for cause, counts in (("searched", nsearch), ("split", nsplit), ("substituted", nout)):
+        for cause, counts in (
+            ("searched", nsearch),
+            ("split", nsplit),
+            ("tracked", ntrack),
+            ("substituted", nout),
+        ):
             self.recovered[cause] += int(((counts > 0) & kept).sum())
             self.recovered_markers[cause] += int(counts[kept].sum())
         for i in np.flatnonzero((nsearch > 0) & kept)[: max(0, self.limit - len(self.searched))]:

@@ -61,6 +61,17 @@ struct State {
     cost: f64,
     missing: usize,
     consecutive: usize,
+    /// Last observed (not predicted) blob, its slot and the step direction into it: after
+    /// skipped markers the next direction and turn are measured from here over the whole gap,
+    /// not from the predicted position (whose error the turn would amplify).
+    obs_pos: [f64; 2],
+    obs_slot: usize,
+    obs_dir: Option<[f64; 2]>,
+}
+
+/// Signed angle from direction `a` to direction `b` (unit vectors), rad.
+fn angle(a: [f64; 2], b: [f64; 2]) -> f64 {
+    (a[0] * b[1] - a[1] * b[0]).atan2(a[0] * b[0] + a[1] * b[1])
 }
 
 impl State {
@@ -74,18 +85,38 @@ impl State {
         if len < 1e-9 {
             return None;
         }
-        let nd = [s[0] / len, s[1] / len];
-        let turn = match self.dir {
-            Some(d) => {
-                let ang = (d[0] * nd[1] - d[1] * nd[0]).atan2(d[0] * nd[0] + d[1] * nd[1]);
+        let mut nd = [s[0] / len, s[1] / len];
+        let turn = match (self.dir, self.obs_dir) {
+            (Some(_), Some(od)) if self.consecutive > 0 => {
+                // Across `gap` steps of a constant turn `t` from the last observed marker
+                // (entered along `od`), the chord points along `od` turned by t (gap + 1) / 2
+                // and the last step along `od` turned by t gap.
+                let c = [b[0] - self.obs_pos[0], b[1] - self.obs_pos[1]];
+                let cl = (c[0] * c[0] + c[1] * c[1]).sqrt();
+                if cl < 1e-9 {
+                    return None;
+                }
+                let gap = (self.slots.len() - self.obs_slot) as f64;
+                let t = 2.0 * angle(od, [c[0] / cl, c[1] / cl]) / (gap + 1.0);
+                if t.abs() > max_turn {
+                    return None;
+                }
+                nd = rotate(od, gap * t);
+                t
+            }
+            (Some(d), _) => {
+                let ang = angle(d, nd);
                 if ang.abs() > max_turn {
                     return None;
                 }
                 ang
             }
-            None => 0.0,
+            (None, _) => 0.0,
         };
         let mut next = self.clone();
+        next.obs_pos = b;
+        next.obs_slot = self.slots.len();
+        next.obs_dir = Some(nd);
         next.pos_slot = self.slots.len();
         next.slots.push(i as i64);
         next.used[i / 64] |= 1 << (i % 64);
@@ -146,6 +177,9 @@ fn order_chain_with(
         cost: 0.0,
         missing: 0,
         consecutive: 0,
+        obs_pos: anchor,
+        obs_slot: 0,
+        obs_dir: None,
     };
     let mut beam: Vec<State> = Vec::new();
     for (i, &q) in pts.iter().enumerate() {
@@ -155,6 +189,7 @@ fn order_chain_with(
             s.slots.push(i as i64);
             s.used[i / 64] |= 1 << (i % 64);
             s.pos = q;
+            s.obs_pos = q;
             s.cost = (d / spacing).powi(2);
             beam.push(s);
         }
@@ -412,5 +447,49 @@ mod tests {
         assert!(order_chain(&truth[..20], truth[0], &p).is_none());
         assert!(order_chain(&truth, [2000.0, 2000.0], &p).is_none());
         assert!(order_chain(&[], truth[0], &p).is_none());
+    }
+
+    #[test]
+    fn alternating_gaps_on_a_bend_keep_the_chain() {
+        // The right view of a randomised "merges" frame (validation seed): three markers lost
+        // one apart around a merged run. Predicting from the predicted position after a gap
+        // amplified its error into the turn and lost the chain; measured from the last
+        // observed marker over the gap, it holds.
+        let pts = [
+            [400.8, 551.3],
+            [400.8, 541.9],
+            [400.8, 532.3],
+            [400.6, 522.9],
+            [400.8, 513.3],
+            [401.2, 503.5],
+            [401.2, 494.6],
+            [401.8, 485.0],
+            [402.2, 475.6],
+            [402.6, 466.2],
+            [403.0, 456.8],
+            [403.5, 447.4],
+            [404.2, 437.9],
+            [404.7, 428.5],
+            [405.6, 419.1],
+            [407.2, 400.1],
+            [409.8, 380.8],
+            [411.6, 362.5],
+            [412.8, 353.1],
+            [414.1, 343.8],
+            [415.4, 334.4],
+            [416.9, 324.9],
+            [418.5, 315.6],
+            [419.9, 306.4],
+            [421.5, 297.0],
+            [423.1, 287.6],
+            [425.0, 278.3],
+        ];
+        let p = Params::default();
+        let ch = order_chain(&pts, [400.75, 551.33], &p).unwrap();
+        let mut expect: Vec<i64> = (0..15).collect();
+        expect.extend([-1, 15, -1, 16, -1]);
+        expect.extend(17..27);
+        assert_eq!(ch.slots, expect);
+        assert_eq!(ch.n_missing, 3);
     }
 }

@@ -85,10 +85,105 @@ pub enum MarkerSource {
     Searched = 2,
     /// Placed on the constant-curvature arc through its neighbours (not measured).
     Substituted = 3,
+    /// Measured, in a frame whose chain could not be ordered on its own in at least one view:
+    /// that view's blobs were assigned to the markers by the solved neighbouring frames'
+    /// positions (the second, tracking pass).
+    Tracked = 4,
 }
 
 impl MarkerSource {
-    pub const NAMES: [&'static str; 4] = ["measured", "split", "searched", "substituted"];
+    pub const NAMES: [&'static str; 5] =
+        ["measured", "split", "searched", "substituted", "tracked"];
+}
+
+/// Per-view marker positions of the solved neighbouring frames, px (None where a marker was
+/// not measured): the prior of the tracking pass.
+#[derive(Clone, Debug, PartialEq)]
+pub struct Prior {
+    pub left: Vec<Option<[f64; 2]>>,
+    pub right: Vec<Option<[f64; 2]>>,
+}
+
+impl Prior {
+    /// The prior for frame `i` from its kept neighbours `i - 1` and `i + 1` in `results`: their
+    /// mean per marker where both measured it (linear motion cancels at 15 Hz), else the one
+    /// that did. None when neither neighbour was kept.
+    pub fn from_neighbours(results: &[FrameResult], i: usize) -> Option<Prior> {
+        let kept = |j: usize| {
+            results
+                .get(j)
+                .filter(|r| r.status != FrameStatus::Rejected && !r.markers.is_empty())
+        };
+        let prev = i.checked_sub(1).and_then(kept);
+        let next = kept(i + 1);
+        if prev.is_none() && next.is_none() {
+            return None;
+        }
+        let n = prev.or(next).map(|r| r.markers.len()).unwrap_or(0);
+        let seen = |m: &MarkerRow, left: bool| {
+            let q = if left { m.uv_left } else { m.uv_right };
+            (!m.substituted && q[0].is_finite() && q[1].is_finite()).then_some(q)
+        };
+        let view = |left: bool| -> Vec<Option<[f64; 2]>> {
+            (0..n)
+                .map(|k| {
+                    let a = prev
+                        .and_then(|r| r.markers.get(k))
+                        .and_then(|m| seen(m, left));
+                    let b = next
+                        .and_then(|r| r.markers.get(k))
+                        .and_then(|m| seen(m, left));
+                    match (a, b) {
+                        (Some(a), Some(b)) => Some([0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1])]),
+                        (a, b) => a.or(b),
+                    }
+                })
+                .collect()
+        };
+        Some(Prior {
+            left: view(true),
+            right: view(false),
+        })
+    }
+}
+
+/// Assign blobs to marker slots by a prior (one position per slot, px): each blob to at most
+/// one slot, nearest pairs first, within `radius_frac` of the prior's median marker spacing.
+/// None when fewer than half the slots are assigned (the prior does not describe this frame).
+pub fn chain_from_prior(
+    blobs: &[[f64; 2]],
+    prior: &[Option<[f64; 2]>],
+    radius_frac: f64,
+) -> Option<Vec<i64>> {
+    let mut gaps: Vec<f64> = prior
+        .windows(2)
+        .filter_map(|w| match (w[0], w[1]) {
+            (Some(a), Some(b)) => Some(d2(a, b)),
+            _ => None,
+        })
+        .collect();
+    let radius = radius_frac * median(&mut gaps)?;
+    let mut cand: Vec<(f64, usize, usize)> = Vec::new();
+    for (k, q) in prior.iter().enumerate() {
+        let Some(q) = q else { continue };
+        for (b, x) in blobs.iter().enumerate() {
+            let d = d2(*q, *x);
+            if d <= radius {
+                cand.push((d, k, b));
+            }
+        }
+    }
+    cand.sort_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)).then(a.2.cmp(&b.2)));
+    let mut slots = vec![-1i64; prior.len()];
+    let mut used = vec![false; blobs.len()];
+    for (_, k, b) in cand {
+        if slots[k] < 0 && !used[b] {
+            slots[k] = b as i64;
+            used[b] = true;
+        }
+    }
+    let n = slots.iter().filter(|&&s| s >= 0).count();
+    (2 * n >= prior.len()).then_some(slots)
 }
 
 /// One marker of a kept frame.
@@ -130,6 +225,8 @@ pub struct FrameResult {
     pub n_searched: usize,
     /// Markers measured from a part of a split merged blob (either view).
     pub n_split: usize,
+    /// Markers kept through the tracking pass (source `tracked`).
+    pub n_tracked: usize,
 }
 
 impl FrameResult {
@@ -150,6 +247,7 @@ impl FrameResult {
             outliers: Vec::new(),
             n_searched: 0,
             n_split: 0,
+            n_tracked: 0,
         }
     }
 }
@@ -169,6 +267,7 @@ fn fill_by_search(
     other: &[Option<[f64; 2]>],
     rig: &StereoRig,
     is_left: bool,
+    hint: Option<&[Option<[f64; 2]>]>,
 ) -> Vec<bool> {
     let n = slots.len();
     let mut found = vec![false; n];
@@ -191,7 +290,8 @@ fn fill_by_search(
         if slots[k] >= 0 {
             continue;
         }
-        let Some(mut pred) = predict_slot(&pos, k) else {
+        let from_hint = hint.and_then(|h| h.get(k).copied().flatten());
+        let Some(mut pred) = from_hint.or_else(|| predict_slot(&pos, k)) else {
             continue;
         };
         if let Some(o) = other[k] {
@@ -249,6 +349,21 @@ pub fn process_images(
     p: &Params,
     colour: Option<&ColourModel>,
 ) -> FrameResult {
+    process_images_with(left, right, rig, anchors, p, colour, None)
+}
+
+/// [`process_images`] with the tracking prior of the solved neighbouring frames: a view whose
+/// chain cannot be ordered on its own takes its marker slots from the prior
+/// ([`chain_from_prior`]), and the targeted search looks where the prior puts a missing marker.
+pub fn process_images_with(
+    left: &RgbImage,
+    right: &RgbImage,
+    rig: &StereoRig,
+    anchors: &Anchors,
+    p: &Params,
+    colour: Option<&ColourModel>,
+    prior: Option<&Prior>,
+) -> FrameResult {
     for (img, name) in [(left, "left"), (right, "right")] {
         if img.width != rig.width || img.height != rig.height {
             return FrameResult::rejected(
@@ -292,16 +407,25 @@ pub fn process_images(
         out.reason = Reason::NoMarkers;
         return out;
     }
-    let (Some(cl), Some(cr)) = (
-        order_chain(&out.blobs_left, anchors.left, p),
-        order_chain(&out.blobs_right, anchors.right, p),
+    let n = p.n_markers;
+    let ordered = |blobs: &[[f64; 2]], anchor: [f64; 2], pv: Option<&Vec<Option<[f64; 2]>>>| {
+        match order_chain(blobs, anchor, p) {
+            Some(c) => Some((c.slots, false)),
+            None => pv
+                .filter(|v| v.len() == n)
+                .and_then(|v| chain_from_prior(blobs, v, p.targeted_radius))
+                .map(|s| (s, true)),
+        }
+    };
+    let (Some((mut slots_l, tracked_l)), Some((mut slots_r, tracked_r))) = (
+        ordered(&out.blobs_left, anchors.left, prior.map(|q| &q.left)),
+        ordered(&out.blobs_right, anchors.right, prior.map(|q| &q.right)),
     ) else {
         out.reason = Reason::ChainNotFound;
         return out;
     };
-    let n = p.n_markers;
-    let mut slots_l = cl.slots.clone();
-    let mut slots_r = cr.slots.clone();
+    let hint_l = prior.filter(|_| tracked_l).map(|q| q.left.as_slice());
+    let hint_r = prior.filter(|_| tracked_r).map(|q| q.right.as_slice());
     let mut searched_l = vec![false; n];
     let mut searched_r = vec![false; n];
     if p.targeted_search {
@@ -330,6 +454,7 @@ pub fn process_images(
             &nr,
             rig,
             true,
+            hint_l,
         );
         let nl = norm_of(&slots_l, &out.blobs_left, true);
         searched_r = fill_by_search(
@@ -343,6 +468,7 @@ pub fn process_images(
             &nl,
             rig,
             false,
+            hint_r,
         );
     }
     out.chain_left = slots_l.clone();
@@ -430,7 +556,10 @@ pub fn process_images(
             });
         } else {
             let is_split = split_l[slots_l[k] as usize] || split_r[slots_r[k] as usize];
-            let source = if searched_l[k] || searched_r[k] {
+            let source = if tracked_l || tracked_r {
+                out.n_tracked += 1;
+                MarkerSource::Tracked
+            } else if searched_l[k] || searched_r[k] {
                 out.n_searched += 1;
                 MarkerSource::Searched
             } else if is_split {
@@ -480,6 +609,7 @@ fn process_loaded<'a, 'b>(
     anchors: &Anchors,
     p: &Params,
     colour: Option<&ColourModel>,
+    prior: Option<&Prior>,
 ) -> FrameResult {
     let Some(load_left) = left else {
         return FrameResult::rejected(Reason::MissingLeftImage, String::new());
@@ -495,7 +625,7 @@ fn process_loaded<'a, 'b>(
         Ok(i) => i,
         Err(f) => return failure(Reason::None, f),
     };
-    process_images(&l, &r, rig, anchors, p, colour)
+    process_images_with(&l, &r, rig, anchors, p, colour, prior)
 }
 
 /// Process one pair given as encoded bytes (`None` = that image is missing).
@@ -514,6 +644,7 @@ pub fn process_bytes(
         anchors,
         p,
         colour,
+        None,
     )
 }
 
@@ -550,6 +681,21 @@ pub fn process_paths(
     p: &Params,
     colour: Option<&ColourModel>,
 ) -> FrameResult {
+    process_paths_with(left, right, buffers, rig, anchors, p, colour, None)
+}
+
+/// [`process_paths`] with a tracking prior (see [`process_images_with`]).
+#[allow(clippy::too_many_arguments)]
+pub fn process_paths_with(
+    left: Option<&Path>,
+    right: Option<&Path>,
+    buffers: &mut [FrameBuffer; 2],
+    rig: &StereoRig,
+    anchors: &Anchors,
+    p: &Params,
+    colour: Option<&ColourModel>,
+    prior: Option<&Prior>,
+) -> FrameResult {
     let [lb, rb] = buffers;
     process_loaded(
         left.map(|lp| read_into(lb, lp)),
@@ -558,7 +704,48 @@ pub fn process_paths(
         anchors,
         p,
         colour,
+        prior,
     )
+}
+
+/// Rounds of the tracking pass: a recovered frame can seed its own rejected neighbour.
+const TRACK_ROUNDS: usize = 4;
+
+/// The tracking pass over a chunk in recording order (15 Hz): frames rejected on their own
+/// (no chain, too many outliers) next to a kept frame are re-run by `rerun` with the kept
+/// neighbours' marker positions as the prior; a re-run that keeps the frame replaces the
+/// result. Only frames whose neighbourhood changed in the previous round are re-run.
+pub fn track_pass<F>(results: &mut [FrameResult], rerun: F)
+where
+    F: Fn(usize, &Prior) -> FrameResult + Sync,
+{
+    let n = results.len();
+    let mut changed = vec![true; n];
+    for _ in 0..TRACK_ROUNDS {
+        let todo: Vec<(usize, Prior)> = (0..n)
+            .filter(|&i| {
+                let r = &results[i];
+                r.status == FrameStatus::Rejected
+                    && matches!(r.reason, Reason::ChainNotFound | Reason::TooManyOutliers)
+                    && ((i > 0 && changed[i - 1]) || (i + 1 < n && changed[i + 1]))
+            })
+            .filter_map(|i| Prior::from_neighbours(results, i).map(|q| (i, q)))
+            .collect();
+        changed.iter_mut().for_each(|c| *c = false);
+        let redone: Vec<(usize, FrameResult)> =
+            todo.par_iter().map(|(i, q)| (*i, rerun(*i, q))).collect();
+        let mut any = false;
+        for (i, r) in redone {
+            if r.status != FrameStatus::Rejected {
+                results[i] = r;
+                changed[i] = true;
+                any = true;
+            }
+        }
+        if !any {
+            break;
+        }
+    }
 }
 
 /// A rayon pool of exactly `threads` workers (0 = one per core), private to this call.
@@ -579,7 +766,8 @@ pub fn pool(threads: usize) -> Result<rayon::ThreadPool> {
 /// A pair of optional paths (`None` = that image is missing).
 pub type PathPair = (Option<PathBuf>, Option<PathBuf>);
 
-/// Process a chunk of pairs in parallel; results in input order.
+/// Process a chunk of pairs in parallel, then the tracking pass ([`track_pass`]) over it in
+/// input order (the chunk is a stretch of the recording); results in input order.
 pub fn run_paths(
     pairs: &[PathPair],
     rig: &StereoRig,
@@ -590,16 +778,31 @@ pub fn run_paths(
 ) -> Result<Vec<FrameResult>> {
     p.validate()?;
     Ok(pool(threads)?.install(|| {
-        pairs
+        let mut results: Vec<FrameResult> = pairs
             .par_iter()
             .map_init(<[FrameBuffer; 2]>::default, |buffers, (l, r)| {
                 process_paths(l.as_deref(), r.as_deref(), buffers, rig, anchors, p, colour)
             })
-            .collect()
+            .collect();
+        track_pass(&mut results, |i, prior| {
+            let (l, r) = &pairs[i];
+            let mut buffers = <[FrameBuffer; 2]>::default();
+            process_paths_with(
+                l.as_deref(),
+                r.as_deref(),
+                &mut buffers,
+                rig,
+                anchors,
+                p,
+                colour,
+                Some(prior),
+            )
+        });
+        results
     }))
 }
 
-/// Process pre-decoded pairs in parallel; results in input order.
+/// Process pre-decoded pairs in parallel, then the tracking pass; results in input order.
 pub fn run_images(
     pairs: &[(&RgbImage, &RgbImage)],
     rig: &StereoRig,
@@ -610,10 +813,15 @@ pub fn run_images(
 ) -> Result<Vec<FrameResult>> {
     p.validate()?;
     Ok(pool(threads)?.install(|| {
-        pairs
+        let mut results: Vec<FrameResult> = pairs
             .par_iter()
             .map(|(l, r)| process_images(l, r, rig, anchors, p, colour))
-            .collect()
+            .collect();
+        track_pass(&mut results, |i, prior| {
+            let (l, r) = pairs[i];
+            process_images_with(l, r, rig, anchors, p, colour, Some(prior))
+        });
+        results
     }))
 }
 
@@ -1121,5 +1329,95 @@ mod tests {
             .collect();
         // Debug text compares NaN fields too.
         assert_eq!(format!("{par:?}"), format!("{ser:?}"));
+    }
+
+    #[test]
+    fn a_frame_without_its_own_chain_is_recovered_from_its_neighbours() {
+        let rig = test_rig();
+        let truth = markers_3d(30, 0.03);
+        let a = anchors_of(&rig, &truth);
+        let p = Params {
+            chroma_min: 25.0,
+            seed_chroma: 60.0,
+            sat_min: 0.25,
+            ..Params::default()
+        };
+        let dim = [8usize, 12, 16, 20];
+        let (clean_l, clean_r) = render(&rig, &truth, &[]);
+        let (mut l, r) = render(&rig, &truth, &dim);
+        for &k in &dim {
+            let (pl, _) = rig.project(&truth[k]);
+            draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
+        }
+        // On its own: four markers below the seed chroma in one view, more than a chain may
+        // skip, so no chain.
+        let alone = process_images(&l, &r, &rig, &a, &p, None);
+        assert_eq!(alone.reason, Reason::ChainNotFound, "{alone:?}");
+        let solo = run_images(&[(&l, &r)], &rig, &a, &p, None, 1).unwrap();
+        assert_eq!(solo[0].reason, Reason::ChainNotFound);
+        // Between two solved frames: the neighbours' positions order the blobs, the targeted
+        // search finds the dim markers where the prior puts them.
+        let pairs = [(&clean_l, &clean_r), (&l, &r), (&clean_l, &clean_r)];
+        let res = run_images(&pairs, &rig, &a, &p, None, 2).unwrap();
+        let mid = &res[1];
+        assert_eq!(mid.status, FrameStatus::Ok, "{mid:?}");
+        assert_eq!(mid.n_tracked, 30);
+        assert!(res[0].n_tracked == 0 && res[2].n_tracked == 0);
+        for (m, t) in mid.markers.iter().zip(&truth) {
+            assert_eq!(m.source, MarkerSource::Tracked);
+            assert!(
+                norm(&crate::numerics::sub(&m.xyz, t)) < 0.15,
+                "{m:?} vs {t:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn the_prior_assigns_blobs_to_slots_and_refuses_a_foreign_frame() {
+        let prior: Vec<Option<[f64; 2]>> = (0..10)
+            .map(|k| Some([100.0 + 10.0 * k as f64, 50.0]))
+            .collect();
+        // Blobs shuffled, moved by 2 px, one missing, one distractor between two markers.
+        let mut blobs: Vec<[f64; 2]> = (0..10)
+            .filter(|&k| k != 4)
+            .map(|k| [102.0 + 10.0 * k as f64, 51.0])
+            .collect();
+        blobs.reverse();
+        blobs.push([125.0, 58.0]);
+        let slots = chain_from_prior(&blobs, &prior, 0.5).unwrap();
+        let expect: Vec<i64> = (0..10)
+            .map(|k: i64| match k {
+                4 => -1,
+                k if k < 4 => 8 - k,
+                k => 9 - k,
+            })
+            .collect();
+        assert_eq!(slots, expect);
+        let far: Vec<[f64; 2]> = blobs.iter().map(|b| [b[0], b[1] + 40.0]).collect();
+        assert!(chain_from_prior(&far, &prior, 0.5).is_none());
+        // The neighbours' mean: a frame between two kept ones gets the midpoint.
+        let row = |u: f64| MarkerRow {
+            xyz: [0.0; 3],
+            uv_left: [u, 1.0],
+            uv_right: [u, 2.0],
+            reproj_err: 0.1,
+            substituted: false,
+            source: MarkerSource::Measured,
+        };
+        let mut kept = FrameResult::rejected(Reason::None, String::new());
+        kept.status = FrameStatus::Ok;
+        kept.markers = vec![row(10.0), row(20.0), row(30.0)];
+        let mut later = kept.clone();
+        later.markers = vec![row(14.0), row(24.0), row(34.0)];
+        later.markers[2].substituted = true;
+        let lost = FrameResult::rejected(Reason::ChainNotFound, String::new());
+        let chunk = [kept, lost.clone(), later, lost];
+        let q = Prior::from_neighbours(&chunk, 1).unwrap();
+        assert_eq!(
+            q.left,
+            vec![Some([12.0, 1.0]), Some([22.0, 1.0]), Some([30.0, 1.0])]
+        );
+        assert_eq!(q.right[1], Some([22.0, 2.0]));
+        assert!(Prior::from_neighbours(&chunk[1..2], 0).is_none());
     }
 }

@@ -247,6 +247,10 @@ fn columns<'py>(py: Python<'py>, results: &[FrameResult]) -> PyResult<Bound<'py,
         PyArray1::from_vec(py, results.iter().map(|r| r.n_split as i32).collect()),
     )?;
     d.set_item(
+        "n_tracked",
+        PyArray1::from_vec(py, results.iter().map(|r| r.n_tracked as i32).collect()),
+    )?;
+    d.set_item(
         "detail",
         PyList::new(py, results.iter().map(|r| r.detail.as_str()))?,
     )?;

@@ -247,6 +247,7 @@ def test_output_schemas_are_exact(clean, tmp_path):
         ("max_reproj_err", "double"),
         ("n_searched", "int32"),
         ("n_split", "int32"),
+        ("n_tracked", "int32"),
     ]
     assert f.column("frame").to_pylist() == [f"{i:06d}" for i in range(10)]
     assert f.column("t").to_pylist()[3] == pytest.approx(3 / 15, abs=1e-6)
