@@ -411,6 +411,15 @@ fn fit(c: &mut Collected, p: &Params, gains: [f64; 3], bg_median: f64) -> Option
         .max(p.edge_chroma.min(0.4 * chroma_min))
         .min(chroma_min - 1.0)
         .max(0.0);
+    // Saturation floor: below the dimmest marker cores, never above the fixed one. Where the
+    // chroma between neighbouring markers is above the chroma floor (the floor is capped at
+    // the fixed default), only the saturation gate keeps the blends of marker and background
+    // at their touching edges out of the blobs: it is then not loosened below the fixed one.
+    let sat_min = if 1.2 * saddle + 2.0 > p.chroma_min {
+        p.sat_min.max(0.1).min(0.9 * sat_lo).max(0.1)
+    } else {
+        (0.6 * sat_lo).clamp(0.1, p.sat_min.max(0.1))
+    };
     // Hue tolerance: the markers' own spread plus twice the hue noise at the chroma floor
     // (a chroma error of one noise sigma turns the hue by about 30 / chroma OpenCV units).
     let tol = (spread + 2.0 * 30.0 * noise / chroma_min).clamp(8.0, 40.0);
@@ -418,7 +427,7 @@ fn fit(c: &mut Collected, p: &Params, gains: [f64; 3], bg_median: f64) -> Option
         gains,
         hue_centre: hue,
         hue_tol: tol,
-        sat_min: (0.6 * sat_lo).clamp(0.1, p.sat_min.max(0.1)),
+        sat_min,
         val_min: (0.5 * val_lo).clamp(8.0, p.val_min.max(8.0)),
         chroma_min,
         seed_chroma: seed,

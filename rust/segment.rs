@@ -640,7 +640,9 @@ fn measure_blobs(
             // chroma level that leaves marker-sized pieces; a streak or a red object stays one
             // piece or breaks into non-markers and is dropped.
             if a.n <= 40.0 * median_area {
-                if let Some(parts) = rethreshold(a, runs, weights, next_run, median_area, p) {
+                if let Some(parts) = rethreshold(a, runs, weights, next_run, median_area, p)
+                    .or_else(|| split_at_necks(a, dir, runs, weights, next_run, median_area, p))
+                {
                     blobs.extend(parts);
                 }
             }
@@ -853,6 +855,11 @@ fn split_k(
         }
         r = next_run[r as usize];
     }
+    split_px(&px, k, max_part_elong)
+}
+
+/// [`split_k`] on member pixels `(x, y, weight, t)`, `t` their projection on the major axis.
+fn split_px(px: &[(f64, f64, f64, f64)], k: usize, max_part_elong: f64) -> Option<Vec<Blob>> {
     let (tmin, tmax) = px
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| {
@@ -876,7 +883,7 @@ fn split_k(
     for _ in 0..30 {
         let mut s = vec![0.0; k];
         let mut w = vec![0.0; k];
-        for &(_, _, wt, t) in &px {
+        for &(_, _, wt, t) in px {
             let i = nearest(&centres, t);
             s[i] += wt * t;
             w[i] += wt;
@@ -896,7 +903,7 @@ fn split_k(
         }
     }
     let mut parts = vec![Acc::default(); k];
-    for &(x, y, wt, t) in &px {
+    for &(x, y, wt, t) in px {
         parts[nearest(&centres, t)].add(x, y, wt);
     }
     let mut blobs: Vec<Blob> = parts.iter().map(|p| p.blob(true)).collect();
@@ -907,7 +914,7 @@ fn split_k(
     order.sort_by(|&a, &b| centres[a].total_cmp(&centres[b]));
     let nb = ((tmax - tmin).ceil() as usize + 1).max(1);
     let mut prof = vec![0.0f64; nb];
-    for &(_, _, wt, t) in &px {
+    for &(_, _, wt, t) in px {
         let b = ((t - tmin) as usize).min(nb - 1);
         prof[b] = prof[b].max(wt);
     }
@@ -926,7 +933,7 @@ fn split_k(
         }
     }
     let mut core = vec![(0.0f64, 0.0f64, 0.0f64); k];
-    for &(x, y, wt, t) in &px {
+    for &(x, y, wt, t) in px {
         let i = nearest(&centres, t);
         let w = wt - level[i];
         if w > 0.0 {
@@ -944,6 +951,109 @@ fn split_k(
     // Each part must look like one marker, not a piece of a streak.
     let compact = |b: &Blob| b.area >= 3.0 && b.major / b.minor <= max_part_elong;
     blobs.iter().all(compact).then_some(blobs)
+}
+
+/// Split a run of touching or overlapping markers of any sizes at the necks of its width
+/// profile along the major axis: discs in a row are widest at their centres and narrowest
+/// where they touch, whatever their colour (overlapping discs leave no chroma saddle for
+/// [`rethreshold`] to cut). A neck is a local minimum of the (1-px binned, [1 2 1]-smoothed)
+/// member count below 0.7 of the lower of the two widest bins on either side up to the next
+/// neck. `None` unless every part looks like one marker (compact, at least `area_rel_min` and
+/// at most `area_rel_max` of the median area).
+fn split_at_necks(
+    a: &Acc,
+    dir: [f64; 2],
+    runs: &[Run],
+    weights: &[u16],
+    next_run: &[u32],
+    median_area: f64,
+    p: &Params,
+) -> Option<Vec<Blob>> {
+    let (cx, cy) = (a.sx / a.n, a.sy / a.n);
+    let mut px: Vec<(f64, f64, f64, f64)> = Vec::with_capacity(a.n as usize);
+    let mut r = a.first_run;
+    while r != u32::MAX {
+        let run = &runs[r as usize];
+        for (j, x) in (run.x0..=run.x1).enumerate() {
+            let (xf, yf) = (x as f64, run.y as f64);
+            let t = (xf - cx) * dir[0] + (yf - cy) * dir[1];
+            px.push((xf, yf, weights[run.start as usize + j] as f64, t));
+        }
+        r = next_run[r as usize];
+    }
+    let tmin = px.iter().map(|q| q.3).fold(f64::INFINITY, f64::min);
+    let tmax = px.iter().map(|q| q.3).fold(f64::NEG_INFINITY, f64::max);
+    if !(tmax > tmin) {
+        return None;
+    }
+    let nb = (tmax - tmin).floor() as usize + 1;
+    if nb < 5 {
+        return None;
+    }
+    let bin = |t: f64| ((t - tmin) as usize).min(nb - 1);
+    let mut count = vec![0.0f64; nb];
+    for q in &px {
+        count[bin(q.3)] += 1.0;
+    }
+    let width: Vec<f64> = (0..nb)
+        .map(|i| {
+            let l = if i > 0 { count[i - 1] } else { 0.0 };
+            let r = if i + 1 < nb { count[i + 1] } else { 0.0 };
+            0.25 * l + 0.5 * count[i] + 0.25 * r
+        })
+        .collect();
+    // Candidate necks: strict local minima (plateaus take their first bin).
+    let mins: Vec<usize> = (1..nb - 1)
+        .filter(|&i| width[i] < width[i - 1] && width[i] <= width[i + 1])
+        .collect();
+    let mut cuts: Vec<usize> = Vec::new();
+    for (j, &m) in mins.iter().enumerate() {
+        let lo = cuts.last().map_or(0, |&c| c);
+        let hi = mins.get(j + 1).copied().unwrap_or(nb - 1);
+        let left = width[lo..m].iter().copied().fold(0.0, f64::max);
+        let right = width[m + 1..=hi].iter().copied().fold(0.0, f64::max);
+        if width[m] < 0.7 * left.min(right) {
+            cuts.push(m);
+        }
+    }
+    if cuts.is_empty() {
+        return None;
+    }
+    let k = cuts.len() + 1;
+    let part_of = |t: f64| cuts.iter().filter(|&&c| bin(t) >= c).count();
+    let mut parts = vec![Acc::default(); k];
+    let mut part_px: Vec<Vec<(f64, f64, f64, f64)>> = vec![Vec::new(); k];
+    for &(x, y, wt, t) in &px {
+        let i = part_of(t);
+        parts[i].add(x, y, wt);
+        part_px[i].push((x, y, wt, t));
+    }
+    let max_elong = p.elong_max.min(2.0);
+    let sized =
+        |n: f64| n >= (p.area_rel_min * median_area).max(3.0) && n <= p.area_rel_max * median_area;
+    let mut out = Vec::new();
+    for (q, qpx) in parts.iter().zip(&mut part_px) {
+        let (ma, mi, d) = q.shape();
+        if sized(q.n) && ma / mi <= max_elong {
+            out.push(q.blob(true));
+            continue;
+        }
+        // A part still holding touching markers with no neck between them (overlapping
+        // discs of one size): k equal parts along its own axis, k from its size and length.
+        if ma / mi < p.split_elong_min || q.n < p.split_area_ratio * median_area {
+            return None;
+        }
+        let (qx, qy) = (q.sx / q.n, q.sy / q.n);
+        for e in qpx.iter_mut() {
+            e.3 = (e.0 - qx) * d[0] + (e.1 - qy) * d[1];
+        }
+        let sub = split_px(qpx, split_count(q.n, median_area, ma, mi), max_elong)?;
+        if !sub.iter().all(|b| sized(b.area)) {
+            return None;
+        }
+        out.extend(sub);
+    }
+    Some(out)
 }
 
 /// Split a merged run of markers by raising the chroma threshold step by step (x1.15) until
@@ -1025,9 +1135,15 @@ fn rethreshold(
         let big: Vec<usize> = (0..pieces.len())
             .filter(|&i| pieces[i].n >= (0.15 * median_area).max(3.0))
             .collect();
+        // A piece larger than a marker of this image must be round to count as one marker
+        // (a larger or nearer marker of the run), as a lone blob may be up to
+        // `area_rel_max` times the median when compact; two markers still joined are not.
         let marker_like = |acc: &Acc| {
             let (ma, mi, _) = acc.shape();
-            acc.n <= 1.6 * median_area && ma / mi <= p.elong_max.min(2.0)
+            let e = ma / mi;
+            e <= p.elong_max.min(2.0)
+                && (acc.n <= 1.6 * median_area
+                    || (acc.n <= p.area_rel_max * median_area && e < p.split_elong_min))
         };
         if big.len() >= 2 && big.iter().all(|&i| marker_like(&pieces[i])) {
             let covered: f64 = big.iter().map(|&i| pieces[i].sw).sum();
