@@ -1053,7 +1053,46 @@ fn split_at_necks(
         }
         out.extend(sub);
     }
-    Some(out)
+    // A straight cut at a neck, or equal parts, gives a small disc some of its large
+    // neighbour's pixels: reassign every pixel to the disc it is deepest in (distance over
+    // radius, radius from the part's area), then re-measure.
+    let mut disc: Vec<(f64, f64, f64)> = out
+        .iter()
+        .map(|b| (b.u, b.v, (b.area / std::f64::consts::PI).sqrt().max(0.5)))
+        .collect();
+    let mut accs = vec![Acc::default(); disc.len()];
+    for _ in 0..3 {
+        accs = vec![Acc::default(); disc.len()];
+        for &(x, y, wt, _) in &px {
+            let i = (0..disc.len())
+                .min_by(|&i, &j| {
+                    let f =
+                        |c: &(f64, f64, f64)| ((x - c.0).powi(2) + (y - c.1).powi(2)).sqrt() / c.2;
+                    f(&disc[i]).total_cmp(&f(&disc[j]))
+                })
+                .unwrap();
+            accs[i].add(x, y, wt);
+        }
+        if accs.iter().any(|q| q.n == 0.0) {
+            return Some(out);
+        }
+        disc = accs
+            .iter()
+            .map(|q| {
+                (
+                    q.swx / q.sw,
+                    q.swy / q.sw,
+                    (q.n / std::f64::consts::PI).sqrt().max(0.5),
+                )
+            })
+            .collect();
+    }
+    let refined: Vec<Blob> = accs.iter().map(|q| q.blob(true)).collect();
+    Some(if refined.iter().all(|b| sized(b.area)) {
+        refined
+    } else {
+        out
+    })
 }
 
 /// Split a merged run of markers by raising the chroma threshold step by step (x1.15) until
@@ -1301,6 +1340,39 @@ pub(crate) mod tests {
             (b.u - 60.3).abs() < 0.12 && (b.v - 30.2).abs() < 0.12,
             "{b:?}"
         );
+    }
+
+    #[test]
+    fn a_run_of_touching_markers_of_unequal_size_is_split_at_its_necks() {
+        // Two ordinary markers around three larger, overlapping ones (a strong bend towards
+        // the camera): one component of about nine median areas, no chroma saddle between the
+        // overlapping discs, so only the width profile (and then equal parts) can cut it.
+        let p = Params::default();
+        let mut img = RgbImage::filled(200, 80, GREY);
+        for k in 0..8 {
+            draw_disc(&mut img, 12.0 + 22.0 * k as f64, 12.0, 3.4, RED);
+        }
+        let centres = [
+            (30.0, 3.4),
+            (38.6, 5.2),
+            (48.9, 5.2),
+            (59.2, 5.2),
+            (67.8, 3.4),
+        ];
+        for &(u, r) in &centres {
+            draw_disc(&mut img, u, 50.0, r, RED);
+        }
+        let seg = segment(&img, &p);
+        let mut run: Vec<_> = seg.blobs.iter().filter(|b| b.v > 30.0).collect();
+        run.sort_by(|a, b| a.u.total_cmp(&b.u));
+        assert_eq!(run.len(), 5, "{run:?}");
+        for (b, &(u, _)) in run.iter().zip(&centres) {
+            assert!(b.split, "{b:?}");
+            assert!(
+                (b.u - u).abs() < 0.8 && (b.v - 50.0).abs() < 0.5,
+                "{b:?} vs {u}"
+            );
+        }
     }
 
     #[test]
