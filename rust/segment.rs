@@ -983,7 +983,7 @@ fn split_at_necks(
     }
     let tmin = px.iter().map(|q| q.3).fold(f64::INFINITY, f64::min);
     let tmax = px.iter().map(|q| q.3).fold(f64::NEG_INFINITY, f64::max);
-    if !(tmax > tmin) {
+    if tmax.partial_cmp(&tmin) != Some(std::cmp::Ordering::Greater) {
         return None;
     }
     let nb = (tmax - tmin).floor() as usize + 1;
