@@ -7,6 +7,7 @@
 
 use crate::discfit::{fit_disc_shape, occlusion_aware_centre, DiscShape, Sample};
 use crate::imageio::RgbImage;
+use crate::numerics::median;
 use crate::params::Params;
 
 /// One marker candidate.
@@ -407,8 +408,28 @@ pub fn segment(img: &RgbImage, p: &Params) -> Segmentation {
 
 /// [`segment`] with per-channel white-balance `gains` (RGB multipliers of a learned colour
 /// model, [`crate::colour`]) applied to every pixel before the membership test.
+///
+/// Three phases: [`scan_runs`] (membership and connectivity), [`collect_components`]
+/// (per-component moments) and [`measure_blobs`] (size filters, splits, centroids).
 pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segmentation {
     let cl = Classifier::with_gains(p, gains);
+    let mut table = scan_runs(img, &cl);
+    let comps = collect_components(&mut table);
+    measure_blobs(img, &cl, p, &table, &comps)
+}
+
+/// Member pixels of one image as runs per row, their weights, and the union-find forest that
+/// joins 8-connected runs.
+struct RunTable {
+    runs: Vec<Run>,
+    /// Membership weight of every member pixel, run after run (`Run::start` indexes it).
+    weights: Vec<u16>,
+    parent: Vec<u32>,
+}
+
+/// Phase 1: per-pixel membership row by row (under the classifier's gains), runs of members,
+/// and 8-connectivity between the runs of consecutive rows by union-find.
+fn scan_runs(img: &RgbImage, cl: &Classifier) -> RunTable {
     let (w, h) = (img.width, img.height);
     let mut runs: Vec<Run> = Vec::new();
     let mut weights: Vec<u16> = Vec::new();
@@ -490,15 +511,35 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
         }
         prev = cur;
     }
+    RunTable {
+        runs,
+        weights,
+        parent,
+    }
+}
 
-    // Accumulate per component; components numbered in order of their first run (scan order).
+/// Connected components with their moments, and each component's runs as a linked list.
+struct Components {
+    /// Numbered in order of their first run (scan order).
+    accs: Vec<Acc>,
+    /// Next run of the same component (`u32::MAX` ends the list), starting at `Acc::first_run`.
+    next_run: Vec<u32>,
+}
+
+/// Phase 2: resolve the union-find roots and accumulate each component's weighted moments.
+fn collect_components(table: &mut RunTable) -> Components {
+    let RunTable {
+        runs,
+        weights,
+        parent,
+    } = table;
     let mut comp_of_root = vec![u32::MAX; runs.len()];
     let mut accs: Vec<Acc> = Vec::new();
     let mut next_run = vec![u32::MAX; runs.len()];
     let mut last_run: Vec<u32> = Vec::new();
     #[allow(clippy::needless_range_loop)] // `i` is also the run id stored in the link lists
     for i in 0..runs.len() {
-        let r = find(&mut parent, i as u32) as usize;
+        let r = find(parent, i as u32) as usize;
         if comp_of_root[r] == u32::MAX {
             comp_of_root[r] = accs.len() as u32;
             accs.push(Acc {
@@ -519,9 +560,23 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
             acc.add(x as f64, run.y as f64, wt as f64);
         }
     }
-    let n_components = accs.len();
+    Components { accs, next_run }
+}
 
-    let candidates: Vec<&Acc> = accs
+/// Phase 3: candidate components (absolute size and seed chroma), the image's marker scale
+/// (median area, disc radius), then per candidate: drop, split into k markers, re-threshold a
+/// bled run, or measure one marker (rim centroid, occlusion-aware centre when partly hidden).
+fn measure_blobs(
+    img: &RgbImage,
+    cl: &Classifier,
+    p: &Params,
+    table: &RunTable,
+    comps: &Components,
+) -> Segmentation {
+    let (runs, weights, next_run) = (&table.runs, &table.weights, &comps.next_run);
+    let n_components = comps.accs.len();
+    let candidates: Vec<&Acc> = comps
+        .accs
         .iter()
         .filter(|a| a.n >= p.area_min_px && a.n <= p.area_max_px && a.maxw as f64 >= p.seed_chroma)
         .collect();
@@ -575,9 +630,7 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
             && a.n <= (MAX_SPLIT as f64 + 0.5) * median_area
         {
             let k = split_count(a.n, median_area, major, minor);
-            if let Some(parts) =
-                split_k(a, dir, k, &runs, &weights, &next_run, p.elong_max.min(2.0))
-            {
+            if let Some(parts) = split_k(a, dir, k, runs, weights, next_run, p.elong_max.min(2.0)) {
                 blobs.extend(parts);
                 continue;
             }
@@ -587,14 +640,16 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
             // chroma level that leaves marker-sized pieces; a streak or a red object stays one
             // piece or breaks into non-markers and is dropped.
             if a.n <= 40.0 * median_area {
-                if let Some(parts) = rethreshold(a, &runs, &weights, &next_run, median_area, p) {
+                if let Some(parts) = rethreshold(a, runs, weights, next_run, median_area, p)
+                    .or_else(|| split_at_necks(a, dir, runs, weights, next_run, median_area, p))
+                {
                     blobs.extend(parts);
                 }
             }
             continue;
         }
         let mut b = a.blob(false);
-        if let Some((u, v, wsum)) = rim_centroid(img, &cl, a, &runs, &next_run) {
+        if let Some((u, v, wsum)) = rim_centroid(img, cl, a, runs, next_run) {
             b.u = u;
             b.v = v;
             b.weight = wsum;
@@ -604,9 +659,9 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
                 || (a.n < median_area && elong > p.partial_elong_min));
         if partial && disc_radius > 0.0 {
             let sh = *shape
-                .get_or_insert_with(|| disc_shape(img, &cl, &whole, &runs, &next_run, disc_radius));
+                .get_or_insert_with(|| disc_shape(img, cl, &whole, runs, next_run, disc_radius));
             if let Some(sh) = sh {
-                let samples = disc_samples(img, &cl, a, &runs, &next_run, DISC_PATCH_GROW);
+                let samples = disc_samples(img, cl, a, runs, next_run, DISC_PATCH_GROW);
                 if let Some([u, v]) = occlusion_aware_centre(&samples, sh, [b.u, b.v]) {
                     b.u = u;
                     b.v = v;
@@ -800,6 +855,11 @@ fn split_k(
         }
         r = next_run[r as usize];
     }
+    split_px(&px, k, max_part_elong)
+}
+
+/// [`split_k`] on member pixels `(x, y, weight, t)`, `t` their projection on the major axis.
+fn split_px(px: &[(f64, f64, f64, f64)], k: usize, max_part_elong: f64) -> Option<Vec<Blob>> {
     let (tmin, tmax) = px
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| {
@@ -823,7 +883,7 @@ fn split_k(
     for _ in 0..30 {
         let mut s = vec![0.0; k];
         let mut w = vec![0.0; k];
-        for &(_, _, wt, t) in &px {
+        for &(_, _, wt, t) in px {
             let i = nearest(&centres, t);
             s[i] += wt * t;
             w[i] += wt;
@@ -843,7 +903,7 @@ fn split_k(
         }
     }
     let mut parts = vec![Acc::default(); k];
-    for &(x, y, wt, t) in &px {
+    for &(x, y, wt, t) in px {
         parts[nearest(&centres, t)].add(x, y, wt);
     }
     let mut blobs: Vec<Blob> = parts.iter().map(|p| p.blob(true)).collect();
@@ -854,7 +914,7 @@ fn split_k(
     order.sort_by(|&a, &b| centres[a].total_cmp(&centres[b]));
     let nb = ((tmax - tmin).ceil() as usize + 1).max(1);
     let mut prof = vec![0.0f64; nb];
-    for &(_, _, wt, t) in &px {
+    for &(_, _, wt, t) in px {
         let b = ((t - tmin) as usize).min(nb - 1);
         prof[b] = prof[b].max(wt);
     }
@@ -873,7 +933,7 @@ fn split_k(
         }
     }
     let mut core = vec![(0.0f64, 0.0f64, 0.0f64); k];
-    for &(x, y, wt, t) in &px {
+    for &(x, y, wt, t) in px {
         let i = nearest(&centres, t);
         let w = wt - level[i];
         if w > 0.0 {
@@ -891,6 +951,148 @@ fn split_k(
     // Each part must look like one marker, not a piece of a streak.
     let compact = |b: &Blob| b.area >= 3.0 && b.major / b.minor <= max_part_elong;
     blobs.iter().all(compact).then_some(blobs)
+}
+
+/// Split a run of touching or overlapping markers of any sizes at the necks of its width
+/// profile along the major axis: discs in a row are widest at their centres and narrowest
+/// where they touch, whatever their colour (overlapping discs leave no chroma saddle for
+/// [`rethreshold`] to cut). A neck is a local minimum of the (1-px binned, [1 2 1]-smoothed)
+/// member count below 0.7 of the lower of the two widest bins on either side up to the next
+/// neck. `None` unless every part looks like one marker (compact, at least `area_rel_min` and
+/// at most `area_rel_max` of the median area).
+fn split_at_necks(
+    a: &Acc,
+    dir: [f64; 2],
+    runs: &[Run],
+    weights: &[u16],
+    next_run: &[u32],
+    median_area: f64,
+    p: &Params,
+) -> Option<Vec<Blob>> {
+    let (cx, cy) = (a.sx / a.n, a.sy / a.n);
+    let mut px: Vec<(f64, f64, f64, f64)> = Vec::with_capacity(a.n as usize);
+    let mut r = a.first_run;
+    while r != u32::MAX {
+        let run = &runs[r as usize];
+        for (j, x) in (run.x0..=run.x1).enumerate() {
+            let (xf, yf) = (x as f64, run.y as f64);
+            let t = (xf - cx) * dir[0] + (yf - cy) * dir[1];
+            px.push((xf, yf, weights[run.start as usize + j] as f64, t));
+        }
+        r = next_run[r as usize];
+    }
+    let tmin = px.iter().map(|q| q.3).fold(f64::INFINITY, f64::min);
+    let tmax = px.iter().map(|q| q.3).fold(f64::NEG_INFINITY, f64::max);
+    if tmax.partial_cmp(&tmin) != Some(std::cmp::Ordering::Greater) {
+        return None;
+    }
+    let nb = (tmax - tmin).floor() as usize + 1;
+    if nb < 5 {
+        return None;
+    }
+    let bin = |t: f64| ((t - tmin) as usize).min(nb - 1);
+    let mut count = vec![0.0f64; nb];
+    for q in &px {
+        count[bin(q.3)] += 1.0;
+    }
+    let width: Vec<f64> = (0..nb)
+        .map(|i| {
+            let l = if i > 0 { count[i - 1] } else { 0.0 };
+            let r = if i + 1 < nb { count[i + 1] } else { 0.0 };
+            0.25 * l + 0.5 * count[i] + 0.25 * r
+        })
+        .collect();
+    // Candidate necks: strict local minima (plateaus take their first bin).
+    let mins: Vec<usize> = (1..nb - 1)
+        .filter(|&i| width[i] < width[i - 1] && width[i] <= width[i + 1])
+        .collect();
+    let mut cuts: Vec<usize> = Vec::new();
+    for (j, &m) in mins.iter().enumerate() {
+        let lo = cuts.last().map_or(0, |&c| c);
+        let hi = mins.get(j + 1).copied().unwrap_or(nb - 1);
+        let left = width[lo..m].iter().copied().fold(0.0, f64::max);
+        let right = width[m + 1..=hi].iter().copied().fold(0.0, f64::max);
+        if width[m] < 0.7 * left.min(right) {
+            cuts.push(m);
+        }
+    }
+    if cuts.is_empty() {
+        return None;
+    }
+    let k = cuts.len() + 1;
+    let part_of = |t: f64| cuts.iter().filter(|&&c| bin(t) >= c).count();
+    let mut parts = vec![Acc::default(); k];
+    let mut part_px: Vec<Vec<(f64, f64, f64, f64)>> = vec![Vec::new(); k];
+    for &(x, y, wt, t) in &px {
+        let i = part_of(t);
+        parts[i].add(x, y, wt);
+        part_px[i].push((x, y, wt, t));
+    }
+    let max_elong = p.elong_max.min(2.0);
+    let sized =
+        |n: f64| n >= (p.area_rel_min * median_area).max(3.0) && n <= p.area_rel_max * median_area;
+    let mut out = Vec::new();
+    for (q, qpx) in parts.iter().zip(&mut part_px) {
+        let (ma, mi, d) = q.shape();
+        if sized(q.n) && ma / mi <= max_elong {
+            out.push(q.blob(true));
+            continue;
+        }
+        // A part still holding touching markers with no neck between them (overlapping
+        // discs of one size): k equal parts along its own axis, k from its size and length.
+        if ma / mi < p.split_elong_min || q.n < p.split_area_ratio * median_area {
+            return None;
+        }
+        let (qx, qy) = (q.sx / q.n, q.sy / q.n);
+        for e in qpx.iter_mut() {
+            e.3 = (e.0 - qx) * d[0] + (e.1 - qy) * d[1];
+        }
+        let sub = split_px(qpx, split_count(q.n, median_area, ma, mi), max_elong)?;
+        if !sub.iter().all(|b| sized(b.area)) {
+            return None;
+        }
+        out.extend(sub);
+    }
+    // A straight cut at a neck, or equal parts, gives a small disc some of its large
+    // neighbour's pixels: reassign every pixel to the disc it is deepest in (distance over
+    // radius, radius from the part's area), then re-measure.
+    let mut disc: Vec<(f64, f64, f64)> = out
+        .iter()
+        .map(|b| (b.u, b.v, (b.area / std::f64::consts::PI).sqrt().max(0.5)))
+        .collect();
+    let mut accs = vec![Acc::default(); disc.len()];
+    for _ in 0..3 {
+        accs = vec![Acc::default(); disc.len()];
+        for &(x, y, wt, _) in &px {
+            let i = (0..disc.len())
+                .min_by(|&i, &j| {
+                    let f =
+                        |c: &(f64, f64, f64)| ((x - c.0).powi(2) + (y - c.1).powi(2)).sqrt() / c.2;
+                    f(&disc[i]).total_cmp(&f(&disc[j]))
+                })
+                .unwrap();
+            accs[i].add(x, y, wt);
+        }
+        if accs.iter().any(|q| q.n == 0.0) {
+            return Some(out);
+        }
+        disc = accs
+            .iter()
+            .map(|q| {
+                (
+                    q.swx / q.sw,
+                    q.swy / q.sw,
+                    (q.n / std::f64::consts::PI).sqrt().max(0.5),
+                )
+            })
+            .collect();
+    }
+    let refined: Vec<Blob> = accs.iter().map(|q| q.blob(true)).collect();
+    Some(if refined.iter().all(|b| sized(b.area)) {
+        refined
+    } else {
+        out
+    })
 }
 
 /// Split a merged run of markers by raising the chroma threshold step by step (x1.15) until
@@ -972,9 +1174,15 @@ fn rethreshold(
         let big: Vec<usize> = (0..pieces.len())
             .filter(|&i| pieces[i].n >= (0.15 * median_area).max(3.0))
             .collect();
+        // A piece larger than a marker of this image must be round to count as one marker
+        // (a larger or nearer marker of the run), as a lone blob may be up to
+        // `area_rel_max` times the median when compact; two markers still joined are not.
         let marker_like = |acc: &Acc| {
             let (ma, mi, _) = acc.shape();
-            acc.n <= 1.6 * median_area && ma / mi <= p.elong_max.min(2.0)
+            let e = ma / mi;
+            e <= p.elong_max.min(2.0)
+                && (acc.n <= 1.6 * median_area
+                    || (acc.n <= p.area_rel_max * median_area && e < p.split_elong_min))
         };
         if big.len() >= 2 && big.iter().all(|&i| marker_like(&pieces[i])) {
             let covered: f64 = big.iter().map(|&i| pieces[i].sw).sum();
@@ -998,19 +1206,6 @@ fn rethreshold(
         t *= 1.15;
     }
     None
-}
-
-pub(crate) fn median(v: &mut [f64]) -> Option<f64> {
-    if v.is_empty() {
-        return None;
-    }
-    v.sort_by(|a, b| a.total_cmp(b));
-    let n = v.len();
-    Some(if n % 2 == 1 {
-        v[n / 2]
-    } else {
-        0.5 * (v[n / 2 - 1] + v[n / 2])
-    })
 }
 
 #[cfg(test)]
@@ -1145,6 +1340,39 @@ pub(crate) mod tests {
             (b.u - 60.3).abs() < 0.12 && (b.v - 30.2).abs() < 0.12,
             "{b:?}"
         );
+    }
+
+    #[test]
+    fn a_run_of_touching_markers_of_unequal_size_is_split_at_its_necks() {
+        // Two ordinary markers around three larger, overlapping ones (a strong bend towards
+        // the camera): one component of about nine median areas, no chroma saddle between the
+        // overlapping discs, so only the width profile (and then equal parts) can cut it.
+        let p = Params::default();
+        let mut img = RgbImage::filled(200, 80, GREY);
+        for k in 0..8 {
+            draw_disc(&mut img, 12.0 + 22.0 * k as f64, 12.0, 3.4, RED);
+        }
+        let centres = [
+            (30.0, 3.4),
+            (38.6, 5.2),
+            (48.9, 5.2),
+            (59.2, 5.2),
+            (67.8, 3.4),
+        ];
+        for &(u, r) in &centres {
+            draw_disc(&mut img, u, 50.0, r, RED);
+        }
+        let seg = segment(&img, &p);
+        let mut run: Vec<_> = seg.blobs.iter().filter(|b| b.v > 30.0).collect();
+        run.sort_by(|a, b| a.u.total_cmp(&b.u));
+        assert_eq!(run.len(), 5, "{run:?}");
+        for (b, &(u, _)) in run.iter().zip(&centres) {
+            assert!(b.split, "{b:?}");
+            assert!(
+                (b.u - u).abs() < 0.8 && (b.v - 50.0).abs() < 0.5,
+                "{b:?} vs {u}"
+            );
+        }
     }
 
     #[test]

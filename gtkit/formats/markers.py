@@ -84,6 +84,7 @@ def frames_schema() -> Any:
             ("max_reproj_err", pa.float64()),
             ("n_searched", pa.int32()),
             ("n_split", pa.int32()),
+            ("n_tracked", pa.int32()),
         ]
     )
 
