@@ -11,7 +11,14 @@ import pytest
 
 from gtkit.cli import main
 from gtkit.errors import InputError
-from gtkit.evaluation.metrics import EvalConfig, auroc, error_stats, evaluate, spearman
+from gtkit.evaluation.metrics import (
+    THRESHOLD_OF,
+    EvalConfig,
+    auroc,
+    error_stats,
+    evaluate,
+    spearman,
+)
 from gtkit.shape.network import TrainConfig, make_synthetic_table, train
 
 FAST = TrainConfig(
@@ -100,10 +107,14 @@ def test_uncertainty_metrics_are_consistent(result):
         assert 0.0 <= s["coverage_markers"] <= 1.0
         assert s["coverage_samples_all_markers"] <= s["coverage_markers"]
         assert 0.0 <= s["rate_confident_and_wrong"] <= s["n_large_error"] / s["n_samples"] + 1e-12
-    # recompute the test coverage from the arrays: inside the omega-sigma ellipse
+    # recompute the test coverage from the arrays: inside the omega-scale ellipse, the scale
+    # being the model's learned interval scale (gtkit.shape.scores)
+    from gtkit.shape.scores import interval_scale
+
     data, dnn = result.data, result.predictions["DNN"]
     m = data.split == "test"
-    z = (dnn.shape[m] - data.shapes[m]) / np.maximum(dnn.sigma[m], 1e-12)
+    scale = interval_scale(result.dnn, dnn.sigma[m], data.features[m])
+    z = (dnn.shape[m] - data.shapes[m]) / np.maximum(scale, 1e-12)
     inside = np.sqrt((z**2).sum(-1)) <= result.dnn.omega_markers[None, :]
     assert u["test"]["coverage_markers"] == pytest.approx(inside.mean())
 
@@ -180,13 +191,17 @@ def test_uncertainty_methods_side_by_side_match_their_definitions(result):
     ind, ood = data.split == "test", data.split == "ood"
     for name, row in um["methods"].items():
         sc = result.scores[name]
-        warn = sc > result.dnn.warn_thresholds[name]
+        # candidate scores warn with another score's threshold, or have none (never warn)
+        thr = result.dnn.warn_thresholds.get(THRESHOLD_OF.get(name, name), float("nan"))
+        warn = sc > thr
         large = err > um["error_threshold_mm"]
         assert row["auroc_ood_vs_test"] == pytest.approx(auroc(sc[ood], sc[ind]))
         ok = ind & ~large
         assert row["fpr_test"] == pytest.approx(warn[ok].mean())
         if large.any():
             assert row["recall_large_all"] == pytest.approx(warn[large].mean())
+    # the recent-window candidate is a running maximum of the distance: never below it
+    assert (result.scores["distance_recent"] >= result.scores["distance"]).all()
     # the k-NN distance sees the held-out placements far from the training inputs
     assert um["methods"]["distance"]["auroc_ood_vs_test"] > 0.7
     cov = result.metrics["coverage"]

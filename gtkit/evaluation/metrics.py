@@ -36,6 +36,7 @@ from ..shape.network import (
     conformal_scores,
     load_table,
 )
+from ..shape.scores import interval_scale, recent_max
 from .paper import PAPER_DNN
 
 
@@ -55,6 +56,8 @@ class EvalConfig:
         stages: bending stages drawn in Fig. 5.
         backend: MC-dropout backend (``auto`` | ``rust`` | ``torch``).
         chunk: samples per prediction call (progress granularity).
+        recent_window_s: window (s) of the ``distance_recent`` candidate score, the causal
+            trailing maximum of the k-NN distance within a run (0 = not computed).
     """
 
     k: int = 100
@@ -67,6 +70,7 @@ class EvalConfig:
     stages: int = 4
     backend: str = "auto"
     chunk: int = 4096
+    recent_window_s: float = 10.0
 
     def __post_init__(self) -> None:
         if self.k < 1 or self.stages < 1 or self.hist_bins < 2 or self.chunk < 1:
@@ -202,7 +206,7 @@ def _uncertainty(
     err_m = np.linalg.norm(pred.shape - truth, axis=-1)  # (N, M)
     sig_m = ShapeEstimator.marker_sigma(pred.sigma)  # (N, M)
     err_s, sig_s = err_m.max(axis=1), sig_m.max(axis=1)
-    scores = conformal_scores(pred.shape - truth, pred.sigma)
+    scores = conformal_scores(pred.shape - truth, interval_scale(dnn, pred.sigma, data.features))
     sig_thr = cfg.sigma_threshold_mm or dnn.sigma_threshold_mm
     ind, ood = data.split == "test", data.split == "ood"
     om = dnn.interval_omega()[None, :]
@@ -253,7 +257,12 @@ SCORE_LABELS = {
     "sigma": "predictive sigma",
     "distance": "k-NN input distance",
     "combined": "combined (sigma, distance)",
+    "disagreement": "DNN vs model-based disagreement (candidate, no threshold)",
+    "distance_recent": "k-NN distance, causal max over the recent window",
 }
+
+# a candidate score warned with another score's calibrated threshold
+THRESHOLD_OF = {"distance_recent": "distance"}
 
 
 def baseline_label(kind: str, model: Any) -> str:
@@ -325,13 +334,18 @@ def uncertainty_methods(
         if name not in scores:
             continue
         sc = np.asarray(scores[name], dtype=np.float64)
-        thr = dnn.warn_thresholds.get(name, float("nan"))
+        thr = dnn.warn_thresholds.get(THRESHOLD_OF.get(name, name), float("nan"))
         warn = sc > thr
         row: dict[str, Any] = {
             "threshold": thr,
             "auroc_ood_vs_test": auroc(sc[ood], sc[ind]),
             "auroc_ood_in_contact_vs_test": auroc(sc[ood & in_contact], sc[ind])
             if (ood & in_contact).any()
+            else float("nan"),
+            # OOD rows before/after contact are the training bends' shapes: a check that no
+            # score can separate them (about 0.5), which bounds the all-rows AUROC
+            "auroc_ood_not_in_contact_vs_test": auroc(sc[ood & ~in_contact], sc[ind])
+            if contact and (ood & ~in_contact).any()
             else float("nan"),
             "spearman_test": spearman(sc[ind], err[ind]),
             "spearman_ood": spearman(sc[ood], err[ood]),
@@ -345,14 +359,44 @@ def uncertainty_methods(
         ok = ind & ~large
         row["fpr_test"] = float(np.mean(warn[ok])) if ok.any() else float("nan")
         out["methods"][name] = row
+    if contact and ood.any():
+        fc = float(np.mean(in_contact[ood]))
+        out["ood_in_contact_fraction"] = fc
+        # a score that ranks every in-contact OOD row above every test row and the rest at
+        # chance reaches fc + (1 - fc) / 2
+        out["auroc_bound_chance_before_contact"] = fc + 0.5 * (1.0 - fc)
     return out
+
+
+def disagreement_score(dnn: Predictions, model: Predictions) -> dict[str, np.ndarray]:
+    """``{"disagreement": (N,) mm}``: the largest marker distance between the network's and
+    the model-based estimate (two estimators that fail differently off their training data)."""
+    return {"disagreement": np.linalg.norm(dnn.shape - model.shape, axis=-1).max(axis=1)}
+
+
+def warning_summary(methods: dict[str, Any]) -> dict[str, Any]:
+    """The default warning's two headline numbers (issue 15's goal: recall >= 0.8 of samples
+    whose largest marker error exceeds the error threshold, false positives <= 0.05 among the
+    in-distribution test samples without one), from :func:`uncertainty_methods`' output."""
+    name = methods["default"]
+    row = methods["methods"].get(name, {})
+    return {
+        "method": name,
+        "error_threshold_mm": methods["error_threshold_mm"],
+        "recall_large_error_all": row.get("recall_large_all", float("nan")),
+        "recall_large_error_test": row.get("recall_large_test", float("nan")),
+        "recall_large_error_ood": row.get("recall_large_ood", float("nan")),
+        "n_large_error_all": row.get("n_large_all", 0),
+        "false_positive_rate_test": row.get("fpr_test", float("nan")),
+    }
 
 
 def coverage_breakdown(dnn: ShapeEstimator, pred: Predictions, data: TableData) -> dict[str, Any]:
     """Conformal coverage (markers inside ``omega * sigma``) per experiment and per marker,
     in-distribution test rows and OOD rows apart."""
     truth = data.shapes[:, pred.markers - 1, :]
-    inside = conformal_scores(pred.shape - truth, pred.sigma) <= dnn.interval_omega()[None, :]
+    scale = interval_scale(dnn, pred.sigma, data.features)
+    inside = conformal_scores(pred.shape - truth, scale) <= dnn.interval_omega()[None, :]
     out: dict[str, Any] = {"target": dnn.config.coverage, "per_experiment": {}, "per_marker": {}}
     for exp in sorted(set(data.experiment.tolist())):
         m = data.experiment == exp
@@ -479,6 +523,11 @@ def evaluate(
     contact = _read_contact(truth, data) if truth is not None else {}
     if not scores:
         _, _, scores = _uncertainty_chunked(dnn, data.features, config, progress)
+    if "Model" in preds and preds["Model"].markers.size == main.markers.size:
+        scores = {**scores, **disagreement_score(main, preds["Model"])}
+    if "distance" in scores and config.recent_window_s > 0:
+        recent = recent_max(scores["distance"], data.run, data.t, config.recent_window_s)
+        scores = {**scores, "distance_recent": recent}
     metrics: dict[str, Any] = {
         "table_I_tip": tables["tip"],
         "table_II_shape": tables["shape"],
@@ -527,6 +576,7 @@ def evaluate(
             if (data.split == "test").any()
         },
     }
+    metrics["warning"] = warning_summary(metrics["uncertainty_methods"])
     result = EvalResult(
         metrics, data, preds, dnn, contact, Path(out) if out is not None else None, scores
     )

@@ -23,6 +23,7 @@ import numpy as np
 
 from ..formats.vocab import REPORT_ORDER
 from ..io import atomic_path, write_json_atomic, write_text_atomic
+from ..shape.scores import interval_scale
 from .paper import PAPER_DNN
 
 if TYPE_CHECKING:
@@ -215,7 +216,11 @@ def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
                 continue
             v = p.shape[rows, col[0], comp]
             if p is main:
-                u = omega * p.sigma[rows, col[0], comp]
+                same = p.sigma.shape[1] == result.dnn.n_markers
+                scale = interval_scale(
+                    result.dnn if same else None, p.sigma[rows], data.features[rows]
+                )
+                u = omega * scale[:, col[0], comp]
                 ax.fill_between(
                     t,
                     v - u,
@@ -543,8 +548,9 @@ def _training_md(metrics: dict[str, Any]) -> list[str]:
     if len(search) > 1:
         lines += [
             "",
-            "Recipe search on the held-out validation bends (each within an equal share of the "
-            "time budget; lowest median marker error wins):",
+            "Recipe race on the held-out validation bends (successive halving: every recipe on "
+            "half the race rows, the better half on all; the lowest validation median over a "
+            "recipe's last 3 epochs in the last rung wins):",
             "",
             "| recipe | overrides | fit rows | val median (mm) | val RMSE (mm) | epochs | cut by budget |",
             "|---|---|---|---|---|---|---|",
@@ -588,6 +594,25 @@ def _methods_md(metrics: dict[str, Any]) -> list[str]:
             f"{_fmt(r['fpr_test'])} | {_fmt(r['warning_rate_ood'])} |"
         )
     lines.append("")
+    w = metrics.get("warning")
+    if w:
+        lines += [
+            f"Warning `{w['method']}`: catches {_fmt(w['recall_large_error_all'])} of the "
+            f"{w['n_large_error_all']} samples whose largest marker error exceeds "
+            f"{w['error_threshold_mm']:g} mm, at {_fmt(w['false_positive_rate_test'])} false "
+            "positives in distribution (goal: >= 0.8 at <= 0.05).",
+            "",
+        ]
+    if um.get("ood_in_contact_fraction") is not None:
+        lines += [
+            f"{um['ood_in_contact_fraction']:.0%} of the OOD rows are in contact with their "
+            "obstacle; the rest are shapes the training bends also took (AUROC of those "
+            "against the test rows: `auroc_ood_not_in_contact_vs_test` in metrics.json); a "
+            "per-frame score that ranks every in-contact row first and the rest at chance "
+            f"reaches {_fmt(um['auroc_bound_chance_before_contact'])}; `distance_recent` "
+            "carries a contact's novelty over the recent window of the run (causal).",
+            "",
+        ]
     return lines
 
 

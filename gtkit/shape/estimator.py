@@ -19,6 +19,7 @@ from ..errors import ConfigError, InputError
 from ..io import atomic_path, write_bytes_atomic
 from .mlp import _build_mlp, _linear_weights, _rust_kernel, mc_forward_torch
 from .recipes import TrainConfig
+from .scores import deterministic_mean, interval_scale
 from .uncertainty import DistanceScore, SigmaSummary, combined_score, warning_flags
 
 MODEL_FORMAT = "gtkit.shape_estimator"
@@ -187,6 +188,8 @@ class ShapeEstimator(SigmaSummary):
             seed = (self.config.seed * 1_000_003 + self._calls) % (2**63)
             self._calls += 1
         mean, std = self._members_forward(xn, k, mc, int(seed), backend, num_threads)
+        if mc and self.history.get("point_estimate") == "deterministic":
+            mean = deterministic_mean(self, xn)
         shape, sigma = self._to_shape(mean, False), self._to_shape(std, True)
         if single:
             return shape[0], sigma[0]
@@ -364,10 +367,12 @@ class ShapeEstimator(SigmaSummary):
         """``(N,)`` bool: the sample's sigma is above :attr:`sigma_threshold_mm` (do not trust)."""
         return self.sample_sigma(sigma) > self.sigma_threshold_mm
 
-    def interval(self, sigma: np.ndarray) -> np.ndarray:
-        """The conformal interval half-widths ``u = omega * sigma``, same shape as sigma
-        ``(..., M, 2)`` mm (per-marker omega unless ``interval_mode == "pooled"``)."""
-        return self.interval_omega()[:, None] * np.asarray(sigma)
+    def interval(self, sigma: np.ndarray, features: Any = None) -> np.ndarray:
+        """The conformal interval half-widths ``u = omega * scale``, same shape as sigma
+        ``(..., M, 2)`` mm (per-marker omega unless ``interval_mode == "pooled"``); the scale
+        is the learned spread of :mod:`gtkit.shape.scores` when ``features`` ``(N, F)``
+        nm are given and the model has one, else sigma."""
+        return self.interval_omega()[:, None] * interval_scale(self, sigma, features)
 
     def interval_omega(self) -> np.ndarray:
         """The multiplier applied to each marker's sigma, ``(M,)``."""

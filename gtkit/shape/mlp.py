@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from ..formats.table import TableData
+from .race import lr_factor, planned_epochs
 from .recipes import _RANGE_FLOOR, TrainConfig
 
 # --------------------------------------------------------------------------------------------
@@ -139,11 +140,13 @@ def _fit_network(
     time_limit_s: float | None,
     desc: str,
     progress: bool,
+    min_epochs: int = 1,
 ) -> _Fitted:
     """Adam on the MSE of normalised outputs with early stopping on the validation bends.
 
     ``xf (n, F)``, ``yf (n, 2M)``, ``xv``, ``yv``: float32 tensors, normalised. Returns the
     weights of the epoch with the lowest validation MSE (deterministic net, dropout off).
+    ``time_limit_s`` stops training only after ``min_epochs`` epochs.
     """
     import time
 
@@ -160,22 +163,33 @@ def _fit_network(
         torch.optim.lr_scheduler.ReduceLROnPlateau(
             opt, factor=0.5, patience=cfg.lr_patience, min_lr=cfg.min_lr
         )
-        if cfg.lr_patience > 0
+        if cfg.lr_patience > 0 and cfg.lr_schedule == "plateau"
         else None
     )
     loss_fn = torch.nn.MSELoss()
     scale = torch.from_numpy(y_scale.astype(np.float32))
     best_val, best_epoch, best_state = float("inf"), -1, None
     best_med, best_rmse = float("nan"), float("nan")
-    hist: dict[str, list[float]] = {"train_loss": [], "val_loss": [], "val_rmse_mm": [], "lr": []}
+    hist: dict[str, list[float]] = {
+        "train_loss": [],
+        "val_loss": [],
+        "val_rmse_mm": [],
+        "val_median_mm": [],
+        "lr": [],
+    }
     n_fit = xf.shape[0]
     m = yf.shape[1] // 2
     # A small table (a short recording) would get one or two Adam steps per epoch at the
     # paper-scale batch size, so early stopping would end training before it converged: keep at
     # least min_steps_per_epoch steps (the batch never drops below 32 samples).
     batch_size = int(min(cfg.batch_size, max(32, n_fit // max(1, cfg.min_steps_per_epoch))))
+    n_epochs = (
+        planned_epochs(n_fit, cfg.train_samples, cfg.max_epochs)
+        if cfg.lr_schedule == "cosine"
+        else cfg.max_epochs
+    )
     bar = tqdm(
-        range(cfg.max_epochs),
+        range(n_epochs),
         desc=desc,
         unit="epoch",
         file=sys.stderr,
@@ -185,6 +199,15 @@ def _fit_network(
     by_budget = False
     try:
         for epoch in bar:
+            if cfg.lr_schedule == "cosine":
+                # progress by epochs (reproducible); by elapsed time only once the epochs so
+                # far project past the wall-clock cap, so a cut run still ends annealed
+                done = epoch / n_epochs
+                el = time.perf_counter() - t0
+                if time_limit_s is not None and epoch > 0 and el / epoch * n_epochs > time_limit_s:
+                    done = max(done, el / time_limit_s)
+                for g in opt.param_groups:
+                    g["lr"] = cfg.lr * lr_factor("cosine", done, cfg.lr, cfg.min_lr)
             net.train()
             perm = torch.randperm(n_fit, generator=gen)
             total = 0.0
@@ -204,6 +227,9 @@ def _fit_network(
             hist["train_loss"].append(total / n_fit)
             hist["val_loss"].append(vloss)
             hist["val_rmse_mm"].append(vrmse)
+            with torch.inference_mode():
+                med = float(torch.median(torch.sqrt(e_mm[:, :m] ** 2 + e_mm[:, m:] ** 2)))
+            hist["val_median_mm"].append(med)
             hist["lr"].append(opt.param_groups[0]["lr"])
             if sched is not None:
                 sched.step(vloss)
@@ -217,7 +243,11 @@ def _fit_network(
             bar.set_postfix(loss=f"{total / n_fit:.2e}", val_mm=f"{vrmse:.4f}", best=best_epoch)
             if epoch - best_epoch >= cfg.patience:
                 break
-            if time_limit_s is not None and time.perf_counter() - t0 > time_limit_s:
+            if (
+                time_limit_s is not None
+                and epoch + 1 >= min_epochs
+                and time.perf_counter() - t0 > time_limit_s
+            ):
                 by_budget = True
                 break
     finally:
@@ -229,5 +259,7 @@ def _fit_network(
         "epochs_run": len(hist["train_loss"]),
         "best_val_loss": best_val,
         "batch_size_used": batch_size,
+        "epochs_planned": n_epochs,
+        "lr_schedule": cfg.lr_schedule,
     }
     return _Fitted(best_state, history, best_med, best_rmse, time.perf_counter() - t0, by_budget)

@@ -10,6 +10,8 @@ from typing import Any
 from ..config import from_file as config_from_file
 from ..config import from_mapping
 from ..errors import ConfigError
+from .race import SCHEDULES
+from .scores import POINT_ESTIMATES
 
 VARIANTS = ("dse", "tpe")
 
@@ -31,6 +33,10 @@ RECIPES: dict[str, dict[str, Any]] = {
     "wide": {"hidden": (1024, 512)},
     "large_batch": {"batch_size": 1024, "lr": 2e-3},
     "global_norm": {"target_norm": "global"},
+    # the plain recipe of the paper's method (issue 15's reference): constant Adam 1e-3,
+    # batch 256, early stop with patience 10; raced so the default is never worse than it
+    # on the user's own validation bends
+    "plain": {"lr_schedule": "constant", "patience": 10, "lr_patience": 0},
 }
 WARN_METHODS = ("sigma", "distance", "combined")
 
@@ -94,19 +100,43 @@ class TrainConfig:
             trained from its own seed and batch order; 1 = a single network.
         knn_k: neighbours of the distance score.
         knn_max_ref: at most this many fit rows (seeded subsample) are kept as its reference.
-        search: recipes from :data:`RECIPES` tried on the held-out validation bends; the best
-            median marker error wins (empty: use this config as it is). The default pair costs
-            the same per epoch, so an equal time share is a fair race; on validation rig 101 a
-            search that also raced ``large_batch`` picked it for its fast start and ended worse
-            than the plain recipe.
-        search_budget_s: wall-clock cap of the search (s); every recipe gets an equal share
-            and keeps its best epoch within it (a safety cap: the race itself is by epochs).
-        search_epochs: epochs each recipe gets in the search. Equal epochs, not equal time:
+        search: recipes from :data:`RECIPES` raced on the held-out validation bends by
+            successive halving (:func:`gtkit.shape.race.successive_halving`: all on half of
+            ``search_rows``, the better half on ``search_rows``); the lowest median marker error
+            on the val bends, averaged over its last 3 epochs, of the last rung wins (empty: use
+            this config as it is). The default races the paper's recipe, a low-dropout variant
+            and the plain recipe (constant Adam, patience 10), which cost the same per epoch; on
+            validation rig 101 a race that also ran ``large_batch`` picked it for its fast start
+            and ended worse.
+        search_budget_s: wall-clock cap of the whole race (s), shared by its trainings in
+            proportion to their rows; a training is cut only after half its epochs. A safety cap
+            only: the race is by epochs (about 30 s of one core on 8 k rows); a tighter cap cut
+            the first recipe to 1 epoch on a loaded box and decided the race by the load.
+        search_epochs: epochs each recipe gets in every rung. Equal epochs, not equal time:
             under a loaded CPU a time share gave the first recipe 1 epoch and the second 13.
-        search_rows: the search trains on at most this many fit rows (a seeded subsample; the
-            validation bends stay whole), so that it costs a fraction of the final training.
-        max_train_s: wall-clock budget of the final network(s) after the search (s; shared
-            equally by the members of an ensemble); each keeps its best epoch within it.
+        search_rows: the last rung trains on at most this many fit rows (a seeded subsample;
+            the validation bends stay whole), so that the race costs a fraction of the final
+            training.
+        max_train_s: wall-clock cap of the final network(s) after the search (s; shared
+            equally by the members of an ensemble); each keeps its best epoch within it. With
+            the defaults the paper preset (60 k training rows) trains in under 3 min on the
+            2-core box; the cap only binds on a heavily loaded machine, and the cosine
+            schedule then anneals by elapsed time so the run still ends on small steps.
+        lr_schedule: ``"cosine"`` (anneal ``lr`` to ``min_lr`` over the planned epochs),
+            ``"plateau"`` (halve after ``lr_patience`` epochs without improvement) or
+            ``"constant"``.
+        interval_scale: what the conformal omegas multiply: ``"spread"`` (the MC sigma's
+            x/y direction with a size learned from the validation bends' errors, sigma and
+            k-NN distance; :mod:`gtkit.shape.scores`) or ``"sigma"`` (the MC sigma).
+        point_estimate: the shape :meth:`ShapeEstimator.predict` returns with ``mc=True``:
+            ``"mc_mean"`` (the mean of the K passes, the paper's Eq. 3), ``"deterministic"``
+            (the network with dropout off, averaged over ensemble members: the net that early
+            stopping selected; sigma stays the MC one) or ``"auto"`` (the one with the lower
+            median marker error on the validation bends, stored in
+            ``history["point_estimate"]``).
+        train_samples: the final training's budget in sample passes (epochs x fit rows): the
+            planned epochs are ``train_samples / fit rows`` within ``[5, max_epochs]``, so a
+            table trains the same way whatever the load (60 k training rows: 36 epochs).
         mc_samples: default K of Monte-Carlo dropout (paper: 100); with an ensemble the K
             passes are shared among the members.
         seed: seeds the split, the weight init, the batch order and dropout.
@@ -142,11 +172,15 @@ class TrainConfig:
     ensemble: int = 1
     knn_k: int = 10
     knn_max_ref: int = 20000
-    search: tuple[str, ...] = ("paper", "low_dropout")
-    search_budget_s: float = 120.0
-    search_epochs: int = 40
+    search: tuple[str, ...] = ("paper", "low_dropout", "plain")
+    search_budget_s: float = 90.0
+    search_epochs: int = 12
     search_rows: int = 8000
-    max_train_s: float = 300.0
+    max_train_s: float = 140.0
+    lr_schedule: str = "cosine"
+    train_samples: float = 1.4e6
+    interval_scale: str = "spread"
+    point_estimate: str = "auto"
     mc_samples: int = 100
     seed: int = 0
     num_threads: int = 1
@@ -197,6 +231,16 @@ class TrainConfig:
             raise ConfigError(f"search_epochs must be >= 1, got {self.search_epochs}")
         if self.search_rows < 100:
             raise ConfigError(f"search_rows must be >= 100, got {self.search_rows}")
+        if self.lr_schedule not in SCHEDULES:
+            raise ConfigError(f"lr_schedule must be one of {SCHEDULES}, got {self.lr_schedule!r}")
+        if self.point_estimate not in POINT_ESTIMATES:
+            raise ConfigError(
+                f"point_estimate must be one of {POINT_ESTIMATES}, got {self.point_estimate!r}"
+            )
+        if self.interval_scale not in ("spread", "sigma"):
+            raise ConfigError(f"interval_scale must be spread|sigma, got {self.interval_scale!r}")
+        if not self.train_samples > 0:
+            raise ConfigError(f"train_samples must be > 0, got {self.train_samples}")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 from typing import Any
 
@@ -12,7 +13,9 @@ from ..formats.table import TableData
 from ..formats.table import read_table as load_table  # the old name, kept in moved bodies
 from .estimator import ShapeEstimator
 from .mlp import _fit_network, _rows_with_bad_values, _target_normalisation
+from .race import rung_sizes, successive_halving
 from .recipes import _RANGE_FLOOR, RECIPES, TrainConfig
+from .scores import choose_point_estimate, fit_interval_spread, interval_scale
 from .splits import split_roles
 from .uncertainty import conformal_quantile, conformal_scores
 
@@ -29,9 +32,10 @@ def train(
     """Train the shape network on the ``train`` rows of a training table.
 
     Steps: the ``train`` rows are split by whole bends into fit / val / calib
-    (:func:`split_roles`); when ``config.search`` names several recipes, each is trained on
-    (up to ``search_rows`` of) the fit rows within an equal share of ``search_budget_s`` and
-    the lowest median marker error on the val bends wins; ``config.ensemble`` networks of the
+    (:func:`split_roles`); when ``config.search`` names several recipes, they are raced by
+    successive halving on nested subsamples of (up to ``search_rows`` of) the fit rows
+    within ``search_budget_s``, and the lowest median marker error on the val bends of the
+    last rung wins; ``config.ensemble`` networks of the
     winning recipe are then trained on all fit rows from their own seeds within
     ``max_train_s``, early-stopped on the val bends; the k-NN reference of the distance score is taken from the fit rows; finally
     :func:`calibrate` sets the conformal omegas and the warning thresholds on the calib bends.
@@ -83,18 +87,27 @@ def train(
     search: list[dict[str, Any]] = []
     # wall-clock times stay out of the saved model, whose bytes must not depend on them
     timing: dict[str, float] = {}
-    rng_s = np.random.default_rng([config.seed, 0x5EA2C4])
-    sub = np.arange(len(x_fit))
-    if len(sub) > config.search_rows:
-        sub = np.sort(rng_s.choice(len(sub), config.search_rows, replace=False))
+    # nested seeded subsamples: every rung's rows contain the smaller rung's
+    order_s = np.random.default_rng([config.seed, 0x5EA2C4]).permutation(len(x_fit))
     try:
         chosen, cfg = "as_configured", config
         if len(config.search) > 1:
-            share = config.search_budget_s / len(config.search)
-            best_score = float("inf")
-            for name in config.search:
+            rungs = rung_sizes(
+                len(x_fit), config.search_rows, max(1, math.ceil(math.log2(len(config.search))))
+            )
+            # the race's trainings share its budget in proportion to their rows
+            alive, planned = len(config.search), 0
+            for r in rungs:
+                planned += alive * r
+                alive = max(1, math.ceil(alive / 2))
+
+            def race_fit(name: str, rows: int) -> dict[str, Any]:
                 c = config.replace(**RECIPES[name])
-                c_search = c.replace(max_epochs=min(c.max_epochs, config.search_epochs))
+                # the race's epochs are fixed (search_epochs), whatever the sample budget
+                c_search = c.replace(
+                    max_epochs=min(c.max_epochs, config.search_epochs), train_samples=1e18
+                )
+                sub = np.sort(order_s[:rows])
                 y_off, y_sc = _target_normalisation(y_fit[sub], c.target_norm)
                 f = _fit_network(
                     c_search,
@@ -104,28 +117,39 @@ def train(
                     tens((y_val - y_off) / y_sc),
                     y_sc,
                     config.seed,
-                    share,
-                    f"search {config.variant} [{name}]",
+                    config.search_budget_s * rows / planned,
+                    f"search {config.variant} [{name}, {rows} rows]",
                     progress,
+                    # on a loaded box the first fit's first epoch alone overran its share
+                    # and lost the race after 1 epoch: every candidate gets half its epochs
+                    min_epochs=math.ceil(config.search_epochs / 2),
                 )
-                search.append(
-                    {
-                        "recipe": name,
-                        "overrides": {
-                            k: list(v) if isinstance(v, tuple) else v
-                            for k, v in RECIPES[name].items()
-                        },
-                        "fit_rows": int(len(sub)),
-                        "val_median_mm": f.val_median_mm,
-                        "val_rmse_mm": f.val_rmse_mm,
-                        "epochs_run": f.history["epochs_run"],
-                        "best_epoch": f.history["best_epoch"],
-                        "stopped_by_budget": f.stopped_by_budget,
-                    }
-                )
-                timing[f"search_{name}_s"] = round(f.seconds, 2)
-                if f.val_median_mm < best_score:
-                    best_score, chosen, cfg = f.val_median_mm, name, c
+                key = f"search_{name}_{rows}_s"
+                timing[key] = round(f.seconds, 2)
+                # scored on its last epochs, not its best: the best of a noisy (constant-rate)
+                # run's epochs is biased low, and on validation rig 101 that picked the plain
+                # recipe, whose final training then stopped early at twice the error
+                last = f.history["val_median_mm"][-3:]
+                return {
+                    "score": float(np.mean(last)),
+                    "score_last_epochs_mm": float(np.mean(last)),
+                    "overrides": {
+                        k: list(v) if isinstance(v, tuple) else v for k, v in RECIPES[name].items()
+                    },
+                    "fit_rows": int(rows),
+                    "val_median_mm": f.val_median_mm,
+                    "val_rmse_mm": f.val_rmse_mm,
+                    "epochs_run": f.history["epochs_run"],
+                    "best_epoch": f.history["best_epoch"],
+                    "stopped_by_budget": f.stopped_by_budget,
+                }
+
+            chosen, records = successive_halving(config.search, rungs, race_fit)
+            for rec in records:
+                rec.pop("score")
+                rec.pop("rows")
+            search.extend(records)
+            cfg = config.replace(**RECIPES[chosen])
         elif len(config.search) == 1:
             chosen, cfg = config.search[0], config.replace(**RECIPES[config.search[0]])
         y_offset, y_scale = _target_normalisation(y_fit, cfg.target_norm)
@@ -190,6 +214,13 @@ def train(
         fbg_processor=data.fbg_processor(),
         history=history,
     )
+    if val.any():
+        est.history["point_estimate"] = choose_point_estimate(
+            est, data.features[val], data.shapes[val][:, idx, :], cfg.point_estimate
+        )
+    if cfg.interval_scale == "spread" and est.knn_ref is not None and val.any():
+        # learned on the val bends, so the calib bends stay exchangeable with the test
+        fit_interval_spread(est, data.features[val], data.shapes[val][:, idx, :])
     calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
     timing["members_s"] = [round(f.seconds, 2) for f in members]  # type: ignore[assignment]
     timing["total_s"] = round(time.perf_counter() - t_start, 2)
@@ -228,7 +259,7 @@ def calibrate(
     est.warn_thresholds = {}
     res = est.uncertainty(features, k=cfg.mc_samples, seed=cfg.seed + 1)
     mean, sigma, u = res["shape"], res["sigma"], res["scores"]
-    scores = conformal_scores(mean - shapes, sigma)
+    scores = conformal_scores(mean - shapes, interval_scale(est, sigma, features))
     est.omega = conformal_quantile(scores, cfg.coverage)
     est.omega_markers = np.array(
         [conformal_quantile(scores[:, m], cfg.coverage) for m in range(scores.shape[1])]
