@@ -53,6 +53,7 @@ import numpy as np
 from .config import from_mapping, load_toml
 from .errors import ConfigError, InputError
 from .io import atomic_path, write_bytes_atomic
+from .recipes import SCHEDULES, lr_factor, planned_epochs, rung_sizes, successive_halving
 
 MODEL_FORMAT = "gtkit.shape_estimator"
 MODEL_FORMAT_VERSION = 2
@@ -152,6 +153,10 @@ RECIPES: dict[str, dict[str, Any]] = {
     "wide": {"hidden": (1024, 512)},
     "large_batch": {"batch_size": 1024, "lr": 2e-3},
     "global_norm": {"target_norm": "global"},
+    # the plain recipe of the paper's method (issue 15's reference): constant Adam 1e-3,
+    # batch 256, early stop with patience 10; raced so the default is never worse than it
+    # on the user's own validation bends
+    "plain": {"lr_schedule": "constant", "patience": 10, "lr_patience": 0},
 }
 WARN_METHODS = ("sigma", "distance", "combined")
 
@@ -215,19 +220,31 @@ class TrainConfig:
             trained from its own seed and batch order; 1 = a single network.
         knn_k: neighbours of the distance score.
         knn_max_ref: at most this many fit rows (seeded subsample) are kept as its reference.
-        search: recipes from :data:`RECIPES` tried on the held-out validation bends; the best
-            median marker error wins (empty: use this config as it is). The default pair costs
-            the same per epoch, so an equal time share is a fair race; on validation rig 101 a
-            search that also raced ``large_batch`` picked it for its fast start and ended worse
-            than the plain recipe.
-        search_budget_s: wall-clock cap of the search (s); every recipe gets an equal share
-            and keeps its best epoch within it (a safety cap: the race itself is by epochs).
-        search_epochs: epochs each recipe gets in the search. Equal epochs, not equal time:
+        search: recipes from :data:`RECIPES` raced on the held-out validation bends by
+            successive halving (:func:`gtkit.recipes.successive_halving`: all on half of
+            ``search_rows``, the better half on ``search_rows``); the lowest median marker
+            error of the last rung wins (empty: use this config as it is). The default races
+            the paper's recipe, a low-dropout variant and the plain recipe (constant Adam,
+            patience 10), which cost the same per epoch; on validation rig 101 a race that
+            also ran ``large_batch`` picked it for its fast start and ended worse.
+        search_budget_s: wall-clock cap of the whole race (s), shared by its trainings in
+            proportion to their rows (a safety cap: the race itself is by epochs).
+        search_epochs: epochs each recipe gets in every rung. Equal epochs, not equal time:
             under a loaded CPU a time share gave the first recipe 1 epoch and the second 13.
-        search_rows: the search trains on at most this many fit rows (a seeded subsample; the
-            validation bends stay whole), so that it costs a fraction of the final training.
-        max_train_s: wall-clock budget of the final network(s) after the search (s; shared
-            equally by the members of an ensemble); each keeps its best epoch within it.
+        search_rows: the last rung trains on at most this many fit rows (a seeded subsample;
+            the validation bends stay whole), so that the race costs a fraction of the final
+            training.
+        max_train_s: wall-clock cap of the final network(s) after the search (s; shared
+            equally by the members of an ensemble); each keeps its best epoch within it. With
+            the defaults the paper preset (60 k training rows) trains in under 3 min on the
+            2-core box; the cap only binds on a heavily loaded machine, and the cosine
+            schedule then anneals by elapsed time so the run still ends on small steps.
+        lr_schedule: ``"cosine"`` (anneal ``lr`` to ``min_lr`` over the planned epochs),
+            ``"plateau"`` (halve after ``lr_patience`` epochs without improvement) or
+            ``"constant"``.
+        train_samples: the final training's budget in sample passes (epochs x fit rows): the
+            planned epochs are ``train_samples / fit rows`` within ``[5, max_epochs]``, so a
+            table trains the same way whatever the load (60 k training rows: 36 epochs).
         mc_samples: default K of Monte-Carlo dropout (paper: 100); with an ensemble the K
             passes are shared among the members.
         seed: seeds the split, the weight init, the batch order and dropout.
@@ -263,11 +280,13 @@ class TrainConfig:
     ensemble: int = 1
     knn_k: int = 10
     knn_max_ref: int = 20000
-    search: tuple[str, ...] = ("paper", "low_dropout")
-    search_budget_s: float = 120.0
-    search_epochs: int = 40
+    search: tuple[str, ...] = ("paper", "low_dropout", "plain")
+    search_budget_s: float = 40.0
+    search_epochs: int = 12
     search_rows: int = 8000
-    max_train_s: float = 300.0
+    max_train_s: float = 140.0
+    lr_schedule: str = "cosine"
+    train_samples: float = 1.4e6
     mc_samples: int = 100
     seed: int = 0
     num_threads: int = 1
@@ -318,6 +337,10 @@ class TrainConfig:
             raise ConfigError(f"search_epochs must be >= 1, got {self.search_epochs}")
         if self.search_rows < 100:
             raise ConfigError(f"search_rows must be >= 100, got {self.search_rows}")
+        if self.lr_schedule not in SCHEDULES:
+            raise ConfigError(f"lr_schedule must be one of {SCHEDULES}, got {self.lr_schedule!r}")
+        if not self.train_samples > 0:
+            raise ConfigError(f"train_samples must be > 0, got {self.train_samples}")
 
     @classmethod
     def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
@@ -1338,7 +1361,7 @@ def _fit_network(
         torch.optim.lr_scheduler.ReduceLROnPlateau(
             opt, factor=0.5, patience=cfg.lr_patience, min_lr=cfg.min_lr
         )
-        if cfg.lr_patience > 0
+        if cfg.lr_patience > 0 and cfg.lr_schedule == "plateau"
         else None
     )
     loss_fn = torch.nn.MSELoss()
@@ -1352,8 +1375,13 @@ def _fit_network(
     # paper-scale batch size, so early stopping would end training before it converged: keep at
     # least min_steps_per_epoch steps (the batch never drops below 32 samples).
     batch_size = int(min(cfg.batch_size, max(32, n_fit // max(1, cfg.min_steps_per_epoch))))
+    n_epochs = (
+        planned_epochs(n_fit, cfg.train_samples, cfg.max_epochs)
+        if cfg.lr_schedule == "cosine"
+        else cfg.max_epochs
+    )
     bar = tqdm(
-        range(cfg.max_epochs),
+        range(n_epochs),
         desc=desc,
         unit="epoch",
         file=sys.stderr,
@@ -1363,6 +1391,14 @@ def _fit_network(
     by_budget = False
     try:
         for epoch in bar:
+            if cfg.lr_schedule == "cosine":
+                # progress by epochs (reproducible); by elapsed time when the wall-clock cap
+                # would cut the plan short, so the run still ends annealed
+                done = epoch / n_epochs
+                if time_limit_s is not None:
+                    done = max(done, (time.perf_counter() - t0) / time_limit_s)
+                for g in opt.param_groups:
+                    g["lr"] = cfg.lr * lr_factor("cosine", done, cfg.lr, cfg.min_lr)
             net.train()
             perm = torch.randperm(n_fit, generator=gen)
             total = 0.0
@@ -1407,6 +1443,8 @@ def _fit_network(
         "epochs_run": len(hist["train_loss"]),
         "best_val_loss": best_val,
         "batch_size_used": batch_size,
+        "epochs_planned": n_epochs,
+        "lr_schedule": cfg.lr_schedule,
     }
     return _Fitted(best_state, history, best_med, best_rmse, time.perf_counter() - t0, by_budget)
 
@@ -1421,9 +1459,10 @@ def train(
     """Train the shape network on the ``train`` rows of a training table.
 
     Steps: the ``train`` rows are split by whole bends into fit / val / calib
-    (:func:`split_roles`); when ``config.search`` names several recipes, each is trained on
-    (up to ``search_rows`` of) the fit rows within an equal share of ``search_budget_s`` and
-    the lowest median marker error on the val bends wins; ``config.ensemble`` networks of the
+    (:func:`split_roles`); when ``config.search`` names several recipes, they are raced by
+    successive halving on nested subsamples of (up to ``search_rows`` of) the fit rows
+    within ``search_budget_s``, and the lowest median marker error on the val bends of the
+    last rung wins; ``config.ensemble`` networks of the
     winning recipe are then trained on all fit rows from their own seeds within
     ``max_train_s``, early-stopped on the val bends; the k-NN reference of the distance score is taken from the fit rows; finally
     :func:`calibrate` sets the conformal omegas and the warning thresholds on the calib bends.
@@ -1475,18 +1514,27 @@ def train(
     search: list[dict[str, Any]] = []
     # wall-clock times stay out of the saved model, whose bytes must not depend on them
     timing: dict[str, float] = {}
-    rng_s = np.random.default_rng([config.seed, 0x5EA2C4])
-    sub = np.arange(len(x_fit))
-    if len(sub) > config.search_rows:
-        sub = np.sort(rng_s.choice(len(sub), config.search_rows, replace=False))
+    # nested seeded subsamples: every rung's rows contain the smaller rung's
+    order_s = np.random.default_rng([config.seed, 0x5EA2C4]).permutation(len(x_fit))
     try:
         chosen, cfg = "as_configured", config
         if len(config.search) > 1:
-            share = config.search_budget_s / len(config.search)
-            best_score = float("inf")
-            for name in config.search:
+            rungs = rung_sizes(
+                len(x_fit), config.search_rows, max(1, math.ceil(math.log2(len(config.search))))
+            )
+            # the race's trainings share its budget in proportion to their rows
+            alive, planned = len(config.search), 0
+            for r in rungs:
+                planned += alive * r
+                alive = max(1, math.ceil(alive / 2))
+
+            def race_fit(name: str, rows: int) -> dict[str, Any]:
                 c = config.replace(**RECIPES[name])
-                c_search = c.replace(max_epochs=min(c.max_epochs, config.search_epochs))
+                # the race's epochs are fixed (search_epochs), whatever the sample budget
+                c_search = c.replace(
+                    max_epochs=min(c.max_epochs, config.search_epochs), train_samples=1e18
+                )
+                sub = np.sort(order_s[:rows])
                 y_off, y_sc = _target_normalisation(y_fit[sub], c.target_norm)
                 f = _fit_network(
                     c_search,
@@ -1496,28 +1544,32 @@ def train(
                     tens((y_val - y_off) / y_sc),
                     y_sc,
                     config.seed,
-                    share,
-                    f"search {config.variant} [{name}]",
+                    config.search_budget_s * rows / planned,
+                    f"search {config.variant} [{name}, {rows} rows]",
                     progress,
                 )
-                search.append(
-                    {
-                        "recipe": name,
-                        "overrides": {
-                            k: list(v) if isinstance(v, tuple) else v
-                            for k, v in RECIPES[name].items()
-                        },
-                        "fit_rows": int(len(sub)),
-                        "val_median_mm": f.val_median_mm,
-                        "val_rmse_mm": f.val_rmse_mm,
-                        "epochs_run": f.history["epochs_run"],
-                        "best_epoch": f.history["best_epoch"],
-                        "stopped_by_budget": f.stopped_by_budget,
-                    }
-                )
-                timing[f"search_{name}_s"] = round(f.seconds, 2)
-                if f.val_median_mm < best_score:
-                    best_score, chosen, cfg = f.val_median_mm, name, c
+                key = f"search_{name}_{rows}_s"
+                timing[key] = round(f.seconds, 2)
+                return {
+                    "score": f.val_median_mm,
+                    "overrides": {
+                        k: list(v) if isinstance(v, tuple) else v
+                        for k, v in RECIPES[name].items()
+                    },
+                    "fit_rows": int(rows),
+                    "val_median_mm": f.val_median_mm,
+                    "val_rmse_mm": f.val_rmse_mm,
+                    "epochs_run": f.history["epochs_run"],
+                    "best_epoch": f.history["best_epoch"],
+                    "stopped_by_budget": f.stopped_by_budget,
+                }
+
+            chosen, records = successive_halving(config.search, rungs, race_fit)
+            for rec in records:
+                rec.pop("score")
+                rec.pop("rows")
+            search.extend(records)
+            cfg = config.replace(**RECIPES[chosen])
         elif len(config.search) == 1:
             chosen, cfg = config.search[0], config.replace(**RECIPES[config.search[0]])
         y_offset, y_scale = _target_normalisation(y_fit, cfg.target_norm)

@@ -352,6 +352,7 @@ def test_recipe_search_keeps_the_best_validation_recipe_and_records_all(table):
     e = train(table, cfg, progress=False)
     runs = e.history["search"]
     assert [r["recipe"] for r in runs] == ["paper", "low_dropout"]
+    assert all(r["fit_rows"] == runs[0]["fit_rows"] for r in runs)  # two candidates: one rung
     best = min(runs, key=lambda r: r["val_median_mm"])
     assert e.history["recipe"] == best["recipe"]
     assert e.config.dropout == (0.1 if best["recipe"] == "low_dropout" else FAST.dropout)
@@ -371,3 +372,35 @@ def test_rig_family_draws_are_seeded_in_range_and_keep_validation_apart_from_tes
         assert 0.05 <= cfg.fbg.delta_mm <= 0.15
         assert cfg.fbg.centres_mm[-1] + cfg.fbg.grating_length_mm / 2 < cfg.mechanics.length_mm
         assert len(d.ood) == 2 and 1e4 <= d.train_rows <= 6e4
+
+
+def test_three_recipes_race_by_successive_halving_and_the_last_rung_decides(table):
+    cfg = FAST.replace(max_epochs=3, search=("paper", "low_dropout", "plain"), search_rows=400)
+    e = train(table, cfg, progress=False)
+    runs = e.history["search"]
+    first = [r for r in runs if r["rung"] == 0]
+    last = [r for r in runs if r["rung"] == 1]
+    assert [r["recipe"] for r in first] == ["paper", "low_dropout", "plain"]
+    assert len(last) == 2 and all(r["fit_rows"] == 400 for r in last)
+    assert all(r["fit_rows"] == 200 for r in first)
+    # the two best of the first rung go on, the best of the last rung wins
+    ranked = sorted(first, key=lambda r: r["val_median_mm"])
+    assert {r["recipe"] for r in last} == {r["recipe"] for r in ranked[:2]}
+    assert e.history["recipe"] == min(last, key=lambda r: r["val_median_mm"])["recipe"]
+
+
+def test_cosine_schedule_plans_epochs_from_the_sample_budget_and_anneals(table):
+    from gtkit.recipes import lr_factor, planned_epochs
+
+    assert planned_epochs(1000, 20_000, 300) == 20
+    assert planned_epochs(100_000, 20_000, 300) == 5  # never below 5 epochs
+    assert planned_epochs(10, 1e9, 300) == 300
+    assert lr_factor("cosine", 0.0, 1e-3, 1e-5) == pytest.approx(1.0)
+    assert lr_factor("cosine", 1.0, 1e-3, 1e-5) == pytest.approx(0.01)
+    assert lr_factor("constant", 0.7, 1e-3, 1e-5) == 1.0
+    cfg = FAST.replace(lr_schedule="cosine", train_samples=6 * 1000.0, max_epochs=50)
+    e = train(table, cfg, progress=False)
+    n_fit = e.history["split"]["rows"]["fit"]
+    assert e.history["epochs_planned"] == planned_epochs(n_fit, 6000.0, 50)
+    lrs = e.history["lr"]
+    assert lrs[0] == pytest.approx(cfg.lr) and all(a >= b for a, b in zip(lrs, lrs[1:]))
