@@ -48,6 +48,8 @@ OLD_DEFAULT = dict(
     warn_method="sigma",
     search=(),
     max_train_s=1e9,
+    lr_schedule="plateau",
+    interval_scale="sigma",
 )
 # random rows: blocks far shorter than a frame period put every row in its own group
 PLAIN = dict(
@@ -63,6 +65,8 @@ PLAIN = dict(
     warn_method="sigma",
     search=(),
     max_train_s=1e9,
+    lr_schedule="constant",
+    interval_scale="sigma",
 )
 RECIPES = {
     "old_default": OLD_DEFAULT,
@@ -86,6 +90,14 @@ def summarise(metrics: dict) -> dict:
         "ood": [g for g, row in shape.items() if row["ood"]],
         "methods": metrics["uncertainty_methods"]["methods"],
         "coverage": metrics["coverage"]["per_experiment"],
+        "coverage_per_marker": metrics["coverage"]["per_marker"],
+        "warning": metrics["warning"],
+        "ood_in_contact_fraction": metrics["uncertainty_methods"].get("ood_in_contact_fraction"),
+        "auroc_bound_chance_before_contact": metrics["uncertainty_methods"].get(
+            "auroc_bound_chance_before_contact"
+        ),
+        "recipe": metrics["models"]["recipe"],
+        "recipe_search": metrics["models"]["recipe_search"],
     }
     return out
 
@@ -99,6 +111,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="family_results.jsonl")
     ap.add_argument("--max-epochs", type=int, default=0, help="cap epochs (0: the recipe's)")
     ap.add_argument("--k", type=int, default=50)
+    ap.add_argument(
+        "--plain-cap-s", type=float, default=0.0, help="wall-clock cap of plain (0: none)"
+    )
     args = ap.parse_args(argv)
     seeds = [int(s) for s in args.seeds.split(",") if s] or list(
         VALIDATION_SEEDS if args.role == "val" else TEST_SEEDS
@@ -111,6 +126,8 @@ def main(argv: list[str] | None = None) -> int:
             over = dict(RECIPES[name])
             if args.max_epochs:
                 over["max_epochs"] = args.max_epochs
+            if name == "plain" and args.plain_cap_s:
+                over["max_train_s"] = args.plain_cap_s
             cfg = TrainConfig(**over)
             t0 = time.perf_counter()
             est = train(table, cfg, progress=False)
@@ -126,6 +143,8 @@ def main(argv: list[str] | None = None) -> int:
                 "train_s": round(dt, 1),
                 "epochs": est.history["epochs_run"],
                 "split": est.history["split"],
+                "epochs_planned": est.history.get("epochs_planned"),
+                "timing": est.timing,
                 **summarise(res.metrics),
             }
             with out.open("a") as fh:

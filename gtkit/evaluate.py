@@ -35,6 +35,7 @@ from .model import (
     conformal_scores,
     load_table,
 )
+from .uncertainty_scores import interval_scale
 
 PLACEMENTS = ("base_left", "base_right", "centre_left", "centre_right", "tip_left", "tip_right")
 # the paper's DNN numbers (Tables I-II), for the side-by-side in the report
@@ -213,7 +214,7 @@ def _uncertainty(
     err_m = np.linalg.norm(pred.shape - truth, axis=-1)  # (N, M)
     sig_m = ShapeEstimator.marker_sigma(pred.sigma)  # (N, M)
     err_s, sig_s = err_m.max(axis=1), sig_m.max(axis=1)
-    scores = conformal_scores(pred.shape - truth, pred.sigma)
+    scores = conformal_scores(pred.shape - truth, interval_scale(dnn, pred.sigma, data.features))
     sig_thr = cfg.sigma_threshold_mm or dnn.sigma_threshold_mm
     ind, ood = data.split == "test", data.split == "ood"
     om = dnn.interval_omega()[None, :]
@@ -264,6 +265,7 @@ SCORE_LABELS = {
     "sigma": "predictive sigma",
     "distance": "k-NN input distance",
     "combined": "combined (sigma, distance)",
+    "disagreement": "DNN vs model-based disagreement (candidate, no threshold)",
 }
 
 
@@ -344,6 +346,11 @@ def uncertainty_methods(
             "auroc_ood_in_contact_vs_test": auroc(sc[ood & in_contact], sc[ind])
             if (ood & in_contact).any()
             else float("nan"),
+            # OOD rows before/after contact are the training bends' shapes: a check that no
+            # score can separate them (about 0.5), which bounds the all-rows AUROC
+            "auroc_ood_not_in_contact_vs_test": auroc(sc[ood & ~in_contact], sc[ind])
+            if contact and (ood & ~in_contact).any()
+            else float("nan"),
             "spearman_test": spearman(sc[ind], err[ind]),
             "spearman_ood": spearman(sc[ood], err[ood]),
             "spearman_all": spearman(sc[ind | ood], err[ind | ood]),
@@ -356,14 +363,44 @@ def uncertainty_methods(
         ok = ind & ~large
         row["fpr_test"] = float(np.mean(warn[ok])) if ok.any() else float("nan")
         out["methods"][name] = row
+    if contact and ood.any():
+        fc = float(np.mean(in_contact[ood]))
+        out["ood_in_contact_fraction"] = fc
+        # a score that ranks every in-contact OOD row above every test row and the rest at
+        # chance reaches fc + (1 - fc) / 2
+        out["auroc_bound_chance_before_contact"] = fc + 0.5 * (1.0 - fc)
     return out
+
+
+def disagreement_score(dnn: Predictions, model: Predictions) -> dict[str, np.ndarray]:
+    """``{"disagreement": (N,) mm}``: the largest marker distance between the network's and
+    the model-based estimate (two estimators that fail differently off their training data)."""
+    return {"disagreement": np.linalg.norm(dnn.shape - model.shape, axis=-1).max(axis=1)}
+
+
+def warning_summary(methods: dict[str, Any]) -> dict[str, Any]:
+    """The default warning's two headline numbers (issue 15's goal: recall >= 0.8 of samples
+    whose largest marker error exceeds the error threshold, false positives <= 0.05 among the
+    in-distribution test samples without one), from :func:`uncertainty_methods`' output."""
+    name = methods["default"]
+    row = methods["methods"].get(name, {})
+    return {
+        "method": name,
+        "error_threshold_mm": methods["error_threshold_mm"],
+        "recall_large_error_all": row.get("recall_large_all", float("nan")),
+        "recall_large_error_test": row.get("recall_large_test", float("nan")),
+        "recall_large_error_ood": row.get("recall_large_ood", float("nan")),
+        "n_large_error_all": row.get("n_large_all", 0),
+        "false_positive_rate_test": row.get("fpr_test", float("nan")),
+    }
 
 
 def coverage_breakdown(dnn: ShapeEstimator, pred: Predictions, data: TableData) -> dict[str, Any]:
     """Conformal coverage (markers inside ``omega * sigma``) per experiment and per marker,
     in-distribution test rows and OOD rows apart."""
     truth = data.shapes[:, pred.markers - 1, :]
-    inside = conformal_scores(pred.shape - truth, pred.sigma) <= dnn.interval_omega()[None, :]
+    scale = interval_scale(dnn, pred.sigma, data.features)
+    inside = conformal_scores(pred.shape - truth, scale) <= dnn.interval_omega()[None, :]
     out: dict[str, Any] = {"target": dnn.config.coverage, "per_experiment": {}, "per_marker": {}}
     for exp in sorted(set(data.experiment.tolist())):
         m = data.experiment == exp
@@ -489,6 +526,8 @@ def evaluate(
     contact = _read_contact(truth, data) if truth is not None else {}
     if not scores:
         _, _, scores = _uncertainty_chunked(dnn, data.features, config, progress)
+    if "Model" in preds and preds["Model"].markers.size == main.markers.size:
+        scores = {**scores, **disagreement_score(main, preds["Model"])}
     metrics: dict[str, Any] = {
         "table_I_tip": tables["tip"],
         "table_II_shape": tables["shape"],
@@ -537,6 +576,7 @@ def evaluate(
             if (data.split == "test").any()
         },
     }
+    metrics["warning"] = warning_summary(metrics["uncertainty_methods"])
     result = EvalResult(
         metrics, data, preds, dnn, contact, Path(out) if out is not None else None, scores
     )

@@ -54,6 +54,7 @@ from .config import from_mapping, load_toml
 from .errors import ConfigError, InputError
 from .io import atomic_path, write_bytes_atomic
 from .recipes import SCHEDULES, lr_factor, planned_epochs, rung_sizes, successive_halving
+from .uncertainty_scores import fit_interval_spread, interval_scale
 
 MODEL_FORMAT = "gtkit.shape_estimator"
 MODEL_FORMAT_VERSION = 2
@@ -228,7 +229,9 @@ class TrainConfig:
             patience 10), which cost the same per epoch; on validation rig 101 a race that
             also ran ``large_batch`` picked it for its fast start and ended worse.
         search_budget_s: wall-clock cap of the whole race (s), shared by its trainings in
-            proportion to their rows (a safety cap: the race itself is by epochs).
+            proportion to their rows. A safety cap only: the race is by epochs (about 30 s of
+            one core on 8 k rows); a tighter cap cut the first recipe to 1 epoch on a loaded
+            box and decided the race by the load.
         search_epochs: epochs each recipe gets in every rung. Equal epochs, not equal time:
             under a loaded CPU a time share gave the first recipe 1 epoch and the second 13.
         search_rows: the last rung trains on at most this many fit rows (a seeded subsample;
@@ -242,6 +245,9 @@ class TrainConfig:
         lr_schedule: ``"cosine"`` (anneal ``lr`` to ``min_lr`` over the planned epochs),
             ``"plateau"`` (halve after ``lr_patience`` epochs without improvement) or
             ``"constant"``.
+        interval_scale: what the conformal omegas multiply: ``"spread"`` (the MC sigma's
+            x/y direction with a size learned from the validation bends' errors, sigma and
+            k-NN distance; :mod:`gtkit.uncertainty_scores`) or ``"sigma"`` (the MC sigma).
         train_samples: the final training's budget in sample passes (epochs x fit rows): the
             planned epochs are ``train_samples / fit rows`` within ``[5, max_epochs]``, so a
             table trains the same way whatever the load (60 k training rows: 36 epochs).
@@ -281,12 +287,13 @@ class TrainConfig:
     knn_k: int = 10
     knn_max_ref: int = 20000
     search: tuple[str, ...] = ("paper", "low_dropout", "plain")
-    search_budget_s: float = 40.0
+    search_budget_s: float = 90.0
     search_epochs: int = 12
     search_rows: int = 8000
     max_train_s: float = 140.0
     lr_schedule: str = "cosine"
     train_samples: float = 1.4e6
+    interval_scale: str = "spread"
     mc_samples: int = 100
     seed: int = 0
     num_threads: int = 1
@@ -339,6 +346,8 @@ class TrainConfig:
             raise ConfigError(f"search_rows must be >= 100, got {self.search_rows}")
         if self.lr_schedule not in SCHEDULES:
             raise ConfigError(f"lr_schedule must be one of {SCHEDULES}, got {self.lr_schedule!r}")
+        if self.interval_scale not in ("spread", "sigma"):
+            raise ConfigError(f"interval_scale must be spread|sigma, got {self.interval_scale!r}")
         if not self.train_samples > 0:
             raise ConfigError(f"train_samples must be > 0, got {self.train_samples}")
 
@@ -1075,10 +1084,12 @@ class ShapeEstimator(SigmaSummary):
         """``(N,)`` bool: the sample's sigma is above :attr:`sigma_threshold_mm` (do not trust)."""
         return self.sample_sigma(sigma) > self.sigma_threshold_mm
 
-    def interval(self, sigma: np.ndarray) -> np.ndarray:
-        """The conformal interval half-widths ``u = omega * sigma``, same shape as sigma
-        ``(..., M, 2)`` mm (per-marker omega unless ``interval_mode == "pooled"``)."""
-        return self.interval_omega()[:, None] * np.asarray(sigma)
+    def interval(self, sigma: np.ndarray, features: Any = None) -> np.ndarray:
+        """The conformal interval half-widths ``u = omega * scale``, same shape as sigma
+        ``(..., M, 2)`` mm (per-marker omega unless ``interval_mode == "pooled"``); the scale
+        is the learned spread of :mod:`gtkit.uncertainty_scores` when ``features`` ``(N, F)``
+        nm are given and the model has one, else sigma."""
+        return self.interval_omega()[:, None] * interval_scale(self, sigma, features)
 
     def interval_omega(self) -> np.ndarray:
         """The multiplier applied to each marker's sigma, ``(M,)``."""
@@ -1553,8 +1564,7 @@ def train(
                 return {
                     "score": f.val_median_mm,
                     "overrides": {
-                        k: list(v) if isinstance(v, tuple) else v
-                        for k, v in RECIPES[name].items()
+                        k: list(v) if isinstance(v, tuple) else v for k, v in RECIPES[name].items()
                     },
                     "fit_rows": int(rows),
                     "val_median_mm": f.val_median_mm,
@@ -1634,6 +1644,9 @@ def train(
         fbg_processor=data.fbg_processor(),
         history=history,
     )
+    if cfg.interval_scale == "spread" and est.knn_ref is not None and val.any():
+        # learned on the val bends, so the calib bends stay exchangeable with the test
+        fit_interval_spread(est, data.features[val], data.shapes[val][:, idx, :])
     calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
     timing["members_s"] = [round(f.seconds, 2) for f in members]  # type: ignore[assignment]
     timing["total_s"] = round(time.perf_counter() - t_start, 2)
@@ -1672,7 +1685,7 @@ def calibrate(
     est.warn_thresholds = {}
     res = est.uncertainty(features, k=cfg.mc_samples, seed=cfg.seed + 1)
     mean, sigma, u = res["shape"], res["sigma"], res["scores"]
-    scores = conformal_scores(mean - shapes, sigma)
+    scores = conformal_scores(mean - shapes, interval_scale(est, sigma, features))
     est.omega = conformal_quantile(scores, cfg.coverage)
     est.omega_markers = np.array(
         [conformal_quantile(scores[:, m], cfg.coverage) for m in range(scores.shape[1])]

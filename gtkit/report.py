@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from .io import atomic_path, write_json_atomic, write_text_atomic
+from .uncertainty_scores import interval_scale
 
 if TYPE_CHECKING:
     from .evaluate import EvalConfig, EvalResult
@@ -211,7 +212,11 @@ def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
                 continue
             v = p.shape[rows, col[0], comp]
             if p is main:
-                u = omega * p.sigma[rows, col[0], comp]
+                same = p.sigma.shape[1] == result.dnn.n_markers
+                scale = interval_scale(
+                    result.dnn if same else None, p.sigma[rows], data.features[rows]
+                )
+                u = omega * scale[:, col[0], comp]
                 ax.fill_between(
                     t,
                     v - u,

@@ -403,4 +403,6 @@ def test_cosine_schedule_plans_epochs_from_the_sample_budget_and_anneals(table):
     n_fit = e.history["split"]["rows"]["fit"]
     assert e.history["epochs_planned"] == planned_epochs(n_fit, 6000.0, 50)
     lrs = e.history["lr"]
-    assert lrs[0] == pytest.approx(cfg.lr) and all(a >= b for a, b in zip(lrs, lrs[1:]))
+    assert lrs[0] == pytest.approx(cfg.lr) and all(
+        a >= b for a, b in zip(lrs, lrs[1:], strict=False)
+    )
