@@ -1403,11 +1403,12 @@ def _fit_network(
     try:
         for epoch in bar:
             if cfg.lr_schedule == "cosine":
-                # progress by epochs (reproducible); by elapsed time when the wall-clock cap
-                # would cut the plan short, so the run still ends annealed
+                # progress by epochs (reproducible); by elapsed time only once the epochs so
+                # far project past the wall-clock cap, so a cut run still ends annealed
                 done = epoch / n_epochs
-                if time_limit_s is not None:
-                    done = max(done, (time.perf_counter() - t0) / time_limit_s)
+                el = time.perf_counter() - t0
+                if time_limit_s is not None and epoch > 0 and el / epoch * n_epochs > time_limit_s:
+                    done = max(done, el / time_limit_s)
                 for g in opt.param_groups:
                     g["lr"] = cfg.lr * lr_factor("cosine", done, cfg.lr, cfg.min_lr)
             net.train()

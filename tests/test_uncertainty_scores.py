@@ -1,0 +1,133 @@
+"""The learned conformal scale (gtkit.uncertainty_scores) and the recipe race (gtkit.recipes)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from gtkit.model import (
+    ShapeEstimator,
+    TrainConfig,
+    conformal_quantile,
+    conformal_scores,
+    make_synthetic_table,
+    train,
+)
+from gtkit.recipes import rung_sizes, successive_halving
+from gtkit.uncertainty_scores import SpreadModel
+
+
+def _draw(rng, n, m, group_scale, sigma_informative):
+    """Errors ``(n, m, 2)`` whose size is ``group_scale[g] * marker_scale``; the sigma tracks
+    it only when ``sigma_informative``; the distance tracks the group."""
+    g = rng.integers(0, len(group_scale), n)
+    size = np.asarray(group_scale)[g][:, None] * np.linspace(0.5, 2.0, m)[None, :]
+    err = rng.normal(size=(n, m, 2)) * size[..., None]
+    base = size if sigma_informative else np.linspace(0.5, 2.0, m)[None, :].repeat(n, 0)
+    sigma = base[..., None] * np.exp(rng.normal(0, 0.1, (n, m, 2)))
+    distance = np.asarray(group_scale)[g] * np.exp(rng.normal(0, 0.05, n))
+    return err, sigma, distance, g
+
+
+def test_spread_model_recovers_a_known_log_linear_spread():
+    rng = np.random.default_rng(0)
+    err, sigma, dist, _ = _draw(rng, 4000, 4, [1.0], sigma_informative=True)
+    sigma = sigma * np.exp(rng.normal(0, 0.7, (4000, 1, 1)))  # a sigma that varies per row
+    err = err * (np.linalg.norm(sigma, axis=-1) / np.linalg.norm(sigma, axis=-1).mean())[..., None]
+    sm = SpreadModel.fit(err, sigma, dist)
+    assert sm.b_sigma == pytest.approx(1.0, abs=0.1)
+    assert sm.c_distance < 0.2
+
+
+def test_slopes_are_never_negative():
+    rng = np.random.default_rng(1)
+    err, sigma, dist, _ = _draw(rng, 3000, 3, [1.0], sigma_informative=True)
+    # an anti-correlated sigma: errors shrink where sigma grows
+    sigma = 1.0 / (sigma + 1e-3)
+    sm = SpreadModel.fit(err, sigma, dist)
+    assert sm.b_sigma >= 0.0 and sm.c_distance >= 0.0
+
+
+@pytest.mark.parametrize("informative", [True, False])
+def test_split_conformal_covers_exchangeable_data_within_sampling_error(informative):
+    """Spread fitted on one split, omegas on another: a third exchangeable split is covered at
+    the target within binomial sampling error, per marker, whatever the sigma is worth."""
+    rng = np.random.default_rng(2)
+    m, target = 3, 0.9
+    fit = _draw(rng, 2000, m, [1.0, 4.0], informative)
+    cal = _draw(rng, 3000, m, [1.0, 4.0], informative)
+    test = _draw(rng, 20000, m, [1.0, 4.0], informative)
+    sm = SpreadModel.fit(*fit[:3])
+    sc_cal = conformal_scores(cal[0], sm.scale(cal[1], cal[2]))
+    om = np.array([conformal_quantile(sc_cal[:, j], target) for j in range(m)])
+    inside = conformal_scores(test[0], sm.scale(test[1], test[2])) <= om[None, :]
+    # the guarantee: >= target; at most target + 1/(n+1) in expectation; plus sampling error
+    se = np.sqrt(target * (1 - target) / 3000) + np.sqrt(target * (1 - target) / 20000)
+    for j in range(m):
+        assert target - 3 * se <= inside[:, j].mean() <= target + 1 / 3001 + 3 * se
+
+
+def test_learned_spread_evens_the_coverage_of_groups_the_sigma_cannot_tell_apart():
+    rng = np.random.default_rng(3)
+    m, target = 3, 0.9
+    fit, cal, test = (_draw(rng, n, m, [1.0, 5.0], False) for n in (2000, 3000, 20000))
+    per_group = {}
+    for name, scale in (
+        ("sigma", lambda d: d[1]),
+        ("spread", lambda d, sm=SpreadModel.fit(*fit[:3]): sm.scale(d[1], d[2])),
+    ):
+        om = conformal_quantile(conformal_scores(cal[0], scale(cal)), target)
+        inside = conformal_scores(test[0], scale(test)) <= om
+        per_group[name] = [inside[test[3] == g].mean() for g in (0, 1)]
+    assert max(abs(c - target) for c in per_group["spread"]) < 0.02
+    assert max(abs(c - target) for c in per_group["sigma"]) > 0.05
+
+
+def test_successive_halving_keeps_the_better_half_and_breaks_ties_by_order():
+    calls = []
+
+    def fit(name, rows):
+        calls.append((name, rows))
+        return {"score": {"a": 3.0, "b": 1.0, "c": 2.0, "d": 1.0}[name] * 1000 / rows}
+
+    winner, records = successive_halving("abcd", [500, 1000], fit)
+    assert calls[:4] == [("a", 500), ("b", 500), ("c", 500), ("d", 500)]
+    assert calls[4:] == [("b", 1000), ("d", 1000)]
+    assert winner == "b" and [r["rung"] for r in records] == [0, 0, 0, 0, 1, 1]
+    assert rung_sizes(30000, 8000, 2) == [4000, 8000]
+    assert rung_sizes(300, 8000, 1) == [300]
+
+
+FAST = TrainConfig(
+    hidden=(64, 32),
+    max_epochs=8,
+    batch_size=128,
+    block_s=6.0,
+    mc_samples=30,
+    num_threads=1,
+    search=(),
+)
+
+
+@pytest.fixture(scope="module")
+def table():
+    return make_synthetic_table(runs_per_experiment=2, bends_per_run=2, bend_s=8.0, seed=1)
+
+
+def test_trained_model_keeps_its_learned_spread_through_save_and_is_seeded(table, tmp_path):
+    a = train(table, FAST, progress=False)
+    b = train(table, FAST, progress=False)
+    sp = a.history["interval_spread"]
+    assert sp == b.history["interval_spread"] and sp["b_sigma"] >= 0 and sp["c_distance"] >= 0
+    a.save(tmp_path / "m.pt")
+    c = ShapeEstimator.load(tmp_path / "m.pt")
+    x = np.asarray(
+        [table.column(f"dl_ch{ch}_p{g}").to_numpy()[:5] for ch in (1, 2) for g in range(1, 5)]
+    ).T
+    _, sig = a.predict(x, k=30, seed=4)
+    np.testing.assert_array_equal(a.interval(sig, x), c.interval(sig, x))
+    # without features (or with interval_scale = "sigma") the interval is omega * sigma
+    np.testing.assert_allclose(a.interval(sig), a.interval_omega()[:, None] * sig)
+    assert not np.allclose(a.interval(sig, x), a.interval(sig))
+    s = train(table, FAST.replace(interval_scale="sigma"), progress=False)
+    assert "interval_spread" not in s.history
