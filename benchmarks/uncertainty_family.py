@@ -111,6 +111,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--out", default="family_results.jsonl")
     ap.add_argument("--max-epochs", type=int, default=0, help="cap epochs (0: the recipe's)")
     ap.add_argument("--k", type=int, default=50)
+    ap.add_argument("--save-scores", action="store_true", help="write per-row scores (.npz)")
     ap.add_argument(
         "--plain-cap-s", type=float, default=0.0, help="wall-clock cap of plain (0: none)"
     )
@@ -147,6 +148,22 @@ def main(argv: list[str] | None = None) -> int:
                 "timing": est.timing,
                 **summarise(res.metrics),
             }
+            if args.save_scores:
+                # per-row scores, errors and contact, for offline score comparisons
+                d = res.data
+                contact = np.zeros(len(d.t), dtype=bool)
+                for run, c in res.contact.items():
+                    contact[d.run == run] = c
+                np.savez_compressed(
+                    out.parent / f"{out.stem}.rig{seed}.{name}.npz",
+                    run=d.run.astype(str),
+                    t=d.t,
+                    split=d.split.astype(str),
+                    experiment=d.experiment.astype(str),
+                    contact=contact,
+                    err_max=res.predictions["DNN"].errors(d.shapes).max(axis=1),
+                    **{f"score_{k}": np.asarray(v) for k, v in res.scores.items()},
+                )
             with out.open("a") as fh:
                 fh.write(json.dumps(rec, default=float) + "\n")
             m = rec["methods"]

@@ -35,7 +35,7 @@ from .model import (
     conformal_scores,
     load_table,
 )
-from .uncertainty_scores import interval_scale
+from .uncertainty_scores import interval_scale, recent_max
 
 PLACEMENTS = ("base_left", "base_right", "centre_left", "centre_right", "tip_left", "tip_right")
 # the paper's DNN numbers (Tables I-II), for the side-by-side in the report
@@ -64,6 +64,8 @@ class EvalConfig:
         stages: bending stages drawn in Fig. 5.
         backend: MC-dropout backend (``auto`` | ``rust`` | ``torch``).
         chunk: samples per prediction call (progress granularity).
+        recent_window_s: window (s) of the ``distance_recent`` candidate score, the causal
+            trailing maximum of the k-NN distance within a run (0 = not computed).
     """
 
     k: int = 100
@@ -76,6 +78,7 @@ class EvalConfig:
     stages: int = 4
     backend: str = "auto"
     chunk: int = 4096
+    recent_window_s: float = 10.0
 
     def __post_init__(self) -> None:
         if self.k < 1 or self.stages < 1 or self.hist_bins < 2 or self.chunk < 1:
@@ -266,7 +269,10 @@ SCORE_LABELS = {
     "distance": "k-NN input distance",
     "combined": "combined (sigma, distance)",
     "disagreement": "DNN vs model-based disagreement (candidate, no threshold)",
+    "distance_recent": "k-NN distance, causal max over the recent window",
 }
+# a candidate score warned with another score's calibrated threshold
+THRESHOLD_OF = {"distance_recent": "distance"}
 
 
 def baseline_label(kind: str, model: Any) -> str:
@@ -338,7 +344,7 @@ def uncertainty_methods(
         if name not in scores:
             continue
         sc = np.asarray(scores[name], dtype=np.float64)
-        thr = dnn.warn_thresholds.get(name, float("nan"))
+        thr = dnn.warn_thresholds.get(THRESHOLD_OF.get(name, name), float("nan"))
         warn = sc > thr
         row: dict[str, Any] = {
             "threshold": thr,
@@ -528,6 +534,9 @@ def evaluate(
         _, _, scores = _uncertainty_chunked(dnn, data.features, config, progress)
     if "Model" in preds and preds["Model"].markers.size == main.markers.size:
         scores = {**scores, **disagreement_score(main, preds["Model"])}
+    if "distance" in scores and config.recent_window_s > 0:
+        recent = recent_max(scores["distance"], data.run, data.t, config.recent_window_s)
+        scores = {**scores, "distance_recent": recent}
     metrics: dict[str, Any] = {
         "table_I_tip": tables["tip"],
         "table_II_shape": tables["shape"],

@@ -172,3 +172,36 @@ def fit_interval_spread(est: Any, features: np.ndarray, shapes: np.ndarray) -> d
     model = SpreadModel.fit(res["shape"] - shapes, res["sigma"], res["scores"]["distance"])
     est.history["interval_spread"] = {**model.to_dict(), "n_rows": int(len(features))}
     return est.history["interval_spread"]
+
+
+def recent_max(score: np.ndarray, run: np.ndarray, t: np.ndarray, window_s: float) -> np.ndarray:
+    """Causal trailing maximum of a per-row score over the last ``window_s`` seconds of its run.
+
+    A state seen a moment ago in an unseen environment (the obstacle just released) is
+    physically a training state, so no per-frame score can flag it; the recent maximum of
+    the distance score carries the novelty of the contact over to it, using only past rows,
+    as a live loop could. ``score``, ``t`` (s), ``run``: ``(N,)``; returns ``(N,)``.
+    """
+    s = np.asarray(score, dtype=np.float64)
+    tt = np.asarray(t, dtype=np.float64)
+    runs = np.asarray(run)
+    out = np.empty_like(s)
+    for r in np.unique(runs):
+        idx = np.flatnonzero(runs == r)
+        idx = idx[np.argsort(tt[idx], kind="stable")]
+        ts, vs = tt[idx], s[idx]
+        lo = np.searchsorted(ts, ts - window_s, side="left")
+        res = np.empty(len(idx))
+        # a monotone deque keeps the window maximum in O(n)
+        dq: list[int] = []
+        head = 0
+        for i in range(len(idx)):
+            while len(dq) > head and vs[dq[-1]] <= vs[i]:
+                dq.pop()
+            dq.append(i)
+            head = min(head, len(dq) - 1)
+            while dq[head] < lo[i]:
+                head += 1
+            res[i] = vs[dq[head]]
+        out[idx] = res
+    return out

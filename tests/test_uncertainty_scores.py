@@ -131,3 +131,23 @@ def test_trained_model_keeps_its_learned_spread_through_save_and_is_seeded(table
     assert not np.allclose(a.interval(sig, x), a.interval(sig))
     s = train(table, FAST.replace(interval_scale="sigma"), progress=False)
     assert "interval_spread" not in s.history
+
+
+def test_recent_max_is_the_causal_window_maximum_within_each_run():
+    from gtkit.uncertainty_scores import recent_max
+
+    rng = np.random.default_rng(5)
+    n = 400
+    s = rng.random(n)
+    run = np.array(["a"] * 200 + ["b"] * 200)
+    t = np.concatenate([np.cumsum(rng.random(200) * 0.2)] * 2)
+    perm = rng.permutation(n)  # row order must not matter, only (run, t)
+    got = recent_max(s[perm], run[perm], t[perm], 1.0)
+    ref = np.array([s[(run == run[i]) & (t <= t[i]) & (t >= t[i] - 1.0)].max() for i in range(n)])
+    np.testing.assert_array_equal(got, ref[perm])
+    # a spike raises later rows of its own run only, and only within the window
+    s2 = np.zeros(n)
+    s2[50] = 9.0
+    r2 = recent_max(s2, run, t, 1.0)
+    assert (r2[:50] == 0).all() and (r2[200:] == 0).all() and r2[50] == 9.0
+    assert (r2[t > t[50] + 1.0][:150] == 0).all()
