@@ -229,7 +229,7 @@ class TrainConfig:
             patience 10), which cost the same per epoch; on validation rig 101 a race that
             also ran ``large_batch`` picked it for its fast start and ended worse.
         search_budget_s: wall-clock cap of the whole race (s), shared by its trainings in
-            proportion to their rows. A safety cap only: the race is by epochs (about 30 s of
+            proportion to their rows; a training is cut only after half its epochs. A safety cap only: the race is by epochs (about 30 s of
             one core on 8 k rows); a tighter cap cut the first recipe to 1 epoch on a loaded
             box and decided the race by the load.
         search_epochs: epochs each recipe gets in every rung. Equal epochs, not equal time:
@@ -1351,11 +1351,13 @@ def _fit_network(
     time_limit_s: float | None,
     desc: str,
     progress: bool,
+    min_epochs: int = 1,
 ) -> _Fitted:
     """Adam on the MSE of normalised outputs with early stopping on the validation bends.
 
     ``xf (n, F)``, ``yf (n, 2M)``, ``xv``, ``yv``: float32 tensors, normalised. Returns the
     weights of the epoch with the lowest validation MSE (deterministic net, dropout off).
+    ``time_limit_s`` stops training only after ``min_epochs`` epochs.
     """
     import time
 
@@ -1443,7 +1445,11 @@ def _fit_network(
             bar.set_postfix(loss=f"{total / n_fit:.2e}", val_mm=f"{vrmse:.4f}", best=best_epoch)
             if epoch - best_epoch >= cfg.patience:
                 break
-            if time_limit_s is not None and time.perf_counter() - t0 > time_limit_s:
+            if (
+                time_limit_s is not None
+                and epoch + 1 >= min_epochs
+                and time.perf_counter() - t0 > time_limit_s
+            ):
                 by_budget = True
                 break
     finally:
@@ -1559,6 +1565,9 @@ def train(
                     config.search_budget_s * rows / planned,
                     f"search {config.variant} [{name}, {rows} rows]",
                     progress,
+                    # on a loaded box the first fit's first epoch alone overran its share
+                    # and lost the race after 1 epoch: every candidate gets half its epochs
+                    min_epochs=math.ceil(config.search_epochs / 2),
                 )
                 key = f"search_{name}_{rows}_s"
                 timing[key] = round(f.seconds, 2)
