@@ -589,6 +589,25 @@ def _methods_md(metrics: dict[str, Any]) -> list[str]:
             f"{_fmt(r['fpr_test'])} | {_fmt(r['warning_rate_ood'])} |"
         )
     lines.append("")
+    w = metrics.get("warning")
+    if w:
+        lines += [
+            f"Warning `{w['method']}`: catches {_fmt(w['recall_large_error_all'])} of the "
+            f"{w['n_large_error_all']} samples whose largest marker error exceeds "
+            f"{w['error_threshold_mm']:g} mm, at {_fmt(w['false_positive_rate_test'])} false "
+            "positives in distribution (goal: >= 0.8 at <= 0.05).",
+            "",
+        ]
+    if um.get("ood_in_contact_fraction") is not None:
+        lines += [
+            f"{um['ood_in_contact_fraction']:.0%} of the OOD rows are in contact with their "
+            "obstacle; the rest are shapes the training bends also took (AUROC of those "
+            "against the test rows: `auroc_ood_not_in_contact_vs_test` in metrics.json); a "
+            "per-frame score that ranks every in-contact row first and the rest at chance "
+            f"reaches {_fmt(um['auroc_bound_chance_before_contact'])}; `distance_recent` "
+            "carries a contact's novelty over the recent window of the run (causal).",
+            "",
+        ]
     return lines
 
 
