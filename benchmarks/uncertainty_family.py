@@ -50,6 +50,7 @@ OLD_DEFAULT = dict(
     max_train_s=1e9,
     lr_schedule="plateau",
     interval_scale="sigma",
+    point_estimate="mc_mean",
 )
 # random rows: blocks far shorter than a frame period put every row in its own group
 PLAIN = dict(
@@ -67,6 +68,7 @@ PLAIN = dict(
     max_train_s=1e9,
     lr_schedule="constant",
     interval_scale="sigma",
+    point_estimate="mc_mean",
 )
 RECIPES = {
     "old_default": OLD_DEFAULT,

@@ -54,7 +54,13 @@ from .config import from_mapping, load_toml
 from .errors import ConfigError, InputError
 from .io import atomic_path, write_bytes_atomic
 from .recipes import SCHEDULES, lr_factor, planned_epochs, rung_sizes, successive_halving
-from .uncertainty_scores import fit_interval_spread, interval_scale
+from .uncertainty_scores import (
+    POINT_ESTIMATES,
+    choose_point_estimate,
+    deterministic_mean,
+    fit_interval_spread,
+    interval_scale,
+)
 
 MODEL_FORMAT = "gtkit.shape_estimator"
 MODEL_FORMAT_VERSION = 2
@@ -248,6 +254,12 @@ class TrainConfig:
         interval_scale: what the conformal omegas multiply: ``"spread"`` (the MC sigma's
             x/y direction with a size learned from the validation bends' errors, sigma and
             k-NN distance; :mod:`gtkit.uncertainty_scores`) or ``"sigma"`` (the MC sigma).
+        point_estimate: the shape :meth:`ShapeEstimator.predict` returns with ``mc=True``:
+            ``"mc_mean"`` (the mean of the K passes, the paper's Eq. 3), ``"deterministic"``
+            (the network with dropout off, averaged over ensemble members: the net that early
+            stopping selected; sigma stays the MC one) or ``"auto"`` (the one with the lower
+            median marker error on the validation bends, stored in
+            ``history["point_estimate"]``).
         train_samples: the final training's budget in sample passes (epochs x fit rows): the
             planned epochs are ``train_samples / fit rows`` within ``[5, max_epochs]``, so a
             table trains the same way whatever the load (60 k training rows: 36 epochs).
@@ -294,6 +306,7 @@ class TrainConfig:
     lr_schedule: str = "cosine"
     train_samples: float = 1.4e6
     interval_scale: str = "spread"
+    point_estimate: str = "auto"
     mc_samples: int = 100
     seed: int = 0
     num_threads: int = 1
@@ -346,6 +359,10 @@ class TrainConfig:
             raise ConfigError(f"search_rows must be >= 100, got {self.search_rows}")
         if self.lr_schedule not in SCHEDULES:
             raise ConfigError(f"lr_schedule must be one of {SCHEDULES}, got {self.lr_schedule!r}")
+        if self.point_estimate not in POINT_ESTIMATES:
+            raise ConfigError(
+                f"point_estimate must be one of {POINT_ESTIMATES}, got {self.point_estimate!r}"
+            )
         if self.interval_scale not in ("spread", "sigma"):
             raise ConfigError(f"interval_scale must be spread|sigma, got {self.interval_scale!r}")
         if not self.train_samples > 0:
@@ -907,6 +924,8 @@ class ShapeEstimator(SigmaSummary):
             seed = (self.config.seed * 1_000_003 + self._calls) % (2**63)
             self._calls += 1
         mean, std = self._members_forward(xn, k, mc, int(seed), backend, num_threads)
+        if mc and self.history.get("point_estimate") == "deterministic":
+            mean = deterministic_mean(self, xn)
         shape, sigma = self._to_shape(mean, False), self._to_shape(std, True)
         if single:
             return shape[0], sigma[0]
@@ -1654,6 +1673,10 @@ def train(
         fbg_processor=data.fbg_processor(),
         history=history,
     )
+    if val.any():
+        est.history["point_estimate"] = choose_point_estimate(
+            est, data.features[val], data.shapes[val][:, idx, :], cfg.point_estimate
+        )
     if cfg.interval_scale == "spread" and est.knn_ref is not None and val.any():
         # learned on the val bends, so the calib bends stay exchangeable with the test
         fit_interval_spread(est, data.features[val], data.shapes[val][:, idx, :])

@@ -22,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+POINT_ESTIMATES = ("auto", "mc_mean", "deterministic")
 _SIGMA_FLOOR = 1e-6  # mm: a radial sigma below this has no direction (dropout off)
 
 
@@ -205,3 +206,29 @@ def recent_max(score: np.ndarray, run: np.ndarray, t: np.ndarray, window_s: floa
             res[i] = vs[dq[head]]
         out[idx] = res
     return out
+
+
+def deterministic_mean(est: Any, xn: np.ndarray) -> np.ndarray:
+    """Mean over ensemble members of the dropout-off network outputs, ``(N, 2M)`` normalised
+    units, for normalised inputs ``xn (N, F)`` float32."""
+    outs = [np.asarray(est._forward_plain(xn, i), dtype=np.float64) for i in range(est.n_members)]
+    return np.mean(outs, axis=0)
+
+
+def choose_point_estimate(est: Any, features: np.ndarray, shapes: np.ndarray, mode: str) -> str:
+    """``"mc_mean"`` or ``"deterministic"``: ``mode`` itself unless ``"auto"``, then the one
+    with the lower median marker error on held-out rows ``features (N, F)`` nm, ``shapes
+    (N, M, 2)`` mm (ties: the paper's MC mean). Early stopping selects the dropout-off net,
+    whose output the MC mean only approximates through the ReLUs."""
+    if mode not in POINT_ESTIMATES:
+        raise ValueError(f"point_estimate must be one of {POINT_ESTIMATES}, got {mode!r}")
+    if mode != "auto":
+        return mode
+    cfg = est.config
+    est.history["point_estimate"] = "mc_mean"
+    mc, _ = est.predict(features, k=cfg.mc_samples, seed=cfg.seed + 3)
+    det, _ = est.predict(features, mc=False)
+    e_mc = float(np.median(np.linalg.norm(mc - shapes, axis=-1)))
+    e_det = float(np.median(np.linalg.norm(det - shapes, axis=-1)))
+    est.history["point_estimate_val_median_mm"] = {"mc_mean": e_mc, "deterministic": e_det}
+    return "deterministic" if e_det < e_mc else "mc_mean"

@@ -151,3 +151,24 @@ def test_recent_max_is_the_causal_window_maximum_within_each_run():
     r2 = recent_max(s2, run, t, 1.0)
     assert (r2[:50] == 0).all() and (r2[200:] == 0).all() and r2[50] == 9.0
     assert (r2[t > t[50] + 1.0][:150] == 0).all()
+
+
+def test_point_estimate_is_chosen_on_the_validation_bends_and_used_by_predict(table):
+    e = train(table, FAST, progress=False)
+    errs = e.history["point_estimate_val_median_mm"]
+    chosen = e.history["point_estimate"]
+    assert chosen == min(("mc_mean", "deterministic"), key=lambda k: (errs[k], k != "mc_mean"))
+    x = np.asarray(
+        [table.column(f"dl_ch{ch}_p{g}").to_numpy()[:7] for ch in (1, 2) for g in range(1, 5)]
+    ).T
+    det, _ = e.predict(x, mc=False)
+    e.history["point_estimate"] = "deterministic"
+    s1, g1 = e.predict(x, k=30, seed=9)
+    np.testing.assert_allclose(s1, det, atol=1e-6)  # the shape is the dropout-off net's
+    assert (g1 > 0).all()  # the sigma is still the MC one
+    e.history["point_estimate"] = "mc_mean"
+    s2, g2 = e.predict(x, k=30, seed=9)
+    np.testing.assert_array_equal(g1, g2)
+    assert not np.allclose(s2, det)
+    fixed = train(table, FAST.replace(point_estimate="mc_mean"), progress=False)
+    assert fixed.history["point_estimate"] == "mc_mean"
