@@ -147,6 +147,13 @@ def main(argv: list[str] | None = None) -> int:
                 "epochs": est.history["epochs_run"],
                 "split": est.history["split"],
                 "epochs_planned": est.history.get("epochs_planned"),
+                "point_estimate": est.history.get("point_estimate"),
+                "point_estimate_val_median_mm": est.history.get("point_estimate_val_median_mm"),
+                "interval_spread": {
+                    k: v
+                    for k, v in (est.history.get("interval_spread") or {}).items()
+                    if k != "intercepts"
+                },
                 "timing": est.timing,
                 **summarise(res.metrics),
             }
