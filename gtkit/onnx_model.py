@@ -123,6 +123,10 @@ def onnx_metadata(est: Any, n_members: int) -> dict[str, Any]:
         "omega": float(est.omega),
         "omega_markers": [float(v) for v in (omega() if callable(omega) else est.omega_markers)],
         "interval_mode": str(getattr(cfg, "interval_mode", "per_marker")),
+        # the point estimate chosen on the validation bends (gtkit.uncertainty_scores)
+        "point_estimate": str(
+            (getattr(est, "history", None) or {}).get("point_estimate", "mc_mean")
+        ),
         "fbg_processor": est.fbg_processor,
         "units": {"features": "nm", "shape_mm": "mm", "sigma_mm": "mm"},
         **_warning_metadata(est),
@@ -336,6 +340,7 @@ class OnnxEstimator(SigmaSummary):
         self.sigma_threshold_mm = float(meta["sigma_threshold_mm"])
         self.omega = float(meta["omega"])
         self.omega_markers = np.asarray(meta["omega_markers"], dtype=np.float64)
+        self.point_estimate = str(meta.get("point_estimate", "mc_mean"))
         self.fbg_processor = meta.get("fbg_processor")
         self.variant = str(meta.get("variant", "dse"))
         self.warn_method = str(meta.get("warn_method", "sigma"))
@@ -448,6 +453,13 @@ class OnnxEstimator(SigmaSummary):
         masks = self.masks(len(f), k, int(seed), mc)
         shape, sigma = self.run(f, masks, 1 if num_threads is None else num_threads)
         shape, sigma = shape.astype(np.float64), sigma.astype(np.float64)
+        if mc and self.point_estimate == "deterministic":
+            det, _ = self.run(
+                f,
+                self.masks(len(f), 1, int(seed), False),
+                1 if num_threads is None else num_threads,
+            )
+            shape = det.astype(np.float64)
         if not mc:
             sigma = np.zeros_like(sigma)
         if single:
