@@ -98,7 +98,7 @@ def summarise(metrics: dict) -> dict:
         "auroc_bound_chance_before_contact": metrics["uncertainty_methods"].get(
             "auroc_bound_chance_before_contact"
         ),
-        "recipe": metrics["models"]["recipe"],
+        "chosen_recipe": metrics["models"]["recipe"],
         "recipe_search": metrics["models"]["recipe_search"],
     }
     return out

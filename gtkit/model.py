@@ -229,15 +229,16 @@ class TrainConfig:
         knn_max_ref: at most this many fit rows (seeded subsample) are kept as its reference.
         search: recipes from :data:`RECIPES` raced on the held-out validation bends by
             successive halving (:func:`gtkit.recipes.successive_halving`: all on half of
-            ``search_rows``, the better half on ``search_rows``); the lowest median marker
-            error of the last rung wins (empty: use this config as it is). The default races
-            the paper's recipe, a low-dropout variant and the plain recipe (constant Adam,
-            patience 10), which cost the same per epoch; on validation rig 101 a race that
-            also ran ``large_batch`` picked it for its fast start and ended worse.
+            ``search_rows``, the better half on ``search_rows``); the lowest median marker error
+            on the val bends, averaged over its last 3 epochs, of the last rung wins (empty: use
+            this config as it is). The default races the paper's recipe, a low-dropout variant
+            and the plain recipe (constant Adam, patience 10), which cost the same per epoch; on
+            validation rig 101 a race that also ran ``large_batch`` picked it for its fast start
+            and ended worse.
         search_budget_s: wall-clock cap of the whole race (s), shared by its trainings in
-            proportion to their rows; a training is cut only after half its epochs. A safety cap only: the race is by epochs (about 30 s of
-            one core on 8 k rows); a tighter cap cut the first recipe to 1 epoch on a loaded
-            box and decided the race by the load.
+            proportion to their rows; a training is cut only after half its epochs. A safety cap
+            only: the race is by epochs (about 30 s of one core on 8 k rows); a tighter cap cut
+            the first recipe to 1 epoch on a loaded box and decided the race by the load.
         search_epochs: epochs each recipe gets in every rung. Equal epochs, not equal time:
             under a loaded CPU a time share gave the first recipe 1 epoch and the second 13.
         search_rows: the last rung trains on at most this many fit rows (a seeded subsample;
@@ -1400,7 +1401,13 @@ def _fit_network(
     scale = torch.from_numpy(y_scale.astype(np.float32))
     best_val, best_epoch, best_state = float("inf"), -1, None
     best_med, best_rmse = float("nan"), float("nan")
-    hist: dict[str, list[float]] = {"train_loss": [], "val_loss": [], "val_rmse_mm": [], "lr": []}
+    hist: dict[str, list[float]] = {
+        "train_loss": [],
+        "val_loss": [],
+        "val_rmse_mm": [],
+        "val_median_mm": [],
+        "lr": [],
+    }
     n_fit = xf.shape[0]
     m = yf.shape[1] // 2
     # A small table (a short recording) would get one or two Adam steps per epoch at the
@@ -1451,6 +1458,9 @@ def _fit_network(
             hist["train_loss"].append(total / n_fit)
             hist["val_loss"].append(vloss)
             hist["val_rmse_mm"].append(vrmse)
+            with torch.inference_mode():
+                med = float(torch.median(torch.sqrt(e_mm[:, :m] ** 2 + e_mm[:, m:] ** 2)))
+            hist["val_median_mm"].append(med)
             hist["lr"].append(opt.param_groups[0]["lr"])
             if sched is not None:
                 sched.step(vloss)
@@ -1590,8 +1600,13 @@ def train(
                 )
                 key = f"search_{name}_{rows}_s"
                 timing[key] = round(f.seconds, 2)
+                # scored on its last epochs, not its best: the best of a noisy (constant-rate)
+                # run's epochs is biased low, and on validation rig 101 that picked the plain
+                # recipe, whose final training then stopped early at twice the error
+                last = f.history["val_median_mm"][-3:]
                 return {
-                    "score": f.val_median_mm,
+                    "score": float(np.mean(last)),
+                    "score_last_epochs_mm": float(np.mean(last)),
                     "overrides": {
                         k: list(v) if isinstance(v, tuple) else v for k, v in RECIPES[name].items()
                     },

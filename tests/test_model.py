@@ -353,7 +353,7 @@ def test_recipe_search_keeps_the_best_validation_recipe_and_records_all(table):
     runs = e.history["search"]
     assert [r["recipe"] for r in runs] == ["paper", "low_dropout"]
     assert all(r["fit_rows"] == runs[0]["fit_rows"] for r in runs)  # two candidates: one rung
-    best = min(runs, key=lambda r: r["val_median_mm"])
+    best = min(runs, key=lambda r: r["score_last_epochs_mm"])
     assert e.history["recipe"] == best["recipe"]
     assert e.config.dropout == (0.1 if best["recipe"] == "low_dropout" else FAST.dropout)
 
@@ -384,9 +384,9 @@ def test_three_recipes_race_by_successive_halving_and_the_last_rung_decides(tabl
     assert len(last) == 2 and all(r["fit_rows"] == 400 for r in last)
     assert all(r["fit_rows"] == 200 for r in first)
     # the two best of the first rung go on, the best of the last rung wins
-    ranked = sorted(first, key=lambda r: r["val_median_mm"])
+    ranked = sorted(first, key=lambda r: r["score_last_epochs_mm"])
     assert {r["recipe"] for r in last} == {r["recipe"] for r in ranked[:2]}
-    assert e.history["recipe"] == min(last, key=lambda r: r["val_median_mm"])["recipe"]
+    assert e.history["recipe"] == min(last, key=lambda r: r["score_last_epochs_mm"])["recipe"]
 
 
 def test_cosine_schedule_plans_epochs_from_the_sample_budget_and_anneals(table):
