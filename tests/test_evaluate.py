@@ -100,10 +100,14 @@ def test_uncertainty_metrics_are_consistent(result):
         assert 0.0 <= s["coverage_markers"] <= 1.0
         assert s["coverage_samples_all_markers"] <= s["coverage_markers"]
         assert 0.0 <= s["rate_confident_and_wrong"] <= s["n_large_error"] / s["n_samples"] + 1e-12
-    # recompute the test coverage from the arrays: inside the omega-sigma ellipse
+    # recompute the test coverage from the arrays: inside the omega-scale ellipse, the scale
+    # being the model's learned interval scale (gtkit.uncertainty_scores)
+    from gtkit.uncertainty_scores import interval_scale
+
     data, dnn = result.data, result.predictions["DNN"]
     m = data.split == "test"
-    z = (dnn.shape[m] - data.shapes[m]) / np.maximum(dnn.sigma[m], 1e-12)
+    scale = interval_scale(result.dnn, dnn.sigma[m], data.features[m])
+    z = (dnn.shape[m] - data.shapes[m]) / np.maximum(scale, 1e-12)
     inside = np.sqrt((z**2).sum(-1)) <= result.dnn.omega_markers[None, :]
     assert u["test"]["coverage_markers"] == pytest.approx(inside.mean())
 
