@@ -127,6 +127,7 @@ def onnx_metadata(est: Any, n_members: int) -> dict[str, Any]:
         "point_estimate": str(
             (getattr(est, "history", None) or {}).get("point_estimate", "mc_mean")
         ),
+        "interval_spread": (getattr(est, "history", None) or {}).get("interval_spread"),
         "fbg_processor": est.fbg_processor,
         "units": {"features": "nm", "shape_mm": "mm", "sigma_mm": "mm"},
         **_warning_metadata(est),
@@ -341,6 +342,8 @@ class OnnxEstimator(SigmaSummary):
         self.omega = float(meta["omega"])
         self.omega_markers = np.asarray(meta["omega_markers"], dtype=np.float64)
         self.point_estimate = str(meta.get("point_estimate", "mc_mean"))
+        # read by gtkit.uncertainty_scores.interval_scale, as on the torch estimator
+        self.history = {"interval_spread": meta.get("interval_spread")}
         self.fbg_processor = meta.get("fbg_processor")
         self.variant = str(meta.get("variant", "dse"))
         self.warn_method = str(meta.get("warn_method", "sigma"))
@@ -351,6 +354,7 @@ class OnnxEstimator(SigmaSummary):
 
             ref = np.frombuffer(base64.b64decode(meta["knn_ref_b64"]), dtype="<f4")
             self._distance = DistanceScore(ref.reshape(meta["knn_ref_shape"]), meta["knn_k"])
+        self.knn_ref = None if self._distance is None else self._distance.ref
         self._mask_names = [
             (e, i, f"mask_e{e}_h{i}")
             for e in range(self.members)
@@ -489,9 +493,13 @@ class OnnxEstimator(SigmaSummary):
             sig, dist, self.warn_method, self.warn_thresholds, self.sigma_threshold_mm
         )
 
-    def interval(self, sigma: np.ndarray) -> np.ndarray:
-        """Conformal half-widths ``omega * sigma``, same shape as sigma, mm."""
-        return self.omega_markers[:, None] * np.asarray(sigma)
+    def interval(self, sigma: np.ndarray, features: Any = None) -> np.ndarray:
+        """Conformal half-widths ``omega * scale``, same shape as sigma, mm: the scale is the
+        model's learned spread (:mod:`gtkit.uncertainty_scores`) when ``features (N, F)`` nm are
+        given and the model has one, else sigma (as :meth:`ShapeEstimator.interval`)."""
+        from .uncertainty_scores import interval_scale
+
+        return self.omega_markers[:, None] * interval_scale(self, sigma, features)
 
 
 def reference_forward(

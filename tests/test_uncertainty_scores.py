@@ -172,3 +172,20 @@ def test_point_estimate_is_chosen_on_the_validation_bends_and_used_by_predict(ta
     assert not np.allclose(s2, det)
     fixed = train(table, FAST.replace(point_estimate="mc_mean"), progress=False)
     assert fixed.history["point_estimate"] == "mc_mean"
+
+
+def test_onnx_export_keeps_the_point_estimate_and_the_learned_interval(table, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from gtkit.onnx_model import OnnxEstimator, export_onnx
+
+    e = train(table, FAST, progress=False)
+    e.history["point_estimate"] = "deterministic"
+    path = export_onnx(e, tmp_path / "m.onnx")
+    o = OnnxEstimator(path)
+    x = np.asarray(
+        [table.column(f"dl_ch{ch}_p{g}").to_numpy()[:6] for ch in (1, 2) for g in range(1, 5)]
+    ).T
+    det, _ = e.predict(x, mc=False)
+    s, sig = o.predict(x, k=30, seed=3)
+    np.testing.assert_allclose(s, det, atol=1e-4)
+    np.testing.assert_allclose(o.interval(sig, x), e.interval(sig, x), rtol=1e-5)
