@@ -544,8 +544,9 @@ def _training_md(metrics: dict[str, Any]) -> list[str]:
     if len(search) > 1:
         lines += [
             "",
-            "Recipe search on the held-out validation bends (each within an equal share of the "
-            "time budget; lowest median marker error wins):",
+            "Recipe race on the held-out validation bends (successive halving: every recipe on "
+            "half the race rows, the better half on all; the lowest validation median over a "
+            "recipe's last 3 epochs in the last rung wins):",
             "",
             "| recipe | overrides | fit rows | val median (mm) | val RMSE (mm) | epochs | cut by budget |",
             "|---|---|---|---|---|---|---|",
