@@ -11,7 +11,7 @@ import pytest
 
 from gtkit.cli import main
 from gtkit.errors import InputError
-from gtkit.evaluate import EvalConfig, auroc, error_stats, evaluate, spearman
+from gtkit.evaluate import THRESHOLD_OF, EvalConfig, auroc, error_stats, evaluate, spearman
 from gtkit.model import TrainConfig, make_synthetic_table, train
 
 FAST = TrainConfig(
@@ -184,13 +184,17 @@ def test_uncertainty_methods_side_by_side_match_their_definitions(result):
     ind, ood = data.split == "test", data.split == "ood"
     for name, row in um["methods"].items():
         sc = result.scores[name]
-        warn = sc > result.dnn.warn_thresholds[name]
+        # candidate scores warn with another score's threshold, or have none (never warn)
+        thr = result.dnn.warn_thresholds.get(THRESHOLD_OF.get(name, name), float("nan"))
+        warn = sc > thr
         large = err > um["error_threshold_mm"]
         assert row["auroc_ood_vs_test"] == pytest.approx(auroc(sc[ood], sc[ind]))
         ok = ind & ~large
         assert row["fpr_test"] == pytest.approx(warn[ok].mean())
         if large.any():
             assert row["recall_large_all"] == pytest.approx(warn[large].mean())
+    # the recent-window candidate is a running maximum of the distance: never below it
+    assert (result.scores["distance_recent"] >= result.scores["distance"]).all()
     # the k-NN distance sees the held-out placements far from the training inputs
     assert um["methods"]["distance"]["auroc_ood_vs_test"] > 0.7
     cov = result.metrics["coverage"]
