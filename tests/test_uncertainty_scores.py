@@ -72,9 +72,10 @@ def test_learned_spread_evens_the_coverage_of_groups_the_sigma_cannot_tell_apart
     m, target = 3, 0.9
     fit, cal, test = (_draw(rng, n, m, [1.0, 5.0], False) for n in (2000, 3000, 20000))
     per_group = {}
+    sm = SpreadModel.fit(*fit[:3])
     for name, scale in (
         ("sigma", lambda d: d[1]),
-        ("spread", lambda d, sm=SpreadModel.fit(*fit[:3]): sm.scale(d[1], d[2])),
+        ("spread", lambda d: sm.scale(d[1], d[2])),
     ):
         om = conformal_quantile(conformal_scores(cal[0], scale(cal)), target)
         inside = conformal_scores(test[0], scale(test)) <= om
