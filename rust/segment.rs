@@ -830,6 +830,30 @@ pub fn split_count(area: f64, median_area: f64, major: f64, minor: f64) -> usize
     (k as usize).clamp(2, MAX_SPLIT)
 }
 
+/// The pixels of component `a` as `(x, y, weight, t)`, `t` px along the unit axis `dir` from
+/// the component's centroid (the 1-D coordinate both splitters work in).
+fn axis_pixels(
+    a: &Acc,
+    dir: [f64; 2],
+    runs: &[Run],
+    weights: &[u16],
+    next_run: &[u32],
+) -> Vec<(f64, f64, f64, f64)> {
+    let (cx, cy) = (a.sx / a.n, a.sy / a.n);
+    let mut px: Vec<(f64, f64, f64, f64)> = Vec::with_capacity(a.n as usize);
+    let mut r = a.first_run;
+    while r != u32::MAX {
+        let run = &runs[r as usize];
+        for (j, x) in (run.x0..=run.x1).enumerate() {
+            let (xf, yf) = (x as f64, run.y as f64);
+            let t = (xf - cx) * dir[0] + (yf - cy) * dir[1];
+            px.push((xf, yf, weights[run.start as usize + j] as f64, t));
+        }
+        r = next_run[r as usize];
+    }
+    px
+}
+
 /// Split a component into `k` markers by weighted k-means of its pixels' projections on the
 /// major axis (Lloyd's algorithm in one dimension, started from k equal slices of the extent:
 /// converges in a few iterations on touching discs in a row). `None` when a part does not
@@ -843,18 +867,7 @@ fn split_k(
     next_run: &[u32],
     max_part_elong: f64,
 ) -> Option<Vec<Blob>> {
-    let (cx, cy) = (a.sx / a.n, a.sy / a.n);
-    let mut px: Vec<(f64, f64, f64, f64)> = Vec::with_capacity(a.n as usize);
-    let mut r = a.first_run;
-    while r != u32::MAX {
-        let run = &runs[r as usize];
-        for (j, x) in (run.x0..=run.x1).enumerate() {
-            let (xf, yf) = (x as f64, run.y as f64);
-            let t = (xf - cx) * dir[0] + (yf - cy) * dir[1];
-            px.push((xf, yf, weights[run.start as usize + j] as f64, t));
-        }
-        r = next_run[r as usize];
-    }
+    let px = axis_pixels(a, dir, runs, weights, next_run);
     split_px(&px, k, max_part_elong)
 }
 
@@ -969,18 +982,7 @@ fn split_at_necks(
     median_area: f64,
     p: &Params,
 ) -> Option<Vec<Blob>> {
-    let (cx, cy) = (a.sx / a.n, a.sy / a.n);
-    let mut px: Vec<(f64, f64, f64, f64)> = Vec::with_capacity(a.n as usize);
-    let mut r = a.first_run;
-    while r != u32::MAX {
-        let run = &runs[r as usize];
-        for (j, x) in (run.x0..=run.x1).enumerate() {
-            let (xf, yf) = (x as f64, run.y as f64);
-            let t = (xf - cx) * dir[0] + (yf - cy) * dir[1];
-            px.push((xf, yf, weights[run.start as usize + j] as f64, t));
-        }
-        r = next_run[r as usize];
-    }
+    let px = axis_pixels(a, dir, runs, weights, next_run);
     let tmin = px.iter().map(|q| q.3).fold(f64::INFINITY, f64::min);
     let tmax = px.iter().map(|q| q.3).fold(f64::NEG_INFINITY, f64::max);
     if tmax.partial_cmp(&tmin) != Some(std::cmp::Ordering::Greater) {

@@ -67,6 +67,23 @@ def feature_columns(table_or_schema: Any) -> list[str]:
     return [n for _, _, n in sorted(found)]
 
 
+def feature_rows(features: Any, feature_names: list[str]) -> tuple[np.ndarray, bool]:
+    """Check an estimator's input: ``(N, F)`` or ``(F,)`` nm in ``feature_names`` order ->
+    ``((N, F) float64, single)``, ``single`` when one sample was given as ``(F,)``.
+
+    Raises:
+        InputError: any other shape, naming the expected one.
+    """
+    f = np.asarray(features, dtype=np.float64)
+    single = f.ndim == 1
+    if single:
+        f = f[None, :]
+    n = len(feature_names)
+    if f.ndim != 2 or f.shape[1] != n:
+        raise InputError(f"features must be (N, {n}) or ({n},) nm, got shape {np.shape(features)}")
+    return f, single
+
+
 def target_columns(table_or_schema: Any) -> list[str]:
     """The target columns ``x_1..x_N`` then ``y_1..y_N`` (mm), by marker number.
 

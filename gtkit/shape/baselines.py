@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, InputError
+from ..formats.table import feature_rows
 from ..io import write_json_atomic
 
 BASELINES_FORMAT = "gtkit.baselines"  # a file-format id, not a module path: never rename
@@ -158,14 +159,7 @@ class RegressionBaseline:
         """Point estimate: ``features (N, F) or (F,)`` nm -> ``(shape, sigma)``, each
         ``(N, M, 2)`` (or ``(M, 2)``) mm; sigma is all zero. Extra arguments (k, mc, seed) are
         accepted and ignored so the call matches :meth:`ShapeEstimator.predict`."""
-        f = np.asarray(features, dtype=np.float64)
-        single = f.ndim == 1
-        if single:
-            f = f[None, :]
-        if f.ndim != 2 or f.shape[1] != len(self.feature_names):
-            raise InputError(
-                f"features must be (N, {len(self.feature_names)}) nm, got shape {np.shape(features)}"
-            )
+        f, single = feature_rows(features, self.feature_names)
         y = design_matrix((f - self.x_mid) / self.x_half, self.kind) @ self.coef
         m = self.n_markers
         shape = np.stack([y[:, :m], y[:, m:]], axis=-1)

@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import ConfigError, InputError
+from ..formats.table import feature_rows
 from ..io import atomic_path, write_bytes_atomic
 from .mlp import _build_mlp, _linear_weights, _rust_kernel, mc_forward_torch
 from .recipes import TrainConfig
@@ -133,16 +134,7 @@ class ShapeEstimator(SigmaSummary):
         return ((features - self.x_min) / self.x_range).astype(np.float32)
 
     def _check_features(self, features: Any) -> tuple[np.ndarray, bool]:
-        f = np.asarray(features, dtype=np.float64)
-        single = f.ndim == 1
-        if single:
-            f = f[None, :]
-        if f.ndim != 2 or f.shape[1] != len(self.feature_names):
-            raise InputError(
-                f"features must be (N, {len(self.feature_names)}) or ({len(self.feature_names)},) nm, "
-                f"got shape {np.shape(features)}"
-            )
-        return f, single
+        return feature_rows(features, self.feature_names)
 
     def _to_shape(self, y: np.ndarray, std: bool) -> np.ndarray:
         """Normalised network outputs ``(N, 2M)`` -> ``(N, M, 2)`` mm (x block, then y block)."""
@@ -373,12 +365,6 @@ class ShapeEstimator(SigmaSummary):
         is the learned spread of :mod:`gtkit.shape.scores` when ``features`` ``(N, F)``
         nm are given and the model has one, else sigma."""
         return self.interval_omega()[:, None] * interval_scale(self, sigma, features)
-
-    def interval_omega(self) -> np.ndarray:
-        """The multiplier applied to each marker's sigma, ``(M,)``."""
-        if self.config.interval_mode == "pooled":
-            return np.full(self.n_markers, self.omega)
-        return self.omega_markers
 
     # ---- persistence
 

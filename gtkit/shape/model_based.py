@@ -50,7 +50,7 @@ import numpy as np
 
 from ..config import as_dict, from_mapping
 from ..errors import ConfigError, InputError
-from ..formats.table import FEATURE_RE, META_PROCESSOR
+from ..formats.table import FEATURE_RE, META_PROCESSOR, feature_rows
 from .curvature import (
     _CHUNK,
     _Integrator,
@@ -454,14 +454,7 @@ class ModelBasedEstimator(SigmaSummary):
         ``(M, 2)``) mm, relative to marker 1; sigma is the per-axis 1-sigma of the FBG noise
         propagated through the linearised model. Extra arguments (k, seed, backend) are
         accepted and ignored so the call matches :meth:`gtkit.shape.network.ShapeEstimator.predict`."""
-        f = np.asarray(features, dtype=np.float64)
-        single = f.ndim == 1
-        if single:
-            f = f[None, :]
-        if f.ndim != 2 or f.shape[1] != len(self.feature_names):
-            raise InputError(
-                f"features must be (N, {len(self.feature_names)}) nm, got shape {np.shape(features)}"
-            )
+        f, single = feature_rows(features, self.feature_names)
         integ, m, nj = self._integ, self.n_markers, self._nj
         n = f.shape[0]
         x, y = np.empty((n, m)), np.empty((n, m))
@@ -482,12 +475,6 @@ class ModelBasedEstimator(SigmaSummary):
         if single:
             return shape[0], sigma[0]
         return shape, sigma
-
-    def interval_omega(self) -> np.ndarray:
-        """The conformal multiplier applied to each marker's sigma, ``(M,)``."""
-        if self.config.interval_mode == "pooled":
-            return np.full(self.n_markers, self.omega)
-        return self.omega_markers
 
     # ---- persistence
 

@@ -53,6 +53,7 @@ import numpy as np
 
 from ..errors import ConfigError, InputError
 from ..extras import require
+from ..formats.table import feature_rows
 from ..io import write_bytes_atomic
 from .uncertainty import SigmaSummary
 
@@ -462,15 +463,7 @@ class OnnxEstimator(SigmaSummary):
         """
         if backend not in ("onnx", "auto"):
             raise ConfigError(f"an ONNX model runs on backend 'onnx', not {backend!r}")
-        f = np.asarray(features, dtype=np.float64)
-        single = f.ndim == 1
-        if single:
-            f = f[None, :]
-        if f.ndim != 2 or f.shape[1] != len(self.feature_names):
-            raise InputError(
-                f"features must be (N, {len(self.feature_names)}) or ({len(self.feature_names)},) nm, "
-                f"got shape {np.shape(features)}"
-            )
+        f, single = feature_rows(features, self.feature_names)
         k = int(self.mc_samples if k is None else k)
         if k < 1:
             raise ConfigError(f"k must be >= 1, got {k}")

@@ -25,6 +25,16 @@ class SigmaSummary:
         """One uncertainty per sample, the largest radial marker sigma: ``(N, M, 2)`` -> ``(N,)`` mm."""
         return self.marker_sigma(np.asarray(sigma)).max(axis=-1)
 
+    def interval_omega(self) -> np.ndarray:
+        """The conformal multiplier applied to each marker's interval scale, ``(M,)``: one
+        pooled omega for every marker when ``config.interval_mode == "pooled"``, else the
+        per-marker ones (an estimator with ``config``, ``n_markers``, ``omega`` and
+        ``omega_markers``)."""
+        cfg: Any = self.config
+        if cfg.interval_mode == "pooled":
+            return np.full(self.n_markers, self.omega)
+        return np.asarray(self.omega_markers)
+
 
 class DistanceScore:
     """k-NN distance score: mean Euclidean distance of standardised inputs to their ``k``
