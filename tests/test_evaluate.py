@@ -27,7 +27,7 @@ FAST = TrainConfig(
     patience=50,
     batch_size=128,
     block_s=6.0,
-    mc_samples=20,
+    k=20,
     num_threads=1,
     search=(),
 )

@@ -37,7 +37,7 @@ FAST = TrainConfig(
     patience=50,
     batch_size=128,
     block_s=6.0,
-    mc_samples=30,
+    k=30,
     num_threads=1,
     search=(),
 )

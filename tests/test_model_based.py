@@ -323,7 +323,7 @@ def test_evaluate_reports_the_model_column_and_its_uncertainty_row(tmp_path):
 
     table = make_synthetic_table(runs_per_experiment=2, bends_per_run=2, bend_s=8.0, seed=3)
     fast = TrainConfig(
-        hidden=(32, 16), max_epochs=3, batch_size=128, block_s=6.0, mc_samples=5, num_threads=1
+        hidden=(32, 16), max_epochs=3, batch_size=128, block_s=6.0, k=5, num_threads=1
     )
     est = train(table, fast, progress=False)
     res = evaluate(est, table, tmp_path, config=EvalConfig(k=5), progress=False)

@@ -104,7 +104,7 @@ FAST = TrainConfig(
     max_epochs=8,
     batch_size=128,
     block_s=6.0,
-    mc_samples=30,
+    k=30,
     num_threads=1,
     search=(),
 )

@@ -159,7 +159,7 @@ class ShapeEstimator(SigmaSummary):
         Args:
             features: ``(N, F)`` or ``(F,)`` float nm, mode-corrected shifts in
                 :attr:`feature_names` order.
-            k: Monte-Carlo passes K (default ``config.mc_samples``, 100).
+            k: Monte-Carlo passes K (default ``config.k``, 100).
             mc: False gives the deterministic network (dropout off) and sigma = 0.
             seed: seeds the dropout masks; None draws a fresh, reproducible seed from the
                 estimator's own stream (config seed + call count).
@@ -173,7 +173,7 @@ class ShapeEstimator(SigmaSummary):
         """
         f, single = self._check_features(features)
         xn = self._normalise(f)
-        k = int(self.config.mc_samples if k is None else k)
+        k = int(self.config.k if k is None else k)
         if k < 1:
             raise ConfigError(f"k must be >= 1, got {k}")
         if seed is None:
@@ -320,7 +320,7 @@ class ShapeEstimator(SigmaSummary):
         their thresholds; > 1 warns when ``warn_method = "combined"``).
         """
         f, _ = self._check_features(features)
-        kk = int(self.config.mc_samples if k is None else k)
+        kk = int(self.config.k if k is None else k)
         if seed is None:
             seed = (self.config.seed * 1_000_003 + self._calls) % (2**63)
             self._calls += 1
@@ -346,7 +346,7 @@ class ShapeEstimator(SigmaSummary):
 
         ``features``: ``(N, F)`` nm, the inputs of a :meth:`predict` call; ``sigma``: its
         ``(N, M, 2)`` mm output. Thresholds come from the calibration bends
-        (:func:`calibrate`); a model without them falls back to :attr:`sigma_threshold_mm`.
+        (:func:`gtkit.shape.training.conformal_calibrate`); a model without them falls back to :attr:`sigma_threshold_mm`.
         """
         sig = self.sample_sigma(np.asarray(sigma).reshape(-1, self.n_markers, 2))
         needs_distance = self.warn_thresholds and self.config.warn_method != "sigma"

@@ -35,7 +35,7 @@ reference rows.
 Modules: :mod:`.recipes` (:class:`TrainConfig`, the recipes), :mod:`.splits` (fit/val/calib
 groups), :mod:`.mlp` (the torch network and its fitting loop), :mod:`.estimator`
 (:class:`ShapeEstimator`, its file, TorchScript), :mod:`.uncertainty` (scores, warnings,
-conformal omega) and :mod:`.training` (:func:`train`, :func:`calibrate`); the table as arrays is
+conformal omega) and :mod:`.training` (:func:`train`, :func:`conformal_calibrate`); the table as arrays is
 :mod:`gtkit.formats.table`.
 This module re-exports their public names, so ``gtkit.shape.network`` reads as before the split.
 """
@@ -50,7 +50,7 @@ from .estimator import MODEL_FORMAT, MODEL_FORMAT_VERSION, ShapeEstimator, load_
 from .mlp import mc_forward_torch
 from .recipes import RECIPES, VARIANTS, WARN_METHODS, TrainConfig
 from .splits import bend_labels, holdout_groups, split_roles
-from .training import calibrate, train
+from .training import conformal_calibrate, train
 from .uncertainty import (
     DistanceScore,
     SigmaSummary,
@@ -75,7 +75,7 @@ __all__ = [
     "VARIANTS",
     "WARN_METHODS",
     "bend_labels",
-    "calibrate",
+    "conformal_calibrate",
     "combined_score",
     "conformal_quantile",
     "conformal_scores",

@@ -114,7 +114,7 @@ def onnx_metadata(est: Any, n_members: int) -> dict[str, Any]:
         "hidden": [int(h) for h in cfg.hidden],
         "dropout": float(cfg.dropout),
         "members": int(n_members),
-        "mc_samples": int(cfg.mc_samples),
+        "mc_samples": int(cfg.k),
         "seed": int(cfg.seed),
         "x_min": [float(v) for v in est.x_min],
         "x_range": [float(v) for v in est.x_range],

@@ -137,8 +137,9 @@ class TrainConfig:
         train_samples: the final training's budget in sample passes (epochs x fit rows): the
             planned epochs are ``train_samples / fit rows`` within ``[5, max_epochs]``, so a
             table trains the same way whatever the load (60 k training rows: 36 epochs).
-        mc_samples: default K of Monte-Carlo dropout (paper: 100); with an ensemble the K
-            passes are shared among the members.
+        k: default K of Monte-Carlo dropout passes (paper: 100; the CLI's ``--k``); with an
+            ensemble the K passes are shared among the members. Files may still say
+            ``mc_samples`` (its old name).
         seed: seeds the split, the weight init, the batch order and dropout.
         num_threads: torch intra-op threads for training. 1 by default: measured on the 2-core
             box, an epoch of 60 k samples at batch 1024 took 2.2 s with 1 thread and 19 s with 2
@@ -181,9 +182,11 @@ class TrainConfig:
     train_samples: float = 1.4e6
     interval_scale: str = "spread"
     point_estimate: str = "auto"
-    mc_samples: int = 100
+    k: int = 100
     seed: int = 0
     num_threads: int = 1
+
+    CONFIG_ALIASES = {"mc_samples": "k"}  # the old key, still read from files and model files
 
     def __post_init__(self) -> None:
         if self.variant not in VARIANTS:
@@ -222,7 +225,7 @@ class TrainConfig:
             raise ConfigError(f"warn_margin must be >= 1, got {self.warn_margin}")
         if not 0.5 <= self.warn_quantile < 1.0:
             raise ConfigError(f"warn_quantile must be in [0.5, 1), got {self.warn_quantile}")
-        for name in ("batch_size", "max_epochs", "mc_samples", "num_threads", "ensemble", "knn_k"):
+        for name in ("batch_size", "max_epochs", "k", "num_threads", "ensemble", "knn_k"):
             if getattr(self, name) < 1:
                 raise ConfigError(f"{name} must be >= 1, got {getattr(self, name)}")
         if min(self.lr, self.block_s, self.search_budget_s, self.max_train_s) <= 0:

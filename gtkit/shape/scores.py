@@ -167,7 +167,7 @@ def fit_interval_spread(est: Any, features: np.ndarray, shapes: np.ndarray) -> d
 
     ``features``: ``(N, F)`` nm; ``shapes``: ``(N, M, 2)`` mm, the estimator's markers."""
     cfg = est.config
-    res = est.uncertainty(features, k=cfg.mc_samples, seed=cfg.seed + 2)
+    res = est.uncertainty(features, k=cfg.k, seed=cfg.seed + 2)
     if "distance" not in res["scores"]:
         raise ValueError("fit_interval_spread needs a model with a k-NN reference")
     model = SpreadModel.fit(res["shape"] - shapes, res["sigma"], res["scores"]["distance"])
@@ -226,7 +226,7 @@ def choose_point_estimate(est: Any, features: np.ndarray, shapes: np.ndarray, mo
         return mode
     cfg = est.config
     est.history["point_estimate"] = "mc_mean"
-    mc, _ = est.predict(features, k=cfg.mc_samples, seed=cfg.seed + 3)
+    mc, _ = est.predict(features, k=cfg.k, seed=cfg.seed + 3)
     det, _ = est.predict(features, mc=False)
     e_mc = float(np.median(np.linalg.norm(mc - shapes, axis=-1)))
     e_det = float(np.median(np.linalg.norm(det - shapes, axis=-1)))

@@ -1,4 +1,4 @@
-"""Training: :func:`train` (recipe race, ensemble, conformal calibration) and :func:`calibrate`."""
+"""Training: :func:`train` (recipe race, ensemble) and :func:`conformal_calibrate` (the conformal omegas and warning thresholds)."""
 
 from __future__ import annotations
 
@@ -38,7 +38,7 @@ def train(
     last rung wins; ``config.ensemble`` networks of the
     winning recipe are then trained on all fit rows from their own seeds within
     ``max_train_s``, early-stopped on the val bends; the k-NN reference of the distance score is taken from the fit rows; finally
-    :func:`calibrate` sets the conformal omegas and the warning thresholds on the calib bends.
+    :func:`conformal_calibrate` sets the conformal omegas and the warning thresholds on the calib bends.
 
     Args:
         table: a ``pyarrow.Table`` in the training-table schema (docs/formats.md) or its path.
@@ -221,7 +221,7 @@ def train(
     if cfg.interval_scale == "spread" and est.knn_ref is not None and val.any():
         # learned on the val bends, so the calib bends stay exchangeable with the test
         fit_interval_spread(est, data.features[val], data.shapes[val][:, idx, :])
-    calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
+    conformal_calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
     timing["members_s"] = [round(f.seconds, 2) for f in members]  # type: ignore[assignment]
     timing["total_s"] = round(time.perf_counter() - t_start, 2)
     est.timing = timing
@@ -230,7 +230,7 @@ def train(
     return est
 
 
-def calibrate(
+def conformal_calibrate(
     est: ShapeEstimator,
     features: np.ndarray,
     shapes: np.ndarray,
@@ -257,7 +257,7 @@ def calibrate(
     if len(features) == 0:
         raise ConfigError("calibration split is empty: raise calib_fraction")
     est.warn_thresholds = {}
-    res = est.uncertainty(features, k=cfg.mc_samples, seed=cfg.seed + 1)
+    res = est.uncertainty(features, k=cfg.k, seed=cfg.seed + 1)
     mean, sigma, u = res["shape"], res["sigma"], res["scores"]
     scores = conformal_scores(mean - shapes, interval_scale(est, sigma, features))
     est.omega = conformal_quantile(scores, cfg.coverage)
