@@ -29,14 +29,11 @@ import numpy as np
 
 from ..config import from_file
 from ..errors import ConfigError, InputError
+from ..formats.table import TableData, read_table
 from ..formats.vocab import PLACEMENTS
-from ..shape.network import (
-    ShapeEstimator,
-    TableData,
-    conformal_scores,
-    load_table,
-)
+from ..shape.estimator import ShapeEstimator
 from ..shape.scores import interval_scale, recent_max
+from ..shape.uncertainty import conformal_scores
 from .paper import PAPER_DNN
 
 
@@ -454,7 +451,7 @@ def evaluate(
     tpe = next((m for m in models if m.variant == "tpe"), None)
     dnn = dse or tpe
     assert dnn is not None
-    table = load_table(dataset)
+    table = read_table(dataset)
     if table.feature_names != dnn.feature_names:
         raise InputError(
             f"{table.source}: feature columns {table.feature_names} do not match the model's "

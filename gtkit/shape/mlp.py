@@ -127,8 +127,8 @@ class _Fitted:
     stopped_by_budget: bool
 
 
-# Over 80 lines, moved whole: issue 15 changes this function on the old layout at the same
-# time (MOVES.md, functions moved); split it once that work is ported.
+# Long (about 140 lines) on purpose: one epoch loop whose schedule, early stopping, budget
+# and progress bar share its state; split, each piece would take and return all of it.
 def _fit_network(
     cfg: TrainConfig,
     xf: Any,

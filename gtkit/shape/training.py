@@ -1,16 +1,16 @@
-"""Training: :func:`train` (recipe race, ensemble) and :func:`conformal_calibrate` (the conformal omegas and warning thresholds)."""
+"""Training: :func:`train` (recipe race, ensemble) and :func:`conformal_calibrate` (omegas)."""
 
 from __future__ import annotations
 
 import math
 import os
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from ..errors import ConfigError
-from ..formats.table import TableData
-from ..formats.table import read_table as load_table  # the old name, kept in moved bodies
+from ..formats.table import TableData, read_table
 from .estimator import ShapeEstimator
 from .mlp import _fit_network, _rows_with_bad_values, _target_normalisation
 from .race import rung_sizes, successive_halving
@@ -20,8 +20,168 @@ from .splits import split_roles
 from .uncertainty import conformal_quantile, conformal_scores
 
 
-# Over 80 lines, moved whole: issue 15 changes this function on the old layout at the same
-# time (MOVES.md, functions moved); split it once that work is ported.
+def _tensor(x: np.ndarray) -> Any:
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
+
+
+@dataclass
+class _Prepared:
+    """A training table split into fit / val / calib bends, with the min-max input scaling of
+    the fit rows: ``x_fit (n, F)`` nm, ``y_fit``/``y_val`` ``(n, 2M)`` mm (x block, y block),
+    ``xf``/``xv`` the normalised inputs as float32 tensors."""
+
+    data: TableData
+    markers: list[int]
+    idx: np.ndarray
+    fit: np.ndarray
+    val: np.ndarray
+    cal: np.ndarray
+    split_info: dict[str, Any]
+    dropped: dict[str, int]
+    x_fit: np.ndarray
+    x_min: np.ndarray
+    x_range: np.ndarray
+    y_fit: np.ndarray
+    y_val: np.ndarray
+    xf: Any
+    xv: Any
+
+
+def _prepare(table: Any, config: TrainConfig) -> _Prepared:
+    data = read_table(table)
+    bad = _rows_with_bad_values(data)
+    dropped = {"non_finite_values": int(bad[data.split == "train"].sum())}
+    data = data.subset(~bad)
+    role, split_info = split_roles(data, config)
+    m_all = data.n_markers
+    markers = list(range(1, m_all + 1)) if config.variant == "dse" else [m_all]
+    idx = np.asarray(markers) - 1
+
+    def targets(mask: np.ndarray) -> np.ndarray:
+        s = data.shapes[mask][:, idx, :]
+        return np.concatenate([s[..., 0], s[..., 1]], axis=1)  # x block, y block
+
+    fit, val, cal = (role == "fit"), (role == "val"), (role == "calib")
+    x_fit = data.features[fit]
+    x_min = x_fit.min(axis=0)
+    x_range = x_fit.max(axis=0) - x_min
+    x_range = np.where(x_range > _RANGE_FLOOR, x_range, 1.0)
+    return _Prepared(
+        data=data,
+        markers=markers,
+        idx=idx,
+        fit=fit,
+        val=val,
+        cal=cal,
+        split_info=split_info,
+        dropped=dropped,
+        x_fit=x_fit,
+        x_min=x_min,
+        x_range=x_range,
+        y_fit=targets(fit),
+        y_val=targets(val),
+        xf=_tensor((x_fit - x_min) / x_range),
+        xv=_tensor((data.features[val] - x_min) / x_range),
+    )
+
+
+def _race(
+    p: _Prepared, config: TrainConfig, progress: bool, timing: dict[str, Any]
+) -> tuple[str, TrainConfig, list[dict[str, Any]]]:
+    """Pick the recipe: ``config.search`` raced by successive halving on nested seeded
+    subsamples of the fit rows, scored on the val bends. Returns ``(name, its config, the
+    race's records)``; seconds per training go to ``timing``."""
+    if len(config.search) == 1:
+        return config.search[0], config.replace(**RECIPES[config.search[0]]), []
+    if not config.search:
+        return "as_configured", config, []
+    # nested seeded subsamples: every rung's rows contain the smaller rung's
+    order_s = np.random.default_rng([config.seed, 0x5EA2C4]).permutation(len(p.x_fit))
+    rungs = rung_sizes(
+        len(p.x_fit), config.search_rows, max(1, math.ceil(math.log2(len(config.search))))
+    )
+    # the race's trainings share its budget in proportion to their rows
+    alive, planned = len(config.search), 0
+    for r in rungs:
+        planned += alive * r
+        alive = max(1, math.ceil(alive / 2))
+
+    def race_fit(name: str, rows: int) -> dict[str, Any]:
+        c = config.replace(**RECIPES[name])
+        # the race's epochs are fixed (search_epochs), whatever the sample budget
+        c_search = c.replace(max_epochs=min(c.max_epochs, config.search_epochs), train_samples=1e18)
+        sub = np.sort(order_s[:rows])
+        y_off, y_sc = _target_normalisation(p.y_fit[sub], c.target_norm)
+        f = _fit_network(
+            c_search,
+            p.xf[sub],
+            _tensor((p.y_fit[sub] - y_off) / y_sc),
+            p.xv,
+            _tensor((p.y_val - y_off) / y_sc),
+            y_sc,
+            config.seed,
+            config.search_budget_s * rows / planned,
+            f"search {config.variant} [{name}, {rows} rows]",
+            progress,
+            # on a loaded box the first fit's first epoch alone overran its share
+            # and lost the race after 1 epoch: every candidate gets half its epochs
+            min_epochs=math.ceil(config.search_epochs / 2),
+        )
+        timing[f"search_{name}_{rows}_s"] = round(f.seconds, 2)
+        # scored on its last epochs, not its best: the best of a noisy (constant-rate)
+        # run's epochs is biased low, and on validation rig 101 that picked the plain
+        # recipe, whose final training then stopped early at twice the error
+        last = f.history["val_median_mm"][-3:]
+        return {
+            "score": float(np.mean(last)),
+            "score_last_epochs_mm": float(np.mean(last)),
+            "overrides": {
+                k: list(v) if isinstance(v, tuple) else v for k, v in RECIPES[name].items()
+            },
+            "fit_rows": int(rows),
+            "val_median_mm": f.val_median_mm,
+            "val_rmse_mm": f.val_rmse_mm,
+            "epochs_run": f.history["epochs_run"],
+            "best_epoch": f.history["best_epoch"],
+            "stopped_by_budget": f.stopped_by_budget,
+        }
+
+    chosen, records = successive_halving(config.search, rungs, race_fit)
+    for rec in records:
+        rec.pop("score")
+        rec.pop("rows")
+    return chosen, config.replace(**RECIPES[chosen]), records
+
+
+def _history(
+    p: _Prepared, config: TrainConfig, chosen: str, search: list[dict[str, Any]], members: list
+) -> dict[str, Any]:
+    """What the model file records of its training (no wall-clock times: the file's bytes
+    must not depend on them)."""
+    return {
+        **members[0].history,
+        "split": p.split_info,
+        "dropped_rows": p.dropped,
+        "table": p.data.source,
+        "recipe": chosen,
+        "search": search,
+        "search_budget_s": config.search_budget_s if len(config.search) > 1 else None,
+        "max_train_s": config.max_train_s,
+        "members": [
+            {
+                "epochs_run": f.history["epochs_run"],
+                "best_epoch": f.history["best_epoch"],
+                "val_rmse_mm": f.val_rmse_mm,
+                "val_median_mm": f.val_median_mm,
+                "stopped_by_budget": f.stopped_by_budget,
+            }
+            for f in members
+        ],
+    }
+
+
 def train(
     table: Any,
     config: TrainConfig = TrainConfig(),
@@ -35,10 +195,12 @@ def train(
     (:func:`split_roles`); when ``config.search`` names several recipes, they are raced by
     successive halving on nested subsamples of (up to ``search_rows`` of) the fit rows
     within ``search_budget_s``, and the lowest median marker error on the val bends of the
-    last rung wins; ``config.ensemble`` networks of the
-    winning recipe are then trained on all fit rows from their own seeds within
-    ``max_train_s``, early-stopped on the val bends; the k-NN reference of the distance score is taken from the fit rows; finally
-    :func:`conformal_calibrate` sets the conformal omegas and the warning thresholds on the calib bends.
+    last rung wins (:func:`_race`); ``config.ensemble`` networks of the winning recipe are
+    then trained on all fit rows from their own seeds within ``max_train_s``, early-stopped
+    on the val bends; the k-NN reference of the distance score is taken from the fit rows;
+    the point estimate and the interval spread are chosen on the val bends; finally
+    :func:`conformal_calibrate` sets the conformal omegas and the warning thresholds on the
+    calib bends.
 
     Args:
         table: a ``pyarrow.Table`` in the training-table schema (docs/formats.md) or its path.
@@ -55,164 +217,53 @@ def train(
     import torch
 
     t_start = time.perf_counter()
-    data = load_table(table)
-    bad = _rows_with_bad_values(data)
-    dropped = {"non_finite_values": int(bad[data.split == "train"].sum())}
-    data = data.subset(~bad)
-    role, split_info = split_roles(data, config)
-    m_all = data.n_markers
-    markers = list(range(1, m_all + 1)) if config.variant == "dse" else [m_all]
-    idx = np.asarray(markers) - 1
-
-    def targets(d: TableData, mask: np.ndarray) -> np.ndarray:
-        s = d.shapes[mask][:, idx, :]
-        return np.concatenate([s[..., 0], s[..., 1]], axis=1)  # x block, y block
-
-    fit, val, cal = (role == "fit"), (role == "val"), (role == "calib")
-    x_fit = data.features[fit]
-    x_min = x_fit.min(axis=0)
-    x_range = x_fit.max(axis=0) - x_min
-    x_range = np.where(x_range > _RANGE_FLOOR, x_range, 1.0)
-    y_fit = targets(data, fit)
-
-    def tens(x: np.ndarray) -> Any:
-        return torch.from_numpy(np.ascontiguousarray(x, dtype=np.float32))
-
-    xf = tens((x_fit - x_min) / x_range)
-    xv = tens((data.features[val] - x_min) / x_range)
-    y_val = targets(data, val)
-
+    p = _prepare(table, config)
     old_threads = torch.get_num_threads()
     torch.set_num_threads(config.num_threads)
-    search: list[dict[str, Any]] = []
     # wall-clock times stay out of the saved model, whose bytes must not depend on them
-    timing: dict[str, float] = {}
-    # nested seeded subsamples: every rung's rows contain the smaller rung's
-    order_s = np.random.default_rng([config.seed, 0x5EA2C4]).permutation(len(x_fit))
+    timing: dict[str, Any] = {}
     try:
-        chosen, cfg = "as_configured", config
-        if len(config.search) > 1:
-            rungs = rung_sizes(
-                len(x_fit), config.search_rows, max(1, math.ceil(math.log2(len(config.search))))
+        chosen, cfg, search = _race(p, config, progress, timing)
+        y_offset, y_scale = _target_normalisation(p.y_fit, cfg.target_norm)
+        yf = _tensor((p.y_fit - y_offset) / y_scale)
+        yv = _tensor((p.y_val - y_offset) / y_scale)
+        members = [
+            _fit_network(
+                cfg,
+                p.xf,
+                yf,
+                p.xv,
+                yv,
+                y_scale,
+                config.seed + 7919 * j,
+                config.max_train_s / config.ensemble,
+                f"train {config.variant} [{chosen}, {j + 1}/{config.ensemble}]",
+                progress,
             )
-            # the race's trainings share its budget in proportion to their rows
-            alive, planned = len(config.search), 0
-            for r in rungs:
-                planned += alive * r
-                alive = max(1, math.ceil(alive / 2))
-
-            def race_fit(name: str, rows: int) -> dict[str, Any]:
-                c = config.replace(**RECIPES[name])
-                # the race's epochs are fixed (search_epochs), whatever the sample budget
-                c_search = c.replace(
-                    max_epochs=min(c.max_epochs, config.search_epochs), train_samples=1e18
-                )
-                sub = np.sort(order_s[:rows])
-                y_off, y_sc = _target_normalisation(y_fit[sub], c.target_norm)
-                f = _fit_network(
-                    c_search,
-                    xf[sub],
-                    tens((y_fit[sub] - y_off) / y_sc),
-                    xv,
-                    tens((y_val - y_off) / y_sc),
-                    y_sc,
-                    config.seed,
-                    config.search_budget_s * rows / planned,
-                    f"search {config.variant} [{name}, {rows} rows]",
-                    progress,
-                    # on a loaded box the first fit's first epoch alone overran its share
-                    # and lost the race after 1 epoch: every candidate gets half its epochs
-                    min_epochs=math.ceil(config.search_epochs / 2),
-                )
-                key = f"search_{name}_{rows}_s"
-                timing[key] = round(f.seconds, 2)
-                # scored on its last epochs, not its best: the best of a noisy (constant-rate)
-                # run's epochs is biased low, and on validation rig 101 that picked the plain
-                # recipe, whose final training then stopped early at twice the error
-                last = f.history["val_median_mm"][-3:]
-                return {
-                    "score": float(np.mean(last)),
-                    "score_last_epochs_mm": float(np.mean(last)),
-                    "overrides": {
-                        k: list(v) if isinstance(v, tuple) else v for k, v in RECIPES[name].items()
-                    },
-                    "fit_rows": int(rows),
-                    "val_median_mm": f.val_median_mm,
-                    "val_rmse_mm": f.val_rmse_mm,
-                    "epochs_run": f.history["epochs_run"],
-                    "best_epoch": f.history["best_epoch"],
-                    "stopped_by_budget": f.stopped_by_budget,
-                }
-
-            chosen, records = successive_halving(config.search, rungs, race_fit)
-            for rec in records:
-                rec.pop("score")
-                rec.pop("rows")
-            search.extend(records)
-            cfg = config.replace(**RECIPES[chosen])
-        elif len(config.search) == 1:
-            chosen, cfg = config.search[0], config.replace(**RECIPES[config.search[0]])
-        y_offset, y_scale = _target_normalisation(y_fit, cfg.target_norm)
-        yf = tens((y_fit - y_offset) / y_scale)
-        yv = tens((y_val - y_offset) / y_scale)
-        members = []
-        for j in range(config.ensemble):
-            members.append(
-                _fit_network(
-                    cfg,
-                    xf,
-                    yf,
-                    xv,
-                    yv,
-                    y_scale,
-                    config.seed + 7919 * j,
-                    config.max_train_s / config.ensemble,
-                    f"train {config.variant} [{chosen}, {j + 1}/{config.ensemble}]",
-                    progress,
-                )
-            )
+            for j in range(config.ensemble)
+        ]
     finally:
         torch.set_num_threads(old_threads)
-    first = members[0]
     # the distance score's reference: standardised fit inputs, a seeded subsample when large
     rng = np.random.default_rng(config.seed)
-    keep = np.arange(len(x_fit))
+    keep = np.arange(len(p.x_fit))
     if len(keep) > config.knn_max_ref:
         keep = np.sort(rng.choice(len(keep), config.knn_max_ref, replace=False))
-    history: dict[str, Any] = {
-        **first.history,
-        "split": split_info,
-        "dropped_rows": dropped,
-        "table": data.source,
-        "recipe": chosen,
-        "search": search,
-        "search_budget_s": config.search_budget_s if len(config.search) > 1 else None,
-        "max_train_s": config.max_train_s,
-        "members": [
-            {
-                "epochs_run": f.history["epochs_run"],
-                "best_epoch": f.history["best_epoch"],
-                "val_rmse_mm": f.val_rmse_mm,
-                "val_median_mm": f.val_median_mm,
-                "stopped_by_budget": f.stopped_by_budget,
-            }
-            for f in members
-        ],
-    }
+    data, idx, val, cal = p.data, p.idx, p.val, p.cal
     # the stored config is the chosen recipe (the search list kept for the record)
     est = ShapeEstimator(
         config=cfg,
-        state_dict=first.state,
+        state_dict=members[0].state,
         members=[f.state for f in members[1:]],
         feature_names=data.feature_names,
-        markers=markers,
-        x_min=x_min,
-        x_range=x_range,
+        markers=p.markers,
+        x_min=p.x_min,
+        x_range=p.x_range,
         y_offset=y_offset,
         y_scale=y_scale,
-        knn_ref=x_fit[keep],
+        knn_ref=p.x_fit[keep],
         fbg_processor=data.fbg_processor(),
-        history=history,
+        history=_history(p, config, chosen, search, members),
     )
     if val.any():
         est.history["point_estimate"] = choose_point_estimate(
@@ -222,7 +273,7 @@ def train(
         # learned on the val bends, so the calib bends stay exchangeable with the test
         fit_interval_spread(est, data.features[val], data.shapes[val][:, idx, :])
     conformal_calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
-    timing["members_s"] = [round(f.seconds, 2) for f in members]  # type: ignore[assignment]
+    timing["members_s"] = [round(f.seconds, 2) for f in members]
     timing["total_s"] = round(time.perf_counter() - t_start, 2)
     est.timing = timing
     if out is not None:

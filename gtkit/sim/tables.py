@@ -13,8 +13,8 @@ from ..formats.vocab import EXPERIMENTS, PAPER_OOD
 SYNTHETIC_EXPERIMENTS = EXPERIMENTS
 
 
-# Over 80 lines, moved whole: issue 15 changes this function on the old layout at the same
-# time (MOVES.md, functions moved); split it once that work is ported.
+# Long (about 100 lines) on purpose: most of it is the signature and docstring of a test
+# fixture generator whose steps (bends, curvature, FBG features) read top to bottom.
 def make_synthetic_table(
     *,
     n_markers: int = 30,
