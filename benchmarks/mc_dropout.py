@@ -17,11 +17,10 @@ synthetic table so that its ReLU activation pattern is realistic; ``--model`` us
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import torch
+from _timing import rate
 
 from gtkit.shape.mlp import _rust_kernel
 from gtkit.shape.network import (
@@ -31,19 +30,6 @@ from gtkit.shape.network import (
     make_synthetic_table,
     train,
 )
-
-
-def rate(fn, repeat: int, rounds: int = 5) -> float:
-    """Calls per second of ``fn`` (median over rounds of ``repeat`` calls each, after warm-up)."""
-    for _ in range(max(10, repeat // 10)):
-        fn()
-    per = []
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        for _ in range(repeat):
-            fn()
-        per.append((time.perf_counter() - t0) / repeat)
-    return 1.0 / statistics.median(per)
 
 
 def main() -> None:

@@ -16,26 +16,13 @@ calls it. ``--model`` uses a trained ``.pt`` (default: a quick synthetic one).
 from __future__ import annotations
 
 import argparse
-import statistics
 import tempfile
-import time
 from pathlib import Path
+
+from _timing import rate
 
 from gtkit.shape.network import ShapeEstimator, TrainConfig, load_table, make_synthetic_table, train
 from gtkit.shape.onnx_model import OnnxEstimator, export_onnx
-
-
-def rate(fn, repeat: int, rounds: int = 5) -> float:
-    """Calls per second (median over rounds of ``repeat`` calls, after warm-up)."""
-    for _ in range(max(10, repeat // 10)):
-        fn()
-    per = []
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        for _ in range(repeat):
-            fn()
-        per.append((time.perf_counter() - t0) / repeat)
-    return 1.0 / statistics.median(per)
 
 
 def main() -> None:

@@ -22,26 +22,12 @@ The networks are trained for a few epochs on a synthetic table (realistic ReLU p
 from __future__ import annotations
 
 import argparse
-import statistics
-import time
 
 import numpy as np
 import torch
+from _timing import rate
 
 from gtkit.shape.network import ShapeEstimator, TrainConfig, load_table, make_synthetic_table, train
-
-
-def rate(fn, repeat: int, rounds: int = 5) -> float:
-    """Calls per second of ``fn`` (median over rounds of ``repeat`` calls, after warm-up)."""
-    for _ in range(max(10, repeat // 10)):
-        fn()
-    per = []
-    for _ in range(rounds):
-        t0 = time.perf_counter()
-        for _ in range(repeat):
-            fn()
-        per.append((time.perf_counter() - t0) / repeat)
-    return 1.0 / statistics.median(per)
 
 
 def main() -> None:
@@ -134,7 +120,7 @@ def main() -> None:
     for n in ens.nets:
         n.eval()
     ens.distance(x)  # builds the tree
-    mu, sd = ens._knn_norm
+    mu, sd = ens._tree._norm  # the DistanceScore built by the call above
     ref = torch.from_numpy(((ens.knn_ref - mu) / sd).astype(np.float32))
     zq = torch.from_numpy(((x - mu) / sd).astype(np.float32))[None, :]
 

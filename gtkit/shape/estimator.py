@@ -133,9 +133,6 @@ class ShapeEstimator(SigmaSummary):
     def _normalise(self, features: np.ndarray) -> np.ndarray:
         return ((features - self.x_min) / self.x_range).astype(np.float32)
 
-    def _check_features(self, features: Any) -> tuple[np.ndarray, bool]:
-        return feature_rows(features, self.feature_names)
-
     def _to_shape(self, y: np.ndarray, std: bool) -> np.ndarray:
         """Normalised network outputs ``(N, 2M)`` -> ``(N, M, 2)`` mm (x block, then y block)."""
         y = y.astype(np.float64) * self.y_scale + (0.0 if std else self.y_offset)
@@ -171,7 +168,7 @@ class ShapeEstimator(SigmaSummary):
             ``(shape, sigma)``: ``(N, M, 2)`` float64 mm each (``(M, 2)`` for a single sample);
             shape is the MC mean (Eq. 3), sigma the per-coordinate standard deviation (Eq. 4).
         """
-        f, single = self._check_features(features)
+        f, single = feature_rows(features, self.feature_names)
         xn = self._normalise(f)
         k = int(self.config.k if k is None else k)
         if k < 1:
@@ -291,7 +288,7 @@ class ShapeEstimator(SigmaSummary):
         """
         if self.knn_ref is None:
             raise ConfigError("this model has no k-NN reference (trained by an older gtkit)")
-        f, single = self._check_features(features)
+        f, single = feature_rows(features, self.feature_names)
         if self._tree is None:
             self._tree = DistanceScore(self.knn_ref, self.config.knn_k)
         d = self._tree(f, k)
@@ -319,7 +316,7 @@ class ShapeEstimator(SigmaSummary):
         ``distance`` (:meth:`distance`) and ``combined`` (largest of sigma and distance over
         their thresholds; > 1 warns when ``warn_method = "combined"``).
         """
-        f, _ = self._check_features(features)
+        f, _ = feature_rows(features, self.feature_names)
         kk = int(self.config.k if k is None else k)
         if seed is None:
             seed = (self.config.seed * 1_000_003 + self._calls) % (2**63)

@@ -77,9 +77,25 @@ def successive_halving(
             s = float(rec["score"])
             scored.append((s if math.isfinite(s) else math.inf, alive.index(name), name))
         scored.sort()
-        keep = max(1, math.ceil(len(alive) / 2)) if rung < len(rung_rows) - 1 else 1
-        alive = [name for _, _, name in scored[:keep]]
+        alive = [name for _, _, name in scored[: _survivors(len(alive), rung, len(rung_rows))]]
     return alive[0], records
+
+
+def _survivors(n_alive: int, rung: int, n_rungs: int) -> int:
+    """How many candidates go on after ``rung``: the better half, one after the last rung."""
+    return max(1, math.ceil(n_alive / 2)) if rung < n_rungs - 1 else 1
+
+
+def race_rows(n_candidates: int, rung_rows: Sequence[int]) -> int:
+    """Fit rows trained over the whole race of :func:`successive_halving` (candidates x rows,
+    summed over the rungs it runs): the denominator of each training's share of the budget."""
+    alive, total = n_candidates, 0
+    for rung, rows in enumerate(rung_rows):
+        if alive == 1 and rung > 0:
+            break
+        total += alive * int(rows)
+        alive = _survivors(alive, rung, len(rung_rows))
+    return total
 
 
 def rung_sizes(n_fit: int, search_rows: int, rungs: int = 2) -> list[int]:

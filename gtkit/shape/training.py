@@ -13,7 +13,7 @@ from ..errors import ConfigError
 from ..formats.table import TableData, read_table
 from .estimator import ShapeEstimator
 from .mlp import _fit_network, _rows_with_bad_values, _target_normalisation
-from .race import rung_sizes, successive_halving
+from .race import race_rows, rung_sizes, successive_halving
 from .recipes import _RANGE_FLOOR, RECIPES, TrainConfig
 from .scores import choose_point_estimate, fit_interval_spread, interval_scale
 from .splits import split_roles
@@ -103,10 +103,7 @@ def _race(
         len(p.x_fit), config.search_rows, max(1, math.ceil(math.log2(len(config.search))))
     )
     # the race's trainings share its budget in proportion to their rows
-    alive, planned = len(config.search), 0
-    for r in rungs:
-        planned += alive * r
-        alive = max(1, math.ceil(alive / 2))
+    planned = race_rows(len(config.search), rungs)
 
     def race_fit(name: str, rows: int) -> dict[str, Any]:
         c = config.replace(**RECIPES[name])
