@@ -114,6 +114,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--max-epochs", type=int, default=0, help="cap epochs (0: the recipe's)")
     ap.add_argument("--k", type=int, default=50)
     ap.add_argument("--save-scores", action="store_true", help="write per-row scores (.npz)")
+    ap.add_argument("--save-models", default="", help="folder for the trained models (.pt)")
     ap.add_argument(
         "--plain-cap-s", type=float, default=0.0, help="wall-clock cap of plain (0: none)"
     )
@@ -135,6 +136,9 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             est = train(table, cfg, progress=False)
             dt = time.perf_counter() - t0
+            if args.save_models:
+                Path(args.save_models).mkdir(parents=True, exist_ok=True)
+                est.save(Path(args.save_models) / f"rig{seed}.{name}.pt")
             truth = Path(args.root) / f"rig_{seed}" / "truth"
             res = evaluate(
                 est, table, baselines=base, truth=truth, config=EvalConfig(k=args.k), progress=False

@@ -135,6 +135,34 @@ def test_sigma_warning_fires_for_inputs_far_outside_training(model, tmp_path):
     assert not any(r["warning"] for r in normal)  # the straight CDM at rest is well inside
 
 
+def test_held_warning_stays_on_after_a_lasting_novelty_and_not_after_a_transient(model, tmp_path):
+    est = ShapeEstimator.load(model)
+    assert est.config.warn_method == "distance_held"  # the default warning of gtkit live
+    hold_s, open_s = est.config.warn_hold_s, est.config.warn_open_s
+    data = np.loadtxt(LOG, delimiter=",", skiprows=1)
+    bad = data.copy()
+    t = data[:, 0]
+    novel = (t >= 3.0) & (t < 3.0 + 2 * open_s)  # a lasting novelty, then the CDM at rest
+    spike = (t >= 24.0) & (t < 24.0 + open_s / 3)  # a transient, shorter than open_s
+    for m in (novel, spike):
+        bad[m, 1:5] += 7.0
+        bad[m, 5:9] -= 7.0
+    path = tmp_path / "fbg.csv"
+    header = "t,ch1_p1,ch1_p2,ch1_p3,ch1_p4,ch2_p1,ch2_p2,ch2_p3,ch2_p4"
+    np.savetxt(path, bad, delimiter=",", header=header, comments="", fmt="%.6f")
+    buf = io.StringIO()
+    run_live(est, ReplaySource(path, speed=0), reference_s=2.0, k=20, out=buf)
+    recs = _lines(buf)
+    tr = np.array([r["t"] for r in recs])
+    warn = np.array([r["warning"] for r in recs])
+    t_end = t[novel].max()
+    assert not warn[tr < 3.0].any()
+    assert warn[(tr >= 3.0) & (tr <= t_end + hold_s - 0.1)].all()  # held after the novelty
+    assert not warn[(tr > t_end + hold_s + 0.1) & (tr < 24.0)].any()  # released
+    sp = (tr >= 24.0) & (tr <= t[spike].max())
+    assert warn[sp].all() and not warn[tr > t[spike].max() + 0.05].any()  # not held
+
+
 def test_cli_replays_a_log_to_json_lines(model, capsys, tmp_path):
     stats = tmp_path / "stats.json"
     rc = main(

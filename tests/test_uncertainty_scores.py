@@ -190,3 +190,64 @@ def test_onnx_export_keeps_the_point_estimate_and_the_learned_interval(table, tm
     s, sig = o.predict(x, k=30, seed=3)
     np.testing.assert_allclose(s, det, atol=1e-4)
     np.testing.assert_allclose(o.interval(sig, x), e.interval(sig, x), rtol=1e-5)
+
+
+def _held_reference(v, t, open_s, hold_s):
+    """The definition of gtkit.shape.uncertainty.NoveltyHold, by brute force."""
+    o = np.array([v[(t >= t[i] - open_s) & (t <= t[i])].min() for i in range(len(v))])
+    return np.array([max(v[i], o[(t >= t[i] - hold_s) & (t <= t[i])].max()) for i in range(len(v))])
+
+
+def test_novelty_hold_is_its_definition_per_run_whatever_the_row_order():
+    from gtkit.shape.uncertainty import NoveltyHold, held_novelty
+
+    rng = np.random.default_rng(7)
+    n = 300
+    v = rng.random(2 * n)
+    run = np.array(["a"] * n + ["b"] * n)
+    t = np.concatenate([np.cumsum(rng.random(n) * 0.1)] * 2)
+    ref = np.concatenate(
+        [_held_reference(v[:n], t[:n], 0.3, 2.0), _held_reference(v[n:], t[n:], 0.3, 2.0)]
+    )
+    hold = NoveltyHold(0.3, 2.0)
+    np.testing.assert_array_equal([hold.update(t[i], v[i]) for i in range(n)], ref[:n])
+    perm = rng.permutation(2 * n)
+    got = held_novelty(v[perm], run[perm], t[perm], 0.3, 2.0)
+    np.testing.assert_array_equal(got, ref[perm])
+
+
+def test_a_lasting_novelty_is_held_a_transient_is_not():
+    from gtkit.shape.uncertainty import held_novelty
+
+    t = np.arange(0, 30, 0.05)  # 20 Hz
+    run = np.zeros(len(t), dtype=int)
+    v = np.zeros(len(t))
+    v[(t >= 2.0) & (t < 4.0)] = 1.0  # novel for 2 s
+    v[(t >= 25.0) & (t < 25.15)] = 1.0  # 3 frames
+    h = held_novelty(v, run, t, open_s=0.6, hold_s=10.0)
+    assert (h[t < 2.0] == 0).all()
+    # on from the first novel frame, held 10 s after the last frame that ended 0.6 s of novelty
+    assert (h[(t >= 2.0) & (t <= 13.9)] == 1).all()
+    assert (h[(t > 14.0) & (t < 25.0)] == 0).all()
+    # the transient warns while it lasts, and is not held
+    assert (h[(t >= 25.0) & (t < 25.15)] == 1).all() and (h[t >= 25.15] == 0).all()
+
+
+def test_held_warning_score_is_zero_without_novelty_and_positive_exactly_when_it_warns():
+    from gtkit.evaluation.metrics import held_distance_score
+    from gtkit.formats.table import read_table
+
+    rng = np.random.default_rng(8)
+    n = 200
+    data = read_table(make_synthetic_table(runs_per_experiment=1, bends_per_run=1, seed=3))
+    dnn = type("D", (), {})()
+    dnn.warn_thresholds = {"distance": 1.0}
+    dnn.config = TrainConfig(warn_open_s=0.5, warn_hold_s=2.0)
+    d = rng.random(len(data.t)) * 0.9
+    d[n : n + 40] = 3.0
+    s = held_distance_score(dnn, d, data)
+    assert (s >= 0).all() and s[n] == pytest.approx(2.0)
+    from gtkit.shape.uncertainty import held_novelty
+
+    on = held_novelty(d, data.run, data.t, 0.5, 2.0) > 1.0
+    np.testing.assert_array_equal(s > 0, on)

@@ -33,7 +33,7 @@ from ..formats.table import TableData, read_table
 from ..formats.vocab import PLACEMENTS
 from ..shape.estimator import ShapeEstimator
 from ..shape.scores import interval_scale, recent_max
-from ..shape.uncertainty import conformal_scores
+from ..shape.uncertainty import conformal_scores, held_novelty
 from .paper import PAPER_DNN
 
 
@@ -54,7 +54,9 @@ class EvalConfig:
         backend: MC-dropout backend (``auto`` | ``rust`` | ``torch``).
         chunk: samples per prediction call (progress granularity).
         recent_window_s: window (s) of the ``distance_recent`` candidate score, the causal
-            trailing maximum of the k-NN distance within a run (0 = not computed).
+            trailing maximum of the k-NN distance within a run (0 = not computed); the
+            ``distance_held`` score takes its windows from the model (``warn_open_s``,
+            ``warn_hold_s``).
     """
 
     k: int = 100
@@ -256,10 +258,24 @@ SCORE_LABELS = {
     "combined": "combined (sigma, distance)",
     "disagreement": "DNN vs model-based disagreement (candidate, no threshold)",
     "distance_recent": "k-NN distance, causal max over the recent window",
+    "distance_held": "k-NN distance, opened and held, excess over its threshold",
 }
 
 # a candidate score warned with another score's calibrated threshold
 THRESHOLD_OF = {"distance_recent": "distance"}
+# scores that are already relative to their threshold: they warn above this value
+FIXED_THRESHOLD = {"distance_held": 0.0}
+
+
+def held_distance_score(dnn: Any, distance: np.ndarray, data: TableData) -> np.ndarray:
+    """The ``distance_held`` score ``(N,)``: the k-NN distance opened over the model's
+    ``warn_open_s`` and held for ``warn_hold_s`` within each run
+    (:class:`gtkit.shape.uncertainty.NoveltyHold`, causal, as ``gtkit live`` holds it), as its
+    excess over the calibrated distance threshold, ``max(h / c - 1, 0)``: 0 for every frame
+    without novelty (they tie), > 0 exactly when the held warning is on."""
+    c = float(dnn.warn_thresholds["distance"])
+    h = held_novelty(distance, data.run, data.t, dnn.config.warn_open_s, dnn.config.warn_hold_s)
+    return np.maximum(h / max(c, 1e-12) - 1.0, 0.0)
 
 
 def baseline_label(kind: str, model: Any) -> str:
@@ -331,7 +347,9 @@ def uncertainty_methods(
         if name not in scores:
             continue
         sc = np.asarray(scores[name], dtype=np.float64)
-        thr = dnn.warn_thresholds.get(THRESHOLD_OF.get(name, name), float("nan"))
+        thr = FIXED_THRESHOLD.get(
+            name, dnn.warn_thresholds.get(THRESHOLD_OF.get(name, name), float("nan"))
+        )
         warn = sc > thr
         row: dict[str, Any] = {
             "threshold": thr,
@@ -525,6 +543,8 @@ def evaluate(
     if "distance" in scores and config.recent_window_s > 0:
         recent = recent_max(scores["distance"], data.run, data.t, config.recent_window_s)
         scores = {**scores, "distance_recent": recent}
+    if "distance" in scores and "distance" in dnn.warn_thresholds:
+        scores = {**scores, "distance_held": held_distance_score(dnn, scores["distance"], data)}
     metrics: dict[str, Any] = {
         "table_I_tip": tables["tip"],
         "table_II_shape": tables["shape"],

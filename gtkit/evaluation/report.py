@@ -250,18 +250,28 @@ def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
     ax.legend(fontsize=7, ncol=4)
     ax = axes[3]
     shade(ax)
-    method = result.dnn.config.warn_method
+    held = result.dnn.config.warn_method == "distance_held"
+    # the held warning is drawn on the per-frame distance it opens and holds
+    method = "distance" if held else result.dnn.config.warn_method
     sc = result.scores.get(method) if result.scores and method != "sigma" else None
     if sc is not None:
         names = {"distance": "k-NN input distance", "combined": "warning score (σ, distance)"}
         ax.plot(t, sc[rows], color=COLOURS["DNN"], lw=0.8, label=names.get(method, method))
-        ax.axhline(
-            result.dnn.warn_thresholds[method],
-            color="red",
-            ls="--",
-            lw=1,
-            label="warning threshold (default warning)",
-        )
+        thr = result.dnn.warn_thresholds[method]
+        ax.axhline(thr, color="red", ls="--", lw=1, label="warning threshold (default warning)")
+        if held and "distance_held" in result.scores:
+            on = result.scores["distance_held"][rows] > 0
+            ax.fill_between(
+                t,
+                0,
+                1,
+                where=on,
+                transform=ax.get_xaxis_transform(),
+                color="red",
+                alpha=0.12,
+                lw=0,
+                label="held warning on",
+            )
         ax.set_yscale("log")
         _plain_log_axis(ax.yaxis)
         ax.set_ylabel(names.get(method, method))
@@ -316,6 +326,7 @@ def fig_error_sigma(result: EvalResult, path: Path, cfg: EvalConfig) -> None:
         )
     ]
     method = dnn.config.warn_method
+    method = "distance" if method == "distance_held" else method  # per-frame part
     if method != "sigma" and method in result.scores:
         label = "warning score (σ and k-NN distance, each over its threshold)"
         if method == "distance":
@@ -610,7 +621,8 @@ def _methods_md(metrics: dict[str, Any]) -> list[str]:
             "against the test rows: `auroc_ood_not_in_contact_vs_test` in metrics.json); a "
             "per-frame score that ranks every in-contact row first and the rest at chance "
             f"reaches {_fmt(um['auroc_bound_chance_before_contact'])}; `distance_recent` "
-            "carries a contact's novelty over the recent window of the run (causal).",
+            "and `distance_held` carry a contact's novelty over the recent seconds of the run "
+            "(causal); `distance_held` is 0 for every row without novelty, so those rows tie.",
             "",
         ]
     return lines

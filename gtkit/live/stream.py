@@ -15,7 +15,9 @@ robot controller in any language can read them::
      "sigma_mm": [[sx1, sy1], ...], "sigma_max_mm": 0.041, "warning": false, "latency_ms": 2.7}
 
 ``warning`` is :meth:`ShapeEstimator.warning` (the model's calibrated warning score, by default
-the k-NN distance of the inputs to the training set), i.e. the estimate should not be trusted;
+the k-NN distance of the inputs to the training set, opened and held over the stream's time by
+:class:`gtkit.shape.uncertainty.NoveltyHold`: it stays on for ``warn_hold_s`` seconds after the
+input was last novel for longer than ``warn_open_s``), i.e. the estimate should not be trusted;
 an estimator without that method falls back to its largest sigma against
 :attr:`sigma_threshold_mm`. A sample with NaN or absent peaks, or a peak outside its band, is
 never estimated: it is written as a gap record ``{"seq", "t", "gap": true, "reason": "nan_peak" |
@@ -42,6 +44,7 @@ from typing import IO, Any
 import numpy as np
 
 from ..errors import GtkitError, InputError
+from ..shape.uncertainty import warning_hold
 from .sm130 import PORT, ProtocolError, parse_peaks, read_reply
 
 
@@ -420,6 +423,8 @@ def run_live(
     name = str(getattr(source, "name", "FBG source"))
     sink_udp = UdpSink(udp) if udp else None
     threshold = float(getattr(estimator, "sigma_threshold_mm", np.inf) or np.inf)
+    # a "distance_held" warning keeps the novelty of the last seconds (per-frame flags, held)
+    hold = warning_hold(estimator)
     period = float(getattr(source, "expected_period_s", 0.01))
     from_acquisition = bool(getattr(source, "wall_clock_stamps", False))
     q: queue.Queue[LiveSample | None] = queue.Queue()
@@ -567,6 +572,8 @@ def run_live(
             for j, s in enumerate(batch):
                 smax = float(sigma[j].max())
                 warn = bool(flags[j]) if flags is not None else bool(smax > threshold)
+                if hold is not None:
+                    warn = hold.update(s.t, float(warn)) > 0.5
                 now = time.time()
                 latency = (now - (s.t if from_acquisition else s.received)) * 1e3
                 emit(

@@ -241,7 +241,9 @@ def _fit_network(
                     e2 = torch.sqrt(e_mm[:, :m] ** 2 + e_mm[:, m:] ** 2)
                     best_med = float(torch.median(e2))
             bar.set_postfix(loss=f"{total / n_fit:.2e}", val_mm=f"{vrmse:.4f}", best=best_epoch)
-            if epoch - best_epoch >= cfg.patience:
+            # a cosine run goes to its planned end: stopped by patience while its rate is
+            # still high, it keeps a worse best epoch than the annealed end reaches
+            if cfg.lr_schedule != "cosine" and epoch - best_epoch >= cfg.patience:
                 break
             if (
                 time_limit_s is not None

@@ -140,6 +140,8 @@ def _warning_metadata(est: Any) -> dict[str, Any]:
     score as base64 little-endian float32 ``(R, F)`` nm), so ONNX warns as the torch path."""
     out: dict[str, Any] = {
         "warn_method": str(getattr(est.config, "warn_method", "sigma")),
+        "warn_open_s": float(getattr(est.config, "warn_open_s", 0.0)),
+        "warn_hold_s": float(getattr(est.config, "warn_hold_s", 0.0)),
         "warn_thresholds": {
             k: float(v) for k, v in sorted(getattr(est, "warn_thresholds", {}).items())
         },
@@ -371,6 +373,9 @@ class OnnxEstimator(SigmaSummary):
         self.fbg_processor = meta.get("fbg_processor")
         self.variant = str(meta.get("variant", "dse"))
         self.warn_method = str(meta.get("warn_method", "sigma"))
+        # the hold of a "distance_held" warning (gtkit.shape.uncertainty.warning_hold)
+        self.warn_open_s = float(meta.get("warn_open_s", 0.0))
+        self.warn_hold_s = float(meta.get("warn_hold_s", 0.0))
         self.warn_thresholds = {k: float(v) for k, v in meta.get("warn_thresholds", {}).items()}
         self._distance = None
         if "knn_ref_b64" in meta:

@@ -38,7 +38,7 @@ RECIPES: dict[str, dict[str, Any]] = {
     # on the user's own validation bends
     "plain": {"lr_schedule": "constant", "patience": 10, "lr_patience": 0},
 }
-WARN_METHODS = ("sigma", "distance", "combined")
+WARN_METHODS = ("sigma", "distance", "combined", "distance_held")
 
 
 @dataclass(frozen=True)
@@ -56,7 +56,10 @@ class TrainConfig:
         min_steps_per_epoch: on small tables the batch shrinks (never below 32) so an epoch
             still takes at least this many optimiser steps.
         max_epochs: hard cap on epochs.
-        patience: stop after this many epochs without a better validation loss.
+        patience: stop after this many epochs without a better validation loss (the
+            ``plateau`` and ``constant`` schedules; a ``cosine`` run trains its planned epochs
+            and keeps its best: stopped by patience at epoch 72 of 167, while its rate was still
+            high, validation rig 101's shape median was 0.032 mm against 0.023 mm at the end).
         lr_patience: halve the learning rate after this many epochs without improvement
             (``ReduceLROnPlateau``; 0 disables).
         min_lr: floor of the learning-rate schedule.
@@ -84,8 +87,12 @@ class TrainConfig:
         warn_method: the score behind :meth:`ShapeEstimator.warning` (and ``gtkit live``):
             ``"sigma"`` (the predictive sigma: MC dropout, pooled over the members of an
             ensemble), ``"distance"`` (k-NN distance of the standardised inputs to the fit
-            rows) or ``"combined"`` (the larger of the two, each divided by its calibration
-            threshold).
+            rows), ``"combined"`` (the larger of the two, each divided by its calibration
+            threshold) or ``"distance_held"`` (the distance over its threshold, now or held:
+            a stream warns while its input is novel and for ``warn_hold_s`` seconds after it
+            was novel for at least ``warn_open_s``; :class:`gtkit.shape.uncertainty.NoveltyHold`,
+            applied by ``gtkit live`` and ``gtkit evaluate``; a :meth:`ShapeEstimator.warning`
+            call alone has no time and gives the per-frame distance flags).
         warn_quantile: each warning threshold is this quantile of its score on the calibration
             bends, so about ``1 - warn_quantile`` of in-distribution samples warn.
         warn_margin: the distance threshold is this multiple of its calibration quantile. Bends
@@ -93,9 +100,17 @@ class TrainConfig:
             held-out bends of the training runs: on validation rigs 101-103 the test runs'
             warning rate at the plain quantile was 0.6 / 7.5 / 1.4 % and at 2x 0 / 0 / 0.2 %,
             while the OOD rows' rate fell by 1-2 points only.
-        The default warning is ``"distance"``: on validation rig 101 it caught every sample
-        with a marker error > 1 mm at 0.6 % false alarms, against 1.8 % for ``"combined"`` and
-        1 % recall for the MC sigma alone (``benchmarks/uncertainty_family.py``).
+        warn_open_s: how long (s) a novelty must last to be held by ``"distance_held"``: on
+            validation rig 103 every test run crossed the threshold for 4-6 frames (0.3-0.4 s)
+            at the same moment of its bend, which a 15 s hold of every crossing turned into
+            10 % false alarms; opened over 0.4-1.0 s they stay per-frame alarms (0.2 %).
+        warn_hold_s: hold window of ``"distance_held"`` (s): the rows after an unseen contact
+            ends are shapes the training bends took; holding the novelty over the 5-12 s
+            between release and rest flags them (chosen on validation rigs 101-103 among 10,
+            15 and 20 s, ``benchmarks/uncertainty_family.py``).
+        The default warning is ``"distance_held"``: on validation rigs 101-103 it caught every
+        sample with a marker error > 1 mm at <= 0.2 % false alarms in distribution, and its
+        score (the held distance's excess over the threshold) separates OOD rows best.
         ensemble: members of the deep ensemble (Lakshminarayanan et al., NeurIPS 2017), each
             trained from its own seed and batch order; 1 = a single network.
         knn_k: neighbours of the distance score.
@@ -167,9 +182,11 @@ class TrainConfig:
     coverage: float = 0.95
     interval_mode: str = "per_marker"
     sigma_quantile: float = 0.99
-    warn_method: str = "distance"
+    warn_method: str = "distance_held"
     warn_quantile: float = 0.98
     warn_margin: float = 2.0
+    warn_open_s: float = 0.6
+    warn_hold_s: float = 15.0
     ensemble: int = 1
     knn_k: int = 10
     knn_max_ref: int = 20000
@@ -221,6 +238,8 @@ class TrainConfig:
                 raise ConfigError(f"{name} must be in (0, 0.5), got {getattr(self, name)}")
         if not 0.0 < self.coverage < 1.0 or not 0.0 < self.sigma_quantile <= 1.0:
             raise ConfigError("coverage must be in (0, 1) and sigma_quantile in (0, 1]")
+        if self.warn_open_s < 0 or self.warn_hold_s < 0:
+            raise ConfigError("warn_open_s and warn_hold_s must be >= 0")
         if self.warn_margin < 1.0:
             raise ConfigError(f"warn_margin must be >= 1, got {self.warn_margin}")
         if not 0.5 <= self.warn_quantile < 1.0:

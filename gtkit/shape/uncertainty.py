@@ -1,10 +1,12 @@
 """Uncertainty scores: MC-dropout sigma summaries, the k-NN input distance, the combined score,
-warning flags, and split-conformal calibration of the interval multiplier omega.
+the held novelty of a stream (:class:`NoveltyHold`), warning flags, and split-conformal
+calibration of the interval multiplier omega.
 """
 
 from __future__ import annotations
 
 import math
+from collections import deque
 from typing import Any
 
 import numpy as np
@@ -92,7 +94,8 @@ def warning_flags(
     u: dict[str, Any] = {"sigma": sample_sigma}
     if distance is not None:
         u["distance"] = np.atleast_1d(distance)
-    if method == "distance" and "distance" in u:
+    if method in ("distance", "distance_held") and "distance" in u:
+        # distance_held: the per-frame part; NoveltyHold opens and holds it over time
         return u["distance"] > thresholds["distance"]
     return combined_score(u, thresholds) > thresholds.get("combined", 1.0)
 
@@ -120,3 +123,75 @@ def conformal_scores(err: np.ndarray, sigma: np.ndarray) -> np.ndarray:
     """
     s = np.maximum(np.asarray(sigma, dtype=np.float64), 1e-12)
     return np.sqrt(np.sum(np.square(np.asarray(err) / s), axis=-1))
+
+
+class NoveltyHold:
+    """Causal *held* novelty of one stream (one run, or one live session).
+
+    A per-frame score ``v`` (the k-NN distance, or a 0/1 warning flag) is *opened*,
+    ``o(t) = min{v_i : t - open_s <= t_i <= t}`` (novelty that lasted ``open_s``), and the
+    opened score is *held*: ``h(t) = max(v(t), max{o_j : t - hold_s <= t_j <= t})``. A frame
+    that is novel now counts at once; a novelty that lasted carries over for ``hold_s`` to
+    the frames after it: once an unseen obstacle lets go the CDM is back on states the
+    training bends took, and no per-frame score can flag them; a transient of a few frames
+    is not held. Thresholding commutes with min and max, so holding the 0/1 flags of
+    ``v > c`` gives the flags of ``h > c``. Two monotone deques: O(1) amortised per
+    :meth:`update`.
+
+    Args:
+        open_s: opening window (s), 0 = none.
+        hold_s: hold window (s), 0 = none.
+    """
+
+    def __init__(self, open_s: float, hold_s: float) -> None:
+        if open_s < 0 or hold_s < 0:
+            raise ValueError(f"open_s and hold_s must be >= 0, got {open_s}, {hold_s}")
+        self.open_s, self.hold_s = float(open_s), float(hold_s)
+        self._mins: deque[tuple[float, float]] = deque()  # increasing values
+        self._maxs: deque[tuple[float, float]] = deque()  # decreasing values
+
+    def update(self, t: float, value: float) -> float:
+        """Feed the score ``value`` of the frame at ``t`` (s, non-decreasing); returns ``h(t)``."""
+        t, v = float(t), float(value)
+        mins, maxs = self._mins, self._maxs
+        while mins and mins[-1][1] >= v:
+            mins.pop()
+        mins.append((t, v))
+        while mins[0][0] < t - self.open_s:
+            mins.popleft()
+        o = mins[0][1]
+        while maxs and maxs[-1][1] <= o:
+            maxs.pop()
+        maxs.append((t, o))
+        while maxs[0][0] < t - self.hold_s:
+            maxs.popleft()
+        return max(v, maxs[0][1])
+
+
+def held_novelty(
+    score: np.ndarray, run: np.ndarray, t: np.ndarray, open_s: float, hold_s: float
+) -> np.ndarray:
+    """:class:`NoveltyHold` over every run of a table: ``score``, ``run``, ``t`` (s) ``(N,)``;
+    returns ``(N,)``, each run's rows in time order through their own hold."""
+    s = np.asarray(score, dtype=np.float64)
+    tt = np.asarray(t, dtype=np.float64)
+    runs = np.asarray(run)
+    out = np.empty_like(s)
+    for r in np.unique(runs):
+        idx = np.flatnonzero(runs == r)
+        idx = idx[np.argsort(tt[idx], kind="stable")]
+        hold = NoveltyHold(open_s, hold_s)
+        out[idx] = [hold.update(tt[i], s[i]) for i in idx]
+    return out
+
+
+def warning_hold(est: Any) -> NoveltyHold | None:
+    """A fresh :class:`NoveltyHold` for the warning stream of ``est`` (a
+    :class:`gtkit.shape.estimator.ShapeEstimator` or the ONNX estimator) when its warning
+    method is ``"distance_held"``, else None (the warning is per frame)."""
+    cfg = getattr(est, "config", None)
+    method = getattr(cfg, "warn_method", None) or getattr(est, "warn_method", "sigma")
+    if method != "distance_held" or not getattr(est, "warn_thresholds", None):
+        return None
+    src = cfg if cfg is not None else est
+    return NoveltyHold(float(src.warn_open_s), float(src.warn_hold_s))
