@@ -11,7 +11,8 @@ weights this times, per method:
   batched torch call per member;
 * k-NN distance score (k = 10 neighbours among up to 20 k fit rows): ``distance`` (scipy
   cKDTree) vs a brute-force torch ``cdist`` to the same reference;
-* the default warning: ``predict`` + ``warning`` (what ``gtkit live`` calls per sample).
+* the default warning: ``predict`` + ``warning`` + its hold over time (``distance_held``:
+  :class:`gtkit.shape.uncertainty.NoveltyHold`), what ``gtkit live`` does per sample.
 
 The networks are trained for a few epochs on a synthetic table (realistic ReLU patterns);
 ``--model`` uses a trained single network for the MC rows.
@@ -28,6 +29,7 @@ import torch
 from _timing import rate
 
 from gtkit.shape.network import ShapeEstimator, TrainConfig, load_table, make_synthetic_table, train
+from gtkit.shape.uncertainty import warning_hold
 
 
 def main() -> None:
@@ -136,9 +138,14 @@ def main() -> None:
         )
     )
 
+    hold = warning_hold(one)  # the default warning's hold (None for a per-frame method)
+    clock = iter(range(10**9))
+
     def live_step() -> None:
         _, g = one.predict(x, k=100, num_threads=1)
-        one.warning(x[None, :], g[None])
+        w = bool(one.warning(x[None, :], g[None])[0])
+        if hold is not None:
+            hold.update(next(clock) * 0.01, float(w))
 
     rows.append(("MC K=100 + default warning (live)", rate(live_step, args.repeat), float("nan")))
     print(f"torch {torch.__version__}, 1 thread; one sample per call")

@@ -111,6 +111,7 @@ class ShapeEstimator(SigmaSummary):
             else np.asarray(knn_ref, dtype=np.float64).reshape(-1, len(self.feature_names))
         )
         self._tree: Any = None
+        self._local_error: Any = None  # the LocalError of history["interval_local"], built once
         self.timing: dict[str, Any] = {}  # wall-clock seconds of train(), not saved
 
     # ---- shapes and normalisation

@@ -129,6 +129,8 @@ def onnx_metadata(est: Any, n_members: int) -> dict[str, Any]:
             (getattr(est, "history", None) or {}).get("point_estimate", "mc_mean")
         ),
         "interval_spread": (getattr(est, "history", None) or {}).get("interval_spread"),
+        "interval_local": (getattr(est, "history", None) or {}).get("interval_local"),
+        "interval_scale": str(getattr(est.config, "interval_scale", "spread")),
         "fbg_processor": est.fbg_processor,
         "units": {"features": "nm", "shape_mm": "mm", "sigma_mm": "mm"},
         **_warning_metadata(est),
@@ -369,7 +371,11 @@ class OnnxEstimator(SigmaSummary):
         self.omega_markers = np.asarray(meta["omega_markers"], dtype=np.float64)
         self.point_estimate = str(meta.get("point_estimate", "mc_mean"))
         # read by gtkit.shape.scores.interval_scale, as on the torch estimator
-        self.history = {"interval_spread": meta.get("interval_spread")}
+        self.history = {
+            "interval_spread": meta.get("interval_spread"),
+            "interval_local": meta.get("interval_local"),
+        }
+        self.interval_scale_mode = str(meta.get("interval_scale", "spread"))
         self.fbg_processor = meta.get("fbg_processor")
         self.variant = str(meta.get("variant", "dse"))
         self.warn_method = str(meta.get("warn_method", "sigma"))

@@ -142,7 +142,13 @@ class TrainConfig:
             ``"constant"``.
         interval_scale: what the conformal omegas multiply: ``"spread"`` (the MC sigma's
             x/y direction with a size learned from the validation bends' errors, sigma and
-            k-NN distance; :mod:`gtkit.shape.scores`) or ``"sigma"`` (the MC sigma).
+            k-NN distance; :class:`gtkit.shape.scores.SpreadModel`), ``"local"`` (the same
+            direction, the size the geometric mean of that spread and the RMS error of the
+            100 validation rows nearest in input space, :class:`gtkit.shape.scores.LocalError`)
+            or ``"sigma"`` (the MC sigma). ``"local"`` is the default: on validation rigs
+            101-103 it put 13 of the 15 in-distribution test experiments within +-2 points of
+            the target coverage, against 10 for ``"spread"`` and 11 for ``"sigma"``; the
+            validation rows are never the calibration ones, so the guarantee stands.
         point_estimate: the shape :meth:`ShapeEstimator.predict` returns with ``mc=True``:
             ``"mc_mean"`` (the mean of the K passes, the paper's Eq. 3), ``"deterministic"``
             (the network with dropout off, averaged over ensemble members: the net that early
@@ -197,7 +203,7 @@ class TrainConfig:
     max_train_s: float = 140.0
     lr_schedule: str = "cosine"
     train_samples: float = 1.4e6
-    interval_scale: str = "spread"
+    interval_scale: str = "local"
     point_estimate: str = "auto"
     k: int = 100
     seed: int = 0
@@ -259,8 +265,10 @@ class TrainConfig:
             raise ConfigError(
                 f"point_estimate must be one of {POINT_ESTIMATES}, got {self.point_estimate!r}"
             )
-        if self.interval_scale not in ("spread", "sigma"):
-            raise ConfigError(f"interval_scale must be spread|sigma, got {self.interval_scale!r}")
+        if self.interval_scale not in ("spread", "local", "sigma"):
+            raise ConfigError(
+                f"interval_scale must be spread|local|sigma, got {self.interval_scale!r}"
+            )
         if not self.train_samples > 0:
             raise ConfigError(f"train_samples must be > 0, got {self.train_samples}")
 

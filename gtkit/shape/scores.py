@@ -148,17 +148,124 @@ def _log_inputs(
     return ls, ld, float(d0)
 
 
+class LocalError:
+    """The local size of the held-out error: the RMS radial error, per marker, of the ``k``
+    validation rows nearest in standardised input space (the k-NN residual scale of
+    Papadopoulos et al. 2011 for normalised conformal regression).
+
+    The :class:`SpreadModel` follows the error through the MC sigma and the k-NN distance,
+    which both see the inputs only through the network or the fit rows; a placement whose
+    held-out errors are larger than its sigma says (a contact state the network fits less
+    well) stays under-covered. The validation bends' own errors carry that. Stored in the
+    model file as base64 float32 (at most ``max_rows`` seeded rows). Torch-free.
+
+    Args:
+        features: ``(N, F)`` nm, the validation inputs.
+        err: ``(N, M)`` mm, their radial marker errors.
+        mu, sd: ``(F,)`` the standardisation (the fit rows' mean and std).
+        k: neighbours.
+    """
+
+    def __init__(
+        self, features: np.ndarray, err: np.ndarray, mu: np.ndarray, sd: np.ndarray, k: int
+    ) -> None:
+        self.features = np.asarray(features, dtype=np.float32)
+        self.err = np.asarray(err, dtype=np.float32)
+        self.mu, self.sd = np.asarray(mu, dtype=np.float64), np.asarray(sd, dtype=np.float64)
+        self.k = int(min(k, len(self.features)))
+        self._tree: Any = None
+
+    def size(self, features: np.ndarray) -> np.ndarray:
+        """``(N, M)`` mm: the local RMS error at ``(N, F)`` nm inputs."""
+        from scipy.spatial import cKDTree
+
+        if self._tree is None:
+            self._tree = cKDTree((self.features - self.mu) / self.sd)
+        z = (np.asarray(features, dtype=np.float64) - self.mu) / self.sd
+        _, nb = self._tree.query(z, k=self.k)
+        nb = np.asarray(nb).reshape(len(z), self.k)
+        e2 = np.square(self.err.astype(np.float64))
+        return np.sqrt(np.mean(e2[nb], axis=1))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain dict (JSON, arrays as base64 little-endian float32) for the model file."""
+        import base64
+
+        def b64(a: np.ndarray) -> str:
+            return base64.b64encode(np.ascontiguousarray(a, dtype="<f4").tobytes()).decode()
+
+        n, f = self.features.shape
+        return {
+            "k": self.k,
+            "n_rows": int(n),
+            "n_features": int(f),
+            "mu": [float(v) for v in self.mu],
+            "sd": [float(v) for v in self.sd],
+            "features_b64": b64(self.features),
+            "err_b64": b64(self.err),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> LocalError:
+        """Inverse of :meth:`to_dict`."""
+        import base64
+
+        n, f = int(d["n_rows"]), int(d["n_features"])
+
+        def arr(key: str) -> np.ndarray:
+            return np.frombuffer(base64.b64decode(d[key]), dtype="<f4").reshape(n, -1)
+
+        return cls(arr("features_b64").reshape(n, f), arr("err_b64"), d["mu"], d["sd"], d["k"])
+
+
 def interval_scale(est: Any, sigma: np.ndarray, features: np.ndarray | None) -> np.ndarray:
     """The scale ``(N, M, 2)`` mm that ``est``'s conformal omegas multiply: its learned
-    :class:`SpreadModel` when it has one (and ``features (N, F)`` nm are given), else sigma."""
-    spread = getattr(est, "history", {}).get("interval_spread") if est is not None else None
+    :class:`SpreadModel` when it has one (and ``features (N, F)`` nm are given), with
+    ``interval_scale = "local"`` its size the geometric mean with the :class:`LocalError`;
+    else sigma."""
+    hist = getattr(est, "history", {}) if est is not None else {}
+    spread = hist.get("interval_spread")
     sig = np.asarray(sigma, dtype=np.float64)
     if not spread or features is None or getattr(est, "knn_ref", None) is None:
         return sig
-    if getattr(getattr(est, "config", None), "interval_scale", "spread") != "spread":
+    mode = getattr(getattr(est, "config", None), "interval_scale", None)
+    mode = mode or getattr(est, "interval_scale_mode", "spread")
+    if mode not in ("spread", "local"):
         return sig
-    d = np.atleast_1d(est.distance(np.asarray(features, dtype=np.float64).reshape(len(sig), -1)))
-    return SpreadModel.from_dict(spread).scale(sig.reshape(len(d), -1, 2), d).reshape(sig.shape)
+    f = np.asarray(features, dtype=np.float64).reshape(len(sig), -1)
+    d = np.atleast_1d(est.distance(f))
+    out = SpreadModel.from_dict(spread).scale(sig.reshape(len(d), -1, 2), d)
+    local = hist.get("interval_local")
+    if mode == "local" and local:
+        cache = getattr(est, "_local_error", None)
+        if cache is None:
+            cache = LocalError.from_dict(local)
+            est._local_error = cache
+        rad = np.linalg.norm(out, axis=-1)
+        size = np.sqrt(rad * np.maximum(cache.size(f), 1e-9))
+        out = out / np.maximum(rad, 1e-12)[..., None] * size[..., None]
+    return out.reshape(sig.shape)
+
+
+def fit_local_error(
+    est: Any, features: np.ndarray, shapes: np.ndarray, k: int = 100, max_rows: int = 4000
+) -> dict[str, Any]:
+    """Store ``est``'s :class:`LocalError` from held-out validation rows in
+    ``est.history["interval_local"]``; ``features (N, F)`` nm, ``shapes (N, M, 2)`` mm."""
+    cfg = est.config
+    pred, _ = est.predict(features, k=cfg.k, seed=cfg.seed + 4)
+    err = np.linalg.norm(pred - shapes, axis=-1)
+    keep = np.arange(len(features))
+    if len(keep) > max_rows:
+        keep = np.sort(
+            np.random.default_rng([cfg.seed, 0x10CA1]).choice(len(keep), max_rows, False)
+        )
+    ref = est.knn_ref
+    sd = ref.std(axis=0)
+    local = LocalError(features[keep], err[keep], ref.mean(axis=0), np.where(sd > 1e-9, sd, 1.0), k)
+    est.history["interval_local"] = local.to_dict()
+    est._local_error = None
+    return est.history["interval_local"]
 
 
 def fit_interval_spread(est: Any, features: np.ndarray, shapes: np.ndarray) -> dict[str, Any]:

@@ -15,7 +15,7 @@ from .estimator import ShapeEstimator
 from .mlp import _fit_network, _rows_with_bad_values, _target_normalisation
 from .race import race_rows, rung_sizes, successive_halving
 from .recipes import _RANGE_FLOOR, RECIPES, TrainConfig
-from .scores import choose_point_estimate, fit_interval_spread, interval_scale
+from .scores import choose_point_estimate, fit_interval_spread, fit_local_error, interval_scale
 from .splits import split_roles
 from .uncertainty import conformal_quantile, conformal_scores
 
@@ -266,9 +266,11 @@ def train(
         est.history["point_estimate"] = choose_point_estimate(
             est, data.features[val], data.shapes[val][:, idx, :], cfg.point_estimate
         )
-    if cfg.interval_scale == "spread" and est.knn_ref is not None and val.any():
+    if cfg.interval_scale in ("spread", "local") and est.knn_ref is not None and val.any():
         # learned on the val bends, so the calib bends stay exchangeable with the test
         fit_interval_spread(est, data.features[val], data.shapes[val][:, idx, :])
+        if cfg.interval_scale == "local":
+            fit_local_error(est, data.features[val], data.shapes[val][:, idx, :])
     conformal_calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
     timing["members_s"] = [round(f.seconds, 2) for f in members]
     timing["total_s"] = round(time.perf_counter() - t_start, 2)
