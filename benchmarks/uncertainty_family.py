@@ -12,8 +12,8 @@ Recipes:
   60 s hold-out blocks).
 * ``plain``: the plain recipe of the paper's method (standardised outputs, Adam 1e-3, batch
   256, early stopping on random rows with patience 10, no schedule).
-* ``default``: the current :class:`gtkit.shape.network.TrainConfig` (held-out bends, k-NN + sigma
-  warning).
+* ``default``: the current :class:`gtkit.shape.network.TrainConfig` (held-out bends, the
+  ``distance_held`` warning, the ``local`` conformal scale).
 * ``ensemble5``: the default with a 5-member deep ensemble.
 
 Usage: ``python benchmarks/uncertainty_family.py --role val --recipes default,plain --out r.jsonl``

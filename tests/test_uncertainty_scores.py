@@ -251,3 +251,53 @@ def test_held_warning_score_is_zero_without_novelty_and_positive_exactly_when_it
 
     on = held_novelty(d, data.run, data.t, 0.5, 2.0) > 1.0
     np.testing.assert_array_equal(s > 0, on)
+
+
+def test_local_error_is_the_rms_of_the_nearest_validation_errors_and_survives_its_file():
+    from gtkit.shape.scores import LocalError
+
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=(500, 3))
+    # errors twice as large on one side of the input space
+    err = np.abs(rng.normal(size=(500, 2))) * np.where(x[:, :1] > 0, 2.0, 1.0)
+    loc = LocalError(x, err, x.mean(0), x.std(0), k=25)
+    q = rng.normal(size=(40, 3))
+    z = (x - x.mean(0)) / x.std(0)
+    zq = (q - x.mean(0)) / x.std(0)
+    nb = np.argsort(((zq[:, None, :] - z[None]) ** 2).sum(-1), axis=1)[:, :25]
+    ref = np.sqrt(np.mean(err.astype(np.float32).astype(np.float64)[nb] ** 2, axis=1))
+    np.testing.assert_allclose(loc.size(q), ref, rtol=1e-6)
+    back = LocalError.from_dict(loc.to_dict())
+    np.testing.assert_array_equal(back.size(q), loc.size(q))
+    far = loc.size(np.array([[3.0, 0, 0], [-3.0, 0, 0]]))
+    assert (far[0] > 1.5 * far[1]).all()  # it follows the errors' size
+
+
+def test_local_interval_keeps_the_split_conformal_guarantee_on_exchangeable_data():
+    """Scale learned on one split (spread and local error), omegas on a second: a third
+    exchangeable split is covered at the target within binomial sampling error, per marker."""
+    from gtkit.shape.scores import LocalError
+
+    rng = np.random.default_rng(10)
+    m, target = 3, 0.9
+
+    def draw(n):
+        x = rng.normal(size=(n, 2))
+        size = np.exp(0.8 * x[:, :1]) * np.linspace(0.5, 2.0, m)[None, :]
+        err = rng.normal(size=(n, m, 2)) * size[..., None]
+        return x, err, np.ones((n, m, 2))
+
+    xf, ef, sf = draw(3000)
+    loc = LocalError(xf, np.linalg.norm(ef, axis=-1), xf.mean(0), xf.std(0), k=100)
+    xc, ec, sc = draw(3000)
+    xt, et, st = draw(20000)
+
+    def scale(x, s):
+        size = np.sqrt(np.linalg.norm(s, axis=-1) * loc.size(x))
+        return s / np.linalg.norm(s, axis=-1)[..., None] * size[..., None]
+
+    cal = conformal_scores(ec, scale(xc, sc))
+    om = np.array([conformal_quantile(cal[:, j], target) for j in range(m)])
+    cov = (conformal_scores(et, scale(xt, st)) <= om[None, :]).mean(axis=0)
+    tol = 4 * np.sqrt(target * (1 - target) / 3000)
+    assert np.all(np.abs(cov - target) < tol)
