@@ -12,6 +12,7 @@ import pytest
 from gtkit.cli import main
 from gtkit.errors import InputError
 from gtkit.evaluation.metrics import (
+    FIXED_THRESHOLD,
     THRESHOLD_OF,
     EvalConfig,
     auroc,
@@ -191,8 +192,11 @@ def test_uncertainty_methods_side_by_side_match_their_definitions(result):
     ind, ood = data.split == "test", data.split == "ood"
     for name, row in um["methods"].items():
         sc = result.scores[name]
-        # candidate scores warn with another score's threshold, or have none (never warn)
-        thr = result.dnn.warn_thresholds.get(THRESHOLD_OF.get(name, name), float("nan"))
+        # candidate scores warn with another score's threshold, or have none (never warn);
+        # the held distance is relative to its threshold (it warns above 0)
+        thr = FIXED_THRESHOLD.get(
+            name, result.dnn.warn_thresholds.get(THRESHOLD_OF.get(name, name), float("nan"))
+        )
         warn = sc > thr
         large = err > um["error_threshold_mm"]
         assert row["auroc_ood_vs_test"] == pytest.approx(auroc(sc[ood], sc[ind]))
@@ -202,6 +206,11 @@ def test_uncertainty_methods_side_by_side_match_their_definitions(result):
             assert row["recall_large_all"] == pytest.approx(warn[large].mean())
     # the recent-window candidate is a running maximum of the distance: never below it
     assert (result.scores["distance_recent"] >= result.scores["distance"]).all()
+    # the held warning is on wherever the per-frame distance warns, and more often after it
+    held_on = result.scores["distance_held"] > 0
+    frame_on = result.scores["distance"] > result.dnn.warn_thresholds["distance"]
+    assert (held_on >= frame_on).all()
+    assert result.metrics["warning"]["method"] == result.dnn.config.warn_method
     # the k-NN distance sees the held-out placements far from the training inputs
     assert um["methods"]["distance"]["auroc_ood_vs_test"] > 0.7
     cov = result.metrics["coverage"]
