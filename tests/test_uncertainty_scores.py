@@ -192,6 +192,33 @@ def test_onnx_export_keeps_the_point_estimate_and_the_learned_interval(table, tm
     np.testing.assert_allclose(o.interval(sig, x), e.interval(sig, x), rtol=1e-5)
 
 
+def test_local_interval_goes_through_the_model_file_and_onnx(table, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from gtkit.formats.table import read_table
+    from gtkit.shape.onnx_model import OnnxEstimator, export_onnx
+    from gtkit.shape.scores import fit_local_error
+    from gtkit.shape.splits import split_roles
+    from gtkit.shape.training import conformal_calibrate
+
+    e = train(table, FAST, progress=False)
+    # the synthetic table has a few hundred validation rows: too few for 100 neighbours
+    assert e.config.interval_scale == "local" and e.history["interval_local"] is None
+    data = read_table(table)
+    role, _ = split_roles(data, e.config)
+    val, cal = role == "val", role == "calib"
+    x = data.features[data.split == "test"][:40]
+    _, sig = e.predict(x, k=30, seed=3)
+    spread_only = e.interval(sig, x)
+    assert fit_local_error(e, data.features[val], data.shapes[val], k=10) is not None
+    conformal_calibrate(e, data.features[cal], data.shapes[cal])
+    u = e.interval(sig, x)
+    assert not np.allclose(u, spread_only)
+    e.save(tmp_path / "m.pt")
+    np.testing.assert_allclose(ShapeEstimator.load(tmp_path / "m.pt").interval(sig, x), u)
+    o = OnnxEstimator(export_onnx(e, tmp_path / "m.onnx"))
+    np.testing.assert_allclose(o.interval(sig, x), u, rtol=1e-5)
+
+
 def _held_reference(v, t, open_s, hold_s):
     """The definition of gtkit.shape.uncertainty.NoveltyHold, by brute force."""
     o = np.array([v[(t >= t[i] - open_s) & (t <= t[i])].min() for i in range(len(v))])

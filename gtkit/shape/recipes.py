@@ -148,7 +148,9 @@ class TrainConfig:
             or ``"sigma"`` (the MC sigma). ``"local"`` is the default: on validation rigs
             101-103 it put 13 of the 15 in-distribution test experiments within +-2 points of
             the target coverage, against 10 for ``"spread"`` and 11 for ``"sigma"``; the
-            validation rows are never the calibration ones, so the guarantee stands.
+            validation rows are never the calibration ones, so the guarantee stands. With
+            fewer than 1000 validation rows (the sample) the 100 neighbours are not local and
+            the spread is used alone.
         point_estimate: the shape :meth:`ShapeEstimator.predict` returns with ``mc=True``:
             ``"mc_mean"`` (the mean of the K passes, the paper's Eq. 3), ``"deterministic"``
             (the network with dropout off, averaged over ensemble members: the net that early

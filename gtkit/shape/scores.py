@@ -249,10 +249,19 @@ def interval_scale(est: Any, sigma: np.ndarray, features: np.ndarray | None) -> 
 
 def fit_local_error(
     est: Any, features: np.ndarray, shapes: np.ndarray, k: int = 100, max_rows: int = 4000
-) -> dict[str, Any]:
+) -> dict[str, Any] | None:
     """Store ``est``'s :class:`LocalError` from held-out validation rows in
-    ``est.history["interval_local"]``; ``features (N, F)`` nm, ``shapes (N, M, 2)`` mm."""
+    ``est.history["interval_local"]``; ``features (N, F)`` nm, ``shapes (N, M, 2)`` mm.
+
+    With fewer than ``10 k`` validation rows the ``k`` neighbours are no longer local (on the
+    sample, 391 rows from two half-bends: per-experiment coverage 0.974 / 0.972 / 0.941 against
+    0.958 / 0.971 / 0.945 with the spread alone): nothing is stored and the interval keeps the
+    spread (``history["interval_local"] = None``)."""
     cfg = est.config
+    est._local_error = None
+    if len(features) < 10 * k:
+        est.history["interval_local"] = None
+        return None
     pred, _ = est.predict(features, k=cfg.k, seed=cfg.seed + 4)
     err = np.linalg.norm(pred - shapes, axis=-1)
     keep = np.arange(len(features))
@@ -264,7 +273,6 @@ def fit_local_error(
     sd = ref.std(axis=0)
     local = LocalError(features[keep], err[keep], ref.mean(axis=0), np.where(sd > 1e-9, sd, 1.0), k)
     est.history["interval_local"] = local.to_dict()
-    est._local_error = None
     return est.history["interval_local"]
 
 
