@@ -190,6 +190,11 @@ def test_onnx_export_keeps_the_point_estimate_and_the_learned_interval(table, tm
     s, sig = o.predict(x, k=30, seed=3)
     np.testing.assert_allclose(s, det, atol=1e-4)
     np.testing.assert_allclose(o.interval(sig, x), e.interval(sig, x), rtol=1e-5)
+    # the ONNX model holds its warning as the torch one does (gtkit live reads either)
+    from gtkit.shape.uncertainty import warning_hold
+
+    h_o, h_e = warning_hold(o), warning_hold(e)
+    assert (h_o.open_s, h_o.hold_s) == (h_e.open_s, h_e.hold_s) == (0.6, 15.0)
 
 
 def test_local_interval_goes_through_the_model_file_and_onnx(table, tmp_path):
