@@ -248,10 +248,16 @@ def interval_scale(est: Any, sigma: np.ndarray, features: np.ndarray | None) -> 
 
 
 def fit_local_error(
-    est: Any, features: np.ndarray, shapes: np.ndarray, k: int = 100, max_rows: int = 4000
+    est: Any,
+    features: np.ndarray,
+    shapes: np.ndarray,
+    k: int = 100,
+    max_rows: int = 4000,
+    pred: np.ndarray | None = None,
 ) -> dict[str, Any] | None:
     """Store ``est``'s :class:`LocalError` from held-out validation rows in
-    ``est.history["interval_local"]``; ``features (N, F)`` nm, ``shapes (N, M, 2)`` mm.
+    ``est.history["interval_local"]``; ``features (N, F)`` nm, ``shapes (N, M, 2)`` mm;
+    ``pred``: ``est``'s estimate of those rows ``(N, M, 2)`` mm when already computed.
 
     With fewer than ``10 k`` validation rows the ``k`` neighbours are no longer local (on the
     sample, 391 rows from two half-bends: per-experiment coverage 0.974 / 0.972 / 0.941 against
@@ -262,7 +268,8 @@ def fit_local_error(
     if len(features) < 10 * k:
         est.history["interval_local"] = None
         return None
-    pred, _ = est.predict(features, k=cfg.k, seed=cfg.seed + 4)
+    if pred is None:
+        pred, _ = est.predict(features, k=cfg.k, seed=cfg.seed + 2)
     err = np.linalg.norm(pred - shapes, axis=-1)
     keep = np.arange(len(features))
     if len(keep) > max_rows:
@@ -276,13 +283,17 @@ def fit_local_error(
     return est.history["interval_local"]
 
 
-def fit_interval_spread(est: Any, features: np.ndarray, shapes: np.ndarray) -> dict[str, Any]:
+def fit_interval_spread(
+    est: Any, features: np.ndarray, shapes: np.ndarray, res: dict[str, Any] | None = None
+) -> dict[str, Any]:
     """Fit ``est``'s :class:`SpreadModel` on held-out rows and store it in
     ``est.history["interval_spread"]`` (saved with the model); returns that dict.
 
-    ``features``: ``(N, F)`` nm; ``shapes``: ``(N, M, 2)`` mm, the estimator's markers."""
+    ``features``: ``(N, F)`` nm; ``shapes``: ``(N, M, 2)`` mm, the estimator's markers;
+    ``res``: their :meth:`ShapeEstimator.uncertainty` output when already computed."""
     cfg = est.config
-    res = est.uncertainty(features, k=cfg.k, seed=cfg.seed + 2)
+    if res is None:
+        res = est.uncertainty(features, k=cfg.k, seed=cfg.seed + 2)
     if "distance" not in res["scores"]:
         raise ValueError("fit_interval_spread needs a model with a k-NN reference")
     model = SpreadModel.fit(res["shape"] - shapes, res["sigma"], res["scores"]["distance"])

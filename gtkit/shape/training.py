@@ -268,9 +268,11 @@ def train(
         )
     if cfg.interval_scale in ("spread", "local") and est.knn_ref is not None and val.any():
         # learned on the val bends, so the calib bends stay exchangeable with the test
-        fit_interval_spread(est, data.features[val], data.shapes[val][:, idx, :])
+        fv, sv = data.features[val], data.shapes[val][:, idx, :]
+        res = est.uncertainty(fv, k=cfg.k, seed=cfg.seed + 2)
+        fit_interval_spread(est, fv, sv, res=res)
         if cfg.interval_scale == "local":
-            fit_local_error(est, data.features[val], data.shapes[val][:, idx, :])
+            fit_local_error(est, fv, sv, pred=res["shape"])
     conformal_calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
     timing["members_s"] = [round(f.seconds, 2) for f in members]
     timing["total_s"] = round(time.perf_counter() - t_start, 2)
