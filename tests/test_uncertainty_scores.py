@@ -190,3 +190,146 @@ def test_onnx_export_keeps_the_point_estimate_and_the_learned_interval(table, tm
     s, sig = o.predict(x, k=30, seed=3)
     np.testing.assert_allclose(s, det, atol=1e-4)
     np.testing.assert_allclose(o.interval(sig, x), e.interval(sig, x), rtol=1e-5)
+    # the ONNX model holds its warning as the torch one does (gtkit live reads either)
+    from gtkit.shape.uncertainty import warning_hold
+
+    h_o, h_e = warning_hold(o), warning_hold(e)
+    assert (h_o.open_s, h_o.hold_s) == (h_e.open_s, h_e.hold_s) == (0.6, 15.0)
+
+
+def test_local_interval_goes_through_the_model_file_and_onnx(table, tmp_path):
+    pytest.importorskip("onnxruntime")
+    from gtkit.formats.table import read_table
+    from gtkit.shape.onnx_model import OnnxEstimator, export_onnx
+    from gtkit.shape.scores import fit_local_error
+    from gtkit.shape.splits import split_roles
+    from gtkit.shape.training import conformal_calibrate
+
+    e = train(table, FAST, progress=False)
+    # the synthetic table has a few hundred validation rows: too few for 100 neighbours
+    assert e.config.interval_scale == "local" and e.history["interval_local"] is None
+    data = read_table(table)
+    role, _ = split_roles(data, e.config)
+    val, cal = role == "val", role == "calib"
+    x = data.features[data.split == "test"][:40]
+    _, sig = e.predict(x, k=30, seed=3)
+    spread_only = e.interval(sig, x)
+    assert fit_local_error(e, data.features[val], data.shapes[val], k=10) is not None
+    conformal_calibrate(e, data.features[cal], data.shapes[cal])
+    u = e.interval(sig, x)
+    assert not np.allclose(u, spread_only)
+    e.save(tmp_path / "m.pt")
+    np.testing.assert_allclose(ShapeEstimator.load(tmp_path / "m.pt").interval(sig, x), u)
+    o = OnnxEstimator(export_onnx(e, tmp_path / "m.onnx"))
+    np.testing.assert_allclose(o.interval(sig, x), u, rtol=1e-5)
+
+
+def _held_reference(v, t, open_s, hold_s):
+    """The definition of gtkit.shape.uncertainty.NoveltyHold, by brute force."""
+    o = np.array([v[(t >= t[i] - open_s) & (t <= t[i])].min() for i in range(len(v))])
+    return np.array([max(v[i], o[(t >= t[i] - hold_s) & (t <= t[i])].max()) for i in range(len(v))])
+
+
+def test_novelty_hold_is_its_definition_per_run_whatever_the_row_order():
+    from gtkit.shape.uncertainty import NoveltyHold, held_novelty
+
+    rng = np.random.default_rng(7)
+    n = 300
+    v = rng.random(2 * n)
+    run = np.array(["a"] * n + ["b"] * n)
+    t = np.concatenate([np.cumsum(rng.random(n) * 0.1)] * 2)
+    ref = np.concatenate(
+        [_held_reference(v[:n], t[:n], 0.3, 2.0), _held_reference(v[n:], t[n:], 0.3, 2.0)]
+    )
+    hold = NoveltyHold(0.3, 2.0)
+    np.testing.assert_array_equal([hold.update(t[i], v[i]) for i in range(n)], ref[:n])
+    perm = rng.permutation(2 * n)
+    got = held_novelty(v[perm], run[perm], t[perm], 0.3, 2.0)
+    np.testing.assert_array_equal(got, ref[perm])
+
+
+def test_a_lasting_novelty_is_held_a_transient_is_not():
+    from gtkit.shape.uncertainty import held_novelty
+
+    t = np.arange(0, 30, 0.05)  # 20 Hz
+    run = np.zeros(len(t), dtype=int)
+    v = np.zeros(len(t))
+    v[(t >= 2.0) & (t < 4.0)] = 1.0  # novel for 2 s
+    v[(t >= 25.0) & (t < 25.15)] = 1.0  # 3 frames
+    h = held_novelty(v, run, t, open_s=0.6, hold_s=10.0)
+    assert (h[t < 2.0] == 0).all()
+    # on from the first novel frame, held 10 s after the last frame that ended 0.6 s of novelty
+    assert (h[(t >= 2.0) & (t <= 13.9)] == 1).all()
+    assert (h[(t > 14.0) & (t < 25.0)] == 0).all()
+    # the transient warns while it lasts, and is not held
+    assert (h[(t >= 25.0) & (t < 25.15)] == 1).all() and (h[t >= 25.15] == 0).all()
+
+
+def test_held_warning_score_is_zero_without_novelty_and_positive_exactly_when_it_warns():
+    from gtkit.evaluation.metrics import held_distance_score
+    from gtkit.formats.table import read_table
+
+    rng = np.random.default_rng(8)
+    n = 200
+    data = read_table(make_synthetic_table(runs_per_experiment=1, bends_per_run=1, seed=3))
+    dnn = type("D", (), {})()
+    dnn.warn_thresholds = {"distance": 1.0}
+    dnn.config = TrainConfig(warn_open_s=0.5, warn_hold_s=2.0)
+    d = rng.random(len(data.t)) * 0.9
+    d[n : n + 40] = 3.0
+    s = held_distance_score(dnn, d, data)
+    assert (s >= 0).all() and s[n] == pytest.approx(2.0)
+    from gtkit.shape.uncertainty import held_novelty
+
+    on = held_novelty(d, data.run, data.t, 0.5, 2.0) > 1.0
+    np.testing.assert_array_equal(s > 0, on)
+
+
+def test_local_error_is_the_rms_of_the_nearest_validation_errors_and_survives_its_file():
+    from gtkit.shape.scores import LocalError
+
+    rng = np.random.default_rng(9)
+    x = rng.normal(size=(500, 3))
+    # errors twice as large on one side of the input space
+    err = np.abs(rng.normal(size=(500, 2))) * np.where(x[:, :1] > 0, 2.0, 1.0)
+    loc = LocalError(x, err, x.mean(0), x.std(0), k=25)
+    q = rng.normal(size=(40, 3))
+    z = (x - x.mean(0)) / x.std(0)
+    zq = (q - x.mean(0)) / x.std(0)
+    nb = np.argsort(((zq[:, None, :] - z[None]) ** 2).sum(-1), axis=1)[:, :25]
+    ref = np.sqrt(np.mean(err.astype(np.float32).astype(np.float64)[nb] ** 2, axis=1))
+    np.testing.assert_allclose(loc.size(q), ref, rtol=1e-6)
+    back = LocalError.from_dict(loc.to_dict())
+    np.testing.assert_array_equal(back.size(q), loc.size(q))
+    far = loc.size(np.array([[3.0, 0, 0], [-3.0, 0, 0]]))
+    assert (far[0] > 1.5 * far[1]).all()  # it follows the errors' size
+
+
+def test_local_interval_keeps_the_split_conformal_guarantee_on_exchangeable_data():
+    """Scale learned on one split (spread and local error), omegas on a second: a third
+    exchangeable split is covered at the target within binomial sampling error, per marker."""
+    from gtkit.shape.scores import LocalError
+
+    rng = np.random.default_rng(10)
+    m, target = 3, 0.9
+
+    def draw(n):
+        x = rng.normal(size=(n, 2))
+        size = np.exp(0.8 * x[:, :1]) * np.linspace(0.5, 2.0, m)[None, :]
+        err = rng.normal(size=(n, m, 2)) * size[..., None]
+        return x, err, np.ones((n, m, 2))
+
+    xf, ef, sf = draw(3000)
+    loc = LocalError(xf, np.linalg.norm(ef, axis=-1), xf.mean(0), xf.std(0), k=100)
+    xc, ec, sc = draw(3000)
+    xt, et, st = draw(20000)
+
+    def scale(x, s):
+        size = np.sqrt(np.linalg.norm(s, axis=-1) * loc.size(x))
+        return s / np.linalg.norm(s, axis=-1)[..., None] * size[..., None]
+
+    cal = conformal_scores(ec, scale(xc, sc))
+    om = np.array([conformal_quantile(cal[:, j], target) for j in range(m)])
+    cov = (conformal_scores(et, scale(xt, st)) <= om[None, :]).mean(axis=0)
+    tol = 4 * np.sqrt(target * (1 - target) / 3000)
+    assert np.all(np.abs(cov - target) < tol)

@@ -129,6 +129,8 @@ def onnx_metadata(est: Any, n_members: int) -> dict[str, Any]:
             (getattr(est, "history", None) or {}).get("point_estimate", "mc_mean")
         ),
         "interval_spread": (getattr(est, "history", None) or {}).get("interval_spread"),
+        "interval_local": (getattr(est, "history", None) or {}).get("interval_local"),
+        "interval_scale": str(getattr(est.config, "interval_scale", "spread")),
         "fbg_processor": est.fbg_processor,
         "units": {"features": "nm", "shape_mm": "mm", "sigma_mm": "mm"},
         **_warning_metadata(est),
@@ -140,6 +142,8 @@ def _warning_metadata(est: Any) -> dict[str, Any]:
     score as base64 little-endian float32 ``(R, F)`` nm), so ONNX warns as the torch path."""
     out: dict[str, Any] = {
         "warn_method": str(getattr(est.config, "warn_method", "sigma")),
+        "warn_open_s": float(getattr(est.config, "warn_open_s", 0.0)),
+        "warn_hold_s": float(getattr(est.config, "warn_hold_s", 0.0)),
         "warn_thresholds": {
             k: float(v) for k, v in sorted(getattr(est, "warn_thresholds", {}).items())
         },
@@ -367,10 +371,17 @@ class OnnxEstimator(SigmaSummary):
         self.omega_markers = np.asarray(meta["omega_markers"], dtype=np.float64)
         self.point_estimate = str(meta.get("point_estimate", "mc_mean"))
         # read by gtkit.shape.scores.interval_scale, as on the torch estimator
-        self.history = {"interval_spread": meta.get("interval_spread")}
+        self.history = {
+            "interval_spread": meta.get("interval_spread"),
+            "interval_local": meta.get("interval_local"),
+        }
+        self.interval_scale_mode = str(meta.get("interval_scale", "spread"))
         self.fbg_processor = meta.get("fbg_processor")
         self.variant = str(meta.get("variant", "dse"))
         self.warn_method = str(meta.get("warn_method", "sigma"))
+        # the hold of a "distance_held" warning (gtkit.shape.uncertainty.warning_hold)
+        self.warn_open_s = float(meta.get("warn_open_s", 0.0))
+        self.warn_hold_s = float(meta.get("warn_hold_s", 0.0))
         self.warn_thresholds = {k: float(v) for k, v in meta.get("warn_thresholds", {}).items()}
         self._distance = None
         if "knn_ref_b64" in meta:
