@@ -272,13 +272,19 @@ def main() -> None:
     # and a forked child can deadlock on a lock one of them held.
     ctx = mp.get_context("spawn")
 
+    # The learned colour model as `gtkit extract` fits it (auto), timed against the fixed
+    # thresholds on the same files: its share of the per-frame time.
+    colour = _gtkit.fit_colour(lp[:12], rp[:12], params.core_dict(), None, 2)
     best, ratios = interleaved(
         {
             "e2e": lambda: _gtkit.extract_chunk(lp, rp, cd, params.core_dict(), a4, 2),
             "decode": lambda: _gtkit.decode_only(lp + rp, 2),
+            "e2e_model": lambda: _gtkit.extract_chunk(
+                lp, rp, cd, params.core_dict(), a4, 2, colour
+            ),
         }
     )
-    t_g, t_g_dec = best["e2e"], best["decode"]
+    t_g, t_g_dec, t_g_model = best["e2e"], best["decode"], best["e2e_model"]
     t_api, _ = timed(
         lambda: extract(
             frames,
@@ -319,6 +325,12 @@ def main() -> None:
         f"{t_api / t_g_dec:.2f}x the decode time"
     )
     print(f"OpenCV baseline complete frames: {cv_ok}/{n} (no chain, outlier or epipolar handling)")
+    print(
+        f"learned colour model: {1000 * t_g_model / n:.2f} ms/pair end to end vs "
+        f"{1000 * t_g / n:.2f} with the fixed thresholds: "
+        f"{100 * max(t_g_model - t_g, 0.0) / t_g_model:.1f} % of the per-frame time "
+        f"({'with' if colour else 'no model fitted,'} best of 5 interleaved rounds)"
+    )
 
     if args.rss:
         tmp = Path(tempfile.mkdtemp())

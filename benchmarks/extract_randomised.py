@@ -1,10 +1,10 @@
 """Extraction on frames gtkit's default renderer does not draw: the domain-randomised appearance
 preset (gtkit.sim.appearance) per hard case, green markers, and an independent "plain" renderer.
 
-Usage: python benchmarks/extract_randomised.py --seed validation|test [--pairs 30] [--cases ...]
+Usage: python benchmarks/extract_randomised.py --seed validation|validation2|test [--pairs 30] [--cases ...]
        [--cache DIR] [--params k=v,...] [--marker-colour auto]
 
-Seeds: tune on ``validation`` only; ``test`` is only reported. Each case is its own recording
+Seeds: tune on ``validation`` and ``validation2`` only; ``test`` is only reported. Each case is its own recording
 (its own randomised look drawn from the seed and the case): per-marker hue/saturation/value,
 per-camera gain, colour cast (right camera), vignetting, fall-off, JPEG 4:2:0/4:2:2, noise and
 blur, plus the case's stress:
@@ -55,6 +55,10 @@ except ImportError:
     VALIDATION_SEED, TEST_SEED = 1401, 2402
 from gtkit.sim.render import RenderStyle, render_pair  # noqa: E402
 from gtkit.sim.rig import make_rig  # noqa: E402
+
+# Tune on the two validation draws (the second one a different look of every case, added when
+# the first proved too easy for the per-marker colour case); the test draw is only reported.
+SEEDS = {"validation": VALIDATION_SEED, "validation2": VALIDATION_SEED + 2, "test": TEST_SEED}
 
 ALL = (
     "noise",
@@ -211,7 +215,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--seed", choices=("validation", "test"), default="validation")
+    ap.add_argument("--seed", choices=tuple(SEEDS), default="validation")
     ap.add_argument("--pairs", type=int, default=30)
     ap.add_argument("--cases", default=",".join(ALL))
     ap.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "gtkit_rand_frames"))
@@ -219,7 +223,7 @@ def main() -> None:
     ap.add_argument("--json", default="", help="write the results here too")
     ap.add_argument("--render-only", action="store_true")
     args = ap.parse_args()
-    seed = VALIDATION_SEED if args.seed == "validation" else TEST_SEED
+    seed = SEEDS[args.seed]
     rig = make_rig(0)
     cache = Path(args.cache) / f"{args.seed}{args.pairs}"
     cache.mkdir(parents=True, exist_ok=True)

@@ -602,6 +602,19 @@ fn measure_blobs(
         compact = candidates.iter().map(|a| a.n).collect();
     }
     let median_area = median(&mut compact).unwrap_or(0.0);
+    // How much whole markers' areas and elongations vary in this image (robust sigmas): the
+    // partly-hidden tests below flag only blobs that stand out of that spread, so a looser
+    // learned colour model (wider, more shading-dependent rims) does not send whole markers
+    // into the (costly) occluded-disc fit. The fixed ratios stay the upper bounds.
+    let elongs: Vec<f64> = candidates
+        .iter()
+        .map(|a| {
+            let (ma, mi, _) = a.shape();
+            ma / mi
+        })
+        .filter(|e| *e < p.split_elong_min)
+        .collect();
+    let (area_cut, elong_cut) = partial_cuts(&compact, median_area, &elongs, p);
     // Radius of a whole marker's half-coverage edge: sum of chroma / peak chroma is its
     // coverage-weighted area (pi r^2), taken over the blobs of about the median size.
     let whole: Vec<&Acc> = candidates
@@ -655,8 +668,7 @@ fn measure_blobs(
             b.weight = wsum;
         }
         let partial = p.partial_area_ratio > 0.0
-            && (a.n < p.partial_area_ratio * median_area
-                || (a.n < median_area && elong > p.partial_elong_min));
+            && (a.n < area_cut || (a.n < median_area && elong > elong_cut));
         if partial && disc_radius > 0.0 {
             let sh = *shape
                 .get_or_insert_with(|| disc_shape(img, cl, &whole, runs, next_run, disc_radius));
@@ -677,6 +689,30 @@ fn measure_blobs(
         too_many: false,
         median_area,
     }
+}
+
+/// Robust sigmas of whole markers this many away from the median make a blob "partly hidden".
+const PARTIAL_SIGMAS: f64 = 3.5;
+
+/// The area (px) below which, and the elongation above which (for blobs below the median
+/// area), a blob is tried as a partly hidden marker: [`PARTIAL_SIGMAS`] robust sigmas (1.4826
+/// MAD) of this image's compact blobs beyond their median, and never looser than the fixed
+/// `partial_area_ratio` / `partial_elong_min` of `p`.
+fn partial_cuts(areas: &[f64], median_area: f64, elongs: &[f64], p: &Params) -> (f64, f64) {
+    let spread = |v: &[f64], m: f64| {
+        let mut d: Vec<f64> = v.iter().map(|x| (x - m).abs()).collect();
+        1.4826 * median(&mut d).unwrap_or(0.0)
+    };
+    let area = (p.partial_area_ratio * median_area)
+        .min(median_area - PARTIAL_SIGMAS * spread(areas, median_area));
+    let mut e = elongs.to_vec();
+    let elong = match median(&mut e) {
+        Some(me) => p
+            .partial_elong_min
+            .max(me + PARTIAL_SIGMAS * spread(elongs, me)),
+        None => p.partial_elong_min,
+    };
+    (area, elong)
 }
 
 /// Chroma-weighted centroid over the component's bounding box grown by one pixel, counting the
