@@ -174,7 +174,25 @@ pub fn continuity_flags(
     spacing_tol: f64,
     limit: usize,
 ) -> Vec<f64> {
+    continuity_flags_with(pts, flags, floor_mm, k, spacing_tol, limit, &[])
+}
+
+/// [`continuity_flags`] where the markers marked in `suspect` (a measurement known to be less
+/// reliable: found by the targeted search, partly hidden in a view) are held to half the
+/// robust tolerance: such a centroid can be pulled along the epipolar line, which no stereo
+/// test sees and only the arc through its neighbours does; a suspect that does not fit is
+/// substituted (or its frame rejected) rather than kept as a wrong measurement.
+pub fn continuity_flags_with(
+    pts: &[Option<Vec3>],
+    flags: &mut [bool],
+    floor_mm: f64,
+    k: f64,
+    spacing_tol: f64,
+    limit: usize,
+    suspect: &[bool],
+) -> Vec<f64> {
     let n = pts.len();
+    let is_suspect = |i: usize| suspect.get(i).copied().unwrap_or(false);
     let mut resid = vec![f64::NAN; n];
     for _round in 0..=limit {
         if flags.iter().filter(|f| **f).count() > limit {
@@ -222,8 +240,13 @@ pub fn continuity_flags(
             if flags[i] || pts[i].is_none() {
                 continue;
             }
+            let tol_i = if is_suspect(i) {
+                floor_mm.max(0.5 * k * 1.4826 * med)
+            } else {
+                tol
+            };
             let score = if resid[i].is_finite() {
-                resid[i] / tol
+                resid[i] / tol_i
             } else {
                 0.0
             };

@@ -13,7 +13,7 @@ use rayon::prelude::*;
 
 use crate::chain::{estimate_spacing, find_ends, order_chain};
 use crate::colour::ColourModel;
-use crate::curve::{continuity_flags, predict};
+use crate::curve::{continuity_flags_with, predict};
 use crate::error::{Error, Result};
 use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
 use crate::numerics::median;
@@ -303,6 +303,15 @@ fn fill_by_search(
             .filter(|(j, _)| *j != k)
             .filter_map(|(_, q)| *q)
             .collect();
+        // A blob of the main segmentation that the chain left unused (a turn it would not
+        // take) is the marker's full-threshold measurement: taken before any pixel search.
+        if let Some(b) = unused_blob_near(blobs, slots, pred, p.targeted_radius * spacing, &others)
+        {
+            slots[k] = b as i64;
+            filled[k] = Some(blobs[b]);
+            found[k] = true;
+            continue;
+        }
         if let Some(f) = search_marker(
             img,
             &q,
@@ -320,6 +329,27 @@ fn fill_by_search(
         }
     }
     found
+}
+
+/// The blob nearest `pred` within `radius` px that no slot uses and that is nearer `pred`
+/// than every other chain marker (`others`), if any.
+fn unused_blob_near(
+    blobs: &[[f64; 2]],
+    slots: &[i64],
+    pred: [f64; 2],
+    radius: f64,
+    others: &[[f64; 2]],
+) -> Option<usize> {
+    let mut used = vec![false; blobs.len()];
+    for &s in slots.iter().filter(|&&s| s >= 0) {
+        used[s as usize] = true;
+    }
+    (0..blobs.len())
+        .filter(|&i| !used[i])
+        .map(|i| (d2(blobs[i], pred), i))
+        .filter(|&(d, i)| d <= radius && others.iter().all(|o| d2(*o, blobs[i]) > d))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, i)| i)
 }
 
 /// Substituted markers are trustworthy when the arc through them is fixed by measured
@@ -398,6 +428,8 @@ pub fn process_images_with(
     out.blobs_right = sr.blobs.iter().map(|b| [b.u, b.v]).collect();
     let mut split_l: Vec<bool> = sl.blobs.iter().map(|b| b.split).collect();
     let mut split_r: Vec<bool> = sr.blobs.iter().map(|b| b.split).collect();
+    let partial_l: Vec<bool> = sl.blobs.iter().map(|b| b.partial).collect();
+    let partial_r: Vec<bool> = sr.blobs.iter().map(|b| b.partial).collect();
     if sl.too_many || sr.too_many {
         out.reason = Reason::TooManyBlobs;
         out.detail = format!("more than {} candidate blobs", p.max_blobs);
@@ -424,6 +456,9 @@ pub fn process_images_with(
         out.reason = Reason::ChainNotFound;
         return out;
     };
+    // Slots each view's own segmentation left empty (before the targeted search).
+    let gap_l: Vec<bool> = slots_l.iter().map(|&s| s < 0).collect();
+    let gap_r: Vec<bool> = slots_r.iter().map(|&s| s < 0).collect();
     let hint_l = prior.filter(|_| tracked_l).map(|q| q.left.as_slice());
     let hint_r = prior.filter(|_| tracked_r).map(|q| q.right.as_slice());
     let mut searched_l = vec![false; n];
@@ -512,16 +547,41 @@ pub fn process_images_with(
             _ => flags[k] = true,
         }
     }
+    // Measurements the continuity check holds to a tighter tolerance: found by the targeted
+    // search (relaxed thresholds admit a partly washed-out marker).
+    let partial_of = |slots: &[i64], partial: &[bool], k: usize| {
+        slots[k] >= 0 && partial.get(slots[k] as usize).copied().unwrap_or(false)
+    };
+    let searched: Vec<bool> = (0..n).map(|k| searched_l[k] || searched_r[k]).collect();
     let limit = p.substitution_limit();
     if flags.iter().filter(|f| **f).count() <= limit {
-        continuity_flags(
+        continuity_flags_with(
             &pts,
             &mut flags,
             p.continuity_floor_mm,
             p.continuity_k,
             p.spacing_tol,
             limit,
+            &searched,
         );
+    }
+    // The tip marker beyond a missing neighbour is checked only by extrapolating the arc two
+    // slots, whose noise is of the size of the errors to catch. Where its view shows the
+    // signature of an occluder (the neighbour missing in the same view where the tip's blob
+    // looks partly hidden or had to be searched for), its centroid may be pulled by a pixel
+    // along the epipolar line: it is not kept unverified (the frame is rejected unless it can
+    // be substituted). The base marker is held by the anchor.
+    for (end, nb) in [(n - 1, n.saturating_sub(2))] {
+        let cut_in = |slots: &[i64], partial: &[bool], searched: &[bool], gap: &[bool]| {
+            gap[nb] && (searched[end] || partial_of(slots, partial, end))
+        };
+        if n >= 2
+            && !flags[end]
+            && (cut_in(&slots_l, &partial_l, &searched_l, &gap_l)
+                || cut_in(&slots_r, &partial_r, &searched_r, &gap_r))
+        {
+            flags[end] = true;
+        }
     }
     out.outliers = (0..n).filter(|&k| flags[k]).map(|k| k + 1).collect();
     out.n_outliers = out.outliers.len();

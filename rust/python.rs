@@ -498,7 +498,8 @@ fn analyze_pair_bytes<'py>(
 }
 
 /// Segment one (H, W, 3) uint8 RGB image: blob columns u, v (px), area (px), weight, major,
-/// minor (px), split (bool), sorted by (v, u); plus too_many (bool) and n_components.
+/// minor (px), split, partial (looked partly hidden), refit (its centre from the occluded-disc
+/// fit) (bool), sorted by (v, u); plus too_many (bool) and n_components.
 #[pyfunction]
 #[pyo3(signature = (image, params=None, colour=None, camera=0))]
 fn segment_image<'py>(
@@ -541,6 +542,14 @@ fn segment_image<'py>(
     d.set_item(
         "split",
         PyArray1::from_vec(py, b.iter().map(|x| x.split).collect()),
+    )?;
+    d.set_item(
+        "partial",
+        PyArray1::from_vec(py, b.iter().map(|x| x.partial).collect()),
+    )?;
+    d.set_item(
+        "refit",
+        PyArray1::from_vec(py, b.iter().map(|x| x.refit).collect()),
     )?;
     d.set_item("too_many", seg.too_many)?;
     d.set_item("n_components", seg.n_components)?;

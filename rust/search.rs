@@ -127,10 +127,16 @@ pub fn search_marker(
     }
     let cl = Classifier::with_gains(p, gains);
     let (w, h) = (img.width as i64, img.height as i64);
-    let x0 = ((pred[0] - radius).floor() as i64).max(0);
-    let x1 = ((pred[0] + radius).ceil() as i64).min(w - 1);
-    let y0 = ((pred[1] - radius).floor() as i64).max(0);
-    let y1 = ((pred[1] + radius).ceil() as i64).min(h - 1);
+    // Components are accepted by their centroid's distance from the prediction, but measured
+    // whole: the window reaches a marker diameter beyond `radius`, so a marker the prediction
+    // misses by a pixel or two is not cut at the window's edge (which would pull its centroid
+    // towards the prediction, along the chain: a depth error where the chain runs along the
+    // epipolar lines).
+    let reach = radius + 2.0 * (median_area.max(4.0) / std::f64::consts::PI).sqrt() + 1.0;
+    let x0 = ((pred[0] - reach).floor() as i64).max(0);
+    let x1 = ((pred[0] + reach).ceil() as i64).min(w - 1);
+    let y0 = ((pred[1] - reach).floor() as i64).max(0);
+    let y1 = ((pred[1] + reach).ceil() as i64).min(h - 1);
     if x1 < x0 || y1 < y0 {
         return None;
     }
@@ -138,7 +144,7 @@ pub fn search_marker(
     let near: Vec<[f64; 2]> = others
         .iter()
         .copied()
-        .filter(|o| (o[0] - pred[0]).hypot(o[1] - pred[1]) < 3.0 * radius)
+        .filter(|o| (o[0] - pred[0]).hypot(o[1] - pred[1]) < 3.0 * reach)
         .collect();
     let mut wt = vec![0u16; bw * bh];
     let mut rim = vec![0f64; bw * bh];
@@ -147,7 +153,8 @@ pub fn search_marker(
             let (x, y) = (x0 + xx as i64, y0 + yy as i64);
             let (fx, fy) = (x as f64, y as f64);
             let dp = (fx - pred[0]).hypot(fy - pred[1]);
-            if dp > radius || near.iter().any(|o| (fx - o[0]).hypot(fy - o[1]) < dp) {
+            // Pixels nearer another chain marker than the prediction are theirs.
+            if dp > reach || near.iter().any(|o| (fx - o[0]).hypot(fy - o[1]) < dp) {
                 continue;
             }
             let (r, g, b) = cl.px(&img.data, ((y * w + x) * 3) as usize);

@@ -25,6 +25,11 @@ pub struct Blob {
     pub minor: f64,
     /// True when this blob is one half of a split pair of touching markers.
     pub split: bool,
+    /// True when the blob looks partly hidden (smaller or more elongated than this image's
+    /// markers by the fixed ratios of the parameters): the stereo stage trusts it less.
+    pub partial: bool,
+    /// True when the occluded-disc fit gave the centre of a partly hidden blob.
+    pub refit: bool,
 }
 
 /// Segmentation of one image.
@@ -373,6 +378,8 @@ impl Acc {
             major,
             minor,
             split,
+            partial: false,
+            refit: false,
         }
     }
 }
@@ -667,8 +674,12 @@ fn measure_blobs(
             b.v = v;
             b.weight = wsum;
         }
-        let partial = p.partial_area_ratio > 0.0
-            && (a.n < area_cut || (a.n < median_area && elong > elong_cut));
+        // Looks partly hidden by the fixed ratios: flagged for the stereo stage's stricter
+        // checks (cheap). Stands out of this image's own spread too: the occluded-disc fit.
+        b.partial = p.partial_area_ratio > 0.0
+            && (a.n < p.partial_area_ratio * median_area
+                || (a.n < median_area && elong > p.partial_elong_min));
+        let partial = b.partial && (a.n < area_cut || (a.n < median_area && elong > elong_cut));
         if partial && disc_radius > 0.0 {
             let sh = *shape
                 .get_or_insert_with(|| disc_shape(img, cl, &whole, runs, next_run, disc_radius));
@@ -677,6 +688,7 @@ fn measure_blobs(
                 if let Some([u, v]) = occlusion_aware_centre(&samples, sh, [b.u, b.v]) {
                     b.u = u;
                     b.v = v;
+                    b.refit = true;
                 }
             }
         }
