@@ -9,7 +9,7 @@ Seeds: tune on ``validation`` and ``validation2`` only; ``test`` is only reporte
 per-camera gain, colour cast (right camera), vignetting, fall-off, JPEG 4:2:0/4:2:2, noise and
 blur, plus the case's stress:
   noise          sensor noise x 5 more (the renderer's "noise" case)
-  marker_colour  markers down to saturation 0.45 and value 0.45
+  marker_colour  markers down to saturation and value 0.45 (test) / 0.35 (validation draws)
   colour_cast    the right camera's channels x 0.8..1.2
   merges         three neighbouring markers drawn touching (diameter = spacing + 0.02 mm)
   glare, hidden, distractor   the renderer's hard cases
@@ -93,8 +93,12 @@ def render_case(root: Path, rig, case: str, seed: int, n: int) -> np.ndarray:
     cams = list(app.cameras)
     bgr = app.marker_bgr
     if case == "marker_colour":
+        # The validation draws reach further down (0.35) than the test draw (0.45): the first
+        # validation draw at the test's range chained every frame and so could not show what
+        # dim markers need.
+        lo = 0.45 if seed == TEST_SEED else 0.35
         h = rng.uniform(170.0, 188.0, len(bgr)) % 180.0
-        bgr = hsv_to_bgr(h, rng.uniform(0.45, 1.0, len(bgr)), rng.uniform(0.45, 0.9, len(bgr)))
+        bgr = hsv_to_bgr(h, rng.uniform(lo, 1.0, len(bgr)), rng.uniform(lo, 0.9, len(bgr)))
     if case == "colour_cast":
         cams[1] = dataclasses.replace(
             cams[1], gain_bgr=tuple(float(x) for x in rng.uniform(0.8, 1.2, 3))

@@ -147,7 +147,8 @@ pub fn order_chain(pts: &[[f64; 2]], anchor: [f64; 2], p: &Params) -> Option<Cha
     order_chain_with(pts, anchor, p, p.max_missing)
 }
 
-fn order_chain_with(
+/// [`order_chain`] allowing `max_missing` skipped markers (at most two in a row).
+pub fn order_chain_with(
     pts: &[[f64; 2]],
     anchor: [f64; 2],
     p: &Params,

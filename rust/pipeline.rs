@@ -11,7 +11,7 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use crate::chain::{estimate_spacing, find_ends, order_chain};
+use crate::chain::{estimate_spacing, find_ends, order_chain, order_chain_with};
 use crate::colour::ColourModel;
 use crate::curve::{continuity_flags_with, predict};
 use crate::error::{Error, Result};
@@ -440,13 +440,23 @@ pub fn process_images_with(
         return out;
     }
     let n = p.n_markers;
+    // A view whose chain skips more markers than allowed (dim markers the segmentation did
+    // not reach) is ordered with up to LOOSE_MISSING gaps, never more than two in a row, if
+    // the targeted search then finds enough of them (checked after the search).
+    let loose_missing = (n / 4).max(p.max_missing);
     let ordered = |blobs: &[[f64; 2]], anchor: [f64; 2], pv: Option<&Vec<Option<[f64; 2]>>>| {
         match order_chain(blobs, anchor, p) {
             Some(c) => Some((c.slots, false)),
             None => pv
                 .filter(|v| v.len() == n)
                 .and_then(|v| chain_from_prior(blobs, v, p.targeted_radius))
-                .map(|s| (s, true)),
+                .map(|s| (s, true))
+                .or_else(|| {
+                    (p.targeted_search && loose_missing > p.max_missing)
+                        .then(|| order_chain_with(blobs, anchor, p, loose_missing))
+                        .flatten()
+                        .map(|c| (c.slots, false))
+                }),
         }
     };
     let (Some((mut slots_l, tracked_l)), Some((mut slots_r, tracked_r))) = (
@@ -508,6 +518,18 @@ pub fn process_images_with(
     }
     out.chain_left = slots_l.clone();
     out.chain_right = slots_r.clone();
+    let gaps = |s: &[i64]| s.iter().filter(|&&x| x < 0).count();
+    if (!tracked_l && gaps(&slots_l) > p.max_missing)
+        || (!tracked_r && gaps(&slots_r) > p.max_missing)
+    {
+        out.reason = Reason::ChainNotFound;
+        out.detail = format!(
+            "{} / {} markers missing in the left / right chain after the targeted search",
+            gaps(&slots_l),
+            gaps(&slots_r)
+        );
+        return out;
+    }
     let e = rig.essential();
     let obs = |chain: &[i64], blobs: &[[f64; 2]], k: usize| {
         (chain[k] >= 0).then(|| blobs[chain[k] as usize])
@@ -980,21 +1002,6 @@ struct FrameEnds {
     ends_r: ([f64; 2], [f64; 2], Vec<i64>),
 }
 
-fn segment_camera(
-    img: &RgbImage,
-    cam: usize,
-    p: &Params,
-    colour: Option<&ColourModel>,
-) -> Segmentation {
-    match colour {
-        Some(c) => {
-            let (q, g) = c.for_camera(cam, p);
-            segment_with(img, &q, Some(g))
-        }
-        None => segment_with(img, p, None),
-    }
-}
-
 /// Fit the recording's colour model ([`crate::colour`]) from a sample of pairs (paths),
 /// decoded in parallel. `hue`: the markers' hue when named, None for `auto`.
 pub fn fit_colour_paths(
@@ -1027,24 +1034,84 @@ fn frame_ends(
     p: &Params,
     colour: Option<&ColourModel>,
 ) -> Option<FrameEnds> {
-    let bl: Vec<[f64; 2]> = segment_camera(l, 0, p, colour)
-        .blobs
-        .iter()
-        .map(|b| [b.u, b.v])
-        .collect();
-    let br: Vec<[f64; 2]> = segment_camera(r, 1, p, colour)
-        .blobs
-        .iter()
-        .map(|b| [b.u, b.v])
-        .collect();
-    let (a, b, cl) = find_ends(&bl, p)?;
-    let (c, d, cr) = find_ends(&br, p)?;
+    let view = |img: &RgbImage, cam: usize| {
+        let (q, g) = match colour {
+            Some(c) => {
+                let (q, g) = c.for_camera(cam, p);
+                (q, Some(g))
+            }
+            None => (p.clone(), None),
+        };
+        let seg = segment_with(img, &q, g);
+        let mut blobs: Vec<[f64; 2]> = seg.blobs.iter().map(|b| [b.u, b.v]).collect();
+        let (a, b, mut ch) = find_ends(&blobs, p)?;
+        let (a, b) = extend_chain_end(img, &q, g, &seg, &mut blobs, &mut ch, (a, b));
+        Some((blobs, a, b, ch))
+    };
+    let (bl, a, b, cl) = view(l, 0)?;
+    let (br, c, d, cr) = view(r, 1)?;
     Some(FrameEnds {
         blobs_l: bl,
         blobs_r: br,
         ends_l: (a, b, cl.slots, cl.spacing),
         ends_r: (c, d, cr.slots),
     })
+}
+
+/// A chain that ends short of `n_markers` (its last slot empty) may have lost an end marker
+/// too dim for the segmentation: search for it one step beyond each end (the arc through
+/// the end's neighbours extrapolated, relaxed thresholds, [`search_marker`]). A find at the
+/// far end fills the empty slot; one beyond the first end is prepended (the chain shifts
+/// by one, dropping its empty last slot). Without this, a base marker that no sampled frame
+/// segments puts the anchor on marker 2, and every frame is ordered one marker off.
+/// Returns the (possibly moved) ends.
+fn extend_chain_end(
+    img: &RgbImage,
+    q: &Params,
+    gains: Option<[f64; 3]>,
+    seg: &Segmentation,
+    blobs: &mut Vec<[f64; 2]>,
+    ch: &mut crate::chain::Chain,
+    ends: ([f64; 2], [f64; 2]),
+) -> ([f64; 2], [f64; 2]) {
+    let n = ch.slots.len();
+    if n < 4 || *ch.slots.last().unwrap() >= 0 {
+        return ends;
+    }
+    let relaxed_q = relaxed(q);
+    let radius = q.targeted_radius * ch.spacing;
+    let pos: Vec<Option<[f64; 2]>> = ch
+        .slots
+        .iter()
+        .map(|&s| (s >= 0).then(|| blobs[s as usize]))
+        .collect();
+    let others: Vec<[f64; 2]> = pos.iter().flatten().copied().collect();
+    let find = |pred: Option<[f64; 2]>| {
+        pred.and_then(|pr| {
+            search_marker(img, &relaxed_q, gains, pr, radius, &others, seg.median_area)
+        })
+    };
+    // The far end: the first empty slot after the last observed one.
+    let last_obs = ch.slots.iter().rposition(|&s| s >= 0).unwrap_or(0);
+    if last_obs + 1 < n {
+        if let Some(f) = find(predict_slot(&pos, last_obs + 1)) {
+            blobs.push([f.u, f.v]);
+            ch.slots[last_obs + 1] = blobs.len() as i64 - 1;
+            ch.n_missing = ch.n_missing.saturating_sub(1);
+            return (ends.0, [f.u, f.v]);
+        }
+    }
+    // Beyond the first end: slot -1, i.e. slot 0 of the chain shifted by one.
+    let mut shifted = vec![None];
+    shifted.extend(pos.iter().take(n - 1).copied());
+    if let Some(f) = find(predict_slot(&shifted, 0)) {
+        blobs.push([f.u, f.v]);
+        ch.slots.pop();
+        ch.slots.insert(0, blobs.len() as i64 - 1);
+        ch.n_missing = ch.n_missing.saturating_sub(1);
+        return ([f.u, f.v], ends.1);
+    }
+    ends
 }
 
 fn anchors_from_ends(frames: &[FrameEnds], rig: &StereoRig, p: &Params) -> Option<AnchorEstimate> {
