@@ -343,6 +343,30 @@ mod tests {
     }
 
     #[test]
+    fn a_suspect_marker_is_held_to_half_the_tolerance() {
+        // Noisy markers (the tolerance, 6 robust sigmas, well above the floor) and one marker
+        // 0.3 mm off: kept as an ordinary measurement, flagged as a suspect (searched) one.
+        let mut m: Vec<Option<Vec3>> = arc_markers(30, 1.2, 0.03).into_iter().map(Some).collect();
+        for (i, q) in m.iter_mut().enumerate() {
+            let mut x = q.unwrap();
+            x[2] += 0.12 * (((i as f64 * 12.9898).sin() * 43758.5453).fract() - 0.5);
+            *q = Some(x);
+        }
+        let mut x = m[12].unwrap();
+        x[2] += 0.3;
+        m[12] = Some(x);
+        let mut flags = vec![false; 30];
+        let res = continuity_flags(&m, &mut flags, 0.15, 6.0, 0.35, 1);
+        assert!(flags.iter().all(|f| !f), "{flags:?} {res:?}");
+        let mut suspect = vec![false; 30];
+        suspect[12] = true;
+        let mut flags = vec![false; 30];
+        continuity_flags_with(&m, &mut flags, 0.15, 6.0, 0.35, 1, &suspect);
+        let got: Vec<usize> = (0..30).filter(|&i| flags[i]).collect();
+        assert_eq!(got, vec![12]);
+    }
+
+    #[test]
     fn one_displaced_marker_is_flagged_and_nothing_else() {
         let clean: Vec<Option<Vec3>> = arc_markers(30, 1.2, 0.035).into_iter().map(Some).collect();
         for bad in [0usize, 7, 29] {

@@ -1469,14 +1469,15 @@ mod tests {
             sat_min: 0.25,
             ..Params::default()
         };
-        let dim = [8usize, 12, 16, 20];
+        // Eight dim markers in one view: more than even the loose chain (n / 4 gaps) skips.
+        let dim = [4usize, 7, 10, 13, 16, 19, 22, 25];
         let (clean_l, clean_r) = render(&rig, &truth, &[]);
         let (mut l, r) = render(&rig, &truth, &dim);
         for &k in &dim {
             let (pl, _) = rig.project(&truth[k]);
             draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
         }
-        // On its own: four markers below the seed chroma in one view, more than a chain may
+        // On its own: eight markers below the seed chroma in one view, more than a chain may
         // skip, so no chain.
         let alone = process_images(&l, &r, &rig, &a, &p, None);
         assert_eq!(alone.reason, Reason::ChainNotFound, "{alone:?}");
@@ -1497,6 +1498,103 @@ mod tests {
                 "{m:?} vs {t:?}"
             );
         }
+    }
+
+    #[test]
+    fn four_dim_markers_in_one_view_are_ordered_loosely_and_found_by_the_search() {
+        let rig = test_rig();
+        let truth = markers_3d(30, 0.03);
+        let a = anchors_of(&rig, &truth);
+        let p = Params {
+            chroma_min: 25.0,
+            seed_chroma: 60.0,
+            sat_min: 0.25,
+            ..Params::default()
+        };
+        let dim = [8usize, 12, 16, 20];
+        let (mut l, r) = render(&rig, &truth, &dim);
+        for &k in &dim {
+            let (pl, _) = rig.project(&truth[k]);
+            draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
+        }
+        let res = process_images(&l, &r, &rig, &a, &p, None);
+        assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
+        assert_eq!(res.n_searched, 4);
+        for &k in &dim {
+            assert_eq!(res.markers[k].source, MarkerSource::Searched);
+        }
+        for (m, t) in res.markers.iter().zip(&truth) {
+            assert!(norm(&crate::numerics::sub(&m.xyz, t)) < 0.15, "{m:?}");
+        }
+        // Without the targeted search the loose chain is not tried.
+        let off = Params {
+            targeted_search: false,
+            ..p.clone()
+        };
+        assert_eq!(
+            process_images(&l, &r, &rig, &a, &off, None).reason,
+            Reason::ChainNotFound
+        );
+    }
+
+    #[test]
+    fn a_base_marker_no_frame_segments_is_found_for_the_anchor_by_the_search() {
+        let rig = test_rig();
+        let p = Params {
+            chroma_min: 25.0,
+            seed_chroma: 60.0,
+            sat_min: 0.25,
+            ..Params::default()
+        };
+        let frames: Vec<(RgbImage, RgbImage)> = [0.0, 0.015, 0.03, 0.045]
+            .iter()
+            .map(|&k| {
+                let pts = markers_3d(30, k);
+                let (mut l, mut r) = render(&rig, &pts[1..], &[]);
+                let (pl, pr) = rig.project(&pts[0]);
+                draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
+                draw_disc(&mut r, pr[0], pr[1], 3.4, [150, 100, 98]);
+                (l, r)
+            })
+            .collect();
+        let refs: Vec<(&RgbImage, &RgbImage)> = frames.iter().map(|(l, r)| (l, r)).collect();
+        let est = estimate_anchors_images(&refs, &rig, &p, None).unwrap();
+        let truth = anchors_of(&rig, &markers_3d(30, 0.0));
+        assert!(
+            d2(est.anchors.left, truth.left) < 0.5 && d2(est.anchors.right, truth.right) < 0.5,
+            "{est:?} vs {truth:?}"
+        );
+        // The frames are then ordered from marker 1, not one marker off.
+        let res = process_images(&frames[1].0, &frames[1].1, &rig, &est.anchors, &p, None);
+        assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
+        let t = markers_3d(30, 0.015);
+        for (m, x) in res.markers.iter().zip(&t) {
+            assert!(
+                norm(&crate::numerics::sub(&m.xyz, x)) < 0.15,
+                "{m:?} vs {x:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn unused_blobs_near_a_prediction_are_taken_nearest_first() {
+        let blobs = [[10.0, 10.0], [20.0, 10.0], [23.0, 11.0], [40.0, 10.0]];
+        let slots = [0i64, -1, 3];
+        // Blob 1 is nearest, blob 2 also in range; blob 0 is used.
+        assert_eq!(
+            unused_blob_near(&blobs, &slots, [21.0, 10.0], 5.0, &[[10.0, 10.0]]),
+            Some(1)
+        );
+        // Nothing within the radius.
+        assert_eq!(
+            unused_blob_near(&blobs, &slots, [30.0, 30.0], 5.0, &[]),
+            None
+        );
+        // A blob nearer another chain marker than the prediction is that marker's.
+        assert_eq!(
+            unused_blob_near(&blobs, &slots, [17.0, 10.0], 4.0, &[[19.0, 10.0]]),
+            None
+        );
     }
 
     #[test]

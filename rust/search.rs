@@ -321,6 +321,26 @@ mod tests {
     }
 
     #[test]
+    fn a_marker_beside_the_prediction_is_measured_whole() {
+        // The prediction misses the marker by 3.5 px (an extrapolated tip) with a window of
+        // 5 px: the disc reaches past the window and must not be cut at its edge.
+        let p = Params {
+            chroma_min: 25.0,
+            seed_chroma: 30.0,
+            sat_min: 0.2,
+            ..Params::default()
+        };
+        let mut img = RgbImage::filled(80, 60, GREY);
+        draw_disc(&mut img, 40.3, 30.2, 3.4, [150, 100, 98]);
+        let f =
+            search_marker(&img, &relaxed(&p), None, [36.8, 30.2], 5.0, &[], 36.0).expect("found");
+        assert!(
+            (f.u - 40.3).abs() < 0.1 && (f.v - 30.2).abs() < 0.1,
+            "{f:?}"
+        );
+    }
+
+    #[test]
     fn epipolar_foot_point_lies_on_the_line() {
         let rig = crate::stereo::tests::test_rig();
         let e = rig.essential();

@@ -1426,6 +1426,23 @@ pub(crate) mod tests {
     }
 
     #[test]
+    fn the_partly_hidden_cuts_follow_the_images_own_spread() {
+        let p = Params::default();
+        // Markers of one size: the fixed ratios decide.
+        let same = vec![40.0; 20];
+        let (a, e) = partial_cuts(&same, 40.0, &[1.05; 20], &p);
+        assert!((a - p.partial_area_ratio * 40.0).abs() < 1e-9);
+        assert!((e - p.partial_elong_min).abs() < 1e-9);
+        // Per-marker paint spreads the areas (24..56 px) and elongations: only blobs standing
+        // out of that spread are tried, never more than the fixed ratios would try.
+        let spread: Vec<f64> = (0..20).map(|i| 24.0 + 32.0 * i as f64 / 19.0).collect();
+        let elong: Vec<f64> = (0..20).map(|i| 1.0 + 0.15 * i as f64 / 19.0).collect();
+        let (a, e) = partial_cuts(&spread, 40.0, &elong, &p);
+        assert!(a < 24.0, "{a}");
+        assert!(e > p.partial_elong_min, "{e}");
+    }
+
+    #[test]
     fn two_touching_markers_are_split_into_two_centroids() {
         let p = Params::default();
         let mut img = RgbImage::filled(100, 60, GREY);
