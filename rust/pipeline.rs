@@ -593,14 +593,13 @@ pub fn process_images_with(
     // looks partly hidden or had to be searched for), its centroid may be pulled by a pixel
     // along the epipolar line: it is not kept unverified (the frame is rejected unless it can
     // be substituted). The base marker is held by the anchor.
-    for (end, nb) in [(n - 1, n.saturating_sub(2))] {
+    if n >= 2 {
+        let (end, nb) = (n - 1, n - 2);
         let cut_in = |slots: &[i64], partial: &[bool], searched: &[bool], gap: &[bool]| {
             gap[nb] && (searched[end] || partial_of(slots, partial, end))
         };
-        if n >= 2
-            && !flags[end]
-            && (cut_in(&slots_l, &partial_l, &searched_l, &gap_l)
-                || cut_in(&slots_r, &partial_r, &searched_r, &gap_r))
+        if cut_in(&slots_l, &partial_l, &searched_l, &gap_l)
+            || cut_in(&slots_r, &partial_r, &searched_r, &gap_r)
         {
             flags[end] = true;
         }
