@@ -1,10 +1,10 @@
 """Extraction on frames gtkit's default renderer does not draw: the domain-randomised appearance
 preset (gtkit.sim.appearance) per hard case, green markers, and an independent "plain" renderer.
 
-Usage: python benchmarks/extract_randomised.py --seed validation|validation2|test [--pairs 30] [--cases ...]
+Usage: python benchmarks/extract_randomised.py --seed validation|validation2|validation3|test [--pairs 30] [--cases ...]
        [--cache DIR] [--params k=v,...] [--marker-colour auto]
 
-Seeds: tune on ``validation`` and ``validation2`` only; ``test`` is only reported. Each case is its own recording
+Seeds: tune on the ``validation*`` draws only; ``test`` is only reported. Each case is its own recording
 (its own randomised look drawn from the seed and the case): per-marker hue/saturation/value,
 per-camera gain, colour cast (right camera), vignetting, fall-off, JPEG 4:2:0/4:2:2, noise and
 blur, plus the case's stress:
@@ -56,9 +56,14 @@ except ImportError:
 from gtkit.sim.render import RenderStyle, render_pair  # noqa: E402
 from gtkit.sim.rig import make_rig  # noqa: E402
 
-# Tune on the two validation draws (the second one a different look of every case, added when
+# Tune on the validation draws (the second and third: other looks of every case, added when
 # the first proved too easy for the per-marker colour case); the test draw is only reported.
-SEEDS = {"validation": VALIDATION_SEED, "validation2": VALIDATION_SEED + 2, "test": TEST_SEED}
+SEEDS = {
+    "validation": VALIDATION_SEED,
+    "validation2": VALIDATION_SEED + 2,
+    "validation3": VALIDATION_SEED + 4,
+    "test": TEST_SEED,
+}
 
 ALL = (
     "noise",
