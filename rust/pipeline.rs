@@ -441,7 +441,7 @@ pub fn process_images_with(
     }
     let n = p.n_markers;
     // A view whose chain skips more markers than allowed (dim markers the segmentation did
-    // not reach) is ordered with up to LOOSE_MISSING gaps, never more than two in a row, if
+    // not reach) is ordered with up to n / 4 gaps, never more than two in a row, if
     // the targeted search then finds enough of them (checked after the search).
     let loose_missing = (n / 4).max(p.max_missing);
     let ordered = |blobs: &[[f64; 2]], anchor: [f64; 2], pv: Option<&Vec<Option<[f64; 2]>>>| {
