@@ -1,15 +1,15 @@
 """Extraction on frames gtkit's default renderer does not draw: the domain-randomised appearance
 preset (gtkit.sim.appearance) per hard case, green markers, and an independent "plain" renderer.
 
-Usage: python benchmarks/extract_randomised.py --seed validation|test [--pairs 30] [--cases ...]
+Usage: python benchmarks/extract_randomised.py --seed validation|validation2|validation3|test [--pairs 30] [--cases ...]
        [--cache DIR] [--params k=v,...] [--marker-colour auto]
 
-Seeds: tune on ``validation`` only; ``test`` is only reported. Each case is its own recording
+Seeds: tune on the ``validation*`` draws only; ``test`` is only reported. Each case is its own recording
 (its own randomised look drawn from the seed and the case): per-marker hue/saturation/value,
 per-camera gain, colour cast (right camera), vignetting, fall-off, JPEG 4:2:0/4:2:2, noise and
 blur, plus the case's stress:
   noise          sensor noise x 5 more (the renderer's "noise" case)
-  marker_colour  markers down to saturation 0.45 and value 0.45
+  marker_colour  markers down to saturation and value 0.45 (test) / 0.35 (validation draws)
   colour_cast    the right camera's channels x 0.8..1.2
   merges         three neighbouring markers drawn touching (diameter = spacing + 0.02 mm)
   glare, hidden, distractor   the renderer's hard cases
@@ -56,6 +56,15 @@ except ImportError:
 from gtkit.sim.render import RenderStyle, render_pair  # noqa: E402
 from gtkit.sim.rig import make_rig  # noqa: E402
 
+# Tune on the validation draws (the second and third: other looks of every case, added when
+# the first proved too easy for the per-marker colour case); the test draw is only reported.
+SEEDS = {
+    "validation": VALIDATION_SEED,
+    "validation2": VALIDATION_SEED + 2,
+    "validation3": VALIDATION_SEED + 4,
+    "test": TEST_SEED,
+}
+
 ALL = (
     "noise",
     "marker_colour",
@@ -89,8 +98,12 @@ def render_case(root: Path, rig, case: str, seed: int, n: int) -> np.ndarray:
     cams = list(app.cameras)
     bgr = app.marker_bgr
     if case == "marker_colour":
+        # The validation draws reach further down (0.35) than the test draw (0.45): the first
+        # validation draw at the test's range chained every frame and so could not show what
+        # dim markers need.
+        lo = 0.45 if seed == TEST_SEED else 0.35
         h = rng.uniform(170.0, 188.0, len(bgr)) % 180.0
-        bgr = hsv_to_bgr(h, rng.uniform(0.45, 1.0, len(bgr)), rng.uniform(0.45, 0.9, len(bgr)))
+        bgr = hsv_to_bgr(h, rng.uniform(lo, 1.0, len(bgr)), rng.uniform(lo, 0.9, len(bgr)))
     if case == "colour_cast":
         cams[1] = dataclasses.replace(
             cams[1], gain_bgr=tuple(float(x) for x in rng.uniform(0.8, 1.2, 3))
@@ -211,7 +224,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    ap.add_argument("--seed", choices=("validation", "test"), default="validation")
+    ap.add_argument("--seed", choices=tuple(SEEDS), default="validation")
     ap.add_argument("--pairs", type=int, default=30)
     ap.add_argument("--cases", default=",".join(ALL))
     ap.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "gtkit_rand_frames"))
@@ -219,7 +232,7 @@ def main() -> None:
     ap.add_argument("--json", default="", help="write the results here too")
     ap.add_argument("--render-only", action="store_true")
     args = ap.parse_args()
-    seed = VALIDATION_SEED if args.seed == "validation" else TEST_SEED
+    seed = SEEDS[args.seed]
     rig = make_rig(0)
     cache = Path(args.cache) / f"{args.seed}{args.pairs}"
     cache.mkdir(parents=True, exist_ok=True)

@@ -174,7 +174,25 @@ pub fn continuity_flags(
     spacing_tol: f64,
     limit: usize,
 ) -> Vec<f64> {
+    continuity_flags_with(pts, flags, floor_mm, k, spacing_tol, limit, &[])
+}
+
+/// [`continuity_flags`] where the markers marked in `suspect` (a measurement known to be less
+/// reliable: found by the targeted search, partly hidden in a view) are held to half the
+/// robust tolerance: such a centroid can be pulled along the epipolar line, which no stereo
+/// test sees and only the arc through its neighbours does; a suspect that does not fit is
+/// substituted (or its frame rejected) rather than kept as a wrong measurement.
+pub fn continuity_flags_with(
+    pts: &[Option<Vec3>],
+    flags: &mut [bool],
+    floor_mm: f64,
+    k: f64,
+    spacing_tol: f64,
+    limit: usize,
+    suspect: &[bool],
+) -> Vec<f64> {
     let n = pts.len();
+    let is_suspect = |i: usize| suspect.get(i).copied().unwrap_or(false);
     let mut resid = vec![f64::NAN; n];
     for _round in 0..=limit {
         if flags.iter().filter(|f| **f).count() > limit {
@@ -222,8 +240,13 @@ pub fn continuity_flags(
             if flags[i] || pts[i].is_none() {
                 continue;
             }
+            let tol_i = if is_suspect(i) {
+                floor_mm.max(0.5 * k * 1.4826 * med)
+            } else {
+                tol
+            };
             let score = if resid[i].is_finite() {
-                resid[i] / tol
+                resid[i] / tol_i
             } else {
                 0.0
             };
@@ -317,6 +340,30 @@ mod tests {
         let mut holes = m.clone();
         holes[14] = None;
         assert!(norm(&sub(&predict(&holes, &none, 15).unwrap(), &m[15].unwrap())) < 1e-9);
+    }
+
+    #[test]
+    fn a_suspect_marker_is_held_to_half_the_tolerance() {
+        // Noisy markers (the tolerance, 6 robust sigmas, well above the floor) and one marker
+        // 0.3 mm off: kept as an ordinary measurement, flagged as a suspect (searched) one.
+        let mut m: Vec<Option<Vec3>> = arc_markers(30, 1.2, 0.03).into_iter().map(Some).collect();
+        for (i, q) in m.iter_mut().enumerate() {
+            let mut x = q.unwrap();
+            x[2] += 0.12 * (((i as f64 * 12.9898).sin() * 43758.5453).fract() - 0.5);
+            *q = Some(x);
+        }
+        let mut x = m[12].unwrap();
+        x[2] += 0.3;
+        m[12] = Some(x);
+        let mut flags = vec![false; 30];
+        let res = continuity_flags(&m, &mut flags, 0.15, 6.0, 0.35, 1);
+        assert!(flags.iter().all(|f| !f), "{flags:?} {res:?}");
+        let mut suspect = vec![false; 30];
+        suspect[12] = true;
+        let mut flags = vec![false; 30];
+        continuity_flags_with(&m, &mut flags, 0.15, 6.0, 0.35, 1, &suspect);
+        let got: Vec<usize> = (0..30).filter(|&i| flags[i]).collect();
+        assert_eq!(got, vec![12]);
     }
 
     #[test]

@@ -11,9 +11,9 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
-use crate::chain::{estimate_spacing, find_ends, order_chain};
+use crate::chain::{estimate_spacing, find_ends, order_chain, order_chain_with};
 use crate::colour::ColourModel;
-use crate::curve::{continuity_flags, predict};
+use crate::curve::{continuity_flags_with, predict};
 use crate::error::{Error, Result};
 use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
 use crate::numerics::median;
@@ -303,6 +303,15 @@ fn fill_by_search(
             .filter(|(j, _)| *j != k)
             .filter_map(|(_, q)| *q)
             .collect();
+        // A blob of the main segmentation that the chain left unused (a turn it would not
+        // take) is the marker's full-threshold measurement: taken before any pixel search.
+        if let Some(b) = unused_blob_near(blobs, slots, pred, p.targeted_radius * spacing, &others)
+        {
+            slots[k] = b as i64;
+            filled[k] = Some(blobs[b]);
+            found[k] = true;
+            continue;
+        }
         if let Some(f) = search_marker(
             img,
             &q,
@@ -320,6 +329,27 @@ fn fill_by_search(
         }
     }
     found
+}
+
+/// The blob nearest `pred` within `radius` px that no slot uses and that is nearer `pred`
+/// than every other chain marker (`others`), if any.
+fn unused_blob_near(
+    blobs: &[[f64; 2]],
+    slots: &[i64],
+    pred: [f64; 2],
+    radius: f64,
+    others: &[[f64; 2]],
+) -> Option<usize> {
+    let mut used = vec![false; blobs.len()];
+    for &s in slots.iter().filter(|&&s| s >= 0) {
+        used[s as usize] = true;
+    }
+    (0..blobs.len())
+        .filter(|&i| !used[i])
+        .map(|i| (d2(blobs[i], pred), i))
+        .filter(|&(d, i)| d <= radius && others.iter().all(|o| d2(*o, blobs[i]) > d))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+        .map(|(_, i)| i)
 }
 
 /// Substituted markers are trustworthy when the arc through them is fixed by measured
@@ -398,6 +428,8 @@ pub fn process_images_with(
     out.blobs_right = sr.blobs.iter().map(|b| [b.u, b.v]).collect();
     let mut split_l: Vec<bool> = sl.blobs.iter().map(|b| b.split).collect();
     let mut split_r: Vec<bool> = sr.blobs.iter().map(|b| b.split).collect();
+    let partial_l: Vec<bool> = sl.blobs.iter().map(|b| b.partial).collect();
+    let partial_r: Vec<bool> = sr.blobs.iter().map(|b| b.partial).collect();
     if sl.too_many || sr.too_many {
         out.reason = Reason::TooManyBlobs;
         out.detail = format!("more than {} candidate blobs", p.max_blobs);
@@ -408,13 +440,23 @@ pub fn process_images_with(
         return out;
     }
     let n = p.n_markers;
+    // A view whose chain skips more markers than allowed (dim markers the segmentation did
+    // not reach) is ordered with up to n / 4 gaps, never more than two in a row, if
+    // the targeted search then finds enough of them (checked after the search).
+    let loose_missing = (n / 4).max(p.max_missing);
     let ordered = |blobs: &[[f64; 2]], anchor: [f64; 2], pv: Option<&Vec<Option<[f64; 2]>>>| {
         match order_chain(blobs, anchor, p) {
             Some(c) => Some((c.slots, false)),
             None => pv
                 .filter(|v| v.len() == n)
                 .and_then(|v| chain_from_prior(blobs, v, p.targeted_radius))
-                .map(|s| (s, true)),
+                .map(|s| (s, true))
+                .or_else(|| {
+                    (p.targeted_search && loose_missing > p.max_missing)
+                        .then(|| order_chain_with(blobs, anchor, p, loose_missing))
+                        .flatten()
+                        .map(|c| (c.slots, false))
+                }),
         }
     };
     let (Some((mut slots_l, tracked_l)), Some((mut slots_r, tracked_r))) = (
@@ -424,6 +466,9 @@ pub fn process_images_with(
         out.reason = Reason::ChainNotFound;
         return out;
     };
+    // Slots each view's own segmentation left empty (before the targeted search).
+    let gap_l: Vec<bool> = slots_l.iter().map(|&s| s < 0).collect();
+    let gap_r: Vec<bool> = slots_r.iter().map(|&s| s < 0).collect();
     let hint_l = prior.filter(|_| tracked_l).map(|q| q.left.as_slice());
     let hint_r = prior.filter(|_| tracked_r).map(|q| q.right.as_slice());
     let mut searched_l = vec![false; n];
@@ -473,6 +518,18 @@ pub fn process_images_with(
     }
     out.chain_left = slots_l.clone();
     out.chain_right = slots_r.clone();
+    let gaps = |s: &[i64]| s.iter().filter(|&&x| x < 0).count();
+    if (!tracked_l && gaps(&slots_l) > p.max_missing)
+        || (!tracked_r && gaps(&slots_r) > p.max_missing)
+    {
+        out.reason = Reason::ChainNotFound;
+        out.detail = format!(
+            "{} / {} markers missing in the left / right chain after the targeted search",
+            gaps(&slots_l),
+            gaps(&slots_r)
+        );
+        return out;
+    }
     let e = rig.essential();
     let obs = |chain: &[i64], blobs: &[[f64; 2]], k: usize| {
         (chain[k] >= 0).then(|| blobs[chain[k] as usize])
@@ -512,16 +569,40 @@ pub fn process_images_with(
             _ => flags[k] = true,
         }
     }
+    // Measurements the continuity check holds to a tighter tolerance: found by the targeted
+    // search (relaxed thresholds admit a partly washed-out marker).
+    let partial_of = |slots: &[i64], partial: &[bool], k: usize| {
+        slots[k] >= 0 && partial.get(slots[k] as usize).copied().unwrap_or(false)
+    };
+    let searched: Vec<bool> = (0..n).map(|k| searched_l[k] || searched_r[k]).collect();
     let limit = p.substitution_limit();
     if flags.iter().filter(|f| **f).count() <= limit {
-        continuity_flags(
+        continuity_flags_with(
             &pts,
             &mut flags,
             p.continuity_floor_mm,
             p.continuity_k,
             p.spacing_tol,
             limit,
+            &searched,
         );
+    }
+    // The tip marker beyond a missing neighbour is checked only by extrapolating the arc two
+    // slots, whose noise is of the size of the errors to catch. Where its view shows the
+    // signature of an occluder (the neighbour missing in the same view where the tip's blob
+    // looks partly hidden or had to be searched for), its centroid may be pulled by a pixel
+    // along the epipolar line: it is not kept unverified (the frame is rejected unless it can
+    // be substituted). The base marker is held by the anchor.
+    if n >= 2 {
+        let (end, nb) = (n - 1, n - 2);
+        let cut_in = |slots: &[i64], partial: &[bool], searched: &[bool], gap: &[bool]| {
+            gap[nb] && (searched[end] || partial_of(slots, partial, end))
+        };
+        if cut_in(&slots_l, &partial_l, &searched_l, &gap_l)
+            || cut_in(&slots_r, &partial_r, &searched_r, &gap_r)
+        {
+            flags[end] = true;
+        }
     }
     out.outliers = (0..n).filter(|&k| flags[k]).map(|k| k + 1).collect();
     out.n_outliers = out.outliers.len();
@@ -920,21 +1001,6 @@ struct FrameEnds {
     ends_r: ([f64; 2], [f64; 2], Vec<i64>),
 }
 
-fn segment_camera(
-    img: &RgbImage,
-    cam: usize,
-    p: &Params,
-    colour: Option<&ColourModel>,
-) -> Segmentation {
-    match colour {
-        Some(c) => {
-            let (q, g) = c.for_camera(cam, p);
-            segment_with(img, &q, Some(g))
-        }
-        None => segment_with(img, p, None),
-    }
-}
-
 /// Fit the recording's colour model ([`crate::colour`]) from a sample of pairs (paths),
 /// decoded in parallel. `hue`: the markers' hue when named, None for `auto`.
 pub fn fit_colour_paths(
@@ -967,24 +1033,84 @@ fn frame_ends(
     p: &Params,
     colour: Option<&ColourModel>,
 ) -> Option<FrameEnds> {
-    let bl: Vec<[f64; 2]> = segment_camera(l, 0, p, colour)
-        .blobs
-        .iter()
-        .map(|b| [b.u, b.v])
-        .collect();
-    let br: Vec<[f64; 2]> = segment_camera(r, 1, p, colour)
-        .blobs
-        .iter()
-        .map(|b| [b.u, b.v])
-        .collect();
-    let (a, b, cl) = find_ends(&bl, p)?;
-    let (c, d, cr) = find_ends(&br, p)?;
+    let view = |img: &RgbImage, cam: usize| {
+        let (q, g) = match colour {
+            Some(c) => {
+                let (q, g) = c.for_camera(cam, p);
+                (q, Some(g))
+            }
+            None => (p.clone(), None),
+        };
+        let seg = segment_with(img, &q, g);
+        let mut blobs: Vec<[f64; 2]> = seg.blobs.iter().map(|b| [b.u, b.v]).collect();
+        let (a, b, mut ch) = find_ends(&blobs, p)?;
+        let (a, b) = extend_chain_end(img, &q, g, &seg, &mut blobs, &mut ch, (a, b));
+        Some((blobs, a, b, ch))
+    };
+    let (bl, a, b, cl) = view(l, 0)?;
+    let (br, c, d, cr) = view(r, 1)?;
     Some(FrameEnds {
         blobs_l: bl,
         blobs_r: br,
         ends_l: (a, b, cl.slots, cl.spacing),
         ends_r: (c, d, cr.slots),
     })
+}
+
+/// A chain that ends short of `n_markers` (its last slot empty) may have lost an end marker
+/// too dim for the segmentation: search for it one step beyond each end (the arc through
+/// the end's neighbours extrapolated, relaxed thresholds, [`search_marker`]). A find at the
+/// far end fills the empty slot; one beyond the first end is prepended (the chain shifts
+/// by one, dropping its empty last slot). Without this, a base marker that no sampled frame
+/// segments puts the anchor on marker 2, and every frame is ordered one marker off.
+/// Returns the (possibly moved) ends.
+fn extend_chain_end(
+    img: &RgbImage,
+    q: &Params,
+    gains: Option<[f64; 3]>,
+    seg: &Segmentation,
+    blobs: &mut Vec<[f64; 2]>,
+    ch: &mut crate::chain::Chain,
+    ends: ([f64; 2], [f64; 2]),
+) -> ([f64; 2], [f64; 2]) {
+    let n = ch.slots.len();
+    if n < 4 || *ch.slots.last().unwrap() >= 0 {
+        return ends;
+    }
+    let relaxed_q = relaxed(q);
+    let radius = q.targeted_radius * ch.spacing;
+    let pos: Vec<Option<[f64; 2]>> = ch
+        .slots
+        .iter()
+        .map(|&s| (s >= 0).then(|| blobs[s as usize]))
+        .collect();
+    let others: Vec<[f64; 2]> = pos.iter().flatten().copied().collect();
+    let find = |pred: Option<[f64; 2]>| {
+        pred.and_then(|pr| {
+            search_marker(img, &relaxed_q, gains, pr, radius, &others, seg.median_area)
+        })
+    };
+    // The far end: the first empty slot after the last observed one.
+    let last_obs = ch.slots.iter().rposition(|&s| s >= 0).unwrap_or(0);
+    if last_obs + 1 < n {
+        if let Some(f) = find(predict_slot(&pos, last_obs + 1)) {
+            blobs.push([f.u, f.v]);
+            ch.slots[last_obs + 1] = blobs.len() as i64 - 1;
+            ch.n_missing = ch.n_missing.saturating_sub(1);
+            return (ends.0, [f.u, f.v]);
+        }
+    }
+    // Beyond the first end: slot -1, i.e. slot 0 of the chain shifted by one.
+    let mut shifted = vec![None];
+    shifted.extend(pos.iter().take(n - 1).copied());
+    if let Some(f) = find(predict_slot(&shifted, 0)) {
+        blobs.push([f.u, f.v]);
+        ch.slots.pop();
+        ch.slots.insert(0, blobs.len() as i64 - 1);
+        ch.n_missing = ch.n_missing.saturating_sub(1);
+        return ([f.u, f.v], ends.1);
+    }
+    ends
 }
 
 fn anchors_from_ends(frames: &[FrameEnds], rig: &StereoRig, p: &Params) -> Option<AnchorEstimate> {
@@ -1342,14 +1468,15 @@ mod tests {
             sat_min: 0.25,
             ..Params::default()
         };
-        let dim = [8usize, 12, 16, 20];
+        // Eight dim markers in one view: more than even the loose chain (n / 4 gaps) skips.
+        let dim = [4usize, 7, 10, 13, 16, 19, 22, 25];
         let (clean_l, clean_r) = render(&rig, &truth, &[]);
         let (mut l, r) = render(&rig, &truth, &dim);
         for &k in &dim {
             let (pl, _) = rig.project(&truth[k]);
             draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
         }
-        // On its own: four markers below the seed chroma in one view, more than a chain may
+        // On its own: eight markers below the seed chroma in one view, more than a chain may
         // skip, so no chain.
         let alone = process_images(&l, &r, &rig, &a, &p, None);
         assert_eq!(alone.reason, Reason::ChainNotFound, "{alone:?}");
@@ -1370,6 +1497,103 @@ mod tests {
                 "{m:?} vs {t:?}"
             );
         }
+    }
+
+    #[test]
+    fn four_dim_markers_in_one_view_are_ordered_loosely_and_found_by_the_search() {
+        let rig = test_rig();
+        let truth = markers_3d(30, 0.03);
+        let a = anchors_of(&rig, &truth);
+        let p = Params {
+            chroma_min: 25.0,
+            seed_chroma: 60.0,
+            sat_min: 0.25,
+            ..Params::default()
+        };
+        let dim = [8usize, 12, 16, 20];
+        let (mut l, r) = render(&rig, &truth, &dim);
+        for &k in &dim {
+            let (pl, _) = rig.project(&truth[k]);
+            draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
+        }
+        let res = process_images(&l, &r, &rig, &a, &p, None);
+        assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
+        assert_eq!(res.n_searched, 4);
+        for &k in &dim {
+            assert_eq!(res.markers[k].source, MarkerSource::Searched);
+        }
+        for (m, t) in res.markers.iter().zip(&truth) {
+            assert!(norm(&crate::numerics::sub(&m.xyz, t)) < 0.15, "{m:?}");
+        }
+        // Without the targeted search the loose chain is not tried.
+        let off = Params {
+            targeted_search: false,
+            ..p.clone()
+        };
+        assert_eq!(
+            process_images(&l, &r, &rig, &a, &off, None).reason,
+            Reason::ChainNotFound
+        );
+    }
+
+    #[test]
+    fn a_base_marker_no_frame_segments_is_found_for_the_anchor_by_the_search() {
+        let rig = test_rig();
+        let p = Params {
+            chroma_min: 25.0,
+            seed_chroma: 60.0,
+            sat_min: 0.25,
+            ..Params::default()
+        };
+        let frames: Vec<(RgbImage, RgbImage)> = [0.0, 0.015, 0.03, 0.045]
+            .iter()
+            .map(|&k| {
+                let pts = markers_3d(30, k);
+                let (mut l, mut r) = render(&rig, &pts[1..], &[]);
+                let (pl, pr) = rig.project(&pts[0]);
+                draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
+                draw_disc(&mut r, pr[0], pr[1], 3.4, [150, 100, 98]);
+                (l, r)
+            })
+            .collect();
+        let refs: Vec<(&RgbImage, &RgbImage)> = frames.iter().map(|(l, r)| (l, r)).collect();
+        let est = estimate_anchors_images(&refs, &rig, &p, None).unwrap();
+        let truth = anchors_of(&rig, &markers_3d(30, 0.0));
+        assert!(
+            d2(est.anchors.left, truth.left) < 0.5 && d2(est.anchors.right, truth.right) < 0.5,
+            "{est:?} vs {truth:?}"
+        );
+        // The frames are then ordered from marker 1, not one marker off.
+        let res = process_images(&frames[1].0, &frames[1].1, &rig, &est.anchors, &p, None);
+        assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
+        let t = markers_3d(30, 0.015);
+        for (m, x) in res.markers.iter().zip(&t) {
+            assert!(
+                norm(&crate::numerics::sub(&m.xyz, x)) < 0.15,
+                "{m:?} vs {x:?}"
+            );
+        }
+    }
+
+    #[test]
+    fn unused_blobs_near_a_prediction_are_taken_nearest_first() {
+        let blobs = [[10.0, 10.0], [20.0, 10.0], [23.0, 11.0], [40.0, 10.0]];
+        let slots = [0i64, -1, 3];
+        // Blob 1 is nearest, blob 2 also in range; blob 0 is used.
+        assert_eq!(
+            unused_blob_near(&blobs, &slots, [21.0, 10.0], 5.0, &[[10.0, 10.0]]),
+            Some(1)
+        );
+        // Nothing within the radius.
+        assert_eq!(
+            unused_blob_near(&blobs, &slots, [30.0, 30.0], 5.0, &[]),
+            None
+        );
+        // A blob nearer another chain marker than the prediction is that marker's.
+        assert_eq!(
+            unused_blob_near(&blobs, &slots, [17.0, 10.0], 4.0, &[[19.0, 10.0]]),
+            None
+        );
     }
 
     #[test]

@@ -25,6 +25,11 @@ pub struct Blob {
     pub minor: f64,
     /// True when this blob is one half of a split pair of touching markers.
     pub split: bool,
+    /// True when the blob looks partly hidden (smaller or more elongated than this image's
+    /// markers by the fixed ratios of the parameters): the stereo stage trusts it less.
+    pub partial: bool,
+    /// True when the occluded-disc fit gave the centre of a partly hidden blob.
+    pub refit: bool,
 }
 
 /// Segmentation of one image.
@@ -373,6 +378,8 @@ impl Acc {
             major,
             minor,
             split,
+            partial: false,
+            refit: false,
         }
     }
 }
@@ -602,6 +609,19 @@ fn measure_blobs(
         compact = candidates.iter().map(|a| a.n).collect();
     }
     let median_area = median(&mut compact).unwrap_or(0.0);
+    // How much whole markers' areas and elongations vary in this image (robust sigmas): the
+    // partly-hidden tests below flag only blobs that stand out of that spread, so a looser
+    // learned colour model (wider, more shading-dependent rims) does not send whole markers
+    // into the (costly) occluded-disc fit. The fixed ratios stay the upper bounds.
+    let elongs: Vec<f64> = candidates
+        .iter()
+        .map(|a| {
+            let (ma, mi, _) = a.shape();
+            ma / mi
+        })
+        .filter(|e| *e < p.split_elong_min)
+        .collect();
+    let (area_cut, elong_cut) = partial_cuts(&compact, median_area, &elongs, p);
     // Radius of a whole marker's half-coverage edge: sum of chroma / peak chroma is its
     // coverage-weighted area (pi r^2), taken over the blobs of about the median size.
     let whole: Vec<&Acc> = candidates
@@ -654,9 +674,12 @@ fn measure_blobs(
             b.v = v;
             b.weight = wsum;
         }
-        let partial = p.partial_area_ratio > 0.0
+        // Looks partly hidden by the fixed ratios: flagged for the stereo stage's stricter
+        // checks (cheap). Stands out of this image's own spread too: the occluded-disc fit.
+        b.partial = p.partial_area_ratio > 0.0
             && (a.n < p.partial_area_ratio * median_area
                 || (a.n < median_area && elong > p.partial_elong_min));
+        let partial = b.partial && (a.n < area_cut || (a.n < median_area && elong > elong_cut));
         if partial && disc_radius > 0.0 {
             let sh = *shape
                 .get_or_insert_with(|| disc_shape(img, cl, &whole, runs, next_run, disc_radius));
@@ -665,6 +688,7 @@ fn measure_blobs(
                 if let Some([u, v]) = occlusion_aware_centre(&samples, sh, [b.u, b.v]) {
                     b.u = u;
                     b.v = v;
+                    b.refit = true;
                 }
             }
         }
@@ -677,6 +701,30 @@ fn measure_blobs(
         too_many: false,
         median_area,
     }
+}
+
+/// Robust sigmas of whole markers this many away from the median make a blob "partly hidden".
+const PARTIAL_SIGMAS: f64 = 3.5;
+
+/// The area (px) below which, and the elongation above which (for blobs below the median
+/// area), a blob is tried as a partly hidden marker: [`PARTIAL_SIGMAS`] robust sigmas (1.4826
+/// MAD) of this image's compact blobs beyond their median, and never looser than the fixed
+/// `partial_area_ratio` / `partial_elong_min` of `p`.
+fn partial_cuts(areas: &[f64], median_area: f64, elongs: &[f64], p: &Params) -> (f64, f64) {
+    let spread = |v: &[f64], m: f64| {
+        let mut d: Vec<f64> = v.iter().map(|x| (x - m).abs()).collect();
+        1.4826 * median(&mut d).unwrap_or(0.0)
+    };
+    let area = (p.partial_area_ratio * median_area)
+        .min(median_area - PARTIAL_SIGMAS * spread(areas, median_area));
+    let mut e = elongs.to_vec();
+    let elong = match median(&mut e) {
+        Some(me) => p
+            .partial_elong_min
+            .max(me + PARTIAL_SIGMAS * spread(elongs, me)),
+        None => p.partial_elong_min,
+    };
+    (area, elong)
 }
 
 /// Chroma-weighted centroid over the component's bounding box grown by one pixel, counting the
@@ -1375,6 +1423,23 @@ pub(crate) mod tests {
                 "{b:?} vs {u}"
             );
         }
+    }
+
+    #[test]
+    fn the_partly_hidden_cuts_follow_the_images_own_spread() {
+        let p = Params::default();
+        // Markers of one size: the fixed ratios decide.
+        let same = vec![40.0; 20];
+        let (a, e) = partial_cuts(&same, 40.0, &[1.05; 20], &p);
+        assert!((a - p.partial_area_ratio * 40.0).abs() < 1e-9);
+        assert!((e - p.partial_elong_min).abs() < 1e-9);
+        // Per-marker paint spreads the areas (24..56 px) and elongations: only blobs standing
+        // out of that spread are tried, never more than the fixed ratios would try.
+        let spread: Vec<f64> = (0..20).map(|i| 24.0 + 32.0 * i as f64 / 19.0).collect();
+        let elong: Vec<f64> = (0..20).map(|i| 1.0 + 0.15 * i as f64 / 19.0).collect();
+        let (a, e) = partial_cuts(&spread, 40.0, &elong, &p);
+        assert!(a < 24.0, "{a}");
+        assert!(e > p.partial_elong_min, "{e}");
     }
 
     #[test]
