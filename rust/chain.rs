@@ -57,6 +57,8 @@ struct State {
     pos_slot: usize,
     dir: Option<[f64; 2]>,
     turn: f64,
+    /// Turns measured so far (the first step gives a direction, no turn).
+    n_turns: u32,
     step: f64,
     cost: f64,
     missing: usize,
@@ -122,7 +124,19 @@ impl State {
         next.used[i / 64] |= 1 << (i % 64);
         next.pos = b;
         next.dir = Some(nd);
-        next.turn = turn;
+        // The predicted turn is smoothed over the last steps: one noisy centroid (a split or
+        // partly hidden marker) would otherwise double its error into the next prediction,
+        // while the true turn changes little per marker (at most ~5 deg at a full bend).
+        next.turn = if self.n_turns > 0 {
+            0.5 * self.turn + 0.5 * turn
+        } else {
+            turn
+        };
+        next.n_turns = if self.dir.is_some() {
+            self.n_turns + 1
+        } else {
+            0
+        };
         // The step length follows perspective and foreshortening changes along the chain slowly.
         next.step = if self.dir.is_some() && self.consecutive == 0 {
             0.6 * self.step + 0.4 * len
@@ -174,6 +188,7 @@ pub fn order_chain_with(
         pos_slot: 0,
         dir: None,
         turn: 0.0,
+        n_turns: 0,
         step: spacing,
         cost: 0.0,
         missing: 0,
@@ -492,5 +507,50 @@ mod tests {
         expect.extend(17..27);
         assert_eq!(ch.slots, expect);
         assert_eq!(ch.n_missing, 3);
+    }
+
+    #[test]
+    fn noisy_centroids_at_an_inflection_keep_the_chain() {
+        // The right view of a blind-renderer frame (benchmarks/extract_blind.py, validation
+        // seed): an S-bend against a peg where touching markers were cut into uneven pieces,
+        // so the measured turn jumps +12, +8, -17, +11 deg over four markers. Continuing the
+        // last turn doubled each jump into the next prediction and lost the chain; the
+        // smoothed turn holds it.
+        let pts = [
+            [348.6, 433.5],
+            [358.0, 432.9],
+            [367.2, 431.9],
+            [376.6, 430.3],
+            [385.8, 428.4],
+            [394.3, 426.1],
+            [403.0, 423.3],
+            [411.0, 420.0],
+            [418.8, 416.6],
+            [426.8, 412.4],
+            [434.0, 408.0],
+            [440.9, 403.3],
+            [447.4, 398.3],
+            [453.6, 392.8],
+            [459.3, 386.7],
+            [464.6, 380.7],
+            [469.3, 374.3],
+            [473.5, 367.8],
+            [477.4, 360.6],
+            [480.6, 353.4],
+            [483.3, 345.9],
+            [485.5, 338.2],
+            [487.6, 330.1],
+            [491.0, 323.1],
+            [495.8, 315.8],
+            [497.9, 308.4],
+            [501.7, 301.0],
+            [506.0, 293.9],
+            [510.7, 286.9],
+            [515.7, 279.9],
+        ];
+        let p = Params::default();
+        let ch = order_chain(&pts, [348.64, 433.77], &p).unwrap();
+        assert_eq!(ch.slots, (0..30).collect::<Vec<i64>>());
+        assert_eq!(ch.n_missing, 0);
     }
 }
