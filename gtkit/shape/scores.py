@@ -17,6 +17,7 @@ aspect and takes this size. Torch-free; imports nothing else of gtkit.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Any
 
@@ -301,6 +302,16 @@ def fit_interval_spread(
     return est.history["interval_spread"]
 
 
+def runs_in_time_order(run: np.ndarray, t: np.ndarray) -> Iterator[np.ndarray]:
+    """Row indices of each run of a table in time order: ``run``, ``t`` (s) ``(N,)``; yields one
+    ``(n_run,)`` int array per run (runs sorted by name, ties in time kept in row order)."""
+    runs = np.asarray(run)
+    tt = np.asarray(t, dtype=np.float64)
+    for r in np.unique(runs):
+        idx = np.flatnonzero(runs == r)
+        yield idx[np.argsort(tt[idx], kind="stable")]
+
+
 def recent_max(score: np.ndarray, run: np.ndarray, t: np.ndarray, window_s: float) -> np.ndarray:
     """Causal trailing maximum of a per-row score over the last ``window_s`` seconds of its run.
 
@@ -311,11 +322,8 @@ def recent_max(score: np.ndarray, run: np.ndarray, t: np.ndarray, window_s: floa
     """
     s = np.asarray(score, dtype=np.float64)
     tt = np.asarray(t, dtype=np.float64)
-    runs = np.asarray(run)
     out = np.empty_like(s)
-    for r in np.unique(runs):
-        idx = np.flatnonzero(runs == r)
-        idx = idx[np.argsort(tt[idx], kind="stable")]
+    for idx in runs_in_time_order(run, tt):
         ts, vs = tt[idx], s[idx]
         lo = np.searchsorted(ts, ts - window_s, side="left")
         res = np.empty(len(idx))

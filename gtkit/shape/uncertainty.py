@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from .recipes import _RANGE_FLOOR
+from .scores import runs_in_time_order
 
 
 class SigmaSummary:
@@ -175,11 +176,8 @@ def held_novelty(
     returns ``(N,)``, each run's rows in time order through their own hold."""
     s = np.asarray(score, dtype=np.float64)
     tt = np.asarray(t, dtype=np.float64)
-    runs = np.asarray(run)
     out = np.empty_like(s)
-    for r in np.unique(runs):
-        idx = np.flatnonzero(runs == r)
-        idx = idx[np.argsort(tt[idx], kind="stable")]
+    for idx in runs_in_time_order(run, tt):
         hold = NoveltyHold(open_s, hold_s)
         out[idx] = [hold.update(tt[i], s[i]) for i in idx]
     return out
