@@ -1261,6 +1261,17 @@ mod tests {
         (l, r)
     }
 
+    /// Thresholds under which a dim, brownish marker (chroma ~50) is no seed of the main
+    /// segmentation but passes the targeted search's relaxed floors.
+    fn dim_search_params() -> Params {
+        Params {
+            chroma_min: 25.0,
+            seed_chroma: 60.0,
+            sat_min: 0.25,
+            ..Params::default()
+        }
+    }
+
     fn anchors_of(rig: &StereoRig, pts: &[Vec3]) -> Anchors {
         let (pl, pr) = rig.project(&pts[0]);
         Anchors {
@@ -1360,12 +1371,7 @@ mod tests {
         // Marker 13 in the left view: dim and brownish (below the fixed seed chroma).
         let (pl, _) = rig.project(&truth[12]);
         draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
-        let p = Params {
-            chroma_min: 25.0,
-            seed_chroma: 60.0,
-            sat_min: 0.25,
-            ..Params::default()
-        };
+        let p = dim_search_params();
         let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &p, None);
         assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
         assert_eq!(res.n_searched, 1);
@@ -1462,12 +1468,7 @@ mod tests {
         let rig = test_rig();
         let truth = markers_3d(30, 0.03);
         let a = anchors_of(&rig, &truth);
-        let p = Params {
-            chroma_min: 25.0,
-            seed_chroma: 60.0,
-            sat_min: 0.25,
-            ..Params::default()
-        };
+        let p = dim_search_params();
         // Eight dim markers in one view: more than even the loose chain (n / 4 gaps) skips.
         let dim = [4usize, 7, 10, 13, 16, 19, 22, 25];
         let (clean_l, clean_r) = render(&rig, &truth, &[]);
@@ -1504,12 +1505,7 @@ mod tests {
         let rig = test_rig();
         let truth = markers_3d(30, 0.03);
         let a = anchors_of(&rig, &truth);
-        let p = Params {
-            chroma_min: 25.0,
-            seed_chroma: 60.0,
-            sat_min: 0.25,
-            ..Params::default()
-        };
+        let p = dim_search_params();
         let dim = [8usize, 12, 16, 20];
         let (mut l, r) = render(&rig, &truth, &dim);
         for &k in &dim {
@@ -1539,12 +1535,7 @@ mod tests {
     #[test]
     fn a_base_marker_no_frame_segments_is_found_for_the_anchor_by_the_search() {
         let rig = test_rig();
-        let p = Params {
-            chroma_min: 25.0,
-            seed_chroma: 60.0,
-            sat_min: 0.25,
-            ..Params::default()
-        };
+        let p = dim_search_params();
         let frames: Vec<(RgbImage, RgbImage)> = [0.0, 0.015, 0.03, 0.045]
             .iter()
             .map(|&k| {
