@@ -1261,6 +1261,21 @@ mod tests {
         (l, r)
     }
 
+    /// A stereo pair of `truth` whose markers `dim` are drawn dim and brownish (chroma ~50) in
+    /// the left view only.
+    fn render_dim_left(
+        rig: &StereoRig,
+        truth: &[Vec3],
+        dim: &[usize],
+    ) -> (RgbImage<'static>, RgbImage<'static>) {
+        let (mut l, r) = render(rig, truth, dim);
+        for &k in dim {
+            let (pl, _) = rig.project(&truth[k]);
+            draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
+        }
+        (l, r)
+    }
+
     /// Thresholds under which a dim, brownish marker (chroma ~50) is no seed of the main
     /// segmentation but passes the targeted search's relaxed floors.
     fn dim_search_params() -> Params {
@@ -1367,10 +1382,8 @@ mod tests {
     fn a_dim_marker_is_found_by_the_targeted_search_and_kept_as_measured() {
         let rig = test_rig();
         let truth = markers_3d(30, 0.03);
-        let (mut l, r) = render(&rig, &truth, &[12]);
         // Marker 13 in the left view: dim and brownish (below the fixed seed chroma).
-        let (pl, _) = rig.project(&truth[12]);
-        draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
+        let (l, r) = render_dim_left(&rig, &truth, &[12]);
         let p = dim_search_params();
         let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &p, None);
         assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
@@ -1472,11 +1485,7 @@ mod tests {
         // Eight dim markers in one view: more than even the loose chain (n / 4 gaps) skips.
         let dim = [4usize, 7, 10, 13, 16, 19, 22, 25];
         let (clean_l, clean_r) = render(&rig, &truth, &[]);
-        let (mut l, r) = render(&rig, &truth, &dim);
-        for &k in &dim {
-            let (pl, _) = rig.project(&truth[k]);
-            draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
-        }
+        let (l, r) = render_dim_left(&rig, &truth, &dim);
         // On its own: eight markers below the seed chroma in one view, more than a chain may
         // skip, so no chain.
         let alone = process_images(&l, &r, &rig, &a, &p, None);
@@ -1507,11 +1516,7 @@ mod tests {
         let a = anchors_of(&rig, &truth);
         let p = dim_search_params();
         let dim = [8usize, 12, 16, 20];
-        let (mut l, r) = render(&rig, &truth, &dim);
-        for &k in &dim {
-            let (pl, _) = rig.project(&truth[k]);
-            draw_disc(&mut l, pl[0], pl[1], 3.4, [150, 100, 98]);
-        }
+        let (l, r) = render_dim_left(&rig, &truth, &dim);
         let res = process_images(&l, &r, &rig, &a, &p, None);
         assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
         assert_eq!(res.n_searched, 4);
