@@ -26,6 +26,20 @@ def _status(res):
     return {s.name: s.status for s in res.stages}
 
 
+def _sample_config_with(path: Path, **overrides: dict) -> Path:
+    """The sample's gtkit.toml with ``overrides`` ({table: {key: value}}, dotted tables as
+    "a.b") merged in, written to ``path`` (TOML scalars only, enough for these tests)."""
+    cfg = tomllib.loads((SAMPLE / "gtkit.toml").read_text())
+    for table, values in overrides.items():
+        cfg.setdefault(table, {}).update(values)
+    lines = []
+    for table, values in cfg.items():
+        lines.append(f"[{table}]")
+        lines += [f"{k} = {json.dumps(v)}" for k, v in values.items()]
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
 def test_first_run_executes_every_stage_and_writes_the_report(sample_results):
     out, res = sample_results
     assert set(_status(res).values()) == {"ran"}
@@ -50,7 +64,8 @@ def test_config_used_is_saved_with_defaults_and_the_recordings_overrides(sample_
     out, _ = sample_results
     used = tomllib.loads((out / "gtkit.toml").read_text())
     assert set(used) >= {"calibrate", "extract", "dataset", "train", "evaluate", "run"}
-    assert used["train"]["block_s"] == 5.0  # from sample_data/gtkit.toml
+    assert used["evaluate"]["tracking_run"] == "centre_left_01"  # from sample_data/gtkit.toml
+    assert used["train"]["block_s"] == 60.0  # a default
     assert used["train"]["dropout"] == 0.3 and used["train"]["hidden"] == [512, 256]  # defaults
     assert used["calibrate"]["board"]["square_mm"] == 6.0  # from calib/board.json
 
@@ -65,18 +80,15 @@ def test_second_run_does_no_work_and_a_changed_parameter_reruns_only_downstream(
     assert set(_status(again).values()) == {"skipped"}
     assert again.table_rows  # the summary is still printed from the existing report
 
-    cfg = tmp_path / "eval_only.toml"
-    cfg.write_text((SAMPLE / "gtkit.toml").read_text() + "\n[evaluate]\nk = 20\n")
+    cfg = _sample_config_with(tmp_path / "eval_only.toml", evaluate={"k": 20})
     res = run(SAMPLE, work, config=cfg, progress=False, log=lambda msg: None)
     status = _status(res)
     assert status.pop("evaluate") == "ran"
     assert set(status.values()) == {"skipped"}
     assert json.loads((work / "report" / "metrics.json").read_text())["models"]["k"] == 20
 
-    cfg2 = tmp_path / "pairing.toml"
-    cfg2.write_text(
-        (SAMPLE / "gtkit.toml").read_text() + "\n[evaluate]\nk = 20\n"
-        "[dataset.pairing]\ntolerance_s = 0.008\n"
+    cfg2 = _sample_config_with(
+        tmp_path / "pairing.toml", evaluate={"k": 20}, **{"dataset.pairing": {"tolerance_s": 0.008}}
     )
     res = run(SAMPLE, work, config=cfg2, progress=False, log=lambda msg: None)
     status = _status(res)
