@@ -143,9 +143,10 @@ def main() -> None:
 
     def live_step() -> None:
         _, g = one.predict(x, k=100, num_threads=1)
-        w = bool(one.warning(x[None, :], g[None])[0])
-        if hold is not None:
-            hold.update(next(clock) * 0.01, float(w))
+        if hold is not None:  # what gtkit live does: the distance, held
+            hold.update(next(clock) * 0.01, float(np.atleast_1d(one.distance(x[None, :]))[0]))
+        else:
+            bool(one.warning(x[None, :], g[None])[0])
 
     rows.append(("MC K=100 + default warning (live)", rate(live_step, args.repeat), float("nan")))
     print(f"torch {torch.__version__}, 1 thread; one sample per call")

@@ -333,3 +333,95 @@ def test_local_interval_keeps_the_split_conformal_guarantee_on_exchangeable_data
     cov = (conformal_scores(et, scale(xt, st)) <= om[None, :]).mean(axis=0)
     tol = 4 * np.sqrt(target * (1 - target) / 3000)
     assert np.all(np.abs(cov - target) < tol)
+
+
+def _episodes(rng, n_runs=4, dur_s=120.0, hz=15.0):
+    """Streams of a k-NN-like distance: noise at about 1, with three novel episodes of 0.8-1.2 s
+    per run at 2-8x that: few frames over a per-frame threshold, far more once held 15 s."""
+    run, t, d = [], [], []
+    for r in range(n_runs):
+        tt = np.arange(0.0, dur_s, 1.0 / hz)
+        v = rng.gamma(16.0, 1 / 16.0, len(tt))
+        for start in rng.uniform(0, dur_s - 5, 3):
+            m = (tt >= start) & (tt < start + rng.uniform(0.8, 1.2))
+            v[m] += rng.uniform(1.0, 7.0)
+        run += [f"r{r}"] * len(tt)
+        t.append(tt)
+        d.append(v)
+    return np.array(run), np.concatenate(t), np.concatenate(d)
+
+
+def test_held_opening_threshold_is_the_smallest_that_meets_the_false_alarm_target():
+    from gtkit.shape.uncertainty import held_novelty, held_open_threshold, held_warning_flags
+
+    rng = np.random.default_rng(11)
+    run, t, d = _episodes(rng)
+    # calibration rows: every other 10 s block (the bends between belong to training)
+    keep = (t // 10) % 2 == 0
+    run, t, d = run[keep], t[keep], d[keep]
+    c, rate, gap = 2.0, 0.08, 0.5
+    c_open, info = held_open_threshold(d, run, t, c, 0.6, 15.0, rate, gap_s=gap)
+    flags = held_warning_flags(d, run, t, {"distance": c, "distance_open": c_open}, 0.6, 15.0, gap)
+    assert info["held_at_threshold"] > 2 * rate  # the uncalibrated hold would miss the target
+    assert c_open > c and flags.mean() <= rate and info["held"] == pytest.approx(flags.mean())
+    # any smaller opening threshold misses the target (c_open is an order statistic of the
+    # held distance over the frames the per-frame part leaves quiet)
+    h = held_novelty(d, run, t, 0.6, 15.0, gap)
+    below = np.max(h[(h < c_open) & (d <= c)])
+    lower = held_warning_flags(d, run, t, {"distance": c, "distance_open": below}, 0.6, 15.0, gap)
+    assert lower.mean() > rate
+
+
+def test_held_novelty_takes_the_frames_between_calibration_bends_as_not_novel():
+    from gtkit.shape.uncertainty import held_novelty
+
+    t = np.concatenate([np.arange(0, 5, 0.1), np.arange(20, 25, 0.1), np.arange(45, 50, 0.1)])
+    run = np.zeros(len(t), dtype=int)
+    v = np.zeros(len(t))
+    v[(t >= 4.0) & (t < 5.0)] = 1.0  # lasts 1 s up to the end of the first bend: opened
+    v[(t >= 45.0) & (t < 45.3)] = 1.0  # 0.3 s at the start of a bend: not opened
+    h = held_novelty(v, run, t, open_s=0.6, hold_s=18.0, gap_s=0.5)
+    assert (h[(t >= 20.0) & (t < 22.5)] == 1).all()  # held over the gap, in the run's time
+    assert (h[(t >= 23.0) & (t < 25.0)] == 0).all()  # released 18 s after it
+    assert (h[(t >= 45.3)] == 0).all()
+    # without gap_s the rows are one stream: the short novelty at the bend start opens
+    assert (held_novelty(v, run, t, 0.6, 18.0)[t >= 45.3] == 1).all()
+
+
+def test_training_calibrates_the_held_warning_on_its_calibration_bends(table, tmp_path):
+    import torch
+
+    from gtkit.evaluation.metrics import held_distance_score
+    from gtkit.formats.table import read_table
+    from gtkit.shape.splits import split_roles
+    from gtkit.shape.uncertainty import HeldWarning, held_warning_flags, warning_hold
+
+    e = train(table, FAST, progress=False)
+    thr, cal_info = e.warn_thresholds, e.history["calibration"]
+    assert thr["distance_open"] >= thr["distance"]
+    data = read_table(table)
+    role, _ = split_roles(data, e.config)
+    cal = role == "calib"
+    d = e.distance(data.features[cal])
+    gap = 5.0 * float(np.median(np.diff(np.sort(data.t[cal][data.run[cal] == data.run[cal][0]]))))
+    flags = held_warning_flags(d, data.run[cal], data.t[cal], thr, 0.6, 15.0, gap)
+    fa = cal_info["false_alarm_calib"]["distance_held"]
+    assert fa == pytest.approx(flags.mean()) and fa <= 1.0 - e.config.warn_quantile + 1e-12
+    hw = warning_hold(e)
+    assert isinstance(hw, HeldWarning) and hw.open_threshold == thr["distance_open"]
+    # a model file written before the opening threshold holds at the per-frame threshold
+    e.save(tmp_path / "m.pt")
+    raw = torch.load(tmp_path / "m.pt", weights_only=True)
+    raw["warn_thresholds"].pop("distance_open")
+    torch.save(raw, tmp_path / "old.pt")
+    old = ShapeEstimator.load(tmp_path / "old.pt")
+    assert "distance_open" not in old.warn_thresholds
+    assert warning_hold(old).open_threshold == thr["distance"]
+    ts = data.split == "test"
+    sub = data.subset(ts)
+    d_test = old.distance(sub.features)
+    s_old = held_distance_score(old, d_test, sub)
+    from gtkit.shape.uncertainty import held_novelty
+
+    h = held_novelty(d_test, sub.run, sub.t, 0.6, 15.0)
+    np.testing.assert_allclose(s_old, np.maximum(h / thr["distance"] - 1.0, 0.0))

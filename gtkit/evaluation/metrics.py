@@ -270,12 +270,17 @@ FIXED_THRESHOLD = {"distance_held": 0.0}
 def held_distance_score(dnn: Any, distance: np.ndarray, data: TableData) -> np.ndarray:
     """The ``distance_held`` score ``(N,)``: the k-NN distance opened over the model's
     ``warn_open_s`` and held for ``warn_hold_s`` within each run
-    (:class:`gtkit.shape.uncertainty.NoveltyHold`, causal, as ``gtkit live`` holds it), as its
-    excess over the calibrated distance threshold, ``max(h / c - 1, 0)``: 0 for every frame
+    (:class:`gtkit.shape.uncertainty.HeldWarning`, causal, as ``gtkit live`` holds it), as its
+    excess over the calibrated thresholds, ``max(d / c, h / c_open, 1) - 1`` (``d`` the
+    per-frame distance over its threshold ``c``, ``h`` the held distance over the opening
+    threshold ``c_open``, which is ``c`` for a model calibrated before it): 0 for every frame
     without novelty (they tie), > 0 exactly when the held warning is on."""
-    c = float(dnn.warn_thresholds["distance"])
-    h = held_novelty(distance, data.run, data.t, dnn.config.warn_open_s, dnn.config.warn_hold_s)
-    return np.maximum(h / max(c, 1e-12) - 1.0, 0.0)
+    thr = dnn.warn_thresholds
+    c = max(float(thr["distance"]), 1e-12)
+    c_open = max(float(thr.get("distance_open", c)), c)
+    d = np.asarray(distance, dtype=np.float64)
+    h = held_novelty(d, data.run, data.t, dnn.config.warn_open_s, dnn.config.warn_hold_s)
+    return np.maximum(np.maximum(d / c, h / c_open) - 1.0, 0.0)
 
 
 def baseline_label(kind: str, model: Any) -> str:
@@ -594,6 +599,12 @@ def evaluate(
         },
     }
     metrics["warning"] = warning_summary(metrics["uncertainty_methods"])
+    # the same warning's false alarms on the calibration bends it was set on
+    calib = dnn.history.get("calibration") or {}
+    fa = (calib.get("false_alarm_calib") or {}).get(dnn.config.warn_method)
+    if fa is not None:
+        metrics["warning"]["false_alarm_rate_calib"] = fa
+        metrics["warning"]["false_alarm_target"] = 1.0 - dnn.config.warn_quantile
     result = EvalResult(
         metrics, data, preds, dnn, contact, Path(out) if out is not None else None, scores
     )

@@ -259,6 +259,9 @@ def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
         ax.plot(t, sc[rows], color=COLOURS["DNN"], lw=0.8, label=names.get(method, method))
         thr = result.dnn.warn_thresholds[method]
         ax.axhline(thr, color="red", ls="--", lw=1, label="warning threshold (default warning)")
+        c_open = result.dnn.warn_thresholds.get("distance_open", thr) if held else thr
+        if c_open > thr:
+            ax.axhline(c_open, color="red", ls=":", lw=1, label="held warning's opening threshold")
         if held and "distance_held" in result.scores:
             on = result.scores["distance_held"][rows] > 0
             ax.fill_between(
@@ -614,6 +617,13 @@ def _methods_md(metrics: dict[str, Any]) -> list[str]:
             "positives in distribution (goal: >= 0.8 at <= 0.05).",
             "",
         ]
+        if w.get("false_alarm_rate_calib") is not None:
+            lines += [
+                f"On the calibration bends (held out of training, held in time order as "
+                f"`gtkit live` would) it warned on {_fmt(w['false_alarm_rate_calib'])} of the "
+                f"frames (its thresholds are set for at most {_fmt(w['false_alarm_target'])}).",
+                "",
+            ]
     if um.get("ood_in_contact_fraction") is not None:
         lines += [
             f"{um['ood_in_contact_fraction']:.0%} of the OOD rows are in contact with their "

@@ -16,8 +16,9 @@ robot controller in any language can read them::
 
 ``warning`` is :meth:`ShapeEstimator.warning` (the model's calibrated warning score, by default
 the k-NN distance of the inputs to the training set, opened and held over the stream's time by
-:class:`gtkit.shape.uncertainty.NoveltyHold`: it stays on for ``warn_hold_s`` seconds after the
-input was last novel for longer than ``warn_open_s``), i.e. the estimate should not be trusted;
+:class:`gtkit.shape.uncertainty.HeldWarning`: on while the distance is over its threshold, and for
+``warn_hold_s`` seconds after it was over the calibrated opening threshold for longer than
+``warn_open_s``), i.e. the estimate should not be trusted;
 an estimator without that method falls back to its largest sigma against
 :attr:`sigma_threshold_mm`. A sample with NaN or absent peaks, or a peak outside its band, is
 never estimated: it is written as a gap record ``{"seq", "t", "gap": true, "reason": "nan_peak" |
@@ -423,7 +424,7 @@ def run_live(
     name = str(getattr(source, "name", "FBG source"))
     sink_udp = UdpSink(udp) if udp else None
     threshold = float(getattr(estimator, "sigma_threshold_mm", np.inf) or np.inf)
-    # a "distance_held" warning keeps the novelty of the last seconds (per-frame flags, held)
+    # a "distance_held" warning keeps the novelty of the last seconds (the distance, held)
     hold = warning_hold(estimator)
     period = float(getattr(source, "expected_period_s", 0.01))
     from_acquisition = bool(getattr(source, "wall_clock_stamps", False))
@@ -565,15 +566,22 @@ def run_live(
             # costs more than it saves while competing with the reader for the two cores.
             shape, sigma = estimator.predict(feats, k=k, mc=True, seed=rng_seed, num_threads=1)
             rng_seed += 1
-            # the model's own warning (its calibrated score, e.g. the k-NN input distance)
-            flags = estimator.warning(feats, sigma) if hasattr(estimator, "warning") else None
+            # the model's own warning (its calibrated score, e.g. the k-NN input distance);
+            # a held warning takes the distance itself (its hold has two thresholds)
+            dist = np.atleast_1d(estimator.distance(feats)) if hold is not None else None
+            flags = (
+                estimator.warning(feats, sigma)
+                if hold is None and hasattr(estimator, "warning")
+                else None
+            )
             stats.compute_ms.append((time.perf_counter() - c0) * 1e3)
             stats.batches += 1
             for j, s in enumerate(batch):
                 smax = float(sigma[j].max())
-                warn = bool(flags[j]) if flags is not None else bool(smax > threshold)
-                if hold is not None:
-                    warn = hold.update(s.t, float(warn)) > 0.5
+                if hold is not None and dist is not None:
+                    warn = hold.update(s.t, float(dist[j]))
+                else:
+                    warn = bool(flags[j]) if flags is not None else bool(smax > threshold)
                 now = time.time()
                 latency = (now - (s.t if from_acquisition else s.received)) * 1e3
                 emit(

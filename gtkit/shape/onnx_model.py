@@ -379,7 +379,8 @@ class OnnxEstimator(SigmaSummary):
         self.fbg_processor = meta.get("fbg_processor")
         self.variant = str(meta.get("variant", "dse"))
         self.warn_method = str(meta.get("warn_method", "sigma"))
-        # the hold of a "distance_held" warning (gtkit.shape.uncertainty.warning_hold)
+        # the hold of a "distance_held" warning (gtkit.shape.uncertainty.warning_hold; its
+        # opening threshold, when calibrated, is warn_thresholds["distance_open"])
         self.warn_open_s = float(meta.get("warn_open_s", 0.0))
         self.warn_hold_s = float(meta.get("warn_hold_s", 0.0))
         self.warn_thresholds = {k: float(v) for k, v in meta.get("warn_thresholds", {}).items()}

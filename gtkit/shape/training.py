@@ -17,7 +17,7 @@ from .race import race_rows, rung_sizes, successive_halving
 from .recipes import _RANGE_FLOOR, RECIPES, TrainConfig
 from .scores import choose_point_estimate, fit_interval_spread, fit_local_error, interval_scale
 from .splits import split_roles
-from .uncertainty import conformal_quantile, conformal_scores
+from .uncertainty import conformal_quantile, conformal_scores, held_open_threshold
 
 
 def _tensor(x: np.ndarray) -> Any:
@@ -273,7 +273,14 @@ def train(
         fit_interval_spread(est, fv, sv, res=res)
         if cfg.interval_scale == "local":
             fit_local_error(est, fv, sv, pred=res["shape"])
-    conformal_calibrate(est, data.features[cal], data.shapes[cal][:, idx, :], data.experiment[cal])
+    conformal_calibrate(
+        est,
+        data.features[cal],
+        data.shapes[cal][:, idx, :],
+        data.experiment[cal],
+        run=data.run[cal],
+        t=data.t[cal],
+    )
     timing["members_s"] = [round(f.seconds, 2) for f in members]
     timing["total_s"] = round(time.perf_counter() - t_start, 2)
     est.timing = timing
@@ -287,6 +294,9 @@ def conformal_calibrate(
     features: np.ndarray,
     shapes: np.ndarray,
     experiment: np.ndarray | None = None,
+    *,
+    run: np.ndarray | None = None,
+    t: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Set the conformal multipliers and the warning thresholds from held-out calibration
     bends (split conformal, Lei et al. 2018).
@@ -294,13 +304,22 @@ def conformal_calibrate(
     Sets ``est.omega`` (pooled), ``est.omega_markers`` (per marker), ``est.sigma_threshold_mm``
     (MC sigma at ``sigma_quantile``) and ``est.warn_thresholds`` (every score of
     :meth:`ShapeEstimator.uncertainty` at ``warn_quantile``; the combined score's threshold
-    last, since it divides the others by theirs).
+    last, since it divides the others by theirs). With ``run`` and ``t`` the held warning
+    (``distance_held``) gets its own opening threshold ``distance_open``: the calibration
+    bends are held in time order per run as ``gtkit live`` would hold them, and
+    ``distance_open`` is the smallest value (>= the per-frame distance threshold) at which
+    at most ``1 - warn_quantile`` of them warn (:func:`held_open_threshold`). Without it the
+    hold of a novelty that lasts ``warn_open_s`` is not calibrated at all: on the blind
+    validation recording's training run ``tip_right`` 3.3 % of the calibration frames were
+    over the per-frame threshold and 24.7 % were held.
 
     Args:
         est: the estimator (modified in place).
         features: ``(N, F)`` nm, calibration inputs.
         shapes: ``(N, M, 2)`` mm, their true marker positions (the estimator's markers).
         experiment: ``(N,)`` experiment labels (for the per-experiment calib coverage).
+        run, t: ``(N,)`` run names and times (s) of the calibration rows (for the held
+            warning's opening threshold; both or neither).
 
     Returns:
         The calibration numbers (also stored in ``est.history["calibration"]``).
@@ -328,6 +347,23 @@ def conformal_calibrate(
     # rate on the calibration bends is 1 - warn_quantile like the single scores'
     comb = est._combined(u)
     thr["combined"] = float(np.quantile(comb, cfg.warn_quantile))
+    held: dict[str, float] = {}
+    if "distance" in thr and run is not None and t is not None:
+        tt = np.asarray(t, dtype=np.float64)
+        # rows of a run farther apart than a few frame periods lie in different bends
+        dts = [np.diff(np.sort(tt[np.asarray(run) == r])) for r in np.unique(run)]
+        dt = np.concatenate(dts) if dts else np.zeros(0)
+        period = float(np.median(dt[dt > 0])) if (dt > 0).any() else 1.0
+        thr["distance_open"], held = held_open_threshold(
+            u["distance"],
+            np.asarray(run),
+            tt,
+            thr["distance"],
+            cfg.warn_open_s,
+            cfg.warn_hold_s,
+            1.0 - cfg.warn_quantile,
+            gap_s=5.0 * period,
+        )
     est.warn_thresholds = thr
     inside = scores <= est.interval_omega()[None, :]
     info: dict[str, Any] = {
@@ -337,6 +373,23 @@ def conformal_calibrate(
         "warn_method": cfg.warn_method,
         "warn_thresholds": dict(thr),
         "warn_quantile": cfg.warn_quantile,
+        # every warning's false-alarm rate on these bends (the held one as gtkit live holds
+        # it; "distance_held_at_distance_threshold": held at the per-frame threshold)
+        "false_alarm_calib": {
+            **{
+                name: float(np.mean(np.asarray(sc) > thr[name]))
+                for name, sc in {**u, "combined": comb}.items()
+                if name in thr
+            },
+            **(
+                {
+                    "distance_held": held["held"],
+                    "distance_held_at_distance_threshold": held["held_at_threshold"],
+                }
+                if held
+                else {}
+            ),
+        },
         "coverage_target": cfg.coverage,
         "coverage_calib": float(np.mean(inside)),
         "coverage_calib_pooled": float(np.mean(scores <= est.omega)),

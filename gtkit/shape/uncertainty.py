@@ -170,26 +170,152 @@ class NoveltyHold:
 
 
 def held_novelty(
-    score: np.ndarray, run: np.ndarray, t: np.ndarray, open_s: float, hold_s: float
+    score: np.ndarray,
+    run: np.ndarray,
+    t: np.ndarray,
+    open_s: float,
+    hold_s: float,
+    gap_s: float | None = None,
 ) -> np.ndarray:
     """:class:`NoveltyHold` over every run of a table: ``score``, ``run``, ``t`` (s) ``(N,)``;
-    returns ``(N,)``, each run's rows in time order through their own hold."""
+    returns ``(N,)``, each run's rows in time order through their own hold.
+
+    ``gap_s``: rows of a run more than this apart (s) have frames between them that are not
+    in the table (the calibration bends of a run lie between its training bends); those
+    frames count as not novel (a non-novel frame is fed one frame period before the later
+    row), so a novelty must last ``open_s`` after the gap to open, and what was held before
+    it expires ``hold_s`` after, in the run's own time, as in a live stream. ``None``: the
+    rows are one stream (a test run, a live session)."""
     s = np.asarray(score, dtype=np.float64)
     tt = np.asarray(t, dtype=np.float64)
     out = np.empty_like(s)
     for idx in runs_in_time_order(run, tt):
         hold = NoveltyHold(open_s, hold_s)
-        out[idx] = [hold.update(tt[i], s[i]) for i in idx]
+        ts = tt[idx]
+        dt = np.diff(ts)
+        period = float(np.median(dt[dt > 0])) if (dt > 0).any() else 0.0
+        res = np.empty(len(idx))
+        for j, i in enumerate(idx):
+            if gap_s is not None and j > 0 and ts[j] - ts[j - 1] > gap_s:
+                hold.update(max(ts[j] - period, ts[j - 1]), -np.inf)
+            res[j] = hold.update(ts[j], s[i])
+        out[idx] = res
     return out
 
 
-def warning_hold(est: Any) -> NoveltyHold | None:
-    """A fresh :class:`NoveltyHold` for the warning stream of ``est`` (a
+class HeldWarning:
+    """The causal ``distance_held`` warning of one stream (a run, a live session): on while the
+    per-frame k-NN distance is over its threshold ``c``, and while the distance held by a
+    :class:`NoveltyHold` (opened over ``open_s``, held ``hold_s``) is over the opening
+    threshold ``c_open >= c``. ``c_open`` is calibrated so that the held stream's false alarms
+    on the calibration bends stay at ``1 - warn_quantile``
+    (:func:`held_open_threshold`); a model without one holds at ``c``. O(1) amortised per
+    :meth:`update`.
+
+    Args:
+        open_s, hold_s: the windows (s) of :class:`NoveltyHold`.
+        threshold: ``c``, the per-frame distance threshold (unitless).
+        open_threshold: ``c_open`` (None: ``c``).
+    """
+
+    def __init__(
+        self, open_s: float, hold_s: float, threshold: float, open_threshold: float | None = None
+    ) -> None:
+        self.open_s, self.hold_s = float(open_s), float(hold_s)
+        self.threshold = float(threshold)
+        self.open_threshold = max(
+            self.threshold, float(threshold if open_threshold is None else open_threshold)
+        )
+        self._hold = NoveltyHold(open_s, hold_s)
+
+    def update(self, t: float, distance: float) -> bool:
+        """Feed the k-NN distance of the frame at ``t`` (s, non-decreasing); True = warn."""
+        d = float(distance)
+        # the hold's output is >= d, so with c_open >= c a frame over c_open is over c too
+        return d > self.threshold or self._hold.update(t, d) > self.open_threshold
+
+
+def held_warning_flags(
+    distance: np.ndarray,
+    run: np.ndarray,
+    t: np.ndarray,
+    thresholds: dict[str, float],
+    open_s: float,
+    hold_s: float,
+    gap_s: float | None = None,
+) -> np.ndarray:
+    """``(N,)`` bool: :class:`HeldWarning` over every run of a table (``distance``, ``run``,
+    ``t`` (s) ``(N,)``; ``thresholds`` with ``distance`` and, when calibrated,
+    ``distance_open``; ``gap_s`` as in :func:`held_novelty`)."""
+    d = np.asarray(distance, dtype=np.float64)
+    c = float(thresholds["distance"])
+    c_open = max(c, float(thresholds.get("distance_open", c)))
+    h = held_novelty(d, run, t, open_s, hold_s, gap_s)
+    return (d > c) | (h > c_open)
+
+
+def held_open_threshold(
+    distance: np.ndarray,
+    run: np.ndarray,
+    t: np.ndarray,
+    threshold: float,
+    open_s: float,
+    hold_s: float,
+    rate: float,
+    gap_s: float | None = None,
+) -> tuple[float, dict[str, float]]:
+    """The smallest opening threshold ``c_open >= threshold`` whose :class:`HeldWarning` warns on
+    at most ``rate`` of the given rows (the calibration bends, held in time order per run as a
+    live stream would, the frames between bends counted as not novel: ``gap_s``).
+
+    The per-frame part (distance over ``threshold``) warns whatever ``c_open``; the held part
+    warns where the held distance ``h`` exceeds ``c_open`` (strictly), so the answer is an
+    order statistic of ``h`` over the frames the per-frame part leaves quiet. When the
+    per-frame part alone exceeds ``rate``, nothing is held beyond it (``c_open`` = the largest
+    ``h``). ``distance``, ``run``, ``t`` (s): ``(N,)``.
+
+    Returns ``(c_open, info)``, ``info`` the false-alarm rates on these rows: ``frame`` (per
+    frame), ``held_at_threshold`` (held at ``c_open = threshold``, the uncalibrated hold) and
+    ``held`` (at ``c_open``).
+    """
+    d = np.asarray(distance, dtype=np.float64)
+    n = len(d)
+    if n == 0:
+        nan = float("nan")
+        return float(threshold), {"frame": nan, "held_at_threshold": nan, "held": nan}
+    h = held_novelty(d, run, t, open_s, hold_s, gap_s)
+    frame = d > threshold
+    quiet = np.sort(h[~frame])[::-1]  # descending
+    allowed = math.floor(rate * n + 1e-9) - int(frame.sum())
+    if allowed < 0:
+        c_open = float(max(threshold, h.max()))
+    elif allowed >= len(quiet):
+        c_open = float(threshold)
+    else:
+        c_open = float(max(threshold, quiet[allowed]))
+    info = {
+        "frame": float(frame.mean()),
+        "held_at_threshold": float(np.mean(frame | (h > threshold))),
+        "held": float(np.mean(frame | (h > c_open))),
+    }
+    return c_open, info
+
+
+def warning_hold(est: Any) -> HeldWarning | None:
+    """A fresh :class:`HeldWarning` for the warning stream of ``est`` (a
     :class:`gtkit.shape.estimator.ShapeEstimator` or the ONNX estimator) when its warning
-    method is ``"distance_held"``, else None (the warning is per frame)."""
+    method is ``"distance_held"``, else None (the warning is per frame). Feed it the k-NN
+    distance of each frame; a model file without a calibrated ``distance_open`` threshold
+    (gtkit before it) holds at the per-frame threshold, as it did."""
     cfg = getattr(est, "config", None)
     method = getattr(cfg, "warn_method", None) or getattr(est, "warn_method", "sigma")
-    if method != "distance_held" or not getattr(est, "warn_thresholds", None):
+    thr = getattr(est, "warn_thresholds", None)
+    if method != "distance_held" or not thr or "distance" not in thr:
         return None
     src = cfg if cfg is not None else est
-    return NoveltyHold(float(src.warn_open_s), float(src.warn_hold_s))
+    return HeldWarning(
+        float(src.warn_open_s),
+        float(src.warn_hold_s),
+        float(thr["distance"]),
+        thr.get("distance_open"),
+    )
