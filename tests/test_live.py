@@ -139,11 +139,15 @@ def test_held_warning_stays_on_after_a_lasting_novelty_and_not_after_a_transient
     est = ShapeEstimator.load(model)
     assert est.config.warn_method == "distance_held"  # the default warning of gtkit live
     hold_s, open_s = est.config.warn_hold_s, est.config.warn_open_s
+    # held with its calibrated opening threshold, which a far novelty still exceeds
+    assert est.warn_thresholds["distance_open"] >= est.warn_thresholds["distance"]
     data = np.loadtxt(LOG, delimiter=",", skiprows=1)
     bad = data.copy()
     t = data[:, 0]
     novel = (t >= 3.0) & (t < 3.0 + 2 * open_s)  # a lasting novelty, then the CDM at rest
-    spike = (t >= 24.0) & (t < 24.0 + open_s / 3)  # a transient, shorter than open_s
+    t_spike = 3.0 + 2 * open_s + hold_s + 1.0
+    assert t_spike + 1.0 < t[-1]  # the log is long enough to see the hold released
+    spike = (t >= t_spike) & (t < t_spike + open_s / 3)  # a transient, shorter than open_s
     for m in (novel, spike):
         bad[m, 1:5] += 7.0
         bad[m, 5:9] -= 7.0
@@ -158,8 +162,8 @@ def test_held_warning_stays_on_after_a_lasting_novelty_and_not_after_a_transient
     t_end = t[novel].max()
     assert not warn[tr < 3.0].any()
     assert warn[(tr >= 3.0) & (tr <= t_end + hold_s - 0.1)].all()  # held after the novelty
-    assert not warn[(tr > t_end + hold_s + 0.1) & (tr < 24.0)].any()  # released
-    sp = (tr >= 24.0) & (tr <= t[spike].max())
+    assert not warn[(tr > t_end + hold_s + 0.1) & (tr < t_spike)].any()  # released
+    sp = (tr >= t_spike) & (tr <= t[spike].max())
     assert warn[sp].all() and not warn[tr > t[spike].max() + 0.05].any()  # not held
 
 

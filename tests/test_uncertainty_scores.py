@@ -194,7 +194,8 @@ def test_onnx_export_keeps_the_point_estimate_and_the_learned_interval(table, tm
     from gtkit.shape.uncertainty import warning_hold
 
     h_o, h_e = warning_hold(o), warning_hold(e)
-    assert (h_o.open_s, h_o.hold_s) == (h_e.open_s, h_e.hold_s) == (0.6, 15.0)
+    assert (h_o.open_s, h_o.hold_s) == (h_e.open_s, h_e.hold_s) == (0.6, 20.0)
+    assert h_o.open_threshold == h_e.open_threshold == e.warn_thresholds["distance_open"]
 
 
 def test_local_interval_goes_through_the_model_file_and_onnx(table, tmp_path):
@@ -404,7 +405,8 @@ def test_training_calibrates_the_held_warning_on_its_calibration_bends(table, tm
     cal = role == "calib"
     d = e.distance(data.features[cal])
     gap = 5.0 * float(np.median(np.diff(np.sort(data.t[cal][data.run[cal] == data.run[cal][0]]))))
-    flags = held_warning_flags(d, data.run[cal], data.t[cal], thr, 0.6, 15.0, gap)
+    open_s, hold_s = e.config.warn_open_s, e.config.warn_hold_s
+    flags = held_warning_flags(d, data.run[cal], data.t[cal], thr, open_s, hold_s, gap)
     fa = cal_info["false_alarm_calib"]["distance_held"]
     assert fa == pytest.approx(flags.mean()) and fa <= 1.0 - e.config.warn_quantile + 1e-12
     hw = warning_hold(e)
@@ -423,5 +425,5 @@ def test_training_calibrates_the_held_warning_on_its_calibration_bends(table, tm
     s_old = held_distance_score(old, d_test, sub)
     from gtkit.shape.uncertainty import held_novelty
 
-    h = held_novelty(d_test, sub.run, sub.t, 0.6, 15.0)
+    h = held_novelty(d_test, sub.run, sub.t, open_s, hold_s)
     np.testing.assert_allclose(s_old, np.maximum(h / thr["distance"] - 1.0, 0.0))

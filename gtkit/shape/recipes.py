@@ -90,27 +90,42 @@ class TrainConfig:
             rows), ``"combined"`` (the larger of the two, each divided by its calibration
             threshold) or ``"distance_held"`` (the distance over its threshold, now or held:
             a stream warns while its input is novel and for ``warn_hold_s`` seconds after it
-            was novel for at least ``warn_open_s``; :class:`gtkit.shape.uncertainty.NoveltyHold`,
+            was over the opening threshold for at least ``warn_open_s``;
+            :class:`gtkit.shape.uncertainty.HeldWarning`,
             applied by ``gtkit live`` and ``gtkit evaluate``; a :meth:`ShapeEstimator.warning`
             call alone has no time and gives the per-frame distance flags).
         warn_quantile: each warning threshold is this quantile of its score on the calibration
             bends, so about ``1 - warn_quantile`` of in-distribution samples warn.
-        warn_margin: the distance threshold is this multiple of its calibration quantile. Bends
-            of a new run (a new reference state, drift) sit farther from the fit rows than
-            held-out bends of the training runs: on validation rigs 101-103 the test runs'
-            warning rate at the plain quantile was 0.6 / 7.5 / 1.4 % and at 2x 0 / 0 / 0.2 %,
-            while the OOD rows' rate fell by 1-2 points only.
+        warn_margin: the per-frame distance threshold is this multiple of its calibration
+            quantile: bends of a new run (a new reference state, re-placed obstacles) sit
+            farther from the fit rows than held-out bends of the training runs. 1.25, chosen on
+            the validation data (family rigs 101-103 and the blind physics seed 501 of
+            ``benchmarks/shape_blind.py``) as the middle of the margins 1.0-1.4 whose
+            held warning caught >= 80 % of the errors over 1 mm on seed 501 (margin 1.25:
+            0.91 at 0.75 % false alarms; 2.0, the previous default: 0.59 at 0.05 %); on the
+            family rigs 0-0.7 % false alarms at every margin from 1.2 to 2.
         warn_open_s: how long (s) a novelty must last to be held by ``"distance_held"``: on
             validation rig 103 every test run crossed the threshold for 4-6 frames (0.3-0.4 s)
             at the same moment of its bend, which a 15 s hold of every crossing turned into
             10 % false alarms; opened over 0.4-1.0 s they stay per-frame alarms (0.2 %).
         warn_hold_s: hold window of ``"distance_held"`` (s): the rows after an unseen contact
-            ends are shapes the training bends took; holding the novelty over the 5-12 s
-            between release and rest flags them (chosen on validation rigs 101-103 among 10,
-            15 and 20 s, ``benchmarks/uncertainty_family.py``).
-        The default warning is ``"distance_held"``: on validation rigs 101-103 it caught every
-        sample with a marker error > 1 mm at <= 0.2 % false alarms in distribution, and its
-        score (the held distance's excess over the threshold) separates OOD rows best.
+            ends are shapes the training bends took; holding the novelty over the seconds
+            between release and rest flags them. 20 s, chosen on the validation data among
+            10, 15, 20 and 30 s: on seed 501 AUROC OOD-vs-test 0.76 / 0.82 / 0.88 / 0.89 and
+            recall 0.89 / 0.89 / 0.91 / 0.91 at margin 1.25 with the same false alarms (the
+            opening threshold absorbs the longer hold); on rigs 101-103 15 and 20 s tie.
+        The held warning has its own opening threshold (``warn_thresholds["distance_open"]``,
+        set by :func:`gtkit.shape.training.conformal_calibrate`): the smallest value, at least
+        the per-frame threshold, at which the calibration bends, held in time order as
+        ``gtkit live`` holds them, warn on at most ``1 - warn_quantile`` of their frames. Held at
+        the per-frame threshold (the behaviour before it, and of model files without the key),
+        seed 501 warned on 20 % of the in-distribution test frames at margin 1.25; calibrated,
+        on 0.75 %, at the same recall.
+        The default warning is ``"distance_held"``: on the validation data its recall is at
+        least the per-frame distance's (0.91 against 0.89 on seed 501, 1.0 on rig 101; no
+        error over 1 mm on rigs 102 and 103) at the same false alarms, and the combined
+        score's is lower (0.80 at 1.1 %); its score (the held distance's excess over its
+        thresholds) separates OOD rows best.
         ensemble: members of the deep ensemble (Lakshminarayanan et al., NeurIPS 2017), each
             trained from its own seed and batch order; 1 = a single network.
         knn_k: neighbours of the distance score.
@@ -192,9 +207,9 @@ class TrainConfig:
     sigma_quantile: float = 0.99
     warn_method: str = "distance_held"
     warn_quantile: float = 0.98
-    warn_margin: float = 2.0
+    warn_margin: float = 1.25
     warn_open_s: float = 0.6
-    warn_hold_s: float = 15.0
+    warn_hold_s: float = 20.0
     ensemble: int = 1
     knn_k: int = 10
     knn_max_ref: int = 20000
