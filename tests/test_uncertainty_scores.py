@@ -373,6 +373,22 @@ def test_held_opening_threshold_is_the_smallest_that_meets_the_false_alarm_targe
     assert lower.mean() > rate
 
 
+def test_streamed_held_warning_is_the_table_one():
+    """HeldWarning, fed one frame at a time as gtkit live does, gives held_warning_flags."""
+    from gtkit.shape.uncertainty import HeldWarning, held_warning_flags
+
+    run, t, d = _episodes(np.random.default_rng(12))
+    thr = {"distance": 2.0, "distance_open": 4.0}
+    table = held_warning_flags(d, run, t, thr, 0.6, 15.0)
+    for r in np.unique(run):
+        m = run == r
+        hw = HeldWarning(0.6, 15.0, 2.0, 4.0)
+        np.testing.assert_array_equal(
+            [hw.update(a, b) for a, b in zip(t[m], d[m], strict=True)], table[m]
+        )
+    assert table.mean() > (d > 2.0).mean()  # the hold adds warnings beyond the per-frame ones
+
+
 def test_held_novelty_takes_the_frames_between_calibration_bends_as_not_novel():
     from gtkit.shape.uncertainty import held_novelty
 

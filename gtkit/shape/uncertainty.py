@@ -231,8 +231,9 @@ class HeldWarning:
     def update(self, t: float, distance: float) -> bool:
         """Feed the k-NN distance of the frame at ``t`` (s, non-decreasing); True = warn."""
         d = float(distance)
-        # the hold's output is >= d, so with c_open >= c a frame over c_open is over c too
-        return d > self.threshold or self._hold.update(t, d) > self.open_threshold
+        # every frame goes through the hold (no short-circuit: a novel frame must be held)
+        h = self._hold.update(t, d)
+        return d > self.threshold or h > self.open_threshold
 
 
 def held_warning_flags(
