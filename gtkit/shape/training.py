@@ -309,9 +309,9 @@ def conformal_calibrate(
     bends are held in time order per run as ``gtkit live`` would hold them, and
     ``distance_open`` is the smallest value (>= the per-frame distance threshold) at which
     at most ``1 - warn_quantile`` of them warn (:func:`held_open_threshold`). Without it the
-    hold of a novelty that lasts ``warn_open_s`` is not calibrated at all: on the blind
-    validation recording's training run ``tip_right`` 3.3 % of the calibration frames were
-    over the per-frame threshold and 24.7 % were held.
+    hold of a novelty that lasts ``warn_open_s`` is not calibrated at all: on the calibration
+    bends of the blind validation recording (``benchmarks/shape_blind.py``, seed 501) 1.5 %
+    of the frames were over the per-frame threshold and 5.1 % were held at it.
 
     Args:
         est: the estimator (modified in place).
