@@ -5,6 +5,7 @@
 //! per-frame pipeline run over many frames with rayon. `python` (feature "python") is the
 //! only module that knows about Python.
 
+pub mod align;
 pub mod chain;
 pub mod colour;
 pub mod curve;
