@@ -176,6 +176,10 @@ define_params! {
     targeted_search: bool = true,
     /// Radius of that window, as a fraction of the marker spacing.
     targeted_radius: f64 = 0.5,
+    /// A frame that fails with more outliers than it may substitute is tried once more with
+    /// the two views' chains re-aligned by a monotone sequence alignment on the epipolar
+    /// distance (an extra fragment in one view skipped, a marker missing in one view a gap).
+    realign: bool = true,
     /// Frames sampled (evenly) to locate the base anchor when none is given.
     anchor_frames: usize = 24,
 }

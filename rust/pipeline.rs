@@ -11,6 +11,7 @@ use std::path::{Path, PathBuf};
 
 use rayon::prelude::*;
 
+use crate::align::{realign_slots, AlignCosts};
 use crate::chain::{estimate_spacing, find_ends, order_chain, order_chain_with};
 use crate::colour::ColourModel;
 use crate::curve::{continuity_flags_with, predict};
@@ -227,6 +228,8 @@ pub struct FrameResult {
     pub n_split: usize,
     /// Markers kept through the tracking pass (source `tracked`).
     pub n_tracked: usize,
+    /// Kept only after the two views' chains were re-aligned ([`crate::align`]).
+    pub realigned: bool,
 }
 
 impl FrameResult {
@@ -248,6 +251,7 @@ impl FrameResult {
             n_searched: 0,
             n_split: 0,
             n_tracked: 0,
+            realigned: false,
         }
     }
 }
@@ -426,8 +430,6 @@ pub fn process_images_with(
     out.n_right = sr.blobs.len();
     out.blobs_left = sl.blobs.iter().map(|b| [b.u, b.v]).collect();
     out.blobs_right = sr.blobs.iter().map(|b| [b.u, b.v]).collect();
-    let mut split_l: Vec<bool> = sl.blobs.iter().map(|b| b.split).collect();
-    let mut split_r: Vec<bool> = sr.blobs.iter().map(|b| b.split).collect();
     let partial_l: Vec<bool> = sl.blobs.iter().map(|b| b.partial).collect();
     let partial_r: Vec<bool> = sr.blobs.iter().map(|b| b.partial).collect();
     if sl.too_many || sr.too_many {
@@ -459,218 +461,260 @@ pub fn process_images_with(
                 }),
         }
     };
-    let (Some((mut slots_l, tracked_l)), Some((mut slots_r, tracked_r))) = (
+    let (Some((slots_l, tracked_l)), Some((slots_r, tracked_r))) = (
         ordered(&out.blobs_left, anchors.left, prior.map(|q| &q.left)),
         ordered(&out.blobs_right, anchors.right, prior.map(|q| &q.right)),
     ) else {
         out.reason = Reason::ChainNotFound;
         return out;
     };
-    // Slots each view's own segmentation left empty (before the targeted search).
-    let gap_l: Vec<bool> = slots_l.iter().map(|&s| s < 0).collect();
-    let gap_r: Vec<bool> = slots_r.iter().map(|&s| s < 0).collect();
-    let hint_l = prior.filter(|_| tracked_l).map(|q| q.left.as_slice());
-    let hint_r = prior.filter(|_| tracked_r).map(|q| q.right.as_slice());
-    let mut searched_l = vec![false; n];
-    let mut searched_r = vec![false; n];
-    if p.targeted_search {
-        let norm_of =
-            |slots: &[i64], blobs: &[[f64; 2]], left_cam: bool| -> Vec<Option<[f64; 2]>> {
-                let cam = if left_cam { &rig.left } else { &rig.right };
-                slots
-                    .iter()
-                    .map(|&s| {
-                        (s >= 0).then(|| {
-                            let b = blobs[s as usize];
-                            cam.undistort(b[0], b[1], p.undistort_iters)
-                        })
-                    })
-                    .collect()
-            };
-        let nr = norm_of(&slots_r, &out.blobs_right, false);
-        searched_l = fill_by_search(
-            left,
-            &pl,
-            gl,
-            &sl,
-            &mut slots_l,
-            &mut out.blobs_left,
-            &mut split_l,
-            &nr,
-            rig,
-            true,
-            hint_l,
-        );
-        let nl = norm_of(&slots_l, &out.blobs_left, true);
-        searched_r = fill_by_search(
-            right,
-            &pr,
-            gr,
-            &sr,
-            &mut slots_r,
-            &mut out.blobs_right,
-            &mut split_r,
-            &nl,
-            rig,
-            false,
-            hint_r,
-        );
-    }
-    out.chain_left = slots_l.clone();
-    out.chain_right = slots_r.clone();
-    let gaps = |s: &[i64]| s.iter().filter(|&&x| x < 0).count();
-    if (!tracked_l && gaps(&slots_l) > p.max_missing)
-        || (!tracked_r && gaps(&slots_r) > p.max_missing)
-    {
-        out.reason = Reason::ChainNotFound;
-        out.detail = format!(
-            "{} / {} markers missing in the left / right chain after the targeted search",
-            gaps(&slots_l),
-            gaps(&slots_r)
-        );
-        return out;
-    }
-    let e = rig.essential();
-    let obs = |chain: &[i64], blobs: &[[f64; 2]], k: usize| {
-        (chain[k] >= 0).then(|| blobs[chain[k] as usize])
-    };
-    let mut flags = vec![false; n];
-    let mut pts: Vec<Option<Vec3>> = vec![None; n];
-    let mut reproj = vec![f64::NAN; n];
-    let mut uvl = vec![[f64::NAN; 2]; n];
-    let mut uvr = vec![[f64::NAN; 2]; n];
-    for k in 0..n {
-        let (ol, or) = (
-            obs(&slots_l, &out.blobs_left, k),
-            obs(&slots_r, &out.blobs_right, k),
-        );
-        if let Some(u) = ol {
-            uvl[k] = u;
-        }
-        if let Some(u) = or {
-            uvr[k] = u;
-        }
-        let (Some(ul), Some(ur)) = (ol, or) else {
-            flags[k] = true;
-            continue;
-        };
-        let xl = rig.left.undistort(ul[0], ul[1], p.undistort_iters);
-        let xr = rig.right.undistort(ur[0], ur[1], p.undistort_iters);
-        let x = rig.triangulate(xl, xr, p.refine);
-        match x {
-            Some(x) if x[2] > 0.0 && x.iter().all(|v| v.is_finite()) => {
-                reproj[k] = rig.reprojection_rms(&x, ul, ur);
-                let epi = rig.epipolar_distance_px(&e, xl, xr);
-                if epi > p.epipolar_tol_px || reproj[k] > p.reproj_tol_px {
-                    flags[k] = true;
-                }
-                pts[k] = Some(x);
+    // Everything from the two ordered chains on: targeted search, triangulation, outliers.
+    // Run once on the chains as ordered and, where that fails on outliers, once more on the
+    // re-aligned chains.
+    let solve =
+        |mut slots_l: Vec<i64>, mut slots_r: Vec<i64>, mut out: FrameResult| -> FrameResult {
+            let mut split_l: Vec<bool> = sl.blobs.iter().map(|b| b.split).collect();
+            let mut split_r: Vec<bool> = sr.blobs.iter().map(|b| b.split).collect();
+            // Slots each view's own segmentation left empty (before the targeted search).
+            let gap_l: Vec<bool> = slots_l.iter().map(|&s| s < 0).collect();
+            let gap_r: Vec<bool> = slots_r.iter().map(|&s| s < 0).collect();
+            let hint_l = prior.filter(|_| tracked_l).map(|q| q.left.as_slice());
+            let hint_r = prior.filter(|_| tracked_r).map(|q| q.right.as_slice());
+            let mut searched_l = vec![false; n];
+            let mut searched_r = vec![false; n];
+            if p.targeted_search {
+                let norm_of =
+                    |slots: &[i64], blobs: &[[f64; 2]], left_cam: bool| -> Vec<Option<[f64; 2]>> {
+                        let cam = if left_cam { &rig.left } else { &rig.right };
+                        slots
+                            .iter()
+                            .map(|&s| {
+                                (s >= 0).then(|| {
+                                    let b = blobs[s as usize];
+                                    cam.undistort(b[0], b[1], p.undistort_iters)
+                                })
+                            })
+                            .collect()
+                    };
+                let nr = norm_of(&slots_r, &out.blobs_right, false);
+                searched_l = fill_by_search(
+                    left,
+                    &pl,
+                    gl,
+                    &sl,
+                    &mut slots_l,
+                    &mut out.blobs_left,
+                    &mut split_l,
+                    &nr,
+                    rig,
+                    true,
+                    hint_l,
+                );
+                let nl = norm_of(&slots_l, &out.blobs_left, true);
+                searched_r = fill_by_search(
+                    right,
+                    &pr,
+                    gr,
+                    &sr,
+                    &mut slots_r,
+                    &mut out.blobs_right,
+                    &mut split_r,
+                    &nl,
+                    rig,
+                    false,
+                    hint_r,
+                );
             }
-            _ => flags[k] = true,
-        }
-    }
-    // Measurements the continuity check holds to a tighter tolerance: found by the targeted
-    // search (relaxed thresholds admit a partly washed-out marker).
-    let partial_of = |slots: &[i64], partial: &[bool], k: usize| {
-        slots[k] >= 0 && partial.get(slots[k] as usize).copied().unwrap_or(false)
-    };
-    let searched: Vec<bool> = (0..n).map(|k| searched_l[k] || searched_r[k]).collect();
-    let limit = p.substitution_limit();
-    if flags.iter().filter(|f| **f).count() <= limit {
-        continuity_flags_with(
-            &pts,
-            &mut flags,
-            p.continuity_floor_mm,
-            p.continuity_k,
-            p.spacing_tol,
-            limit,
-            &searched,
-        );
-    }
-    // The tip marker beyond a missing neighbour is checked only by extrapolating the arc two
-    // slots, whose noise is of the size of the errors to catch. Where its view shows the
-    // signature of an occluder (the neighbour missing in the same view where the tip's blob
-    // looks partly hidden or had to be searched for), its centroid may be pulled by a pixel
-    // along the epipolar line: it is not kept unverified (the frame is rejected unless it can
-    // be substituted). The base marker is held by the anchor.
-    if n >= 2 {
-        let (end, nb) = (n - 1, n - 2);
-        let cut_in = |slots: &[i64], partial: &[bool], searched: &[bool], gap: &[bool]| {
-            gap[nb] && (searched[end] || partial_of(slots, partial, end))
-        };
-        if cut_in(&slots_l, &partial_l, &searched_l, &gap_l)
-            || cut_in(&slots_r, &partial_r, &searched_r, &gap_r)
-        {
-            flags[end] = true;
-        }
-    }
-    out.outliers = (0..n).filter(|&k| flags[k]).map(|k| k + 1).collect();
-    out.n_outliers = out.outliers.len();
-    if out.n_outliers > limit {
-        out.reason = Reason::TooManyOutliers;
-        out.detail = format!("{} outlier markers", out.n_outliers);
-        return out;
-    }
-    if out.n_outliers > 1 && !substitutions_trustworthy(&flags) {
-        out.reason = Reason::TooManyOutliers;
-        out.detail = format!(
-            "{} outlier markers, some adjacent or without measured neighbours",
-            out.n_outliers
-        );
-        return out;
-    }
-    let mut markers = Vec::with_capacity(n);
-    for k in 0..n {
-        if flags[k] {
-            let Some(x) = predict(&pts, &flags, k) else {
-                out.reason = Reason::TooManyOutliers;
-                out.detail = format!("marker {} has too few neighbours to substitute", k + 1);
+            out.chain_left = slots_l.clone();
+            out.chain_right = slots_r.clone();
+            let gaps = |s: &[i64]| s.iter().filter(|&&x| x < 0).count();
+            if (!tracked_l && gaps(&slots_l) > p.max_missing)
+                || (!tracked_r && gaps(&slots_r) > p.max_missing)
+            {
+                out.reason = Reason::ChainNotFound;
+                out.detail = format!(
+                    "{} / {} markers missing in the left / right chain after the targeted search",
+                    gaps(&slots_l),
+                    gaps(&slots_r)
+                );
                 return out;
+            }
+            let e = rig.essential();
+            let obs = |chain: &[i64], blobs: &[[f64; 2]], k: usize| {
+                (chain[k] >= 0).then(|| blobs[chain[k] as usize])
             };
-            markers.push(MarkerRow {
-                xyz: x,
-                uv_left: uvl[k],
-                uv_right: uvr[k],
-                reproj_err: f64::NAN,
-                substituted: true,
-                source: MarkerSource::Substituted,
-            });
-        } else {
-            let is_split = split_l[slots_l[k] as usize] || split_r[slots_r[k] as usize];
-            let source = if tracked_l || tracked_r {
-                out.n_tracked += 1;
-                MarkerSource::Tracked
-            } else if searched_l[k] || searched_r[k] {
-                out.n_searched += 1;
-                MarkerSource::Searched
-            } else if is_split {
-                out.n_split += 1;
-                MarkerSource::Split
+            let mut flags = vec![false; n];
+            let mut pts: Vec<Option<Vec3>> = vec![None; n];
+            let mut reproj = vec![f64::NAN; n];
+            let mut uvl = vec![[f64::NAN; 2]; n];
+            let mut uvr = vec![[f64::NAN; 2]; n];
+            for k in 0..n {
+                let (ol, or) = (
+                    obs(&slots_l, &out.blobs_left, k),
+                    obs(&slots_r, &out.blobs_right, k),
+                );
+                if let Some(u) = ol {
+                    uvl[k] = u;
+                }
+                if let Some(u) = or {
+                    uvr[k] = u;
+                }
+                let (Some(ul), Some(ur)) = (ol, or) else {
+                    flags[k] = true;
+                    continue;
+                };
+                let xl = rig.left.undistort(ul[0], ul[1], p.undistort_iters);
+                let xr = rig.right.undistort(ur[0], ur[1], p.undistort_iters);
+                let x = rig.triangulate(xl, xr, p.refine);
+                match x {
+                    Some(x) if x[2] > 0.0 && x.iter().all(|v| v.is_finite()) => {
+                        reproj[k] = rig.reprojection_rms(&x, ul, ur);
+                        let epi = rig.epipolar_distance_px(&e, xl, xr);
+                        if epi > p.epipolar_tol_px || reproj[k] > p.reproj_tol_px {
+                            flags[k] = true;
+                        }
+                        pts[k] = Some(x);
+                    }
+                    _ => flags[k] = true,
+                }
+            }
+            // Measurements the continuity check holds to a tighter tolerance: found by the targeted
+            // search (relaxed thresholds admit a partly washed-out marker).
+            let partial_of = |slots: &[i64], partial: &[bool], k: usize| {
+                slots[k] >= 0 && partial.get(slots[k] as usize).copied().unwrap_or(false)
+            };
+            let searched: Vec<bool> = (0..n).map(|k| searched_l[k] || searched_r[k]).collect();
+            let limit = p.substitution_limit();
+            if flags.iter().filter(|f| **f).count() <= limit {
+                continuity_flags_with(
+                    &pts,
+                    &mut flags,
+                    p.continuity_floor_mm,
+                    p.continuity_k,
+                    p.spacing_tol,
+                    limit,
+                    &searched,
+                );
+            }
+            // The tip marker beyond a missing neighbour is checked only by extrapolating the arc two
+            // slots, whose noise is of the size of the errors to catch. Where its view shows the
+            // signature of an occluder (the neighbour missing in the same view where the tip's blob
+            // looks partly hidden or had to be searched for), its centroid may be pulled by a pixel
+            // along the epipolar line: it is not kept unverified (the frame is rejected unless it can
+            // be substituted). The base marker is held by the anchor.
+            if n >= 2 {
+                let (end, nb) = (n - 1, n - 2);
+                let cut_in = |slots: &[i64], partial: &[bool], searched: &[bool], gap: &[bool]| {
+                    gap[nb] && (searched[end] || partial_of(slots, partial, end))
+                };
+                if cut_in(&slots_l, &partial_l, &searched_l, &gap_l)
+                    || cut_in(&slots_r, &partial_r, &searched_r, &gap_r)
+                {
+                    flags[end] = true;
+                }
+            }
+            out.outliers = (0..n).filter(|&k| flags[k]).map(|k| k + 1).collect();
+            out.n_outliers = out.outliers.len();
+            if out.n_outliers > limit {
+                out.reason = Reason::TooManyOutliers;
+                out.detail = format!("{} outlier markers", out.n_outliers);
+                return out;
+            }
+            if out.n_outliers > 1 && !substitutions_trustworthy(&flags) {
+                out.reason = Reason::TooManyOutliers;
+                out.detail = format!(
+                    "{} outlier markers, some adjacent or without measured neighbours",
+                    out.n_outliers
+                );
+                return out;
+            }
+            let mut markers = Vec::with_capacity(n);
+            for k in 0..n {
+                if flags[k] {
+                    let Some(x) = predict(&pts, &flags, k) else {
+                        out.reason = Reason::TooManyOutliers;
+                        out.detail =
+                            format!("marker {} has too few neighbours to substitute", k + 1);
+                        return out;
+                    };
+                    markers.push(MarkerRow {
+                        xyz: x,
+                        uv_left: uvl[k],
+                        uv_right: uvr[k],
+                        reproj_err: f64::NAN,
+                        substituted: true,
+                        source: MarkerSource::Substituted,
+                    });
+                } else {
+                    let is_split = split_l[slots_l[k] as usize] || split_r[slots_r[k] as usize];
+                    let source = if tracked_l || tracked_r {
+                        out.n_tracked += 1;
+                        MarkerSource::Tracked
+                    } else if searched_l[k] || searched_r[k] {
+                        out.n_searched += 1;
+                        MarkerSource::Searched
+                    } else if is_split {
+                        out.n_split += 1;
+                        MarkerSource::Split
+                    } else {
+                        MarkerSource::Measured
+                    };
+                    markers.push(MarkerRow {
+                        xyz: pts[k].unwrap(),
+                        uv_left: uvl[k],
+                        uv_right: uvr[k],
+                        reproj_err: reproj[k],
+                        substituted: false,
+                        source,
+                    });
+                }
+            }
+            out.max_reproj_err = markers
+                .iter()
+                .filter(|m| !m.substituted)
+                .map(|m| m.reproj_err)
+                .fold(f64::NAN, f64::max);
+            out.status = if out.n_outliers > 0 {
+                FrameStatus::Substituted
             } else {
-                MarkerSource::Measured
+                FrameStatus::Ok
             };
-            markers.push(MarkerRow {
-                xyz: pts[k].unwrap(),
-                uv_left: uvl[k],
-                uv_right: uvr[k],
-                reproj_err: reproj[k],
-                substituted: false,
-                source,
-            });
-        }
+            out.markers = markers;
+            out
+        };
+    let first = solve(slots_l.clone(), slots_r.clone(), out.clone());
+    if !p.realign || first.reason != Reason::TooManyOutliers {
+        return first;
     }
-    out.max_reproj_err = markers
+    // The chains may be out of register (one view off by a slot over a stretch): align the
+    // segmentation's own chains on the epipolar distance and try once more. Only a frame
+    // that would be rejected pays for this.
+    let ul: Vec<[f64; 2]> = out
+        .blobs_left
         .iter()
-        .filter(|m| !m.substituted)
-        .map(|m| m.reproj_err)
-        .fold(f64::NAN, f64::max);
-    out.status = if out.n_outliers > 0 {
-        FrameStatus::Substituted
-    } else {
-        FrameStatus::Ok
+        .map(|b| rig.left.undistort(b[0], b[1], p.undistort_iters))
+        .collect();
+    let ur: Vec<[f64; 2]> = out
+        .blobs_right
+        .iter()
+        .map(|b| rig.right.undistort(b[0], b[1], p.undistort_iters))
+        .collect();
+    let e = rig.essential();
+    let costs = AlignCosts::for_tolerance(p.epipolar_tol_px);
+    let Some((al, ar)) = realign_slots(&slots_l, &slots_r, &costs, |a, b| {
+        rig.epipolar_distance_px(&e, ul[a], ur[b])
+    }) else {
+        return first;
     };
-    out.markers = markers;
-    out
+    if al == slots_l && ar == slots_r {
+        return first;
+    }
+    let mut second = solve(al, ar, out);
+    if second.status == FrameStatus::Rejected {
+        return first;
+    }
+    second.realigned = true;
+    second
 }
 
 fn failure(side_missing: Reason, f: ReadFailure) -> FrameResult {
@@ -1639,5 +1683,51 @@ mod tests {
         );
         assert_eq!(q.right[1], Some([22.0, 2.0]));
         assert!(Prior::from_neighbours(&chunk[1..2], 0).is_none());
+    }
+
+    #[test]
+    fn a_view_off_by_one_slot_is_realigned_and_kept() {
+        let rig = test_rig();
+        let truth = markers_3d(30, 0.03);
+        let (mut l, r) = render(&rig, &truth, &[]);
+        // A red disc one spacing before the base in the left view, where that view's anchor
+        // points: its chain starts there and holds markers 1..29 one slot late (marker 30 is
+        // left over), so every slot pairs two different markers.
+        let (p0, _) = rig.project(&truth[0]);
+        let (p1, _) = rig.project(&truth[1]);
+        let stray = [2.0 * p0[0] - p1[0], 2.0 * p0[1] - p1[1]];
+        draw_disc(&mut l, stray[0], stray[1], 3.4, RED);
+        let a = Anchors {
+            left: stray,
+            right: anchors_of(&rig, &truth).right,
+        };
+        let off = Params {
+            realign: false,
+            ..Params::default()
+        };
+        let res = process_images(&l, &r, &rig, &a, &off, None);
+        assert_eq!(res.status, FrameStatus::Rejected, "{res:?}");
+        assert_eq!(res.reason, Reason::TooManyOutliers);
+        let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
+        assert!(res.realigned);
+        for (m, t) in res.markers.iter().zip(truth.iter()) {
+            assert!(
+                norm(&crate::numerics::sub(&m.xyz, t)) < 0.1,
+                "{m:?} vs {t:?}"
+            );
+        }
+        // A frame that passes as ordered is not touched.
+        let (l, r) = render(&rig, &truth, &[]);
+        let res = process_images(
+            &l,
+            &r,
+            &rig,
+            &anchors_of(&rig, &truth),
+            &Params::default(),
+            None,
+        );
+        assert_eq!(res.status, FrameStatus::Ok);
+        assert!(!res.realigned);
     }
 }

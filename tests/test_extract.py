@@ -250,6 +250,7 @@ def test_output_schemas_are_exact(clean, tmp_path):
         ("n_searched", "int32"),
         ("n_split", "int32"),
         ("n_tracked", "int32"),
+        ("realigned", "bool"),
     ]
     assert f.column("frame").to_pylist() == [f"{i:06d}" for i in range(10)]
     assert f.column("t").to_pylist()[3] == pytest.approx(3 / 15, abs=1e-6)

@@ -63,6 +63,10 @@ class ExtractParams:
         targeted_search: look for a marker missing in one view in a window of
             ``targeted_radius`` spacings around its predicted position (chain neighbours and
             the other view's epipolar line) with relaxed colour thresholds.
+        realign: a frame that fails with more outliers than it may substitute is tried once
+            more with the two views' chains re-aligned by a monotone sequence alignment on the
+            epipolar distance (an extra blob in one view skipped, a marker missing in one view
+            left to the targeted search).
     Colour:
         marker_colour: ``"auto"`` (learn the markers' colour from the recording, hue found
             automatically), a named colour (``red``, ``orange``, ``yellow``, ``green``,
@@ -111,6 +115,7 @@ class ExtractParams:
     strict: bool = False
     targeted_search: bool = True
     targeted_radius: float = 0.5
+    realign: bool = True
     anchor_frames: int = 24
     marker_colour: str = "auto"
     base_left: tuple[float, float] | None = None

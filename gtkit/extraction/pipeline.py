@@ -64,8 +64,9 @@ class ExtractSummary:
         recovered: frames kept thanks to a recovery, by cause: ``searched`` (a marker found
             by the targeted search), ``split`` (a marker from a split merged blob),
             ``tracked`` (a frame ordered by its solved neighbours' markers),
-            ``substituted`` (a marker placed on the arc); markers by cause in
-            ``recovered_markers``.
+            ``substituted`` (a marker placed on the arc), ``realigned`` (the two views'
+            chains re-aligned, one having been off by a slot); markers by cause in
+            ``recovered_markers`` (not for ``realigned``, a whole-frame recovery).
         calib_path: the calibration used (a path; ``<StereoCalib>`` when given as an object).
     """
 
@@ -101,8 +102,11 @@ class ExtractSummary:
             lines.append(f"  rejected {reason}: {n}")
         for cause, n in sorted(self.recovered.items()):
             if n:
-                m = self.recovered_markers.get(cause, 0)
-                lines.append(f"  recovered ({cause}): {n} frames, {m} markers")
+                if cause in self.recovered_markers:
+                    m = self.recovered_markers[cause]
+                    lines.append(f"  recovered ({cause}): {n} frames, {m} markers")
+                else:
+                    lines.append(f"  recovered ({cause}): {n} frames")
         if self.colour_model:
             for side in ("left", "right"):
                 c = self.colour_model[side]
@@ -287,6 +291,7 @@ def _chunk_tables(
             pa.array(cols["n_searched"], pa.int32()),
             pa.array(cols["n_split"], pa.int32()),
             pa.array(cols["n_tracked"], pa.int32()),
+            pa.array(np.asarray(cols["realigned"], dtype=bool), pa.bool_()),
         ],
         schema=frames_schema(),
     )
@@ -329,6 +334,7 @@ class _FrameTally:
         self.substituted: list[tuple[str, str]] = []
         self.worst: list[tuple[float, int, str]] = []  # (-max reprojection error, order, frame)
         self.searched: list[tuple[str, str]] = []
+        self.realigned: list[tuple[str, str]] = []
         self.recovered: Counter[str] = Counter()
         self.recovered_markers: Counter[str] = Counter()
         self.seen = 0
@@ -344,7 +350,10 @@ class _FrameTally:
         nsearch = ft.column("n_searched").to_numpy()
         nsplit = ft.column("n_split").to_numpy()
         ntrack = ft.column("n_tracked").to_numpy()
+        realigned = np.asarray(ft.column("realigned").to_numpy(zero_copy_only=False), dtype=bool)
         kept = np.array([st != "rejected" for st in status], dtype=bool)
+        # A realigned frame is recovered as a whole (its markers count under their sources).
+        self.recovered["realigned"] += int((realigned & kept).sum())
         for cause, counts in (
             ("searched", nsearch),
             ("split", nsplit),
@@ -353,6 +362,8 @@ class _FrameTally:
         ):
             self.recovered[cause] += int(((counts > 0) & kept).sum())
             self.recovered_markers[cause] += int(counts[kept].sum())
+        for i in np.flatnonzero(realigned & kept)[: max(0, self.limit - len(self.realigned))]:
+            self.realigned.append((frame[i], "kept after re-aligning the two views' chains"))
         for i in np.flatnonzero((nsearch > 0) & kept)[: max(0, self.limit - len(self.searched))]:
             self.searched.append((frame[i], f"{nsearch[i]} marker(s) found by the targeted search"))
         self.status.update(status)
@@ -376,6 +387,7 @@ class _FrameTally:
         if self.status["substituted"] > self.limit:
             n = self.status["substituted"] - self.limit
             out.append(("...", f"{n} more substituted frames"))
+        out += self.realigned
         out += self.searched
         out += [(f, f"max reprojection error {-e:.3f} px") for e, _, f in self.worst]
         return out

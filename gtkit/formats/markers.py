@@ -85,6 +85,7 @@ def frames_schema() -> Any:
             ("n_searched", pa.int32()),
             ("n_split", pa.int32()),
             ("n_tracked", pa.int32()),
+            ("realigned", pa.bool_()),
         ]
     )
 
