@@ -180,6 +180,8 @@ define_params! {
     /// the two views' chains re-aligned by a monotone sequence alignment on the epipolar
     /// distance (an extra fragment in one view skipped, a marker missing in one view a gap).
     realign: bool = true,
+    /// EXPERIMENT
+    partial_suspect: bool = true,
     /// Frames sampled (evenly) to locate the base anchor when none is given.
     anchor_frames: usize = 24,
 }

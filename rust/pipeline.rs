@@ -432,6 +432,8 @@ pub fn process_images_with(
     out.blobs_right = sr.blobs.iter().map(|b| [b.u, b.v]).collect();
     let partial_l: Vec<bool> = sl.blobs.iter().map(|b| b.partial).collect();
     let partial_r: Vec<bool> = sr.blobs.iter().map(|b| b.partial).collect();
+    let refit_l: Vec<bool> = sl.blobs.iter().map(|b| b.refit).collect();
+    let refit_r: Vec<bool> = sr.blobs.iter().map(|b| b.refit).collect();
     if sl.too_many || sr.too_many {
         out.reason = Reason::TooManyBlobs;
         out.detail = format!("more than {} candidate blobs", p.max_blobs);
@@ -583,7 +585,18 @@ pub fn process_images_with(
             let partial_of = |slots: &[i64], partial: &[bool], k: usize| {
                 slots[k] >= 0 && partial.get(slots[k] as usize).copied().unwrap_or(false)
             };
-            let searched: Vec<bool> = (0..n).map(|k| searched_l[k] || searched_r[k]).collect();
+            // Found by the search, or a blob that looked partly hidden (its centre from the
+            // occluded-disc fit or a cut disc): either can sit a pixel off along the epipolar
+            // line.
+            let suspect: Vec<bool> = (0..n)
+                .map(|k| {
+                    searched_l[k]
+                        || searched_r[k]
+                        || (p.partial_suspect
+                            && (partial_of(&slots_l, &refit_l, k)
+                                || partial_of(&slots_r, &refit_r, k)))
+                })
+                .collect();
             let limit = p.substitution_limit();
             if flags.iter().filter(|f| **f).count() <= limit {
                 continuity_flags_with(
@@ -593,7 +606,7 @@ pub fn process_images_with(
                     p.continuity_k,
                     p.spacing_tol,
                     limit,
-                    &searched,
+                    &suspect,
                 );
             }
             // The tip marker beyond a missing neighbour is checked only by extrapolating the arc two

@@ -116,6 +116,7 @@ class ExtractParams:
     targeted_search: bool = True
     targeted_radius: float = 0.5
     realign: bool = True
+    partial_suspect: bool = True
     anchor_frames: int = 24
     marker_colour: str = "auto"
     base_left: tuple[float, float] | None = None
