@@ -180,8 +180,10 @@ define_params! {
     /// the two views' chains re-aligned by a monotone sequence alignment on the epipolar
     /// distance (an extra fragment in one view skipped, a marker missing in one view a gap).
     realign: bool = true,
-    /// EXPERIMENT
-    partial_suspect: bool = true,
+    /// Hold a marker whose blob centre in either view came from the occluded-disc fit (a
+    /// partly hidden or glint-cut disc) to half the continuity tolerance, as a searched marker
+    /// is: such a centre can sit a pixel off along the epipolar line, which no stereo test sees.
+    refit_strict: bool = true,
     /// Frames sampled (evenly) to locate the base anchor when none is given.
     anchor_frames: usize = 24,
 }

@@ -473,228 +473,228 @@ pub fn process_images_with(
     // Everything from the two ordered chains on: targeted search, triangulation, outliers.
     // Run once on the chains as ordered and, where that fails on outliers, once more on the
     // re-aligned chains.
-    let solve =
-        |mut slots_l: Vec<i64>, mut slots_r: Vec<i64>, mut out: FrameResult| -> FrameResult {
-            let mut split_l: Vec<bool> = sl.blobs.iter().map(|b| b.split).collect();
-            let mut split_r: Vec<bool> = sr.blobs.iter().map(|b| b.split).collect();
-            // Slots each view's own segmentation left empty (before the targeted search).
-            let gap_l: Vec<bool> = slots_l.iter().map(|&s| s < 0).collect();
-            let gap_r: Vec<bool> = slots_r.iter().map(|&s| s < 0).collect();
-            let hint_l = prior.filter(|_| tracked_l).map(|q| q.left.as_slice());
-            let hint_r = prior.filter(|_| tracked_r).map(|q| q.right.as_slice());
-            let mut searched_l = vec![false; n];
-            let mut searched_r = vec![false; n];
-            if p.targeted_search {
-                let norm_of =
-                    |slots: &[i64], blobs: &[[f64; 2]], left_cam: bool| -> Vec<Option<[f64; 2]>> {
-                        let cam = if left_cam { &rig.left } else { &rig.right };
-                        slots
-                            .iter()
-                            .map(|&s| {
-                                (s >= 0).then(|| {
-                                    let b = blobs[s as usize];
-                                    cam.undistort(b[0], b[1], p.undistort_iters)
-                                })
+    let solve = |mut slots_l: Vec<i64>,
+                 mut slots_r: Vec<i64>,
+                 mut out: FrameResult|
+     -> FrameResult {
+        let mut split_l: Vec<bool> = sl.blobs.iter().map(|b| b.split).collect();
+        let mut split_r: Vec<bool> = sr.blobs.iter().map(|b| b.split).collect();
+        // Slots each view's own segmentation left empty (before the targeted search).
+        let gap_l: Vec<bool> = slots_l.iter().map(|&s| s < 0).collect();
+        let gap_r: Vec<bool> = slots_r.iter().map(|&s| s < 0).collect();
+        let hint_l = prior.filter(|_| tracked_l).map(|q| q.left.as_slice());
+        let hint_r = prior.filter(|_| tracked_r).map(|q| q.right.as_slice());
+        let mut searched_l = vec![false; n];
+        let mut searched_r = vec![false; n];
+        if p.targeted_search {
+            let norm_of =
+                |slots: &[i64], blobs: &[[f64; 2]], left_cam: bool| -> Vec<Option<[f64; 2]>> {
+                    let cam = if left_cam { &rig.left } else { &rig.right };
+                    slots
+                        .iter()
+                        .map(|&s| {
+                            (s >= 0).then(|| {
+                                let b = blobs[s as usize];
+                                cam.undistort(b[0], b[1], p.undistort_iters)
                             })
-                            .collect()
-                    };
-                let nr = norm_of(&slots_r, &out.blobs_right, false);
-                searched_l = fill_by_search(
-                    left,
-                    &pl,
-                    gl,
-                    &sl,
-                    &mut slots_l,
-                    &mut out.blobs_left,
-                    &mut split_l,
-                    &nr,
-                    rig,
-                    true,
-                    hint_l,
-                );
-                let nl = norm_of(&slots_l, &out.blobs_left, true);
-                searched_r = fill_by_search(
-                    right,
-                    &pr,
-                    gr,
-                    &sr,
-                    &mut slots_r,
-                    &mut out.blobs_right,
-                    &mut split_r,
-                    &nl,
-                    rig,
-                    false,
-                    hint_r,
-                );
-            }
-            out.chain_left = slots_l.clone();
-            out.chain_right = slots_r.clone();
-            let gaps = |s: &[i64]| s.iter().filter(|&&x| x < 0).count();
-            if (!tracked_l && gaps(&slots_l) > p.max_missing)
-                || (!tracked_r && gaps(&slots_r) > p.max_missing)
-            {
-                out.reason = Reason::ChainNotFound;
-                out.detail = format!(
-                    "{} / {} markers missing in the left / right chain after the targeted search",
-                    gaps(&slots_l),
-                    gaps(&slots_r)
-                );
-                return out;
-            }
-            let e = rig.essential();
-            let obs = |chain: &[i64], blobs: &[[f64; 2]], k: usize| {
-                (chain[k] >= 0).then(|| blobs[chain[k] as usize])
-            };
-            let mut flags = vec![false; n];
-            let mut pts: Vec<Option<Vec3>> = vec![None; n];
-            let mut reproj = vec![f64::NAN; n];
-            let mut uvl = vec![[f64::NAN; 2]; n];
-            let mut uvr = vec![[f64::NAN; 2]; n];
-            for k in 0..n {
-                let (ol, or) = (
-                    obs(&slots_l, &out.blobs_left, k),
-                    obs(&slots_r, &out.blobs_right, k),
-                );
-                if let Some(u) = ol {
-                    uvl[k] = u;
-                }
-                if let Some(u) = or {
-                    uvr[k] = u;
-                }
-                let (Some(ul), Some(ur)) = (ol, or) else {
-                    flags[k] = true;
-                    continue;
+                        })
+                        .collect()
                 };
-                let xl = rig.left.undistort(ul[0], ul[1], p.undistort_iters);
-                let xr = rig.right.undistort(ur[0], ur[1], p.undistort_iters);
-                let x = rig.triangulate(xl, xr, p.refine);
-                match x {
-                    Some(x) if x[2] > 0.0 && x.iter().all(|v| v.is_finite()) => {
-                        reproj[k] = rig.reprojection_rms(&x, ul, ur);
-                        let epi = rig.epipolar_distance_px(&e, xl, xr);
-                        if epi > p.epipolar_tol_px || reproj[k] > p.reproj_tol_px {
-                            flags[k] = true;
-                        }
-                        pts[k] = Some(x);
-                    }
-                    _ => flags[k] = true,
-                }
-            }
-            // Measurements the continuity check holds to a tighter tolerance: found by the targeted
-            // search (relaxed thresholds admit a partly washed-out marker).
-            let partial_of = |slots: &[i64], partial: &[bool], k: usize| {
-                slots[k] >= 0 && partial.get(slots[k] as usize).copied().unwrap_or(false)
-            };
-            // Found by the search, or a blob that looked partly hidden (its centre from the
-            // occluded-disc fit or a cut disc): either can sit a pixel off along the epipolar
-            // line.
-            let suspect: Vec<bool> = (0..n)
-                .map(|k| {
-                    searched_l[k]
-                        || searched_r[k]
-                        || (p.partial_suspect
-                            && (partial_of(&slots_l, &refit_l, k)
-                                || partial_of(&slots_r, &refit_r, k)))
-                })
-                .collect();
-            let limit = p.substitution_limit();
-            if flags.iter().filter(|f| **f).count() <= limit {
-                continuity_flags_with(
-                    &pts,
-                    &mut flags,
-                    p.continuity_floor_mm,
-                    p.continuity_k,
-                    p.spacing_tol,
-                    limit,
-                    &suspect,
-                );
-            }
-            // The tip marker beyond a missing neighbour is checked only by extrapolating the arc two
-            // slots, whose noise is of the size of the errors to catch. Where its view shows the
-            // signature of an occluder (the neighbour missing in the same view where the tip's blob
-            // looks partly hidden or had to be searched for), its centroid may be pulled by a pixel
-            // along the epipolar line: it is not kept unverified (the frame is rejected unless it can
-            // be substituted). The base marker is held by the anchor.
-            if n >= 2 {
-                let (end, nb) = (n - 1, n - 2);
-                let cut_in = |slots: &[i64], partial: &[bool], searched: &[bool], gap: &[bool]| {
-                    gap[nb] && (searched[end] || partial_of(slots, partial, end))
-                };
-                if cut_in(&slots_l, &partial_l, &searched_l, &gap_l)
-                    || cut_in(&slots_r, &partial_r, &searched_r, &gap_r)
-                {
-                    flags[end] = true;
-                }
-            }
-            out.outliers = (0..n).filter(|&k| flags[k]).map(|k| k + 1).collect();
-            out.n_outliers = out.outliers.len();
-            if out.n_outliers > limit {
-                out.reason = Reason::TooManyOutliers;
-                out.detail = format!("{} outlier markers", out.n_outliers);
-                return out;
-            }
-            if out.n_outliers > 1 && !substitutions_trustworthy(&flags) {
-                out.reason = Reason::TooManyOutliers;
-                out.detail = format!(
-                    "{} outlier markers, some adjacent or without measured neighbours",
-                    out.n_outliers
-                );
-                return out;
-            }
-            let mut markers = Vec::with_capacity(n);
-            for k in 0..n {
-                if flags[k] {
-                    let Some(x) = predict(&pts, &flags, k) else {
-                        out.reason = Reason::TooManyOutliers;
-                        out.detail =
-                            format!("marker {} has too few neighbours to substitute", k + 1);
-                        return out;
-                    };
-                    markers.push(MarkerRow {
-                        xyz: x,
-                        uv_left: uvl[k],
-                        uv_right: uvr[k],
-                        reproj_err: f64::NAN,
-                        substituted: true,
-                        source: MarkerSource::Substituted,
-                    });
-                } else {
-                    let is_split = split_l[slots_l[k] as usize] || split_r[slots_r[k] as usize];
-                    let source = if tracked_l || tracked_r {
-                        out.n_tracked += 1;
-                        MarkerSource::Tracked
-                    } else if searched_l[k] || searched_r[k] {
-                        out.n_searched += 1;
-                        MarkerSource::Searched
-                    } else if is_split {
-                        out.n_split += 1;
-                        MarkerSource::Split
-                    } else {
-                        MarkerSource::Measured
-                    };
-                    markers.push(MarkerRow {
-                        xyz: pts[k].unwrap(),
-                        uv_left: uvl[k],
-                        uv_right: uvr[k],
-                        reproj_err: reproj[k],
-                        substituted: false,
-                        source,
-                    });
-                }
-            }
-            out.max_reproj_err = markers
-                .iter()
-                .filter(|m| !m.substituted)
-                .map(|m| m.reproj_err)
-                .fold(f64::NAN, f64::max);
-            out.status = if out.n_outliers > 0 {
-                FrameStatus::Substituted
-            } else {
-                FrameStatus::Ok
-            };
-            out.markers = markers;
-            out
+            let nr = norm_of(&slots_r, &out.blobs_right, false);
+            searched_l = fill_by_search(
+                left,
+                &pl,
+                gl,
+                &sl,
+                &mut slots_l,
+                &mut out.blobs_left,
+                &mut split_l,
+                &nr,
+                rig,
+                true,
+                hint_l,
+            );
+            let nl = norm_of(&slots_l, &out.blobs_left, true);
+            searched_r = fill_by_search(
+                right,
+                &pr,
+                gr,
+                &sr,
+                &mut slots_r,
+                &mut out.blobs_right,
+                &mut split_r,
+                &nl,
+                rig,
+                false,
+                hint_r,
+            );
+        }
+        out.chain_left = slots_l.clone();
+        out.chain_right = slots_r.clone();
+        let gaps = |s: &[i64]| s.iter().filter(|&&x| x < 0).count();
+        if (!tracked_l && gaps(&slots_l) > p.max_missing)
+            || (!tracked_r && gaps(&slots_r) > p.max_missing)
+        {
+            out.reason = Reason::ChainNotFound;
+            out.detail = format!(
+                "{} / {} markers missing in the left / right chain after the targeted search",
+                gaps(&slots_l),
+                gaps(&slots_r)
+            );
+            return out;
+        }
+        let e = rig.essential();
+        let obs = |chain: &[i64], blobs: &[[f64; 2]], k: usize| {
+            (chain[k] >= 0).then(|| blobs[chain[k] as usize])
         };
+        let mut flags = vec![false; n];
+        let mut pts: Vec<Option<Vec3>> = vec![None; n];
+        let mut reproj = vec![f64::NAN; n];
+        let mut uvl = vec![[f64::NAN; 2]; n];
+        let mut uvr = vec![[f64::NAN; 2]; n];
+        for k in 0..n {
+            let (ol, or) = (
+                obs(&slots_l, &out.blobs_left, k),
+                obs(&slots_r, &out.blobs_right, k),
+            );
+            if let Some(u) = ol {
+                uvl[k] = u;
+            }
+            if let Some(u) = or {
+                uvr[k] = u;
+            }
+            let (Some(ul), Some(ur)) = (ol, or) else {
+                flags[k] = true;
+                continue;
+            };
+            let xl = rig.left.undistort(ul[0], ul[1], p.undistort_iters);
+            let xr = rig.right.undistort(ur[0], ur[1], p.undistort_iters);
+            let x = rig.triangulate(xl, xr, p.refine);
+            match x {
+                Some(x) if x[2] > 0.0 && x.iter().all(|v| v.is_finite()) => {
+                    reproj[k] = rig.reprojection_rms(&x, ul, ur);
+                    let epi = rig.epipolar_distance_px(&e, xl, xr);
+                    if epi > p.epipolar_tol_px || reproj[k] > p.reproj_tol_px {
+                        flags[k] = true;
+                    }
+                    pts[k] = Some(x);
+                }
+                _ => flags[k] = true,
+            }
+        }
+        // Measurements the continuity check holds to a tighter tolerance: found by the targeted
+        // search (relaxed thresholds admit a partly washed-out marker).
+        let partial_of = |slots: &[i64], partial: &[bool], k: usize| {
+            slots[k] >= 0 && partial.get(slots[k] as usize).copied().unwrap_or(false)
+        };
+        // Found by the search, or a blob whose centre came from the occluded-disc fit (a
+        // partly hidden or glint-cut disc): either can sit a pixel off along the epipolar
+        // line.
+        let suspect: Vec<bool> = (0..n)
+            .map(|k| {
+                searched_l[k]
+                    || searched_r[k]
+                    || (p.refit_strict
+                        && (partial_of(&slots_l, &refit_l, k) || partial_of(&slots_r, &refit_r, k)))
+            })
+            .collect();
+        let limit = p.substitution_limit();
+        if flags.iter().filter(|f| **f).count() <= limit {
+            continuity_flags_with(
+                &pts,
+                &mut flags,
+                p.continuity_floor_mm,
+                p.continuity_k,
+                p.spacing_tol,
+                limit,
+                &suspect,
+            );
+        }
+        // The tip marker beyond a missing neighbour is checked only by extrapolating the arc two
+        // slots, whose noise is of the size of the errors to catch. Where its view shows the
+        // signature of an occluder (the neighbour missing in the same view where the tip's blob
+        // looks partly hidden or had to be searched for), its centroid may be pulled by a pixel
+        // along the epipolar line: it is not kept unverified (the frame is rejected unless it can
+        // be substituted). The base marker is held by the anchor.
+        if n >= 2 {
+            let (end, nb) = (n - 1, n - 2);
+            let cut_in = |slots: &[i64], partial: &[bool], searched: &[bool], gap: &[bool]| {
+                gap[nb] && (searched[end] || partial_of(slots, partial, end))
+            };
+            if cut_in(&slots_l, &partial_l, &searched_l, &gap_l)
+                || cut_in(&slots_r, &partial_r, &searched_r, &gap_r)
+            {
+                flags[end] = true;
+            }
+        }
+        out.outliers = (0..n).filter(|&k| flags[k]).map(|k| k + 1).collect();
+        out.n_outliers = out.outliers.len();
+        if out.n_outliers > limit {
+            out.reason = Reason::TooManyOutliers;
+            out.detail = format!("{} outlier markers", out.n_outliers);
+            return out;
+        }
+        if out.n_outliers > 1 && !substitutions_trustworthy(&flags) {
+            out.reason = Reason::TooManyOutliers;
+            out.detail = format!(
+                "{} outlier markers, some adjacent or without measured neighbours",
+                out.n_outliers
+            );
+            return out;
+        }
+        let mut markers = Vec::with_capacity(n);
+        for k in 0..n {
+            if flags[k] {
+                let Some(x) = predict(&pts, &flags, k) else {
+                    out.reason = Reason::TooManyOutliers;
+                    out.detail = format!("marker {} has too few neighbours to substitute", k + 1);
+                    return out;
+                };
+                markers.push(MarkerRow {
+                    xyz: x,
+                    uv_left: uvl[k],
+                    uv_right: uvr[k],
+                    reproj_err: f64::NAN,
+                    substituted: true,
+                    source: MarkerSource::Substituted,
+                });
+            } else {
+                let is_split = split_l[slots_l[k] as usize] || split_r[slots_r[k] as usize];
+                let source = if tracked_l || tracked_r {
+                    out.n_tracked += 1;
+                    MarkerSource::Tracked
+                } else if searched_l[k] || searched_r[k] {
+                    out.n_searched += 1;
+                    MarkerSource::Searched
+                } else if is_split {
+                    out.n_split += 1;
+                    MarkerSource::Split
+                } else {
+                    MarkerSource::Measured
+                };
+                markers.push(MarkerRow {
+                    xyz: pts[k].unwrap(),
+                    uv_left: uvl[k],
+                    uv_right: uvr[k],
+                    reproj_err: reproj[k],
+                    substituted: false,
+                    source,
+                });
+            }
+        }
+        out.max_reproj_err = markers
+            .iter()
+            .filter(|m| !m.substituted)
+            .map(|m| m.reproj_err)
+            .fold(f64::NAN, f64::max);
+        out.status = if out.n_outliers > 0 {
+            FrameStatus::Substituted
+        } else {
+            FrameStatus::Ok
+        };
+        out.markers = markers;
+        out
+    };
     let first = solve(slots_l.clone(), slots_r.clone(), out.clone());
     if !p.realign || first.reason != Reason::TooManyOutliers {
         return first;

@@ -67,6 +67,8 @@ class ExtractParams:
             more with the two views' chains re-aligned by a monotone sequence alignment on the
             epipolar distance (an extra blob in one view skipped, a marker missing in one view
             left to the targeted search).
+        refit_strict: hold a marker whose blob centre came from the occluded-disc fit (partly
+            hidden or glint-cut) to half the continuity tolerance, as a searched marker is.
     Colour:
         marker_colour: ``"auto"`` (learn the markers' colour from the recording, hue found
             automatically), a named colour (``red``, ``orange``, ``yellow``, ``green``,
@@ -116,7 +118,7 @@ class ExtractParams:
     targeted_search: bool = True
     targeted_radius: float = 0.5
     realign: bool = True
-    partial_suspect: bool = True
+    refit_strict: bool = True
     anchor_frames: int = 24
     marker_colour: str = "auto"
     base_left: tuple[float, float] | None = None
