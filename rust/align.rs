@@ -300,4 +300,36 @@ mod tests {
         assert_eq!(slots.len(), 4);
         assert!(c.is_finite());
     }
+
+    #[test]
+    fn alignments_are_monotone_slot_chains_of_each_element_at_most_once() {
+        // Pseudo-random chains and distances (a fixed LCG): whatever the costs, the result is
+        // n slots, each element in at most one, in increasing order in both views.
+        let mut x: u64 = 12345;
+        let mut rnd = move || {
+            x = x
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (x >> 33) as f64 / (1u64 << 31) as f64
+        };
+        let costs = AlignCosts::for_tolerance(1.5);
+        for _ in 0..200 {
+            let n = 1 + (rnd() * 12.0) as usize;
+            let na = (rnd() * (n as f64 + 3.0)) as usize;
+            let nb = (rnd() * (n as f64 + 3.0)) as usize;
+            let d: Vec<f64> = (0..na * nb).map(|_| rnd() * 6.0).collect();
+            let got = align_chains(na, nb, n, &costs, |i, j| d[i * nb + j]);
+            let Some((slots, c)) = got else {
+                assert!(na + nb < n);
+                continue;
+            };
+            assert_eq!(slots.len(), n);
+            assert!(c.is_finite() && c >= 0.0);
+            for pick in [|s: &AlignedSlot| s.0, |s: &AlignedSlot| s.1] {
+                let seq: Vec<usize> = slots.iter().filter_map(pick).collect();
+                assert!(seq.windows(2).all(|w| w[0] < w[1]), "{slots:?}");
+            }
+            assert!(slots.iter().all(|s| s.0.is_some() || s.1.is_some()));
+        }
+    }
 }
