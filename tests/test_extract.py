@@ -686,3 +686,31 @@ def test_fit_colour_and_segmentation_never_crash_on_random_images(tmp_path, seed
     assert m is None or set(m) == {"left", "right"}
     seg = _gtkit.segment_image(img, None, m, 1)
     assert len(seg["u"]) == len(seg["v"])
+
+
+def test_realigned_frames_are_counted_as_a_recovery_and_worth_a_look():
+    import pyarrow as pa
+
+    from gtkit.extraction.pipeline import _FrameTally
+    from gtkit.formats.markers import frames_schema
+
+    rows = {
+        "frame": ["a", "b", "c"],
+        "t": [0.0, 1.0, 2.0],
+        "status": ["ok", "rejected", "substituted"],
+        "reason": ["", "too_many_outliers", ""],
+        "n_left": [30, 30, 30],
+        "n_right": [30, 30, 30],
+        "n_outliers": [0, 24, 1],
+        "max_reproj_err": [0.2, float("nan"), 0.3],
+        "n_searched": [0, 0, 1],
+        "n_split": [0, 0, 0],
+        "n_tracked": [0, 0, 0],
+        # "b" was realigned but still rejected: no recovery.
+        "realigned": [True, True, False],
+    }
+    tally = _FrameTally()
+    tally.add(pa.Table.from_pydict(rows, schema=frames_schema()))
+    assert tally.recovered["realigned"] == 1
+    assert "realigned" not in tally.recovered_markers
+    assert ("a", "kept after re-aligning the two views' chains") in tally.worth_looking()
