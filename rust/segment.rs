@@ -662,6 +662,20 @@ fn measure_blobs(
             if a.n <= 40.0 * median_area {
                 if let Some(parts) = rethreshold(a, runs, weights, next_run, median_area, p)
                     .or_else(|| split_at_necks(a, dir, runs, weights, next_run, median_area, p))
+                    .or_else(|| {
+                        // A short run along a bend: no level or neck separates it, and equal
+                        // parts along one straight axis come out slanted. Marker-width runs of
+                        // at most MAX_SPLIT markers are cut in k parts as long as each part is
+                        // no more elongated than a marker may be.
+                        (a.n >= p.split_area_ratio * median_area
+                            && a.n <= (MAX_SPLIT as f64 + 0.5) * median_area
+                            && elong >= p.split_elong_min)
+                            .then(|| {
+                                let k = split_count(a.n, median_area, major, minor);
+                                split_k(a, dir, k, runs, weights, next_run, p.elong_max)
+                            })
+                            .flatten()
+                    })
                 {
                     blobs.extend(parts);
                 }
