@@ -1743,4 +1743,45 @@ mod tests {
         assert_eq!(res.status, FrameStatus::Ok);
         assert!(!res.realigned);
     }
+
+    #[test]
+    fn a_refit_marker_off_along_the_epipolar_line_is_substituted_under_refit_strict() {
+        // Markers with a little depth jitter (a real frame's residual spread), one of them
+        // drawn 1.2 px to the right in the left view and cut by an occluder on that side:
+        // the occluded-disc fit recovers the drawn disc's centre, which is off along the
+        // (near-horizontal) epipolar line, so no stereo test sees it; only the arc does.
+        let rig = test_rig();
+        let mut truth = markers_3d(30, 0.03);
+        for (i, x) in truth.iter_mut().enumerate() {
+            x[2] += 0.05 * ((i as f64) * 2.3).sin();
+        }
+        let k = 14usize;
+        let (mut l, r) = render(&rig, &truth, &[k]);
+        let (pl, _) = rig.project(&truth[k]);
+        let shift = 1.2;
+        draw_disc(&mut l, pl[0] + shift, pl[1], 3.4, RED);
+        let (u0, v0) = ((pl[0] + shift + 1.2) as usize, pl[1] as usize);
+        for y in v0 - 5..v0 + 6 {
+            for x in u0..u0 + 6 {
+                let i = (y * l.width + x) * 3;
+                l.data.to_mut()[i..i + 3].copy_from_slice(&GREY);
+            }
+        }
+        let a = anchors_of(&rig, &truth);
+        let lax = Params {
+            refit_strict: false,
+            ..Params::default()
+        };
+        let kept = process_images(&l, &r, &rig, &a, &lax, None);
+        let strict = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        let err = |res: &FrameResult| norm(&crate::numerics::sub(&res.markers[k].xyz, &truth[k]));
+        // Held to the full tolerance it is kept, ~0.55 mm off in depth.
+        assert_eq!(kept.status, FrameStatus::Ok, "{kept:?}");
+        assert!(kept.outliers.is_empty() && err(&kept) > 0.4, "{kept:?}");
+        // Held to half, it is substituted on the arc, near its true position.
+        assert_eq!(strict.status, FrameStatus::Substituted, "{strict:?}");
+        assert_eq!(strict.outliers, vec![k + 1]);
+        assert_eq!(strict.markers[k].source, MarkerSource::Substituted);
+        assert!(err(&strict) < 0.15, "{strict:?}");
+    }
 }
