@@ -18,8 +18,9 @@ gtkit.sim:
 the plain recipe of the paper's method (min-max inputs, standardised outputs, Adam 1e-3,
 batch 256, early stop on a random 10 % with patience 10, MC mean K = 100) beside it.
 
-Seeds: ``--seed validation`` (look and tune), ``--seed test`` (only report).
-Usage: python benchmarks/shape_blind.py --seed validation|test --out DIR [--scale 1.0]
+Seeds: ``--seed validation`` / ``validation2`` / ``validation3`` (look and tune: 501, 503, 505,
+different draws of the same physics), ``--seed test`` (only report).
+Usage: python benchmarks/shape_blind.py --seed validation|validation2|validation3|test --out DIR [--scale 1.0]
 """
 
 from __future__ import annotations
@@ -33,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-SEEDS = {"validation": 501, "test": 902}
+SEEDS = {"validation": 501, "validation2": 503, "validation3": 505, "test": 902}
 N_MARKERS = 30
 SPACING_MM = 1.2
 LENGTH_MM = 36.0
