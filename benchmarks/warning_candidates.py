@@ -12,8 +12,9 @@ test samples without one, and the AUROC OOD vs test of the candidate's score.
 
 Candidates: ``sigma`` (MC), ``distance`` (per frame), ``distance_held`` (gtkit's default),
 ``combined`` (max of sigma and distance over their thresholds), ``combined_held`` (the combined
-score opened and held like the distance), ``held_and_sigma`` (distance_held, but only where the
-sample sigma is over its calib median too).
+score opened and held like the distance), ``held_and_sigmaQ`` / ``dist_and_sigmaQ``
+(distance_held / the per-frame distance, but only where the sample sigma is over its calib
+Q % quantile too: novelty the network is not confident on).
 
 Usage: ``python benchmarks/warning_candidates.py dump MODEL.pt TABLE.parquet OUT.npz``;
 ``python benchmarks/warning_candidates.py compare [--margin=1.25] A.npz B.npz ...``
@@ -31,6 +32,7 @@ from gtkit.evaluation.metrics import auroc
 from gtkit.shape.uncertainty import held_novelty, held_open_threshold
 
 QUANTILE, MARGIN, RATE, OPEN_S, HOLD_S, LARGE_MM = 0.98, 1.25, 0.02, 0.6, 20.0, 1.0
+GATE_QUANTILES = (0.5, 0.75, 0.9)  # calib quantiles of sigma the gated candidates require
 
 
 def dump(model: str, table: str, out: str) -> None:
@@ -101,9 +103,14 @@ def candidates(z: dict, margin: float = MARGIN) -> dict[str, tuple[np.ndarray, n
     w, sc, _ = _held(comb, run, t, cal, tc, gap_s)
     out["combined_held"] = (w, sc)
     # the held distance warning, but only where MC dropout is not confident either
-    s_med = float(np.median(s[cal]))
     wd, scd = out["distance_held"]
-    out["held_and_sigma"] = (wd & (s > s_med), np.minimum(scd, s / s_med))
+    for q in GATE_QUANTILES:
+        s_q = float(np.quantile(s[cal], q))
+        out[f"held_and_sigma{int(q * 100)}"] = (wd & (s > s_q), np.minimum(scd, s / s_q))
+        out[f"dist_and_sigma{int(q * 100)}"] = (
+            (d > td) & (s > s_q),
+            np.minimum(d / td, s / s_q),
+        )
     return {k: (w, sc, float(np.mean(w[cal]))) for k, (w, sc) in out.items()}
 
 

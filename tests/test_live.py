@@ -137,7 +137,8 @@ def test_sigma_warning_fires_for_inputs_far_outside_training(model, tmp_path):
 
 def test_held_warning_stays_on_after_a_lasting_novelty_and_not_after_a_transient(model, tmp_path):
     est = ShapeEstimator.load(model)
-    assert est.config.warn_method == "distance_held"  # the default warning of gtkit live
+    # the held warning is a warn_method a model can be trained with (the default is per frame)
+    est.config = est.config.replace(warn_method="distance_held")
     hold_s, open_s = est.config.warn_hold_s, est.config.warn_open_s
     # held with its calibrated opening threshold, which a far novelty still exceeds
     assert est.warn_thresholds["distance_open"] >= est.warn_thresholds["distance"]

@@ -413,7 +413,7 @@ def test_training_calibrates_the_held_warning_on_its_calibration_bends(table, tm
     from gtkit.shape.splits import split_roles
     from gtkit.shape.uncertainty import HeldWarning, held_warning_flags, warning_hold
 
-    e = train(table, FAST, progress=False)
+    e = train(table, FAST.replace(warn_method="distance_held"), progress=False)
     thr, cal_info = e.warn_thresholds, e.history["calibration"]
     assert thr["distance_open"] >= thr["distance"]
     data = read_table(table)

@@ -93,7 +93,8 @@ class TrainConfig:
             was over the opening threshold for at least ``warn_open_s``;
             :class:`gtkit.shape.uncertainty.HeldWarning`,
             applied by ``gtkit live`` and ``gtkit evaluate``; a :meth:`ShapeEstimator.warning`
-            call alone has no time and gives the per-frame distance flags).
+            call alone has no time and gives the per-frame distance flags). Default
+            ``"distance"`` (why: below).
         warn_quantile: each warning threshold is this quantile of its score on the calibration
             bends, so about ``1 - warn_quantile`` of in-distribution samples warn.
         warn_margin: the per-frame distance threshold is this multiple of its calibration
@@ -121,11 +122,16 @@ class TrainConfig:
         the per-frame threshold (the behaviour before it, and of model files without the key),
         seed 501 warned on 20 % of the in-distribution test frames at margin 1.25; calibrated,
         on 0.75 %, at the same recall.
-        The default warning is ``"distance_held"``: on the validation data its recall is at
-        least the per-frame distance's (0.91 against 0.89 on seed 501, 1.0 on rig 101; no
-        error over 1 mm on rigs 102 and 103) at the same false alarms, and the combined
-        score's is lower (0.80 at 1.1 %); its score (the held distance's excess over its
-        thresholds) separates OOD rows best.
+        The default warning is the per-frame ``"distance"``, chosen on all the validation data
+        (family rigs 101-103, blind physics seeds 501 / 503 / 505 of
+        ``benchmarks/shape_blind.py``; ``benchmarks/warning_candidates.py``, each candidate at
+        its calibrated threshold): recall of errors over 1 mm >= 0.8 at <= 5 % false positives
+        on 5 of the 6 (seed 503: 12.6 % false positives), the held distance on 4 (503: 61 %,
+        505: 21.6 %: a new run's re-placed pegs are sustained novelty that the network handles,
+        and holding it multiplies the false alarms), the combined score on 5 with more false
+        positives everywhere, MC sigma on 3 (it misses the errors of 101, 501 and 505: recall
+        0.05-0.23). The held distance's score still separates OOD rows
+        best (AUROC 0.84-0.90 on 101-103, 501, 505).
         ensemble: members of the deep ensemble (Lakshminarayanan et al., NeurIPS 2017), each
             trained from its own seed and batch order; 1 = a single network.
         knn_k: neighbours of the distance score.
@@ -205,7 +211,7 @@ class TrainConfig:
     coverage: float = 0.95
     interval_mode: str = "per_marker"
     sigma_quantile: float = 0.99
-    warn_method: str = "distance_held"
+    warn_method: str = "distance"
     warn_quantile: float = 0.98
     warn_margin: float = 1.25
     warn_open_s: float = 0.6
