@@ -190,9 +190,15 @@ def test_onnx_export_keeps_the_point_estimate_and_the_learned_interval(table, tm
     s, sig = o.predict(x, k=30, seed=3)
     np.testing.assert_allclose(s, det, atol=1e-4)
     np.testing.assert_allclose(o.interval(sig, x), e.interval(sig, x), rtol=1e-5)
-    # the ONNX model holds its warning as the torch one does (gtkit live reads either)
+    # the ONNX model warns as the torch one does (gtkit live reads either): per frame by
+    # default (no hold), and held, with the same windows, for a model trained to hold
     from gtkit.shape.uncertainty import warning_hold
 
+    assert o.warn_method == e.config.warn_method == "distance"
+    assert warning_hold(o) is None and warning_hold(e) is None
+    np.testing.assert_array_equal(o.warning(x, sig), e.warning(x, sig))
+    e.config = e.config.replace(warn_method="distance_held")
+    o = OnnxEstimator(export_onnx(e, tmp_path / "held.onnx"))
     h_o, h_e = warning_hold(o), warning_hold(e)
     assert (h_o.open_s, h_o.hold_s) == (h_e.open_s, h_e.hold_s) == (0.6, 20.0)
     assert h_o.open_threshold == h_e.open_threshold == e.warn_thresholds["distance_open"]
