@@ -1,8 +1,8 @@
 """Extraction on frames gtkit's default renderer does not draw: the domain-randomised appearance
 preset (gtkit.sim.appearance) per hard case, green markers, and an independent "plain" renderer.
 
-Usage: python benchmarks/extract_randomised.py --seed validation|validation2|validation3|test [--pairs 30] [--cases ...]
-       [--cache DIR] [--params k=v,...] [--marker-colour auto]
+Usage: python benchmarks/extract_randomised.py --seed validation|validation2|validation3|validation4|test
+       [--pairs 30] [--cases ...] [--cache DIR] [--params k=v,...] [--marker-colour auto]
 
 Seeds: tune on the ``validation*`` draws only; ``test`` is only reported. Each case is its own recording
 (its own randomised look drawn from the seed and the case): per-marker hue/saturation/value,
@@ -62,6 +62,7 @@ SEEDS = {
     "validation": VALIDATION_SEED,
     "validation2": VALIDATION_SEED + 2,
     "validation3": VALIDATION_SEED + 4,
+    "validation4": VALIDATION_SEED + 6,
     "test": TEST_SEED,
 }
 

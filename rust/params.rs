@@ -184,6 +184,12 @@ define_params! {
     /// partly hidden or glint-cut disc) to half the continuity tolerance, as a searched marker
     /// is: such a centre can sit a pixel off along the epipolar line, which no stereo test sees.
     refit_strict: bool = true,
+    /// An end marker (base or tip) is substituted by extrapolating the arc through its three
+    /// neighbours, which multiplies their noise about 4.4-fold. The same extrapolation is
+    /// tried one and two slots inward, where the markers were measured: the substitution is
+    /// kept only when the RMS of those two misses is at most this fraction of the frame's 3-D
+    /// marker spacing (half a spacing off is a misordered marker). 0 disables the check.
+    end_check_tol: f64 = 0.25,
     /// Frames sampled (evenly) to locate the base anchor when none is given.
     anchor_frames: usize = 24,
 }
@@ -234,6 +240,9 @@ impl Params {
         }
         if self.targeted_radius <= 0.0 || self.targeted_radius > 1.0 {
             return bad("targeted_radius", "must be in (0, 1]");
+        }
+        if !(0.0..=1.0).contains(&self.end_check_tol) {
+            return bad("end_check_tol", "must be in [0, 1] (0 disables the check)");
         }
         if self.epipolar_tol_px <= 0.0
             || self.reproj_tol_px <= 0.0

@@ -14,10 +14,10 @@ use rayon::prelude::*;
 use crate::align::{realign_slots, AlignCosts};
 use crate::chain::{estimate_spacing, find_ends, order_chain, order_chain_with};
 use crate::colour::ColourModel;
-use crate::curve::{continuity_flags_with, predict};
+use crate::curve::{arc_point, continuity_flags_with, predict};
 use crate::error::{Error, Result};
 use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
-use crate::numerics::median;
+use crate::numerics::{median, norm, sub};
 use crate::params::Params;
 use crate::search::{onto_epipolar, predict_slot, relaxed, search_marker};
 use crate::segment::{segment_with, Segmentation};
@@ -373,6 +373,40 @@ fn substitutions_trustworthy(flags: &[bool]) -> bool {
     true
 }
 
+/// How well the arc extrapolation that would substitute end marker `k` (0 or n - 1) works on
+/// this frame: the same extrapolation (the arc through three consecutive measured markers, one
+/// slot on) aimed at the measured markers one and two slots inward of `k`; the RMS of the two
+/// misses over the frame's median 3-D spacing of consecutive unflagged markers. An
+/// extrapolation multiplies its markers' noise about 4.4-fold, so noisy markers near an end
+/// (dim, partly hidden) can put the substitute half a spacing off, nearer its neighbour's
+/// position than its own: this samples that error where the truth is measured. None when the
+/// five markers inward of `k` are not all measured and unflagged (nothing to check it on).
+fn end_extrapolation_miss(pts: &[Option<Vec3>], flags: &[bool], k: usize) -> Option<f64> {
+    let n = pts.len();
+    if n < 6 || (k != 0 && k + 1 != n) {
+        return None;
+    }
+    let usable = |j: usize| if flags[j] { None } else { pts[j] };
+    // Slot `s` steps inward of the end.
+    let inward = |s: usize| if k == 0 { s } else { n - 1 - s };
+    let mut ss = 0.0;
+    for s in 1..=2 {
+        let t = inward(s);
+        let src = [inward(s + 3), inward(s + 2), inward(s + 1)];
+        let q = [usable(src[0])?, usable(src[1])?, usable(src[2])?];
+        let guess = arc_point(src.map(|j| j as f64), q, t as f64);
+        ss += norm(&sub(&guess, &usable(t)?)).powi(2);
+    }
+    let mut gaps: Vec<f64> = (1..n)
+        .filter_map(|j| match (usable(j - 1), usable(j)) {
+            (Some(a), Some(b)) => Some(norm(&sub(&b, &a))),
+            _ => None,
+        })
+        .collect();
+    let spacing = median(&mut gaps)?;
+    (spacing > 0.0).then(|| (0.5 * ss).sqrt() / spacing)
+}
+
 /// Process one decoded pair. `colour`: the recording's learned colour model (None: the fixed
 /// thresholds of `p`).
 pub fn process_images(
@@ -470,6 +504,10 @@ pub fn process_images_with(
         out.reason = Reason::ChainNotFound;
         return out;
     };
+    // Set when a solve fails only because an end marker's substitute could not be checked:
+    // re-aligning the chains cannot make that end trustworthy, and a re-alignment that shifts
+    // the end stretch by a slot to avoid the substitution would be misordered.
+    let end_unchecked = std::cell::Cell::new(false);
     // Everything from the two ordered chains on: targeted search, triangulation, outliers.
     // Run once on the chains as ordered and, where that fails on outliers, once more on the
     // re-aligned chains.
@@ -642,6 +680,28 @@ pub fn process_images_with(
             );
             return out;
         }
+        if p.end_check_tol > 0.0 {
+            for k in [0, n - 1].into_iter().filter(|&k| flags[k]) {
+                let miss = end_extrapolation_miss(&pts, &flags, k);
+                if miss.is_none_or(|m| m > p.end_check_tol) {
+                    end_unchecked.set(true);
+                    out.reason = Reason::TooManyOutliers;
+                    out.detail = match miss {
+                        Some(m) => format!(
+                            "end marker {} cannot be substituted: the arc extrapolation misses \
+                             its measured neighbours by {m:.2} spacings (RMS)",
+                            k + 1
+                        ),
+                        None => format!(
+                            "end marker {} cannot be substituted: too few measured neighbours \
+                             to check the arc extrapolation on",
+                            k + 1
+                        ),
+                    };
+                    return out;
+                }
+            }
+        }
         let mut markers = Vec::with_capacity(n);
         for k in 0..n {
             if flags[k] {
@@ -696,7 +756,7 @@ pub fn process_images_with(
         out
     };
     let first = solve(slots_l.clone(), slots_r.clone(), out.clone());
-    if !p.realign || first.reason != Reason::TooManyOutliers {
+    if !p.realign || first.reason != Reason::TooManyOutliers || end_unchecked.get() {
         return first;
     }
     // The chains may be out of register (one view off by a slot over a stretch): align the
@@ -1783,5 +1843,54 @@ mod tests {
         assert_eq!(strict.outliers, vec![k + 1]);
         assert_eq!(strict.markers[k].source, MarkerSource::Substituted);
         assert!(err(&strict) < 0.15, "{strict:?}");
+    }
+
+    #[test]
+    fn an_end_marker_is_not_substituted_where_the_extrapolation_misses_its_neighbours() {
+        // Depth alternating by +-0.08 mm from marker to marker (a noisy frame: dim markers
+        // measured at 0.3-0.5 px along the epipolar line). Interior markers fit the arc
+        // through their neighbours within the frame's own tolerance, but the arc extrapolated
+        // to the tip amplifies the zig-zag (weights 1, -3, 3): missing in the left view, the tip
+        // is substituted ~0.64 mm off unless the extrapolation is checked where the truth is
+        // measured (one and two slots inward, where it misses just as much).
+        let rig = test_rig();
+        let mut truth = markers_3d(30, 0.03);
+        for (i, x) in truth.iter_mut().enumerate() {
+            x[2] += if i % 2 == 0 { 0.08 } else { -0.08 };
+        }
+        let tip = 29usize;
+        let (l, r) = render(&rig, &truth, &[tip]);
+        let a = anchors_of(&rig, &truth);
+        let off = Params {
+            end_check_tol: 0.0,
+            ..Params::default()
+        };
+        let kept = process_images(&l, &r, &rig, &a, &off, None);
+        assert_eq!(kept.status, FrameStatus::Substituted, "{kept:?}");
+        assert_eq!(kept.outliers, vec![tip + 1]);
+        let err = norm(&crate::numerics::sub(&kept.markers[tip].xyz, &truth[tip]));
+        assert!(err > 0.5, "tip substituted {err:.3} mm off");
+        let checked = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        assert_eq!(checked.status, FrameStatus::Rejected, "{checked:?}");
+        assert_eq!(checked.reason, Reason::TooManyOutliers);
+        assert!(
+            checked.detail.contains("end marker 30"),
+            "{}",
+            checked.detail
+        );
+        assert!(!checked.realigned);
+        // The check keeps a tip substitution where the extrapolation holds (a smooth frame).
+        let smooth = markers_3d(30, 0.03);
+        let (l, r) = render(&rig, &smooth, &[tip]);
+        let res = process_images(
+            &l,
+            &r,
+            &rig,
+            &anchors_of(&rig, &smooth),
+            &Params::default(),
+            None,
+        );
+        assert_eq!(res.status, FrameStatus::Substituted, "{res:?}");
+        assert!(norm(&crate::numerics::sub(&res.markers[tip].xyz, &smooth[tip])) < 0.15);
     }
 }

@@ -69,6 +69,10 @@ class ExtractParams:
             left to the targeted search).
         refit_strict: hold a marker whose blob centre came from the occluded-disc fit (partly
             hidden or glint-cut) to half the continuity tolerance, as a searched marker is.
+        end_check_tol: an end marker (base or tip) is substituted by extrapolating the arc
+            through its three neighbours; the same extrapolation is tried one and two slots
+            inward, and the substitution is kept only when the RMS of those misses is at
+            most this fraction of the frame's 3-D marker spacing (0 disables the check).
     Colour:
         marker_colour: ``"auto"`` (learn the markers' colour from the recording, hue found
             automatically), a named colour (``red``, ``orange``, ``yellow``, ``green``,
@@ -119,6 +123,7 @@ class ExtractParams:
     targeted_radius: float = 0.5
     realign: bool = True
     refit_strict: bool = True
+    end_check_tol: float = 0.25
     anchor_frames: int = 24
     marker_colour: str = "auto"
     base_left: tuple[float, float] | None = None
