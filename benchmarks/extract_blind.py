@@ -361,11 +361,20 @@ def plain_pipeline(set_dir: Path, frames: int) -> np.ndarray:
     return out
 
 
-def gtkit_pipeline(set_dir: Path, frames: int, work: Path) -> tuple[np.ndarray, np.ndarray, dict]:
-    """gtkit extract with default parameters: points ``(frames, 30, 3)`` mm (NaN: rejected),
-    substituted ``(frames, 30)`` bool and the rejection reasons."""
+def gtkit_pipeline(
+    set_dir: Path, frames: int, work: Path, params: dict | None = None
+) -> tuple[np.ndarray, np.ndarray, dict]:
+    """gtkit extract with default parameters (or ``params`` overrides): points ``(frames, 30,
+    3)`` mm (NaN: rejected), substituted ``(frames, 30)`` bool and the rejection reasons."""
     out = work / f"{set_dir.name}.parquet"
-    extract(set_dir / "frames", out, calib=set_dir / "stereo.yaml", progress=False, resume=False)
+    extract(
+        set_dir / "frames",
+        out,
+        calib=set_dir / "stereo.yaml",
+        params=params or None,
+        progress=False,
+        resume=False,
+    )
     table = read_markers(out, incomplete="keep")
     points = np.full((frames, N_MARKERS, 3), np.nan)
     subst = np.zeros((frames, N_MARKERS), bool)
@@ -401,7 +410,13 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--sets", default="clean,hard")
     ap.add_argument("--cache", default=None, help="keep rendered sets here (reused when present)")
+    ap.add_argument("--params", default="", help="k=v,... ExtractParams overrides (a diagnostic)")
     a = ap.parse_args()
+    words = {"true": True, "false": False}
+    overrides = {
+        k: words.get(v.lower(), v if not v.replace(".", "", 1).isdigit() else float(v))
+        for k, v in (kv.split("=") for kv in filter(None, a.params.split(",")))
+    }
     cache = Path(a.cache) if a.cache else Path(tempfile.mkdtemp(prefix="gtkit_blind_"))
     print(f"seed {a.seed} ({SEEDS[a.seed]}), {a.frames} frames per set, sets in {cache}")
     for kind in a.sets.split(","):
@@ -412,7 +427,7 @@ def main() -> None:
         else:
             truth = render_set(set_dir, kind, seed, a.frames)
         plain = grade(plain_pipeline(set_dir, a.frames), truth)
-        points, subst, reasons = gtkit_pipeline(set_dir, a.frames, cache)
+        points, subst, reasons = gtkit_pipeline(set_dir, a.frames, cache, overrides)
         ours = grade(points, truth, subst)
         for name, r in (("plain OpenCV", plain), ("gtkit", ours)):
             line = (

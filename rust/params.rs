@@ -179,7 +179,9 @@ define_params! {
     /// A frame that fails with more outliers than it may substitute is tried once more with
     /// the two views' chains re-aligned by a monotone sequence alignment on the epipolar
     /// distance (an extra fragment in one view skipped, a marker missing in one view a gap).
-    realign: bool = true,
+    /// Off by default: on the blind renderer's validation3 hard set it kept 21 more frames, 7
+    /// of them one slot off (about 1 mm in depth) yet passing every check.
+    realign: bool = false,
     /// Hold a marker whose blob centre in either view came from the occluded-disc fit (a
     /// partly hidden or glint-cut disc) to half the continuity tolerance, as a searched marker
     /// is: such a centre can sit a pixel off along the epipolar line, which no stereo test sees.

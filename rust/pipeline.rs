@@ -1781,7 +1781,12 @@ mod tests {
         let res = process_images(&l, &r, &rig, &a, &off, None);
         assert_eq!(res.status, FrameStatus::Rejected, "{res:?}");
         assert_eq!(res.reason, Reason::TooManyOutliers);
-        let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        assert!(!Params::default().realign, "off by default");
+        let on = Params {
+            realign: true,
+            ..Params::default()
+        };
+        let res = process_images(&l, &r, &rig, &a, &on, None);
         assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
         assert!(res.realigned);
         for (m, t) in res.markers.iter().zip(truth.iter()) {
@@ -1792,14 +1797,7 @@ mod tests {
         }
         // A frame that passes as ordered is not touched.
         let (l, r) = render(&rig, &truth, &[]);
-        let res = process_images(
-            &l,
-            &r,
-            &rig,
-            &anchors_of(&rig, &truth),
-            &Params::default(),
-            None,
-        );
+        let res = process_images(&l, &r, &rig, &anchors_of(&rig, &truth), &on, None);
         assert_eq!(res.status, FrameStatus::Ok);
         assert!(!res.realigned);
     }
@@ -1870,7 +1868,12 @@ mod tests {
         assert_eq!(kept.outliers, vec![tip + 1]);
         let err = norm(&crate::numerics::sub(&kept.markers[tip].xyz, &truth[tip]));
         assert!(err > 0.5, "tip substituted {err:.3} mm off");
-        let checked = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        // Rejected, and not re-aligned even where re-alignment is on.
+        let realign = Params {
+            realign: true,
+            ..Params::default()
+        };
+        let checked = process_images(&l, &r, &rig, &a, &realign, None);
         assert_eq!(checked.status, FrameStatus::Rejected, "{checked:?}");
         assert_eq!(checked.reason, Reason::TooManyOutliers);
         assert!(

@@ -66,7 +66,9 @@ class ExtractParams:
         realign: a frame that fails with more outliers than it may substitute is tried once
             more with the two views' chains re-aligned by a monotone sequence alignment on the
             epipolar distance (an extra blob in one view skipped, a marker missing in one view
-            left to the targeted search).
+            left to the targeted search). Off by default: on the blind renderer's validation3
+            hard set it kept 21 more frames, 7 of them one slot off (about 1 mm in depth) yet
+            passing every check; wrong ground truth is worse than a rejected frame.
         refit_strict: hold a marker whose blob centre came from the occluded-disc fit (partly
             hidden or glint-cut) to half the continuity tolerance, as a searched marker is.
         end_check_tol: an end marker (base or tip) is substituted by extrapolating the arc
@@ -121,7 +123,7 @@ class ExtractParams:
     strict: bool = False
     targeted_search: bool = True
     targeted_radius: float = 0.5
-    realign: bool = True
+    realign: bool = False
     refit_strict: bool = True
     end_check_tol: float = 0.25
     anchor_frames: int = 24
