@@ -6,6 +6,7 @@
 //! only module that knows about Python.
 
 pub mod align;
+pub mod centre;
 pub mod chain;
 pub mod colour;
 pub mod curve;

@@ -5,6 +5,7 @@
 //! Pixel coordinates follow the gtkit convention: `(u, v)` = (column, row) with the origin at the
 //! centre of the top-left pixel, so pixel `(x, y)` is the point `(x, y)`.
 
+use crate::centre::{chroma_variance, luma_centre, LumaCentre};
 use crate::discfit::{fit_disc_shape, occlusion_aware_centre, DiscShape, Sample};
 use crate::imageio::RgbImage;
 use crate::numerics::median;
@@ -13,7 +14,8 @@ use crate::params::Params;
 /// One marker candidate.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Blob {
-    /// Intensity-weighted centroid, px.
+    /// Centre, px: the chroma-weighted centroid, blended with the luma centre by
+    /// inverse variance (crate::centre), or the occluded-disc fit's centre (`refit`).
     pub u: f64,
     pub v: f64,
     /// Pixel count.
@@ -639,6 +641,9 @@ fn measure_blobs(
     let mut shape: Option<Option<DiscShape>> = None;
 
     let mut blobs = Vec::new();
+    // Whole blobs' luma centres (index into `blobs`), blended in once the image's chroma
+    // centroid variance is known.
+    let mut lumas: Vec<(usize, LumaCentre)> = Vec::new();
     for a in candidates {
         if a.n < p.area_rel_min * median_area {
             continue;
@@ -706,7 +711,32 @@ fn measure_blobs(
                 }
             }
         }
+        if !b.refit {
+            let spans = component_spans(a, runs, next_run);
+            let other = |x: usize, y: usize| {
+                let (rr, gg, bb) = cl.px(&img.data, (y * img.width + x) * 3);
+                cl.weight(rr, gg, bb) > 0
+            };
+            if let Some(lc) = luma_centre(img, &spans, other) {
+                lumas.push((blobs.len(), lc));
+            }
+        }
         blobs.push(b);
+    }
+    // Inverse-variance blend of each whole blob's chroma centroid and luma centre: the luma
+    // centre wins where this image's chroma centroids scatter more than its luma noise
+    // (subsampled chroma), the chroma centroid where they do not (crate::centre).
+    let diffs: Vec<[f64; 2]> = lumas
+        .iter()
+        .map(|(i, l)| [l.u - blobs[*i].u, l.v - blobs[*i].v])
+        .collect();
+    let vars: Vec<f64> = lumas.iter().map(|(_, l)| l.var).collect();
+    if let Some(vc) = chroma_variance(&diffs, &vars) {
+        for (((i, _), d), vl) in lumas.iter().zip(&diffs).zip(&vars) {
+            let w = if vc + vl > 0.0 { vc / (vc + vl) } else { 0.0 };
+            blobs[*i].u += w * d[0];
+            blobs[*i].v += w * d[1];
+        }
     }
     blobs.sort_by(|a, b| a.v.total_cmp(&b.v).then(a.u.total_cmp(&b.u)));
     Segmentation {
@@ -739,6 +769,18 @@ fn partial_cuts(areas: &[f64], median_area: f64, elongs: &[f64], p: &Params) -> 
         None => p.partial_elong_min,
     };
     (area, elong)
+}
+
+/// The component's runs as `(y, x0, x1)`, sorted by y.
+fn component_spans(a: &Acc, runs: &[Run], next_run: &[u32]) -> Vec<(usize, usize, usize)> {
+    let mut spans = Vec::new();
+    let mut r = a.first_run;
+    while r != u32::MAX {
+        let run = &runs[r as usize];
+        spans.push((run.y as usize, run.x0 as usize, run.x1 as usize));
+        r = next_run[r as usize];
+    }
+    spans
 }
 
 /// Chroma-weighted centroid over the component's bounding box grown by one pixel, counting the
