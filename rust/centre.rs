@@ -187,7 +187,11 @@ pub fn luma_centre(
             }
         }
     }
-    let ym = if nc >= 2 { sc / nc as f64 } else { sa / na as f64 };
+    let ym = if nc >= 2 {
+        sc / nc as f64
+    } else {
+        sa / na as f64
+    };
     if ym.abs() < MIN_SNR * sigma2.sqrt() || ym.abs() < 1.0 {
         return None;
     }
@@ -361,10 +365,24 @@ pub(crate) mod tests {
 
     #[test]
     fn the_luma_centre_of_a_disc_with_subsampled_chroma_is_subpixel_accurate() {
-        let phases = [(0.0, 0.0), (0.3, 0.7), (0.5, 0.5), (0.81, 0.13), (0.25, 0.9)];
+        let phases = [
+            (0.0, 0.0),
+            (0.3, 0.7),
+            (0.5, 0.5),
+            (0.81, 0.13),
+            (0.25, 0.9),
+        ];
         for (k, &(fu, fv)) in phases.iter().enumerate() {
             let (cu, cv) = (20.0 + fu, 16.0 + fv);
-            let img = discs_image(40, 32, &[(cu, cv)], 3.3, [200.0, 35.0, 40.0], [130.0; 3], true);
+            let img = discs_image(
+                40,
+                32,
+                &[(cu, cv)],
+                3.3,
+                [200.0, 35.0, 40.0],
+                [130.0; 3],
+                true,
+            );
             let spans = spans_of(&img, cu, cv, 40);
             let c = luma_centre(&img, &spans, |_, _| false).expect("luma centre");
             assert!(
@@ -390,7 +408,12 @@ pub(crate) mod tests {
         let vars = vec![0.01; 10];
         // Luma and chroma agree to within the luma noise: the chroma centroid is trusted.
         let close: Vec<[f64; 2]> = (0..10)
-            .map(|i| [0.1 * ((i % 3) as f64 - 1.0), 0.1 * ((i % 5) as f64 - 2.0) / 2.0])
+            .map(|i| {
+                [
+                    0.1 * ((i % 3) as f64 - 1.0),
+                    0.1 * ((i % 5) as f64 - 2.0) / 2.0,
+                ]
+            })
             .collect();
         let w = |vc: f64| vc / (vc + 0.01);
         assert!(w(chroma_variance(&close, &vars).unwrap()) < 0.2);

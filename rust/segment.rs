@@ -1385,6 +1385,94 @@ pub(crate) mod tests {
         }
     }
 
+    /// The blob nearest to a point.
+    fn nearest_blob(seg: &Segmentation, u: f64, v: f64) -> Blob {
+        *seg.blobs
+            .iter()
+            .min_by(|a, b| {
+                let da = (a.u - u).powi(2) + (a.v - v).powi(2);
+                let db = (b.u - u).powi(2) + (b.v - v).powi(2);
+                da.total_cmp(&db)
+            })
+            .unwrap()
+    }
+
+    /// Twelve discs in a row at pseudo-random sub-pixel phases (the markers of one image).
+    fn row_of_discs() -> Vec<(f64, f64)> {
+        (0..12)
+            .map(|k| {
+                let f = k as f64;
+                (
+                    14.0 + 12.0 * f + (0.37 * f * f).fract(),
+                    20.0 + (0.61 * f + 0.2).fract(),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn centres_of_discs_with_subsampled_chroma_follow_the_luma_edge() {
+        // JPEG 4:2:0: the chroma centroid alone is off by up to ~0.1 px with the phase of the
+        // 2x2 chroma grid; the blend takes the full-resolution luma edge.
+        let centres = row_of_discs();
+        let img = crate::centre::tests::discs_image(
+            160,
+            40,
+            &centres,
+            3.3,
+            [200.0, 35.0, 40.0],
+            [130.0; 3],
+            true,
+        );
+        let seg = segment(&img, &Params::default());
+        assert_eq!(seg.blobs.len(), centres.len());
+        for &(cu, cv) in &centres {
+            let b = nearest_blob(&seg, cu, cv);
+            assert!(
+                (b.u - cu).abs() < 0.04 && (b.v - cv).abs() < 0.04,
+                "{b:?} vs ({cu}, {cv})"
+            );
+        }
+    }
+
+    #[test]
+    fn centres_of_low_luma_contrast_discs_with_full_chroma_keep_the_chroma_centroid() {
+        // A green-like marker barely darker than the background in luma, chroma at full
+        // resolution: the luma centres scatter with the noise, the blend keeps chroma.
+        let centres = row_of_discs();
+        let mut img = crate::centre::tests::discs_image(
+            160,
+            40,
+            &centres,
+            3.3,
+            [40.0, 170.0, 35.0],
+            [128.0; 3],
+            false,
+        );
+        // Deterministic pseudo-random noise of +-6 DN.
+        let mut s = 0x9e37_79b9_7f4a_7c15u64;
+        for px in img.data.to_mut().iter_mut() {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            *px = (*px as i32 + (s % 13) as i32 - 6).clamp(0, 255) as u8;
+        }
+        let p = Params {
+            hue_centre: 60.0,
+            ..Params::default()
+        };
+        let seg = segment(&img, &p);
+        assert_eq!(seg.blobs.len(), centres.len());
+        let worst = centres
+            .iter()
+            .map(|&(cu, cv)| {
+                let b = nearest_blob(&seg, cu, cv);
+                (b.u - cu).abs().max((b.v - cv).abs())
+            })
+            .fold(0.0, f64::max);
+        assert!(worst < 0.08, "worst {worst}");
+    }
+
     #[test]
     fn centroid_of_disc_is_subpixel_accurate() {
         let p = Params::default();
