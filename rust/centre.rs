@@ -55,13 +55,17 @@ fn luma(d: &[u8], i: usize) -> f64 {
 }
 
 /// Luma centre of one blob given by its runs `(y, x0, x1)` (sorted by y), with `is_other(x, y)`
-/// true for member pixels of another blob (kept out of both the ring and the weights).
+/// true for member pixels of another blob (kept out of both the ring and the weights) and
+/// `has_hue(x, y)` true where the pixel has any chroma of the marker's hue: coverage is
+/// counted only there (clamped to 0..1), so an instrument's or a shadow's luma edge next to the
+/// marker, which has no marker chroma even blurred, does not pull the centre.
 /// `None` where the patch meets the image border, the ring is too small, or the marker's luma
 /// contrast is below [`MIN_SNR`] ring noise sigmas.
 pub fn luma_centre(
     img: &RgbImage,
     spans: &[(usize, usize, usize)],
     is_other: impl Fn(usize, usize) -> bool,
+    has_hue: impl Fn(usize, usize) -> bool,
 ) -> Option<LumaCentre> {
     let xmin = spans.iter().map(|s| s.1).min()?;
     let xmax = spans.iter().map(|s| s.2).max()?;
@@ -201,10 +205,10 @@ pub fn luma_centre(
     for yy in by0..=by1 {
         for xx in bx0..=bx1 {
             let k = yy * bw + xx;
-            if dist[k] > EDGE || other[k] {
+            if dist[k] > EDGE || other[k] || (dist[k] > 0 && !has_hue(x0 + xx, y0 + yy)) {
                 continue;
             }
-            let a = ((lum(xx, yy) - bg(xx, yy)) / ym).max(0.0);
+            let a = ((lum(xx, yy) - bg(xx, yy)) / ym).clamp(0.0, 1.0);
             sw += a;
             su += a * xx as f64;
             sv += a * yy as f64;
@@ -384,7 +388,7 @@ pub(crate) mod tests {
                 true,
             );
             let spans = spans_of(&img, cu, cv, 40);
-            let c = luma_centre(&img, &spans, |_, _| false).expect("luma centre");
+            let c = luma_centre(&img, &spans, |_, _| false, |_, _| true).expect("luma centre");
             assert!(
                 (c.u - cu).abs() < 0.03 && (c.v - cv).abs() < 0.03,
                 "phase {k}: {c:?} vs ({cu}, {cv})"
@@ -400,7 +404,7 @@ pub(crate) mod tests {
         let img = discs_image(40, 32, &[(20.3, 16.6)], 3.3, fg, [y; 3], false);
         let spans = spans_of(&img, 20.3, 16.6, 40);
         assert!(!spans.is_empty());
-        assert!(luma_centre(&img, &spans, |_, _| false).is_none());
+        assert!(luma_centre(&img, &spans, |_, _| false, |_, _| true).is_none());
     }
 
     #[test]

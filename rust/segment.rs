@@ -717,7 +717,11 @@ fn measure_blobs(
                 let (rr, gg, bb) = cl.px(&img.data, (y * img.width + x) * 3);
                 cl.weight(rr, gg, bb) > 0
             };
-            if let Some(lc) = luma_centre(img, &spans, other) {
+            let hue = |x: usize, y: usize| {
+                let (rr, gg, bb) = cl.px(&img.data, (y * img.width + x) * 3);
+                cl.edge_weight(rr, gg, bb) > 0.0
+            };
+            if let Some(lc) = luma_centre(img, &spans, other, hue) {
                 lumas.push((blobs.len(), lc));
             }
         }
@@ -733,7 +737,14 @@ fn measure_blobs(
     let vars: Vec<f64> = lumas.iter().map(|(_, l)| l.var).collect();
     if let Some(vc) = chroma_variance(&diffs, &vars) {
         for (((i, _), d), vl) in lumas.iter().zip(&diffs).zip(&vars) {
-            let w = if vc + vl > 0.0 { vc / (vc + vl) } else { 0.0 };
+            // A luma centre far outside both estimators' spread saw something else (an
+            // instrument's edge across the marker): the chroma centroid stays.
+            let far = d[0] * d[0] + d[1] * d[1] > BLEND_GATE * BLEND_GATE * 2.0 * (vc + vl);
+            let w = if vc + vl > 0.0 && !far {
+                vc / (vc + vl)
+            } else {
+                0.0
+            };
             blobs[*i].u += w * d[0];
             blobs[*i].v += w * d[1];
         }
@@ -746,6 +757,10 @@ fn measure_blobs(
         median_area,
     }
 }
+
+/// A blob's luma-minus-chroma difference beyond this many sigmas of the image's spread of
+/// both estimators keeps the chroma centroid (a 2-D 3.5-sigma gate).
+const BLEND_GATE: f64 = 3.5;
 
 /// Robust sigmas of whole markers this many away from the median make a blob "partly hidden".
 const PARTIAL_SIGMAS: f64 = 3.5;
