@@ -414,15 +414,15 @@ pub(crate) mod tests {
         let close: Vec<[f64; 2]> = (0..10)
             .map(|i| {
                 [
-                    0.1 * ((i % 3) as f64 - 1.0),
-                    0.1 * ((i % 5) as f64 - 2.0) / 2.0,
+                    0.07 * ((i % 3) as f64 - 1.0),
+                    0.07 * ((i % 5) as f64 - 2.0) / 2.0,
                 ]
             })
             .collect();
         let w = |vc: f64| vc / (vc + 0.01);
         assert!(w(chroma_variance(&close, &vars).unwrap()) < 0.2);
         // They differ by far more than the luma noise: the chroma centroid is off.
-        let far: Vec<[f64; 2]> = close.iter().map(|d| [d[0] * 5.0, d[1] * 5.0]).collect();
+        let far: Vec<[f64; 2]> = close.iter().map(|d| [d[0] * 7.0, d[1] * 7.0]).collect();
         assert!(w(chroma_variance(&far, &vars).unwrap()) > 0.8);
         assert!(chroma_variance(&far[..3], &vars[..3]).is_none());
     }

@@ -169,6 +169,11 @@ define_params! {
     /// substituted marker must have measured neighbours (both sides, or three on one side at
     /// an end) and no two may be adjacent: their arc is then fixed by measured markers.
     max_substituted: usize = 3,
+    /// Longest run of adjacent substituted markers inside the chain (outside `strict` mode).
+    /// A run of two needs two measured markers on each side, and the two arcs that substitute
+    /// each of its markers (through two measured markers on one side and one on the other)
+    /// must agree within the frame's continuity tolerance. 1 = no two adjacent.
+    max_adjacent: usize = 2,
     /// The paper's rule: at most one substituted marker per frame (overrides `max_substituted`).
     strict: bool = false,
     /// Look for a marker missing in one view in a small window around its predicted position
@@ -245,6 +250,9 @@ impl Params {
         }
         if !(0.0..=1.0).contains(&self.end_check_tol) {
             return bad("end_check_tol", "must be in [0, 1] (0 disables the check)");
+        }
+        if !(1..=2).contains(&self.max_adjacent) {
+            return bad("max_adjacent", "must be 1 or 2");
         }
         if self.epipolar_tol_px <= 0.0
             || self.reproj_tol_px <= 0.0

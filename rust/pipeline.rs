@@ -357,20 +357,72 @@ fn unused_blob_near(
 }
 
 /// Substituted markers are trustworthy when the arc through them is fixed by measured
-/// markers: none adjacent to another, each with measured neighbours on both sides or (at an
-/// end) three in a row on its one side.
-fn substitutions_trustworthy(flags: &[bool]) -> bool {
+/// markers: an isolated one with measured neighbours on both sides or (at an end) three in a
+/// row on its one side; with `max_adjacent` >= 2 also a pair inside the chain with two
+/// measured markers on each side (its arcs are checked by [`pair_arc_disagreement`]). Longer
+/// runs are not.
+fn substitutions_trustworthy(flags: &[bool], max_adjacent: usize) -> bool {
     let n = flags.len();
-    for k in (0..n).filter(|&k| flags[k]) {
-        let ok = |j: usize| j < n && !flags[j];
-        let inner = k > 0 && k + 1 < n && ok(k - 1) && ok(k + 1);
-        let head = k == 0 && ok(1) && ok(2) && ok(3);
-        let tail = k + 1 == n && k >= 3 && ok(k - 1) && ok(k - 2) && ok(k - 3);
-        if !(inner || head || tail) {
+    let ok = |j: usize| j < n && !flags[j];
+    let mut k = 0;
+    while k < n {
+        if !flags[k] {
+            k += 1;
+            continue;
+        }
+        let mut e = k;
+        while e + 1 < n && flags[e + 1] {
+            e += 1;
+        }
+        let fine = match e - k + 1 {
+            1 => {
+                let inner = k > 0 && k + 1 < n && ok(k - 1) && ok(k + 1);
+                let head = k == 0 && ok(1) && ok(2) && ok(3);
+                let tail = k + 1 == n && k >= 3 && ok(k - 1) && ok(k - 2) && ok(k - 3);
+                inner || head || tail
+            }
+            2 => max_adjacent >= 2 && k >= 2 && ok(k - 1) && ok(k - 2) && ok(e + 1) && ok(e + 2),
+            _ => false,
+        };
+        if !fine {
             return false;
         }
+        k = e + 1;
     }
     true
+}
+
+/// The largest disagreement, mm, between the two arcs that substitute each marker of an
+/// adjacent flagged pair `(k, k + 1)` (two measured markers on each side): for `k` the arcs
+/// through `(k - 2, k - 1, k + 2)` and `(k - 1, k + 2, k + 3)`, mirrored for `k + 1`. On a
+/// constant-curvature stretch they agree to the markers' noise; where the curvature changes
+/// across the gap (an S-bend's inflection, a contact) they part, and the mean of the two is
+/// not trusted. Returns `(k, disagreement)` of the worst pair, None when there is no pair.
+fn pair_arc_disagreement(pts: &[Option<Vec3>], flags: &[bool]) -> Option<(usize, f64)> {
+    let n = pts.len();
+    let mut worst: Option<(usize, f64)> = None;
+    for k in 2..n.saturating_sub(3) {
+        if !(flags[k] && flags[k + 1]) {
+            continue;
+        }
+        let idx = [k - 2, k - 1, k + 2, k + 3];
+        let Some(q) = idx.iter().map(|&j| pts[j]).collect::<Option<Vec<Vec3>>>() else {
+            continue;
+        };
+        let f = |js: [usize; 3], ps: [Vec3; 3], t: usize| {
+            arc_point(js.map(|j| j as f64), ps, t as f64)
+        };
+        let mut d: f64 = 0.0;
+        for t in [k, k + 1] {
+            let a = f([idx[0], idx[1], idx[2]], [q[0], q[1], q[2]], t);
+            let b = f([idx[1], idx[2], idx[3]], [q[1], q[2], q[3]], t);
+            d = d.max(norm(&sub(&a, &b)));
+        }
+        if worst.is_none_or(|w| d > w.1) {
+            worst = Some((k, d));
+        }
+    }
+    worst
 }
 
 /// How well the arc extrapolation that would substitute end marker `k` (0 or n - 1) works on
@@ -637,8 +689,9 @@ pub fn process_images_with(
             })
             .collect();
         let limit = p.substitution_limit();
+        let mut resid: Vec<f64> = Vec::new();
         if flags.iter().filter(|f| **f).count() <= limit {
-            continuity_flags_with(
+            resid = continuity_flags_with(
                 &pts,
                 &mut flags,
                 p.continuity_floor_mm,
@@ -672,13 +725,30 @@ pub fn process_images_with(
             out.detail = format!("{} outlier markers", out.n_outliers);
             return out;
         }
-        if out.n_outliers > 1 && !substitutions_trustworthy(&flags) {
+        if out.n_outliers > 1 && !substitutions_trustworthy(&flags, p.max_adjacent) {
             out.reason = Reason::TooManyOutliers;
             out.detail = format!(
                 "{} outlier markers, some adjacent or without measured neighbours",
                 out.n_outliers
             );
             return out;
+        }
+        if let Some((k, d)) = pair_arc_disagreement(&pts, &flags) {
+            // The frame's continuity tolerance, as the check above set it.
+            let mut r: Vec<f64> = resid.iter().copied().filter(|v| v.is_finite()).collect();
+            let tol = p
+                .continuity_floor_mm
+                .max(p.continuity_k * 1.4826 * median(&mut r).unwrap_or(0.0));
+            if d > tol {
+                out.reason = Reason::TooManyOutliers;
+                out.detail = format!(
+                    "adjacent outlier markers {} and {}: the two arcs that would substitute \
+                     them disagree by {d:.3} mm (tolerance {tol:.3} mm)",
+                    k + 1,
+                    k + 2
+                );
+                return out;
+            }
         }
         if p.end_check_tol > 0.0 {
             for k in [0, n - 1].into_iter().filter(|&k| flags[k]) {
@@ -1486,13 +1556,90 @@ mod tests {
             (FrameStatus::Rejected, Reason::TooManyOutliers)
         );
         assert!(res.markers.is_empty());
-        // Two adjacent hidden markers: their arc is not fixed by measured neighbours.
+        // Two adjacent hidden markers inside the chain: substituted on the arcs through two
+        // measured markers on each side (with `max_adjacent = 1`, the rule before, rejected).
         let (l, r) = render(&rig, &truth, &[5, 6]);
         let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        assert_eq!(res.status, FrameStatus::Substituted, "{res:?}");
+        assert_eq!(res.outliers, vec![6, 7]);
+        for k in [5usize, 6] {
+            let m = res.markers[k];
+            assert_eq!(m.source, MarkerSource::Substituted);
+            assert!(
+                norm(&crate::numerics::sub(&m.xyz, &truth[k])) < 0.3,
+                "{m:?}"
+            );
+        }
+        let no_pairs = Params {
+            max_adjacent: 1,
+            ..Params::default()
+        };
+        let res = process_images(&l, &r, &rig, &a, &no_pairs, None);
         assert_eq!(
             (res.status, res.reason),
             (FrameStatus::Rejected, Reason::TooManyOutliers)
         );
+        // Three in a row: never.
+        let (l, r) = render(&rig, &truth, &[5, 6, 7]);
+        let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        assert_eq!(res.status, FrameStatus::Rejected, "{res:?}");
+    }
+
+    #[test]
+    fn substitution_runs_need_measured_neighbours() {
+        let f = |set: &[usize]| {
+            let mut v = vec![false; 12];
+            for &k in set {
+                v[k] = true;
+            }
+            v
+        };
+        assert!(substitutions_trustworthy(&f(&[3]), 2));
+        assert!(substitutions_trustworthy(&f(&[0, 5]), 2));
+        assert!(substitutions_trustworthy(&f(&[4, 5]), 2));
+        assert!(!substitutions_trustworthy(&f(&[4, 5]), 1));
+        // A pair needs two measured markers on each side.
+        assert!(!substitutions_trustworthy(&f(&[1, 2]), 2));
+        assert!(substitutions_trustworthy(&f(&[4, 5, 8]), 2));
+        assert!(!substitutions_trustworthy(&f(&[4, 5, 7]), 2));
+        assert!(!substitutions_trustworthy(&f(&[10, 11]), 2));
+        assert!(!substitutions_trustworthy(&f(&[4, 5, 6]), 2));
+    }
+
+    #[test]
+    fn a_pair_across_a_change_of_curvature_is_not_substituted() {
+        // Unit-spaced points on a circle of radius 5 mm: both arcs agree.
+        let circle = |k: usize, r: f64| {
+            let t = k as f64 / r;
+            [r * t.sin(), r * (1.0 - t.cos()), 0.0]
+        };
+        let mut pts: Vec<Option<Vec3>> = (0..12).map(|k| Some(circle(k, 5.0))).collect();
+        let mut flags = vec![false; 12];
+        flags[5] = true;
+        flags[6] = true;
+        let (k, d) = pair_arc_disagreement(&pts, &flags).unwrap();
+        assert_eq!(k, 5);
+        assert!(d < 1e-9, "{d}");
+        // An inflection inside the gap: the markers from 6 on bend the other way.
+        // (The mean of the two arcs is then ~0.08 mm off; they disagree by ~0.23 mm.)
+        let p5 = circle(5, 5.0);
+        let h: f64 = 5.0 / 5.0;
+        let (tx, ty) = (h.cos(), h.sin());
+        for (j, p) in pts.iter_mut().enumerate().skip(6) {
+            // Mirror the circle's continuation about the tangent at marker 5.
+            let c = circle(j, 5.0);
+            let (dx, dy) = (c[0] - p5[0], c[1] - p5[1]);
+            let along = dx * tx + dy * ty;
+            let across = -dx * ty + dy * tx;
+            *p = Some([
+                p5[0] + along * tx + across * ty,
+                p5[1] + along * ty - across * tx,
+                0.0,
+            ]);
+        }
+        let (_, d) = pair_arc_disagreement(&pts, &flags).unwrap();
+        assert!(d > 0.15, "{d}");
+        assert!(pair_arc_disagreement(&pts, &vec![false; 12]).is_none());
     }
 
     #[test]

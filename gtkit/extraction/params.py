@@ -57,8 +57,12 @@ class ExtractParams:
             through its neighbours than ``max(floor, k * robust sigma)`` is an outlier (mm).
         spacing_tol: largest relative deviation of a marker spacing from the frame's median.
         max_substituted: outliers a frame may have and still be kept by substitution (3);
-            outside strict mode no two substituted markers may be adjacent and each needs
-            measured neighbours, so its arc is fixed by measured markers.
+            outside strict mode each needs measured neighbours, so its arc is fixed by
+            measured markers.
+        max_adjacent: longest run of adjacent substituted markers inside the chain (2): a
+            pair needs two measured markers on each side, and the two arcs that substitute
+            each of its markers must agree within the frame's continuity tolerance; 1 = no
+            two adjacent (the rule before).
         strict: the paper's rule, at most one substituted marker per frame.
         targeted_search: look for a marker missing in one view in a window of
             ``targeted_radius`` spacings around its predicted position (chain neighbours and
@@ -120,6 +124,7 @@ class ExtractParams:
     continuity_k: float = 6.0
     spacing_tol: float = 0.35
     max_substituted: int = 3
+    max_adjacent: int = 2
     strict: bool = False
     targeted_search: bool = True
     targeted_radius: float = 0.5
