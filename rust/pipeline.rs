@@ -359,7 +359,7 @@ fn unused_blob_near(
 /// Substituted markers are trustworthy when the arc through them is fixed by measured
 /// markers: an isolated one with measured neighbours on both sides or (at an end) three in a
 /// row on its one side; with `max_adjacent` >= 2 also a pair inside the chain with two
-/// measured markers on each side (its arcs are checked by [`pair_arc_disagreement`]). Longer
+/// measured markers on each side (its arcs are checked by [`pair_arc_disagreements`]). Longer
 /// runs are not.
 fn substitutions_trustworthy(flags: &[bool], max_adjacent: usize) -> bool {
     let n = flags.len();
@@ -397,10 +397,10 @@ fn substitutions_trustworthy(flags: &[bool], max_adjacent: usize) -> bool {
 /// through `(k - 2, k - 1, k + 2)` and `(k - 1, k + 2, k + 3)`, mirrored for `k + 1`. On a
 /// constant-curvature stretch they agree to the markers' noise; where the curvature changes
 /// across the gap (an S-bend's inflection, a contact) they part, and the mean of the two is
-/// not trusted. Returns `(k, disagreement)` of the worst pair, None when there is no pair.
-fn pair_arc_disagreement(pts: &[Option<Vec3>], flags: &[bool]) -> Option<(usize, f64)> {
+/// not trusted. Returns `(k, disagreement)` for each such pair.
+fn pair_arc_disagreements(pts: &[Option<Vec3>], flags: &[bool]) -> Vec<(usize, f64)> {
     let n = pts.len();
-    let mut worst: Option<(usize, f64)> = None;
+    let mut out = Vec::new();
     for k in 2..n.saturating_sub(3) {
         if !(flags[k] && flags[k + 1]) {
             continue;
@@ -418,11 +418,9 @@ fn pair_arc_disagreement(pts: &[Option<Vec3>], flags: &[bool]) -> Option<(usize,
             let b = f([idx[1], idx[2], idx[3]], [q[1], q[2], q[3]], t);
             d = d.max(norm(&sub(&a, &b)));
         }
-        if worst.is_none_or(|w| d > w.1) {
-            worst = Some((k, d));
-        }
+        out.push((k, d));
     }
-    worst
+    out
 }
 
 /// How well the arc extrapolation that would substitute end marker `k` (0 or n - 1) works on
@@ -733,12 +731,27 @@ pub fn process_images_with(
             );
             return out;
         }
-        if let Some((k, d)) = pair_arc_disagreement(&pts, &flags) {
-            // The frame's continuity tolerance, as the check above set it.
-            let mut r: Vec<f64> = resid.iter().copied().filter(|v| v.is_finite()).collect();
-            let tol = p
-                .continuity_floor_mm
-                .max(p.continuity_k * 1.4826 * median(&mut r).unwrap_or(0.0));
+        // The arcs that substitute an adjacent pair lean on its two flanking markers more than
+        // an isolated substitute leans on its neighbours, and a flank's own continuity check is
+        // weak (its arc bridges the pair): where a flank is not a plain measurement (searched
+        // for, refit, or a fragment of a split blob) the two arcs must agree within half the
+        // tolerance, as a suspect marker's residual must.
+        let plain = |k: usize| {
+            let split_of = |slots: &[i64], split: &[bool]| {
+                slots[k] >= 0 && split.get(slots[k] as usize).copied().unwrap_or(false)
+            };
+            !suspect[k] && !split_of(&slots_l, &split_l) && !split_of(&slots_r, &split_r)
+        };
+        // The frame's continuity tolerance, as the check above set it.
+        let mut r: Vec<f64> = resid.iter().copied().filter(|v| v.is_finite()).collect();
+        let sigma = 1.4826 * median(&mut r).unwrap_or(0.0);
+        for (k, d) in pair_arc_disagreements(&pts, &flags) {
+            let k_sigma = if plain(k - 1) && plain(k + 2) {
+                p.continuity_k
+            } else {
+                0.5 * p.continuity_k
+            };
+            let tol = p.continuity_floor_mm.max(k_sigma * sigma);
             if d > tol {
                 out.reason = Reason::TooManyOutliers;
                 out.detail = format!(
@@ -1617,7 +1630,9 @@ mod tests {
         let mut flags = vec![false; 12];
         flags[5] = true;
         flags[6] = true;
-        let (k, d) = pair_arc_disagreement(&pts, &flags).unwrap();
+        let [(k, d)] = pair_arc_disagreements(&pts, &flags)[..] else {
+            panic!("one pair expected");
+        };
         assert_eq!(k, 5);
         assert!(d < 1e-9, "{d}");
         // An inflection inside the gap: the markers from 6 on bend the other way.
@@ -1637,9 +1652,9 @@ mod tests {
                 0.0,
             ]);
         }
-        let (_, d) = pair_arc_disagreement(&pts, &flags).unwrap();
+        let d = pair_arc_disagreements(&pts, &flags)[0].1;
         assert!(d > 0.15, "{d}");
-        assert!(pair_arc_disagreement(&pts, &vec![false; 12]).is_none());
+        assert!(pair_arc_disagreements(&pts, &[false; 12]).is_empty());
     }
 
     #[test]
