@@ -409,9 +409,8 @@ fn pair_arc_disagreements(pts: &[Option<Vec3>], flags: &[bool]) -> Vec<(usize, f
         let Some(q) = idx.iter().map(|&j| pts[j]).collect::<Option<Vec<Vec3>>>() else {
             continue;
         };
-        let f = |js: [usize; 3], ps: [Vec3; 3], t: usize| {
-            arc_point(js.map(|j| j as f64), ps, t as f64)
-        };
+        let f =
+            |js: [usize; 3], ps: [Vec3; 3], t: usize| arc_point(js.map(|j| j as f64), ps, t as f64);
         let mut d: f64 = 0.0;
         for t in [k, k + 1] {
             let a = f([idx[0], idx[1], idx[2]], [q[0], q[1], q[2]], t);
