@@ -5,6 +5,7 @@
 //! Pixel coordinates follow the gtkit convention: `(u, v)` = (column, row) with the origin at the
 //! centre of the top-left pixel, so pixel `(x, y)` is the point `(x, y)`.
 
+use crate::centre::{chroma_variance, luma_centre, LumaCentre};
 use crate::discfit::{fit_disc_shape, occlusion_aware_centre, DiscShape, Sample};
 use crate::imageio::RgbImage;
 use crate::numerics::median;
@@ -13,7 +14,8 @@ use crate::params::Params;
 /// One marker candidate.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub struct Blob {
-    /// Intensity-weighted centroid, px.
+    /// Centre, px: the chroma-weighted centroid, blended with the luma centre by
+    /// inverse variance (crate::centre), or the occluded-disc fit's centre (`refit`).
     pub u: f64,
     pub v: f64,
     /// Pixel count.
@@ -639,6 +641,9 @@ fn measure_blobs(
     let mut shape: Option<Option<DiscShape>> = None;
 
     let mut blobs = Vec::new();
+    // Whole blobs' luma centres (index into `blobs`), blended in once the image's chroma
+    // centroid variance is known.
+    let mut lumas: Vec<(usize, LumaCentre)> = Vec::new();
     for a in candidates {
         if a.n < p.area_rel_min * median_area {
             continue;
@@ -706,7 +711,43 @@ fn measure_blobs(
                 }
             }
         }
+        if !b.refit {
+            let spans = component_spans(a, runs, next_run);
+            let other = |x: usize, y: usize| {
+                let (rr, gg, bb) = cl.px(&img.data, (y * img.width + x) * 3);
+                cl.weight(rr, gg, bb) > 0
+            };
+            let hue = |x: usize, y: usize| {
+                let (rr, gg, bb) = cl.px(&img.data, (y * img.width + x) * 3);
+                cl.edge_weight(rr, gg, bb) > 0.0
+            };
+            if let Some(lc) = luma_centre(img, &spans, other, hue) {
+                lumas.push((blobs.len(), lc));
+            }
+        }
         blobs.push(b);
+    }
+    // Inverse-variance blend of each whole blob's chroma centroid and luma centre: the luma
+    // centre wins where this image's chroma centroids scatter more than its luma noise
+    // (subsampled chroma), the chroma centroid where they do not (crate::centre).
+    let diffs: Vec<[f64; 2]> = lumas
+        .iter()
+        .map(|(i, l)| [l.u - blobs[*i].u, l.v - blobs[*i].v])
+        .collect();
+    let vars: Vec<f64> = lumas.iter().map(|(_, l)| l.var).collect();
+    if let Some(vc) = chroma_variance(&diffs, &vars) {
+        for (((i, _), d), vl) in lumas.iter().zip(&diffs).zip(&vars) {
+            // A luma centre far outside both estimators' spread saw something else (an
+            // instrument's edge across the marker): the chroma centroid stays.
+            let far = d[0] * d[0] + d[1] * d[1] > BLEND_GATE * BLEND_GATE * 2.0 * (vc + vl);
+            let w = if vc + vl > 0.0 && !far {
+                vc / (vc + vl)
+            } else {
+                0.0
+            };
+            blobs[*i].u += w * d[0];
+            blobs[*i].v += w * d[1];
+        }
     }
     blobs.sort_by(|a, b| a.v.total_cmp(&b.v).then(a.u.total_cmp(&b.u)));
     Segmentation {
@@ -716,6 +757,10 @@ fn measure_blobs(
         median_area,
     }
 }
+
+/// A blob's luma-minus-chroma difference beyond this many sigmas of the image's spread of
+/// both estimators keeps the chroma centroid (a 2-D 3.5-sigma gate).
+const BLEND_GATE: f64 = 3.5;
 
 /// Robust sigmas of whole markers this many away from the median make a blob "partly hidden".
 const PARTIAL_SIGMAS: f64 = 3.5;
@@ -739,6 +784,18 @@ fn partial_cuts(areas: &[f64], median_area: f64, elongs: &[f64], p: &Params) -> 
         None => p.partial_elong_min,
     };
     (area, elong)
+}
+
+/// The component's runs as `(y, x0, x1)`, sorted by y.
+fn component_spans(a: &Acc, runs: &[Run], next_run: &[u32]) -> Vec<(usize, usize, usize)> {
+    let mut spans = Vec::new();
+    let mut r = a.first_run;
+    while r != u32::MAX {
+        let run = &runs[r as usize];
+        spans.push((run.y as usize, run.x0 as usize, run.x1 as usize));
+        r = next_run[r as usize];
+    }
+    spans
 }
 
 /// Chroma-weighted centroid over the component's bounding box grown by one pixel, counting the
@@ -1341,6 +1398,94 @@ pub(crate) mod tests {
                 }
             }
         }
+    }
+
+    /// The blob nearest to a point.
+    fn nearest_blob(seg: &Segmentation, u: f64, v: f64) -> Blob {
+        *seg.blobs
+            .iter()
+            .min_by(|a, b| {
+                let da = (a.u - u).powi(2) + (a.v - v).powi(2);
+                let db = (b.u - u).powi(2) + (b.v - v).powi(2);
+                da.total_cmp(&db)
+            })
+            .unwrap()
+    }
+
+    /// Twelve discs in a row at pseudo-random sub-pixel phases (the markers of one image).
+    fn row_of_discs() -> Vec<(f64, f64)> {
+        (0..12)
+            .map(|k| {
+                let f = k as f64;
+                (
+                    14.0 + 12.0 * f + (0.37 * f * f).fract(),
+                    20.0 + (0.61 * f + 0.2).fract(),
+                )
+            })
+            .collect()
+    }
+
+    #[test]
+    fn centres_of_discs_with_subsampled_chroma_follow_the_luma_edge() {
+        // JPEG 4:2:0: the chroma centroid alone is off by up to ~0.1 px with the phase of the
+        // 2x2 chroma grid; the blend takes the full-resolution luma edge.
+        let centres = row_of_discs();
+        let img = crate::centre::tests::discs_image(
+            160,
+            40,
+            &centres,
+            3.3,
+            [200.0, 35.0, 40.0],
+            [130.0; 3],
+            true,
+        );
+        let seg = segment(&img, &Params::default());
+        assert_eq!(seg.blobs.len(), centres.len());
+        for &(cu, cv) in &centres {
+            let b = nearest_blob(&seg, cu, cv);
+            assert!(
+                (b.u - cu).abs() < 0.04 && (b.v - cv).abs() < 0.04,
+                "{b:?} vs ({cu}, {cv})"
+            );
+        }
+    }
+
+    #[test]
+    fn centres_of_low_luma_contrast_discs_with_full_chroma_keep_the_chroma_centroid() {
+        // A green-like marker barely darker than the background in luma, chroma at full
+        // resolution: the luma centres scatter with the noise, the blend keeps chroma.
+        let centres = row_of_discs();
+        let mut img = crate::centre::tests::discs_image(
+            160,
+            40,
+            &centres,
+            3.3,
+            [40.0, 170.0, 35.0],
+            [128.0; 3],
+            false,
+        );
+        // Deterministic pseudo-random noise of +-6 DN.
+        let mut s = 0x9e37_79b9_7f4a_7c15u64;
+        for px in img.data.to_mut().iter_mut() {
+            s ^= s << 13;
+            s ^= s >> 7;
+            s ^= s << 17;
+            *px = (*px as i32 + (s % 13) as i32 - 6).clamp(0, 255) as u8;
+        }
+        let p = Params {
+            hue_centre: 60.0,
+            ..Params::default()
+        };
+        let seg = segment(&img, &p);
+        assert_eq!(seg.blobs.len(), centres.len());
+        let worst = centres
+            .iter()
+            .map(|&(cu, cv)| {
+                let b = nearest_blob(&seg, cu, cv);
+                (b.u - cu).abs().max((b.v - cv).abs())
+            })
+            .fold(0.0, f64::max);
+        assert!(worst < 0.08, "worst {worst}");
     }
 
     #[test]
