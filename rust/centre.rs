@@ -281,15 +281,9 @@ pub(crate) mod tests {
                     {
                         continue;
                     }
-                    for sy in 0..16 {
-                        for sx in 0..16 {
-                            let px = x as f64 - 0.5 + (sx as f64 + 0.5) / 16.0;
-                            let py = y as f64 - 0.5 + (sy as f64 + 0.5) / 16.0;
-                            if (px - cu).powi(2) + (py - cv).powi(2) <= radius * radius {
-                                cov += 1.0 / 256.0;
-                            }
-                        }
-                    }
+                    cov += crate::segment::tests::disc_coverage(
+                        x as f64, y as f64, cu, cv, radius, 16,
+                    );
                 }
                 for c in 0..3 {
                     rgb[y * w + x][c] = bg[c] + cov * (fg[c] - bg[c]);

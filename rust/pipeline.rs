@@ -1547,17 +1547,21 @@ mod tests {
         let truth = markers_3d(30, 0.02);
         let (l, r) = render(&rig, &truth, &[5, 20]);
         let a = anchors_of(&rig, &truth);
+        // Kept with exactly these (0-based) markers substituted, each within 0.3 mm.
+        let substituted_near_truth = |res: &FrameResult, ks: &[usize]| {
+            assert_eq!(res.status, FrameStatus::Substituted, "{res:?}");
+            assert_eq!(res.outliers, ks.iter().map(|k| k + 1).collect::<Vec<_>>());
+            for &k in ks {
+                let m = res.markers[k];
+                assert_eq!(m.source, MarkerSource::Substituted);
+                assert!(
+                    norm(&crate::numerics::sub(&m.xyz, &truth[k])) < 0.3,
+                    "{m:?}"
+                );
+            }
+        };
         let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
-        assert_eq!(res.status, FrameStatus::Substituted, "{res:?}");
-        assert_eq!(res.outliers, vec![6, 21]);
-        for k in [5usize, 20] {
-            let m = res.markers[k];
-            assert_eq!(m.source, MarkerSource::Substituted);
-            assert!(
-                norm(&crate::numerics::sub(&m.xyz, &truth[k])) < 0.3,
-                "{m:?}"
-            );
-        }
+        substituted_near_truth(&res, &[5, 20]);
         let strict = Params {
             strict: true,
             ..Params::default()
@@ -1572,16 +1576,7 @@ mod tests {
         // measured markers on each side (with `max_adjacent = 1`, the rule before, rejected).
         let (l, r) = render(&rig, &truth, &[5, 6]);
         let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
-        assert_eq!(res.status, FrameStatus::Substituted, "{res:?}");
-        assert_eq!(res.outliers, vec![6, 7]);
-        for k in [5usize, 6] {
-            let m = res.markers[k];
-            assert_eq!(m.source, MarkerSource::Substituted);
-            assert!(
-                norm(&crate::numerics::sub(&m.xyz, &truth[k])) < 0.3,
-                "{m:?}"
-            );
-        }
+        substituted_near_truth(&res, &[5, 6]);
         let no_pairs = Params {
             max_adjacent: 1,
             ..Params::default()

@@ -1333,6 +1333,22 @@ fn rethreshold(
 pub(crate) mod tests {
     use super::*;
 
+    /// Area of pixel `(x, y)` covered by the disc at `(cu, cv)` of `radius` px, by `ss` x `ss`
+    /// supersampling (0..1).
+    pub fn disc_coverage(x: f64, y: f64, cu: f64, cv: f64, radius: f64, ss: usize) -> f64 {
+        let mut cov = 0.0;
+        for sy in 0..ss {
+            for sx in 0..ss {
+                let px = x - 0.5 + (sx as f64 + 0.5) / ss as f64;
+                let py = y - 0.5 + (sy as f64 + 0.5) / ss as f64;
+                if (px - cu).powi(2) + (py - cv).powi(2) <= radius * radius {
+                    cov += 1.0;
+                }
+            }
+        }
+        cov / (ss * ss) as f64
+    }
+
     /// Draw an anti-aliased disc (area coverage by 8x8 supersampling) blended over the image.
     pub fn draw_disc(img: &mut RgbImage, cu: f64, cv: f64, radius: f64, rgb: [u8; 3]) {
         let (w, h) = (img.width as i64, img.height as i64);
@@ -1346,16 +1362,7 @@ pub(crate) mod tests {
         );
         for y in y0.max(0)..=y1.min(h - 1) {
             for x in x0.max(0)..=x1.min(w - 1) {
-                let mut cov = 0.0;
-                for sy in 0..8 {
-                    for sx in 0..8 {
-                        let px = x as f64 - 0.5 + (sx as f64 + 0.5) / 8.0;
-                        let py = y as f64 - 0.5 + (sy as f64 + 0.5) / 8.0;
-                        if (px - cu).powi(2) + (py - cv).powi(2) <= radius * radius {
-                            cov += 1.0 / 64.0;
-                        }
-                    }
-                }
+                let cov = disc_coverage(x as f64, y as f64, cu, cv, radius, 8);
                 if cov > 0.0 {
                     let i = ((y * w + x) * 3) as usize;
                     for (px, &fg) in img.data.to_mut()[i..i + 3].iter_mut().zip(rgb.iter()) {
