@@ -55,6 +55,30 @@ def test_replay_estimates_every_sample_after_the_reference_window(model):
     )
 
 
+def test_a_slow_batch_does_not_trip_the_watchdog(model):
+    """The watchdog times the source's silence: a replay at --speed 0 arrives as one backlog,
+    and seconds of computing it (a loaded machine) are not seconds without a valid sample."""
+    import time
+
+    est = ShapeEstimator.load(model)
+
+    class Slow:
+        def __init__(self, inner):
+            self.inner = inner
+
+        def __getattr__(self, name):
+            return getattr(self.inner, name)
+
+        def predict(self, *a, **kw):
+            time.sleep(0.3)
+            return self.inner.predict(*a, **kw)
+
+    buf = io.StringIO()
+    src = ReplaySource(LOG, speed=0)
+    stats = run_live(Slow(est), src, reference_s=2.0, k=5, out=buf, watchdog_s=0.2)
+    assert stats.samples == len(_lines(buf)) > 0
+
+
 def test_live_features_match_the_training_table(model, sample_results):
     """The live path applies the same reference + mode correction as `gtkit pair`."""
     import pyarrow.parquet as pq

@@ -200,6 +200,15 @@ def test_rust_kernel_matches_torch_statistically(est, table):
     assert m0.shape == m_r.shape
 
 
+def test_torchscript_export_without_torchscript_is_a_one_line_error(est, tmp_path, monkeypatch):
+    import torch
+
+    monkeypatch.delattr(torch.jit, "script")
+    with pytest.raises(ConfigError, match=r"no TorchScript .*gtkit export model.pt model.onnx"):
+        est.export_torchscript(tmp_path / "m.ts")
+    assert not (tmp_path / "m.ts").exists()
+
+
 def test_torchscript_export_matches_torch(est, table, tmp_path):
     import torch
 

@@ -575,6 +575,10 @@ def run_live(
                 else None
             )
             stats.compute_ms.append((time.perf_counter() - c0) * 1e3)
+            # The watchdog times the source's silence, not this batch's compute: a backlog
+            # (a replay at --speed 0, a stall of the machine) is one large batch, and its
+            # seconds of MC passes are not seconds without a valid sample.
+            last_valid = time.time()
             stats.batches += 1
             for j, s in enumerate(batch):
                 smax = float(sigma[j].max())

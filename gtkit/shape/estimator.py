@@ -469,6 +469,7 @@ class ShapeEstimator(SigmaSummary):
         """
         import torch
 
+        _require_torchscript(torch)
         module = _ExportedEstimator(self)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", FutureWarning)
@@ -486,9 +487,19 @@ def load_torchscript(path: str | os.PathLike[str]) -> Any:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: exported model not found")
+    _require_torchscript(torch)
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", FutureWarning)
         return torch.jit.load(str(p), map_location="cpu")
+
+
+def _require_torchscript(torch: Any) -> None:
+    """One-line error where the installed torch has no TorchScript (removed in torch 2.16)."""
+    if not (hasattr(torch.jit, "script") and hasattr(torch.jit, "load")):
+        raise ConfigError(
+            f"torch {torch.__version__} has no TorchScript (removed in torch 2.16): export to "
+            "ONNX instead (gtkit export model.pt model.onnx) or install 'torch<2.16'"
+        )
 
 
 def _exported_module_class() -> type:
