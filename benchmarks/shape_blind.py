@@ -307,7 +307,7 @@ def plain_recipe(data, seed: int = 0) -> np.ndarray:
     return pred * sd + mu
 
 
-def score(root: Path, out: Path) -> dict:
+def score(root: Path, out: Path, train_overrides: dict | None = None) -> dict:
     from uncertainty_family import summarise
 
     from gtkit.dataset.builder import DatasetConfig, SplitConfig, build_dataset
@@ -315,13 +315,15 @@ def score(root: Path, out: Path) -> dict:
     from gtkit.formats.table import read_table
     from gtkit.shape.baselines import fit_table_baselines
     from gtkit.shape.network import train
+    from gtkit.shape.recipes import TrainConfig
 
     out.mkdir(parents=True, exist_ok=True)
     table = out / "dataset.parquet"
     cfg = DatasetConfig(splits=SplitConfig(ood_experiments=OOD))
     build_dataset(root, table, config=cfg, progress=False)
     t0 = time.perf_counter()
-    est = train(table, out=out / "model.pt", progress=False)
+    config = TrainConfig.from_dict(train_overrides or {}, source="--train")
+    est = train(table, config, out=out / "model.pt", progress=False)
     train_s = time.perf_counter() - t0
     res_eval = evaluate(
         est, table, out / "eval", baselines=fit_table_baselines(table), progress=False
@@ -347,11 +349,23 @@ def main() -> None:
     ap.add_argument(
         "--scale", type=float, default=1.0, help="run length factor (1: ~12.6 k train rows)"
     )
+    ap.add_argument(
+        "--train",
+        default="",
+        help="k=v,... TrainConfig overrides (a diagnostic: the defaults are what is reported)",
+    )
     a = ap.parse_args()
+    overrides: dict = {}
+    for kv in filter(None, a.train.split(",")):
+        k, v = kv.split("=", 1)
+        try:
+            overrides[k] = json.loads(v)
+        except json.JSONDecodeError:
+            overrides[k] = v
     root = Path(a.out) / "recording"
     if not (root / "rig.json").is_file():
         render(root, SEEDS[a.seed], a.scale)
-    res = score(root, Path(a.out) / "results")
+    res = score(root, Path(a.out) / "results", overrides)
     (Path(a.out) / "blind.json").write_text(json.dumps(res, indent=1, default=str))
     print(json.dumps(res["plain"], indent=1))
 
