@@ -609,6 +609,54 @@ def test_chunk_entry_point_handles_missing_and_odd_paths(rig, tmp_path):
 # --- learned colour model ---------------------------------------------------------------------
 
 
+def test_summary_names_a_view_whose_dimmest_markers_cannot_seed_a_blob(tmp_path):
+    from gtkit.extraction.pipeline import ExtractSummary
+
+    def camera(peak_p02: float, seed: float) -> dict:
+        return {
+            "hue_centre": 178.0,
+            "hue_tol": 14.0,
+            "chroma_min": 40.0,
+            "seed_chroma": seed,
+            "sat_min": 0.15,
+            "gains": [1.0, 1.0, 1.0],
+            "stats": {
+                "markers_used": 350,
+                "frames_used": 12,
+                "peak_chroma_p02": peak_p02,
+                "background_chroma_p999": 6.0,
+                "saddle_chroma_p90": 33.0,
+            },
+        }
+
+    s = ExtractSummary(
+        markers_path=tmp_path / "m.parquet",
+        frames_path=tmp_path / "m.frames.parquet",
+        n_frames=30,
+        n_ok=0,
+        n_substituted=0,
+        n_rejected=30,
+        rejected_by_reason={"chain_not_found": 30},
+        elapsed_s=1.0,
+        pairs_per_s=30.0,
+        chunks_total=1,
+        chunks_reused=0,
+        anchors={},
+        anchor_source="none",
+        anchor_ambiguous=False,
+        colour_model={"left": camera(25.0, 41.0), "right": camera(50.0, 40.0)},
+    )
+    text = s.format()
+    assert (
+        "note (left): the dimmest markers peak at chroma 25, below the seed level 41, which is "
+        "held above the chroma bleeding between bright neighbours (33)" in text
+    )
+    assert "note (right)" not in text
+    # A camera left on the fixed thresholds (no marker chain to learn from) gets no note.
+    s.colour_model["left"]["stats"].update(markers_used=0, peak_chroma_p02=0.0)
+    assert "note (" not in s.format()
+
+
 def test_green_markers_extract_with_only_marker_colour_changed(tmp_path, rig):
     from gtkit.sim.appearance import hsv_to_bgr
 

@@ -119,6 +119,16 @@ class ExtractSummary:
                     f"markers in {st['frames_used']} frames, marker peak chroma p2 "
                     f"{st['peak_chroma_p02']:.0f}, background p99.9 {st['background_chroma_p999']:.0f}"
                 )
+                if st["markers_used"] > 0 and st["peak_chroma_p02"] < c["seed_chroma"]:
+                    # The dimmest markers cannot seed a blob: a view that loses them loses its
+                    # chain (seen on dim hand-painted markers beside bright ones).
+                    lines.append(
+                        f"  note ({side}): the dimmest markers peak at chroma "
+                        f"{st['peak_chroma_p02']:.0f}, below the seed level "
+                        f"{c['seed_chroma']:.0f}, which is held above the chroma bleeding between "
+                        f"bright neighbours ({st['saddle_chroma_p90']:.0f}): such markers may go "
+                        "unsegmented, and frames that lose them depend on the targeted search"
+                    )
         else:
             lines.append("colour model: fixed thresholds")
         lines.append(
