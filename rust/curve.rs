@@ -155,6 +155,18 @@ pub fn predict_with_gain(pts: &[Option<Vec3>], excluded: &[bool], i: usize) -> O
     Some((out, gain))
 }
 
+/// Median of the finite gain-normalised continuity residuals (mm), None without any.
+pub fn residual_median(resid: &[f64]) -> Option<f64> {
+    let mut r: Vec<f64> = resid.iter().copied().filter(|v| v.is_finite()).collect();
+    median(&mut r)
+}
+
+/// The continuity tolerance, mm: `k` robust sigmas (1.4826 x the residuals' median `med`), at
+/// least `floor_mm`.
+pub fn continuity_tolerance(floor_mm: f64, k: f64, med: f64) -> f64 {
+    floor_mm.max(k * 1.4826 * med)
+}
+
 /// Continuity check of a chain of 3-D markers (mm). Markers already flagged in `flags` (missing
 /// in a view, off the epipolar line, far in reprojection) are excluded from every prediction.
 /// Iteratively flags the worst marker while it is
@@ -208,11 +220,10 @@ pub fn continuity_flags_with(
                 _ => f64::NAN,
             };
         }
-        let mut r: Vec<f64> = resid.iter().copied().filter(|v| v.is_finite()).collect();
-        let Some(med) = median(&mut r) else {
+        let Some(med) = residual_median(&resid) else {
             break;
         };
-        let tol = floor_mm.max(k * 1.4826 * med);
+        let tol = continuity_tolerance(floor_mm, k, med);
         // Spacing between consecutive unflagged markers, per index step.
         let mut gaps: Vec<(usize, usize, f64)> = Vec::new();
         let mut prev: Option<usize> = None;
@@ -241,7 +252,7 @@ pub fn continuity_flags_with(
                 continue;
             }
             let tol_i = if is_suspect(i) {
-                floor_mm.max(0.5 * k * 1.4826 * med)
+                continuity_tolerance(floor_mm, 0.5 * k, med)
             } else {
                 tol
             };

@@ -14,7 +14,9 @@ use rayon::prelude::*;
 use crate::align::{realign_slots, AlignCosts};
 use crate::chain::{estimate_spacing, find_ends, order_chain, order_chain_with};
 use crate::colour::ColourModel;
-use crate::curve::{arc_point, continuity_flags_with, predict};
+use crate::curve::{
+    arc_point, continuity_flags_with, continuity_tolerance, predict, residual_median,
+};
 use crate::error::{Error, Result};
 use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
 use crate::numerics::{median, norm, sub};
@@ -736,21 +738,17 @@ pub fn process_images_with(
         // for, refit, or a fragment of a split blob) the two arcs must agree within half the
         // tolerance, as a suspect marker's residual must.
         let plain = |k: usize| {
-            let split_of = |slots: &[i64], split: &[bool]| {
-                slots[k] >= 0 && split.get(slots[k] as usize).copied().unwrap_or(false)
-            };
-            !suspect[k] && !split_of(&slots_l, &split_l) && !split_of(&slots_r, &split_r)
+            !suspect[k] && !partial_of(&slots_l, &split_l, k) && !partial_of(&slots_r, &split_r, k)
         };
         // The frame's continuity tolerance, as the check above set it.
-        let mut r: Vec<f64> = resid.iter().copied().filter(|v| v.is_finite()).collect();
-        let sigma = 1.4826 * median(&mut r).unwrap_or(0.0);
+        let med = residual_median(&resid).unwrap_or(0.0);
         for (k, d) in pair_arc_disagreements(&pts, &flags) {
             let k_sigma = if plain(k - 1) && plain(k + 2) {
                 p.continuity_k
             } else {
                 0.5 * p.continuity_k
             };
-            let tol = p.continuity_floor_mm.max(k_sigma * sigma);
+            let tol = continuity_tolerance(p.continuity_floor_mm, k_sigma, med);
             if d > tol {
                 out.reason = Reason::TooManyOutliers;
                 out.detail = format!(
