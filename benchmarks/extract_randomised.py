@@ -17,8 +17,8 @@ blur, plus the case's stress:
   plain          an independent renderer: flat anti-aliased discs (OpenCV LINE_AA, sub-pixel)
                  with per-marker hue on a textured grey background, projected with the true
                  cameras, blurred, noisy, JPEG; no tube, no shading model
-Prints per case: frames complete, 3-D error median / p95 vs truth, substituted markers' error,
-searched markers, misordered frames.
+Prints per case: frames complete, 3-D error median / p95 vs truth, substituted and one-view
+markers' error, searched markers, misordered frames.
 """
 
 from __future__ import annotations
@@ -204,6 +204,7 @@ def grade(frames: Path, calib: Path, out: Path, params: ExtractParams) -> dict:
         else np.where(status == "substituted", "substituted", "measured")
     )
     sub = src == "substituted"
+    one = src == "one_view"
     misordered = len({int(f) for f in fr[err > 0.59]})  # half a marker spacing
     kept = s.n_ok + s.n_substituted
     return dict(
@@ -215,6 +216,9 @@ def grade(frames: Path, calib: Path, out: Path, params: ExtractParams) -> dict:
         sub_n=int(sub.sum()),
         sub_med=float(np.median(err[sub])) if sub.any() else float("nan"),
         sub_max=float(err[sub].max()) if sub.any() else float("nan"),
+        one_n=int(one.sum()),
+        one_med=float(np.median(err[one])) if one.any() else float("nan"),
+        one_max=float(err[one].max()) if one.any() else float("nan"),
         searched=int((src == "searched").sum()),
         misordered=misordered,
         rejected=s.rejected_by_reason,
@@ -259,7 +263,8 @@ def main() -> None:
         print(
             f"{case:>14}: complete {r['kept']}/{r['frames']} ({r['pct']:5.1f} %), 3-D median "
             f"{r['median']:.4f} / p95 {r['p95']:.4f} mm, substituted {r['sub_n']} "
-            f"(median {r['sub_med']:.3f}, max {r['sub_max']:.3f} mm), searched {r['searched']}, "
+            f"(median {r['sub_med']:.3f}, max {r['sub_max']:.3f} mm), one-view {r['one_n']} "
+            f"(median {r['one_med']:.3f}, max {r['one_max']:.3f} mm), searched {r['searched']}, "
             f"misordered {r['misordered']}; rejected {r['rejected']}",
             flush=True,
         )

@@ -6,7 +6,7 @@
 //! (the paper's substitution rule), so a circle through three neighbours, parametrised by angle
 //! linear in the index, predicts the missing one.
 
-use crate::numerics::{cross, dot, median, norm, scale, sub, Vec3};
+use crate::numerics::{add, cross, dot, median, norm, scale, sub, sym_eigen3, Vec3};
 
 /// Least-squares line `value = alpha + beta * index` through three (index, value) samples.
 fn fit_linear(idx: [f64; 3], val: [f64; 3]) -> (f64, f64) {
@@ -153,6 +153,98 @@ pub fn predict_with_gain(pts: &[Option<Vec3>], excluded: &[bool], i: usize) -> O
     }
     let gain = (1.0 + weights.iter().map(|(_, w)| w * w).sum::<f64>()).sqrt();
     Some((out, gain))
+}
+
+/// The plane a chain of markers bends in (the manipulator bends in one plane).
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct BendPlane {
+    /// A point of the plane (the markers' mean), mm.
+    pub centre: Vec3,
+    /// Unit normal.
+    pub normal: Vec3,
+    /// RMS distance of the markers from their main axis within the plane, mm: how far the
+    /// chain departs from a straight line, i.e. how well it defines the plane.
+    pub spread_mm: f64,
+    /// RMS distance of the markers from the plane, mm.
+    pub rms_mm: f64,
+}
+
+/// Least-squares plane through the usable markers (`pts[j]` Some, not `excluded[j]`), refit
+/// once without those farther than 3 robust sigmas. None with fewer than four.
+pub fn bend_plane(pts: &[Option<Vec3>], excluded: &[bool]) -> Option<BendPlane> {
+    let fit = |sel: &[Vec3]| -> Option<BendPlane> {
+        if sel.len() < 4 {
+            return None;
+        }
+        let m = sel.len() as f64;
+        let mut c = [0.0; 3];
+        for q in sel {
+            c = add(&c, q);
+        }
+        let c = scale(&c, 1.0 / m);
+        let mut cov = [[0.0; 3]; 3];
+        for q in sel {
+            let d = sub(q, &c);
+            for (i, row) in cov.iter_mut().enumerate() {
+                for (j, v) in row.iter_mut().enumerate() {
+                    *v += d[i] * d[j] / m;
+                }
+            }
+        }
+        let (w, v) = sym_eigen3(&cov);
+        Some(BendPlane {
+            centre: c,
+            normal: v[2],
+            spread_mm: w[1].max(0.0).sqrt(),
+            rms_mm: w[2].max(0.0).sqrt(),
+        })
+    };
+    let used: Vec<Vec3> = pts
+        .iter()
+        .zip(excluded)
+        .filter_map(|(q, &e)| q.filter(|_| !e))
+        .collect();
+    let first = fit(&used)?;
+    let dist = |q: &Vec3| dot(&first.normal, &sub(q, &first.centre)).abs();
+    let mut d: Vec<f64> = used.iter().map(dist).collect();
+    let cut = (3.0 * 1.4826 * median(&mut d).unwrap_or(0.0)).max(1e-9);
+    let kept: Vec<Vec3> = used.iter().copied().filter(|q| dist(q) <= cut).collect();
+    if kept.len() < used.len() {
+        fit(&kept).or(Some(first))
+    } else {
+        Some(first)
+    }
+}
+
+/// A marker measured well in one view only: the point on that view's ray (origin `o`, unit
+/// direction `d`, mm) where the estimates of its depth along the ray agree best, weighted by
+/// their variances: each prior `(point, standard deviation per axis, mm)` (the arc through its
+/// neighbours; a stereo point whose other view is less sure) and the chain's bend plane
+/// (standard deviation its out-of-plane RMS over the cosine between ray and normal; used only
+/// where the chain departs from a straight line by four times that RMS and the ray meets the
+/// plane at more than ~12 deg). The view fixes the two directions across the ray, where the arc
+/// alone is least sure at a chain's end.
+pub fn place_on_ray(o: Vec3, d: Vec3, priors: &[(Vec3, f64)], plane: Option<&BendPlane>) -> Vec3 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for (q, sd) in priors {
+        let w = 1.0 / sd.max(1e-6).powi(2);
+        num += w * dot(&sub(q, &o), &d);
+        den += w;
+    }
+    if let Some(pl) = plane {
+        let nd = dot(&pl.normal, &d);
+        let rms = pl.rms_mm.max(0.005);
+        if pl.spread_mm >= 4.0 * rms && nd.abs() > 0.2 {
+            let s_plane = dot(&pl.normal, &sub(&pl.centre, &o)) / nd;
+            let w = (nd / rms).powi(2);
+            num += w * s_plane;
+            den += w;
+        }
+    }
+    if den <= 0.0 {
+        return o;
+    }
+    add(&o, &scale(&d, num / den))
 }
 
 /// Median of the finite gain-normalised continuity residuals (mm), None without any.
@@ -318,6 +410,48 @@ mod tests {
                 [x + 10.0, 0.8 * y + 5.0, 300.0 + 0.6 * y]
             })
             .collect()
+    }
+
+    #[test]
+    fn bend_plane_of_a_tilted_arc_ignores_an_off_plane_marker() {
+        let mut m: Vec<Option<Vec3>> = arc_markers(30, 1.2, 0.04).into_iter().map(Some).collect();
+        let want = [0.0, 0.6, -0.8];
+        m[7] = Some(add(&m[7].unwrap(), &scale(&want, 2.0)));
+        let pl = bend_plane(&m, &[false; 30]).unwrap();
+        assert!(dot(&pl.normal, &want).abs() > 1.0 - 1e-9, "{:?}", pl.normal);
+        assert!(pl.rms_mm < 1e-6 && pl.spread_mm > 1.0, "{pl:?}");
+        // excluded markers do not count, and a straight chain defines no plane
+        let mut ex = [false; 30];
+        ex[3..30].iter_mut().for_each(|e| *e = true);
+        assert!(bend_plane(&m, &ex).is_none());
+        let line: Vec<Option<Vec3>> = arc_markers(30, 1.2, 0.0).into_iter().map(Some).collect();
+        assert!(bend_plane(&line, &[false; 30]).unwrap().spread_mm < 1e-6);
+    }
+
+    #[test]
+    fn a_marker_on_one_views_ray_takes_its_depth_from_the_bend_plane() {
+        let m: Vec<Option<Vec3>> = arc_markers(30, 1.2, 0.04).into_iter().map(Some).collect();
+        let pl = bend_plane(&m, &[false; 30]).unwrap();
+        let truth = m[29].unwrap();
+        let o = [40.0, -20.0, 0.0];
+        let d = scale(&sub(&truth, &o), 1.0 / norm(&sub(&truth, &o)));
+        let prior = add(&truth, &[0.3, -0.2, 0.4]);
+        // plane and ray: exact whatever the prior
+        let got = place_on_ray(o, d, &[(prior, 0.3)], Some(&pl));
+        assert!(norm(&sub(&got, &truth)) < 0.01, "{got:?}");
+        // no plane: the prior's foot on the ray, off by the prior's error along the ray only
+        let foot = place_on_ray(o, d, &[(prior, 0.3)], None);
+        let along = dot(&sub(&prior, &truth), &d).abs();
+        assert!((norm(&sub(&foot, &truth)) - along).abs() < 1e-9);
+        assert!(along < norm(&sub(&prior, &truth)));
+        // a straight chain's plane is not used
+        let line: Vec<Option<Vec3>> = arc_markers(30, 1.2, 0.0).into_iter().map(Some).collect();
+        let lp = bend_plane(&line, &[false; 30]).unwrap();
+        assert_eq!(place_on_ray(o, d, &[(prior, 0.3)], Some(&lp)), foot);
+        // two priors: their depths along the ray averaged by inverse variance
+        let far = add(&truth, &scale(&d, 1.0));
+        let two = place_on_ray(o, d, &[(truth, 0.1), (far, 0.2)], None);
+        assert!((dot(&sub(&two, &truth), &d) - 0.2).abs() < 1e-9, "{two:?}");
     }
 
     #[test]

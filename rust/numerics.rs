@@ -142,6 +142,51 @@ pub fn solve<const N: usize>(mut m: [[f64; N]; N], mut b: [f64; N]) -> Option<[f
     x.iter().all(|v| v.is_finite()).then_some(x)
 }
 
+/// Eigen-decomposition of a symmetric 3x3 matrix by cyclic Jacobi rotations: eigenvalues in
+/// descending order and their unit eigenvectors (`vectors[i]` belongs to `values[i]`).
+pub fn sym_eigen3(a: &Mat3) -> ([f64; 3], [Vec3; 3]) {
+    let mut m = *a;
+    let mut v: Mat3 = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]];
+    for _sweep in 0..50 {
+        let off = m[0][1].powi(2) + m[0][2].powi(2) + m[1][2].powi(2);
+        let diag = m[0][0].powi(2) + m[1][1].powi(2) + m[2][2].powi(2);
+        if off <= 1e-30 * diag.max(1e-300) {
+            break;
+        }
+        for (p, q) in [(0usize, 1usize), (0, 2), (1, 2)] {
+            if m[p][q].abs() < 1e-300 {
+                continue;
+            }
+            // The rotation that zeroes m[p][q] (Golub & Van Loan, sec. 8.5.2).
+            let theta = (m[q][q] - m[p][p]) / (2.0 * m[p][q]);
+            let sign = if theta >= 0.0 { 1.0 } else { -1.0 };
+            let t = sign / (theta.abs() + (theta * theta + 1.0).sqrt());
+            let c = 1.0 / (t * t + 1.0).sqrt();
+            let s = t * c;
+            for k in 0..3 {
+                let (mkp, mkq) = (m[k][p], m[k][q]);
+                m[k][p] = c * mkp - s * mkq;
+                m[k][q] = s * mkp + c * mkq;
+            }
+            for k in 0..3 {
+                let (mpk, mqk) = (m[p][k], m[q][k]);
+                m[p][k] = c * mpk - s * mqk;
+                m[q][k] = s * mpk + c * mqk;
+            }
+            for row in v.iter_mut() {
+                let (vp, vq) = (row[p], row[q]);
+                row[p] = c * vp - s * vq;
+                row[q] = s * vp + c * vq;
+            }
+        }
+    }
+    let mut order = [0usize, 1, 2];
+    order.sort_by(|&i, &j| m[j][j].total_cmp(&m[i][i]));
+    let values = order.map(|i| m[i][i]);
+    let vectors = order.map(|i| [v[0][i], v[1][i], v[2][i]]);
+    (values, vectors)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -180,5 +225,20 @@ mod tests {
         let r = [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]];
         let i = matmul(&transpose(&r), &r);
         assert_eq!(i, [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]]);
+    }
+
+    #[test]
+    fn symmetric_eigen_decomposition_reconstructs_the_matrix() {
+        let a = [[4.0, 1.0, 0.5], [1.0, 3.0, -1.0], [0.5, -1.0, 2.0]];
+        let (w, v) = sym_eigen3(&a);
+        assert!(w[0] >= w[1] && w[1] >= w[2], "{w:?}");
+        for i in 0..3 {
+            let av = matvec(&a, &v[i]);
+            assert!(norm(&sub(&av, &scale(&v[i], w[i]))) < 1e-10, "pair {i}");
+            assert!((norm(&v[i]) - 1.0).abs() < 1e-12);
+        }
+        assert!((w.iter().sum::<f64>() - 9.0).abs() < 1e-10, "trace");
+        let (d, _) = sym_eigen3(&[[2.0, 0.0, 0.0], [0.0, 5.0, 0.0], [0.0, 0.0, -1.0]]);
+        assert_eq!(d, [5.0, 2.0, -1.0]);
     }
 }

@@ -174,6 +174,18 @@ define_params! {
     /// each of its markers (through two measured markers on one side and one on the other)
     /// must agree within the frame's continuity tolerance. 1 = no two adjacent.
     max_adjacent: usize = 2,
+    /// A marker that fails in stereo but is seen whole in exactly one view (the other view's
+    /// blob missing, searched for, refit, partly hidden or cut from a split blob) is placed on
+    /// that view's ray (depth from the bend plane and the arc through its neighbours) and
+    /// kept, source `one_view`, if it passes the suspects' continuity tolerance; it counts
+    /// against `max_substituted` but not as a substitute. Off in `strict` mode.
+    one_view: bool = true,
+    /// A kept marker whose blob is not whole in a view (split, searched, refit, partly hidden)
+    /// is refined, once the frame's checks are made, along the whole view's ray (or the depth
+    /// direction where neither view is whole): its stereo depth, the bend plane and the arc
+    /// through its neighbours, weighted by their variances (the stereo one from the frame's
+    /// epipolar distances of such pairs), by at most half the continuity tolerance.
+    plane_refine: bool = true,
     /// The paper's rule: at most one substituted marker per frame (overrides `max_substituted`).
     strict: bool = false,
     /// Look for a marker missing in one view in a small window around its predicted position

@@ -15,11 +15,12 @@ use crate::align::{realign_slots, AlignCosts};
 use crate::chain::{estimate_spacing, find_ends, order_chain, order_chain_with};
 use crate::colour::ColourModel;
 use crate::curve::{
-    arc_point, continuity_flags_with, continuity_tolerance, predict, residual_median,
+    arc_point, bend_plane, continuity_flags_with, continuity_tolerance, place_on_ray, predict,
+    predict_with_gain, residual_median,
 };
 use crate::error::{Error, Result};
 use crate::imageio::{decode, FrameBuffer, ReadFailure, RgbImage};
-use crate::numerics::{median, norm, sub};
+use crate::numerics::{add, dot, median, norm, scale, sub};
 use crate::params::Params;
 use crate::search::{onto_epipolar, predict_slot, relaxed, search_marker};
 use crate::segment::{segment_with, Segmentation};
@@ -92,11 +93,21 @@ pub enum MarkerSource {
     /// that view's blobs were assigned to the markers by the solved neighbouring frames'
     /// positions (the second, tracking pass).
     Tracked = 4,
+    /// Measured in one view only (the other view's blob was missing or suspect): placed on
+    /// that view's ray at the depth the bend plane and the arc through its neighbours agree
+    /// on ([`crate::curve::place_on_ray`]), then held to the suspects' continuity tolerance.
+    OneView = 5,
 }
 
 impl MarkerSource {
-    pub const NAMES: [&'static str; 5] =
-        ["measured", "split", "searched", "substituted", "tracked"];
+    pub const NAMES: [&'static str; 6] = [
+        "measured",
+        "split",
+        "searched",
+        "substituted",
+        "tracked",
+        "one_view",
+    ];
 }
 
 /// Per-view marker positions of the solved neighbouring frames, px (None where a marker was
@@ -230,6 +241,8 @@ pub struct FrameResult {
     pub n_split: usize,
     /// Markers kept through the tracking pass (source `tracked`).
     pub n_tracked: usize,
+    /// Markers measured in one view only (source `one_view`).
+    pub n_one_view: usize,
     /// Kept only after the two views' chains were re-aligned ([`crate::align`]).
     pub realigned: bool,
 }
@@ -253,6 +266,7 @@ impl FrameResult {
             n_searched: 0,
             n_split: 0,
             n_tracked: 0,
+            n_one_view: 0,
             realigned: false,
         }
     }
@@ -639,6 +653,8 @@ pub fn process_images_with(
         let mut flags = vec![false; n];
         let mut pts: Vec<Option<Vec3>> = vec![None; n];
         let mut reproj = vec![f64::NAN; n];
+        // epipolar distance of each triangulated pair, px
+        let mut epi = vec![f64::NAN; n];
         let mut uvl = vec![[f64::NAN; 2]; n];
         let mut uvr = vec![[f64::NAN; 2]; n];
         for k in 0..n {
@@ -662,8 +678,8 @@ pub fn process_images_with(
             match x {
                 Some(x) if x[2] > 0.0 && x.iter().all(|v| v.is_finite()) => {
                     reproj[k] = rig.reprojection_rms(&x, ul, ur);
-                    let epi = rig.epipolar_distance_px(&e, xl, xr);
-                    if epi > p.epipolar_tol_px || reproj[k] > p.reproj_tol_px {
+                    epi[k] = rig.epipolar_distance_px(&e, xl, xr);
+                    if epi[k] > p.epipolar_tol_px || reproj[k] > p.reproj_tol_px {
                         flags[k] = true;
                     }
                     pts[k] = Some(x);
@@ -687,6 +703,26 @@ pub fn process_images_with(
                         && (partial_of(&slots_l, &refit_l, k) || partial_of(&slots_r, &refit_r, k)))
             })
             .collect();
+        // A view's blob is whole when it is a plain blob of the main segmentation: not found
+        // by the search, not refit, not partly hidden, not a part of a split blob.
+        let whole = |slots: &[i64], searched: &[bool], marks: [&[bool]; 3], k: usize| {
+            slots[k] >= 0 && !searched[k] && marks.iter().all(|m| !partial_of(slots, m, k))
+        };
+        let whole_l: Vec<bool> = (0..n)
+            .map(|k| whole(&slots_l, &searched_l, [&partial_l, &refit_l, &split_l], k))
+            .collect();
+        let whole_r: Vec<bool> = (0..n)
+            .map(|k| whole(&slots_r, &searched_r, [&partial_r, &refit_r, &split_r], k))
+            .collect();
+        // The viewing ray (left camera frame) through marker k's centroid in one view.
+        let ray_of = |right: bool, k: usize| {
+            let (cam, u) = if right {
+                (&rig.right, uvr[k])
+            } else {
+                (&rig.left, uvl[k])
+            };
+            rig.ray(right, cam.undistort(u[0], u[1], p.undistort_iters))
+        };
         let limit = p.substitution_limit();
         let mut resid: Vec<f64> = Vec::new();
         if flags.iter().filter(|f| **f).count() <= limit {
@@ -717,8 +753,72 @@ pub fn process_images_with(
                 flags[end] = true;
             }
         }
+        // A marker that failed in stereo but is seen well in exactly one view (the other view's
+        // blob missing, searched for, refit, partly hidden or cut from a split blob) is placed
+        // on that view's ray and checked like a searched marker; it is then a measurement the
+        // substitutions may lean on, not a substitute.
+        let mut one_view = vec![false; n];
+        // which view a one-view marker was placed from (true = right)
+        let mut one_view_right = vec![false; n];
+        let n_flagged = flags.iter().filter(|f| **f).count();
+        if p.one_view && !p.strict && n_flagged > 0 && n_flagged <= limit {
+            let plane = bend_plane(&pts, &flags);
+            let med = residual_median(&resid).unwrap_or(p.continuity_floor_mm);
+            let mut pts1 = pts.clone();
+            let mut flags1 = flags.clone();
+            for k in (0..n).filter(|&k| flags[k]) {
+                let (wl, wr) = (whole_l[k], whole_r[k]);
+                if wl == wr {
+                    continue;
+                }
+                let Some((prior, gain)) = predict_with_gain(&pts, &flags, k) else {
+                    continue;
+                };
+                let (o, d) = ray_of(!wl, k);
+                let sd = med * gain / std::f64::consts::SQRT_2;
+                pts1[k] = Some(place_on_ray(o, d, &[(prior, sd)], plane.as_ref()));
+                flags1[k] = false;
+                one_view[k] = true;
+                one_view_right[k] = !wl;
+            }
+            if one_view.iter().any(|&b| b) {
+                // held to the suspects' half tolerance: searched, refit, or seen in one view
+                let held: Vec<bool> = (0..n).map(|k| suspect[k] || one_view[k]).collect();
+                let resid1 = continuity_flags_with(
+                    &pts1,
+                    &mut flags1,
+                    p.continuity_floor_mm,
+                    p.continuity_k,
+                    p.spacing_tol,
+                    limit,
+                    &held,
+                );
+                for k in 0..n {
+                    if one_view[k] && flags1[k] {
+                        one_view[k] = false;
+                        pts1[k] = pts[k];
+                    }
+                }
+                pts = pts1;
+                flags = flags1;
+                resid = resid1;
+            }
+        }
+        let n_one_view = one_view.iter().filter(|b| **b).count();
         out.outliers = (0..n).filter(|&k| flags[k]).map(|k| k + 1).collect();
         out.n_outliers = out.outliers.len();
+        if out.n_outliers + n_one_view > limit {
+            out.reason = Reason::TooManyOutliers;
+            out.detail = if n_one_view > 0 {
+                format!(
+                    "{} outlier markers, {n_one_view} of them seen in one view only",
+                    out.n_outliers + n_one_view
+                )
+            } else {
+                format!("{} outlier markers", out.n_outliers)
+            };
+            return out;
+        }
         if out.n_outliers > limit {
             out.reason = Reason::TooManyOutliers;
             out.detail = format!("{} outlier markers", out.n_outliers);
@@ -738,7 +838,10 @@ pub fn process_images_with(
         // for, refit, or a fragment of a split blob) the two arcs must agree within half the
         // tolerance, as a suspect marker's residual must.
         let plain = |k: usize| {
-            !suspect[k] && !partial_of(&slots_l, &split_l, k) && !partial_of(&slots_r, &split_r, k)
+            !suspect[k]
+                && !one_view[k]
+                && !partial_of(&slots_l, &split_l, k)
+                && !partial_of(&slots_r, &split_r, k)
         };
         // The frame's continuity tolerance, as the check above set it.
         let med = residual_median(&resid).unwrap_or(0.0);
@@ -758,6 +861,29 @@ pub fn process_images_with(
                     k + 2
                 );
                 return out;
+            }
+        }
+        // A substitute beside a marker seen in one view leans on it: where the pair's two arcs
+        // can be drawn through measured markers, they must agree within the suspects' half
+        // tolerance, as a substituted pair's must (a split fragment 0.56 mm off beyond such a
+        // pair put its substitute 0.48 mm off on validation draw 1403).
+        if n_one_view > 0 && out.n_outliers > 0 {
+            let either: Vec<bool> = (0..n).map(|k| flags[k] || one_view[k]).collect();
+            let tol = continuity_tolerance(p.continuity_floor_mm, 0.5 * p.continuity_k, med);
+            for (k, d) in pair_arc_disagreements(&pts, &either) {
+                let mixed = (flags[k] && one_view[k + 1]) || (one_view[k] && flags[k + 1]);
+                let drawn = [k - 2, k - 1, k + 2, k + 3].iter().all(|&j| !either[j]);
+                if mixed && drawn && d > tol {
+                    out.reason = Reason::TooManyOutliers;
+                    out.detail = format!(
+                        "markers {} and {} (one substituted, one seen in one view): the two \
+                         arcs through their neighbours disagree by {d:.3} mm (tolerance \
+                         {tol:.3} mm)",
+                        k + 1,
+                        k + 2
+                    );
+                    return out;
+                }
             }
         }
         if p.end_check_tol > 0.0 {
@@ -782,10 +908,85 @@ pub fn process_images_with(
                 }
             }
         }
+        // A kept marker whose blob is not whole in a view (split, searched, refit, partly
+        // hidden) has a less sure stereo depth (its spread estimated from this frame's epipolar
+        // distances of such pairs); the bend plane and the arc through its neighbours give two
+        // more estimates of it. It is refined along the whole view's ray where one view is
+        // whole, along the depth direction where neither is. The decisions above are made on
+        // the stereo points; a refinement that moves a marker by more than the suspects'
+        // continuity tolerance is not taken.
+        // the points the checks above were made on: substitutes are drawn through these
+        let checked = pts.clone();
+        if p.plane_refine {
+            let rms = |sel: &dyn Fn(usize) -> bool| {
+                let v: Vec<f64> = (0..n)
+                    .filter(|&k| !flags[k] && !one_view[k] && epi[k].is_finite() && sel(k))
+                    .map(|k| epi[k].powi(2))
+                    .collect();
+                (v.len() >= 3).then(|| (v.iter().sum::<f64>() / v.len() as f64).sqrt())
+            };
+            let s_whole = rms(&|k| whole_l[k] && whole_r[k]);
+            let s_part = rms(&|k| whole_l[k] != whole_r[k]);
+            let spread_px = match (s_whole, s_part) {
+                (Some(w), Some(q)) => Some(q.max(w)),
+                (Some(w), None) => Some(2.0 * w),
+                _ => None,
+            };
+            let plane = bend_plane(&pts, &flags);
+            let tol = continuity_tolerance(p.continuity_floor_mm, 0.5 * p.continuity_k, med);
+            let refine: Vec<usize> = (0..n)
+                // kept and measured in stereo, with at least one view's blob not whole
+                .filter(|&k| !(flags[k] || one_view[k] || whole_l[k] && whole_r[k]))
+                .collect();
+            if let (Some(spread_px), false) = (spread_px, refine.is_empty()) {
+                let before = pts.clone();
+                let (ol, _) = rig.ray(false, [0.0, 0.0]);
+                let (or, _) = rig.ray(true, [0.0, 0.0]);
+                let between = scale(&add(&ol, &or), 0.5);
+                for k in refine {
+                    let Some(x) = before[k] else { continue };
+                    // The direction to refine along: the whole view's ray; where neither view
+                    // is whole, the depth direction (from between the two cameras), where the
+                    // disparity of two unsure centroids errs most.
+                    let one = whole_l[k] || whole_r[k];
+                    let (o, d) = if one {
+                        ray_of(whole_r[k], k)
+                    } else {
+                        let v = sub(&x, &between);
+                        (between, scale(&v, 1.0 / norm(&v)))
+                    };
+                    // The stereo depth's spread along it: the pixels a 2 mm step moves the
+                    // point in the unsure view(s), per pixel of centroid spread.
+                    let s0 = dot(&sub(&x, &o), &d);
+                    let (a0, b0) = rig.project(&add(&o, &scale(&d, s0 - 1.0)));
+                    let (a1, b1) = rig.project(&add(&o, &scale(&d, s0 + 1.0)));
+                    let step = |a: [f64; 2], b: [f64; 2]| (a[0] - b[0]).hypot(a[1] - b[1]);
+                    let (px, unsure) = match (whole_l[k], whole_r[k]) {
+                        (true, _) => (step(b0, b1), 1.0),
+                        (_, true) => (step(a0, a1), 1.0),
+                        _ => (step(a0, a1) + step(b0, b1), std::f64::consts::SQRT_2),
+                    };
+                    if px < 1e-6 {
+                        continue;
+                    }
+                    let mut priors = vec![(x, 2.0 / px * spread_px * unsure)];
+                    if let Some((q, gain)) =
+                        predict_with_gain(&before, &flags, k).filter(|_| med > 0.0)
+                    {
+                        priors.push((q, med * gain / std::f64::consts::SQRT_2));
+                    }
+                    let y = place_on_ray(o, d, &priors, plane.as_ref());
+                    if norm(&sub(&y, &x)) <= tol {
+                        pts[k] = Some(y);
+                        reproj[k] = rig.reprojection_rms(&y, uvl[k], uvr[k]);
+                    }
+                }
+            }
+        }
         let mut markers = Vec::with_capacity(n);
         for k in 0..n {
             if flags[k] {
-                let Some(x) = predict(&pts, &flags, k) else {
+                let Some(x) = predict(&checked, &flags, k) else {
                     out.reason = Reason::TooManyOutliers;
                     out.detail = format!("marker {} has too few neighbours to substitute", k + 1);
                     return out;
@@ -797,6 +998,23 @@ pub fn process_images_with(
                     reproj_err: f64::NAN,
                     substituted: true,
                     source: MarkerSource::Substituted,
+                });
+            } else if one_view[k] {
+                out.n_one_view += 1;
+                // the other view's blob (missing or suspect) was not used
+                let unused = [f64::NAN; 2];
+                let (uv_left, uv_right) = if one_view_right[k] {
+                    (unused, uvr[k])
+                } else {
+                    (uvl[k], unused)
+                };
+                markers.push(MarkerRow {
+                    xyz: pts[k].unwrap(),
+                    uv_left,
+                    uv_right,
+                    reproj_err: f64::NAN,
+                    substituted: false,
+                    source: MarkerSource::OneView,
                 });
             } else {
                 let is_split = split_l[slots_l[k] as usize] || split_r[slots_r[k] as usize];
@@ -1512,9 +1730,32 @@ mod tests {
     }
 
     #[test]
-    fn a_marker_hidden_in_one_view_is_substituted_on_the_arc() {
+    fn a_marker_hidden_in_one_view_is_placed_on_the_other_views_ray() {
         let rig = test_rig();
-        let p = Params::default();
+        let truth = markers_3d(30, 0.035);
+        for hidden in [0usize, 12, 29] {
+            let (l, r) = render(&rig, &truth, &[hidden]);
+            let a = anchors_of(&rig, &truth);
+            let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
+            assert_eq!(res.status, FrameStatus::Ok, "hidden {hidden}: {res:?}");
+            assert!(res.outliers.is_empty() && res.n_one_view == 1, "{res:?}");
+            let m = res.markers[hidden];
+            assert_eq!(m.source, MarkerSource::OneView);
+            assert!(!m.substituted && m.uv_left[0].is_nan() && m.uv_right[0].is_finite());
+            // The right view fixes it across its ray and the bend plane along it: as exact as
+            // a stereo measurement (the arc alone is 0.1-0.3 mm off at the ends).
+            let err = norm(&crate::numerics::sub(&m.xyz, &truth[hidden]));
+            assert!(err < 0.05, "hidden {hidden}: {err:.3} mm");
+        }
+    }
+
+    #[test]
+    fn without_one_view_a_hidden_marker_is_substituted_on_the_arc() {
+        let rig = test_rig();
+        let p = Params {
+            one_view: false,
+            ..Params::default()
+        };
         let truth = markers_3d(30, 0.035);
         for hidden in [0usize, 12, 29] {
             let (l, r) = render(&rig, &truth, &[hidden]);
@@ -1540,11 +1781,15 @@ mod tests {
     }
 
     #[test]
-    fn two_hidden_markers_are_substituted_by_default_and_reject_in_strict_mode() {
+    fn two_hidden_markers_are_substituted_without_one_view_and_reject_in_strict_mode() {
         let rig = test_rig();
         let truth = markers_3d(30, 0.02);
         let (l, r) = render(&rig, &truth, &[5, 20]);
         let a = anchors_of(&rig, &truth);
+        let subst = Params {
+            one_view: false,
+            ..Params::default()
+        };
         // Kept with exactly these (0-based) markers substituted, each within 0.3 mm.
         let substituted_near_truth = |res: &FrameResult, ks: &[usize]| {
             assert_eq!(res.status, FrameStatus::Substituted, "{res:?}");
@@ -1558,8 +1803,9 @@ mod tests {
                 );
             }
         };
-        let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        let res = process_images(&l, &r, &rig, &a, &subst, None);
         substituted_near_truth(&res, &[5, 20]);
+        // strict mode: the paper's one substitution, no one-view markers
         let strict = Params {
             strict: true,
             ..Params::default()
@@ -1573,19 +1819,35 @@ mod tests {
         // Two adjacent hidden markers inside the chain: substituted on the arcs through two
         // measured markers on each side (with `max_adjacent = 1`, the rule before, rejected).
         let (l, r) = render(&rig, &truth, &[5, 6]);
-        let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        let res = process_images(&l, &r, &rig, &a, &subst, None);
         substituted_near_truth(&res, &[5, 6]);
         let no_pairs = Params {
             max_adjacent: 1,
-            ..Params::default()
+            ..subst.clone()
         };
         let res = process_images(&l, &r, &rig, &a, &no_pairs, None);
         assert_eq!(
             (res.status, res.reason),
             (FrameStatus::Rejected, Reason::TooManyOutliers)
         );
-        // Three in a row: never.
+        // Three in a row: never substituted.
         let (l, r) = render(&rig, &truth, &[5, 6, 7]);
+        let res = process_images(&l, &r, &rig, &a, &subst, None);
+        assert_eq!(res.status, FrameStatus::Rejected, "{res:?}");
+        // Seen whole in the right view, an adjacent pair is kept from its rays, both measured
+        // (none substituted); four such markers are over `max_substituted`.
+        let (l, r) = render(&rig, &truth, &[5, 6]);
+        let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        assert_eq!(
+            (res.status, res.n_one_view),
+            (FrameStatus::Ok, 2),
+            "{res:?}"
+        );
+        for (m, t) in res.markers[5..7].iter().zip(&truth[5..7]) {
+            assert_eq!(m.source, MarkerSource::OneView);
+            assert!(norm(&crate::numerics::sub(&m.xyz, t)) < 0.05);
+        }
+        let (l, r) = render(&rig, &truth, &[5, 12, 20, 25]);
         let res = process_images(&l, &r, &rig, &a, &Params::default(), None);
         assert_eq!(res.status, FrameStatus::Rejected, "{res:?}");
     }
@@ -1665,6 +1927,50 @@ mod tests {
             norm(&crate::numerics::sub(&m.xyz, &truth[12])) < 0.15,
             "{m:?}"
         );
+    }
+
+    /// Marker 13 dim in the left view (and in the right one too with `both`), drawn 0.3 px to
+    /// the right in the left view (a washed-out centroid, off along the near-horizontal
+    /// epipolar line, which no stereo test sees): found by the search, triangulated ~0.1 mm
+    /// off in depth, within the continuity tolerance. Returns its error, mm, with the stereo
+    /// point alone and with `plane_refine`.
+    fn searched_marker_errors(both: bool) -> (f64, f64) {
+        let rig = test_rig();
+        let truth = markers_3d(30, 0.03);
+        let (mut l, mut r) = render(&rig, &truth, &[12]);
+        let (pl, pr) = rig.project(&truth[12]);
+        draw_disc(&mut l, pl[0] + 0.3, pl[1], 3.4, [150, 100, 98]);
+        if both {
+            draw_disc(&mut r, pr[0], pr[1], 3.6, GREY);
+            draw_disc(&mut r, pr[0], pr[1], 3.4, [150, 100, 98]);
+        }
+        let a = anchors_of(&rig, &truth);
+        let err = |p: &Params| {
+            let res = process_images(&l, &r, &rig, &a, p, None);
+            assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
+            assert_eq!(res.markers[12].source, MarkerSource::Searched);
+            assert_eq!(res.n_searched, 1, "{res:?}");
+            norm(&crate::numerics::sub(&res.markers[12].xyz, &truth[12]))
+        };
+        let stereo = err(&Params {
+            plane_refine: false,
+            ..dim_search_params()
+        });
+        (stereo, err(&dim_search_params()))
+    }
+
+    #[test]
+    fn a_searched_marker_is_refined_along_the_whole_views_ray_or_the_depth() {
+        // One view whole: it fixes the marker across its ray; neither view whole: along the
+        // depth direction, where the disparity errs. The bend plane and the arc put it back.
+        for (both, ratio) in [(false, 0.4), (true, 0.5)] {
+            let (stereo, refined) = searched_marker_errors(both);
+            assert!(stereo > 0.08, "both {both}: stereo alone {stereo:.3} mm");
+            assert!(
+                refined < ratio * stereo,
+                "both {both}: refined {refined:.3} mm (stereo {stereo:.3})"
+            );
+        }
     }
 
     #[test]
@@ -1985,7 +2291,11 @@ mod tests {
             ..Params::default()
         };
         let kept = process_images(&l, &r, &rig, &a, &lax, None);
-        let strict = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        let no_one_view = Params {
+            one_view: false,
+            ..Params::default()
+        };
+        let strict = process_images(&l, &r, &rig, &a, &no_one_view, None);
         let err = |res: &FrameResult| norm(&crate::numerics::sub(&res.markers[k].xyz, &truth[k]));
         // Held to the full tolerance it is kept, ~0.55 mm off in depth.
         assert_eq!(kept.status, FrameStatus::Ok, "{kept:?}");
@@ -1995,6 +2305,17 @@ mod tests {
         assert_eq!(strict.outliers, vec![k + 1]);
         assert_eq!(strict.markers[k].source, MarkerSource::Substituted);
         assert!(err(&strict) < 0.15, "{strict:?}");
+        // By default the right view, where it is whole, places it on its ray.
+        let one = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        assert_eq!(
+            (one.status, one.n_one_view),
+            (FrameStatus::Ok, 1),
+            "{one:?}"
+        );
+        assert_eq!(one.markers[k].source, MarkerSource::OneView);
+        assert!(err(&one) < 0.1, "{:.3} mm", err(&one));
+        // the refit left blob it did not use is not reported
+        assert!(one.markers[k].uv_left[0].is_nan() && one.markers[k].uv_right[0].is_finite());
     }
 
     #[test]
@@ -2015,6 +2336,7 @@ mod tests {
         let a = anchors_of(&rig, &truth);
         let off = Params {
             end_check_tol: 0.0,
+            one_view: false,
             ..Params::default()
         };
         let kept = process_images(&l, &r, &rig, &a, &off, None);
@@ -2025,6 +2347,7 @@ mod tests {
         // Rejected, and not re-aligned even where re-alignment is on.
         let realign = Params {
             realign: true,
+            one_view: false,
             ..Params::default()
         };
         let checked = process_images(&l, &r, &rig, &a, &realign, None);
@@ -2036,17 +2359,20 @@ mod tests {
             checked.detail
         );
         assert!(!checked.realigned);
+        // Seen in the right view, the tip is placed on its ray: the view fixes it across the
+        // ray, the bend plane (whose RMS is the zig-zag) and the arc along it.
+        let one = process_images(&l, &r, &rig, &a, &Params::default(), None);
+        assert_eq!(one.markers[tip].source, MarkerSource::OneView, "{one:?}");
+        let err = norm(&crate::numerics::sub(&one.markers[tip].xyz, &truth[tip]));
+        assert!(err < 0.15, "tip from one view {err:.3} mm off");
         // The check keeps a tip substitution where the extrapolation holds (a smooth frame).
         let smooth = markers_3d(30, 0.03);
         let (l, r) = render(&rig, &smooth, &[tip]);
-        let res = process_images(
-            &l,
-            &r,
-            &rig,
-            &anchors_of(&rig, &smooth),
-            &Params::default(),
-            None,
-        );
+        let no_one_view = Params {
+            one_view: false,
+            ..Params::default()
+        };
+        let res = process_images(&l, &r, &rig, &anchors_of(&rig, &smooth), &no_one_view, None);
         assert_eq!(res.status, FrameStatus::Substituted, "{res:?}");
         assert!(norm(&crate::numerics::sub(&res.markers[tip].xyz, &smooth[tip])) < 0.15);
     }

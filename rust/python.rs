@@ -251,6 +251,10 @@ fn columns<'py>(py: Python<'py>, results: &[FrameResult]) -> PyResult<Bound<'py,
         PyArray1::from_vec(py, results.iter().map(|r| r.n_tracked as i32).collect()),
     )?;
     d.set_item(
+        "n_one_view",
+        PyArray1::from_vec(py, results.iter().map(|r| r.n_one_view as i32).collect()),
+    )?;
+    d.set_item(
         "realigned",
         PyArray1::from_vec(py, results.iter().map(|r| r.realigned).collect()),
     )?;

@@ -197,6 +197,21 @@ impl StereoRig {
         )
     }
 
+    /// The viewing ray of a normalised point of one view (`right` = the right camera) in the
+    /// left camera frame: its origin (that camera's centre, mm) and unit direction.
+    pub fn ray(&self, right: bool, x: [f64; 2]) -> (Vec3, Vec3) {
+        let d = [x[0], x[1], 1.0];
+        let (o, d) = if right {
+            let rt = transpose(&self.r);
+            let o = matvec(&rt, &self.t);
+            ([-o[0], -o[1], -o[2]], matvec(&rt, &d))
+        } else {
+            ([0.0; 3], d)
+        };
+        let l = norm(&d);
+        (o, [d[0] / l, d[1] / l, d[2] / l])
+    }
+
     /// RMS over the two views of the reprojection error of `x` against the measured pixels.
     pub fn reprojection_rms(&self, x: &Vec3, ul: [f64; 2], ur: [f64; 2]) -> f64 {
         let (pl, pr) = self.project(x);
@@ -394,6 +409,20 @@ pub(crate) mod tests {
         let r = rot_y(0.28);
         let t = [-85.0, 0.5, 12.0];
         StereoRig::new(left, right, r, t, 1024, 768).unwrap()
+    }
+
+    #[test]
+    fn each_views_ray_passes_through_the_point_it_sees() {
+        let rig = test_rig();
+        let x = [12.0, -7.5, 295.0];
+        let (pl, pr) = rig.project(&x);
+        for (right, px, cam) in [(false, pl, rig.left), (true, pr, rig.right)] {
+            let (o, d) = rig.ray(right, cam.undistort(px[0], px[1], 50));
+            let s = crate::numerics::dot(&sub(&x, &o), &d);
+            let foot = crate::numerics::add(&o, &crate::numerics::scale(&d, s));
+            assert!(norm(&sub(&foot, &x)) < 1e-9, "right = {right}: {foot:?}");
+            assert!((norm(&d) - 1.0).abs() < 1e-12 && s > 0.0);
+        }
     }
 
     #[test]

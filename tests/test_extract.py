@@ -250,6 +250,7 @@ def test_output_schemas_are_exact(clean, tmp_path):
         ("n_searched", "int32"),
         ("n_split", "int32"),
         ("n_tracked", "int32"),
+        ("n_one_view", "int32"),
         ("realigned", "bool"),
     ]
     assert f.column("frame").to_pylist() == [f"{i:06d}" for i in range(10)]
@@ -285,7 +286,9 @@ def test_hard_cases_keep_frames_substitute_accurately_and_never_misorder(hard, t
         sub = np.asarray(t.column("status").to_pylist()) == "substituted"
         assert np.all(err[sub] <= 0.3), (case, err[sub])
         if case in ("glare", "hidden"):
-            assert s.n_substituted >= 3, (case, s.format())
+            # the bad marker is seen whole in the other view: kept from that view's ray, or
+            # substituted on the arc
+            assert s.recovered["one_view"] + s.n_substituted >= 3, (case, s.format())
         if case in ("distractor", "noise"):
             assert s.n_rejected == 0, (case, s.format())
         kept += s.n_ok + s.n_substituted
@@ -754,6 +757,7 @@ def test_realigned_frames_are_counted_as_a_recovery_and_worth_a_look():
         "n_searched": [0, 0, 1],
         "n_split": [0, 0, 0],
         "n_tracked": [0, 0, 0],
+        "n_one_view": [0, 0, 0],
         # "b" was realigned but still rejected: no recovery.
         "realigned": [True, True, False],
     }

@@ -85,6 +85,22 @@ def test_markers_with_any_suffix_read_their_own_frame_table(tmp_path):
     # the dataset's view: rejected frames left out
     kept = table.select(~table.rejected)
     assert kept.frames.tolist() == ["000000", "000002"]
+    # a file without the source column has no one-view markers
+    assert not table.one_view.any() and kept.one_view.shape == (2, K)
+
+
+def test_one_view_markers_are_read_from_the_source_column(tmp_path):
+    path = tmp_path / "markers.parquet"
+    write_markers(path, {"a": arc(0.02), "b": arc(0.03)})
+    t = pq.read_table(path)
+    source = [
+        "one_view" if (f, m) == ("b", 3) else "measured"
+        for f, m in zip(t.column("frame").to_pylist(), t.column("marker").to_pylist(), strict=True)
+    ]
+    pq.write_table(t.append_column("source", pa.array(source)), path)
+    table = fm.read_markers(path)
+    assert table.one_view.tolist() == [[False] * K, [False, False, True, False]]
+    assert not table.substituted[1].any()
 
 
 def test_incomplete_frames_are_dropped_kept_or_refused_as_asked(tmp_path):

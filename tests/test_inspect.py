@@ -562,7 +562,7 @@ def rendered(tmp_path_factory, rig):
 
 
 @pytest.mark.parametrize(
-    ("frame", "expected"), [("000000", "ok"), ("000001", "substituted"), ("2", "rejected")]
+    ("frame", "expected"), [("000000", "ok"), ("000001", "ok"), ("2", "rejected")]
 )
 def test_overlay_frame_on_rendered_frames(rendered, rig, tmp_path, frame, expected):
     import gtkit.extraction.pipeline as extract
@@ -573,8 +573,11 @@ def test_overlay_frame_on_rendered_frames(rendered, rig, tmp_path, frame, expect
     if expected == "rejected":
         assert analysis.reason and analysis.markers is None
     else:
+        # a marker the probe hides or cuts in one view is placed on the other view's ray
+        source = np.asarray(analysis.markers["source"])
+        assert (source == "one_view").sum() == (frame == "000001"), source
         # The triangulated points reproject onto the chain's blobs (sub-pixel on clean frames).
-        ok = np.asarray(analysis.markers["status"]) == "ok"
+        ok = (source != "substituted") & (np.asarray(analysis.chain_left) >= 0)
         xyz = np.c_[[np.asarray(analysis.markers[c], float) for c in "xyz"]].T
         uv = rig.calib.project(xyz[ok], "left")
         blobs = np.asarray(analysis.blobs_left)[np.asarray(analysis.chain_left)[ok]]

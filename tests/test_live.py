@@ -63,19 +63,28 @@ def test_a_slow_batch_does_not_trip_the_watchdog(model):
     est = ShapeEstimator.load(model)
 
     class Slow:
+        """The first batches (one or two) take 1.5 s each, longer than the 1 s watchdog (which
+        leaves the replay itself a second of slack on a loaded machine)."""
+
         def __init__(self, inner):
             self.inner = inner
+            self.calls = 0
 
         def __getattr__(self, name):
             return getattr(self.inner, name)
 
         def predict(self, *a, **kw):
-            time.sleep(0.3)
+            self.calls += 1
+            if self.calls <= 2:
+                time.sleep(1.5)
             return self.inner.predict(*a, **kw)
 
     buf = io.StringIO()
     src = ReplaySource(LOG, speed=0)
-    stats = run_live(Slow(est), src, reference_s=2.0, k=5, out=buf, watchdog_s=0.2)
+    slow = Slow(est)
+    stats = run_live(slow, src, reference_s=2.0, k=5, out=buf, watchdog_s=1.0)
+    # at --speed 0 the replay may arrive as one backlog: at least one slow batch was computed
+    assert slow.calls >= 1
     assert stats.samples == len(_lines(buf)) > 0
 
 

@@ -63,6 +63,18 @@ class ExtractParams:
             pair needs two measured markers on each side, and the two arcs that substitute
             each of its markers must agree within the frame's continuity tolerance; 1 = no
             two adjacent (the rule before).
+        one_view: a marker that fails in stereo but is seen whole in exactly one view (the
+            other view's blob missing, searched for, refit, partly hidden or cut from a split
+            blob) is placed on that view's ray, at the depth where the bend plane and the arc
+            through its neighbours agree, and kept (``source = "one_view"``) if it passes the
+            continuity check at the suspects' half tolerance; it counts against
+            ``max_substituted`` but is not a substitute. Off in strict mode.
+        plane_refine: a kept marker whose blob is not whole in a view (split, searched, refit,
+            partly hidden) is refined along the whole view's ray, or the depth direction where
+            neither view is whole: its stereo depth (spread from the frame's epipolar
+            distances of such pairs), the bend plane and the arc through its neighbours,
+            weighted by their variances, after the frame's checks; a refinement of more than
+            half the continuity tolerance is not taken.
         strict: the paper's rule, at most one substituted marker per frame.
         targeted_search: look for a marker missing in one view in a window of
             ``targeted_radius`` spacings around its predicted position (chain neighbours and
@@ -125,6 +137,8 @@ class ExtractParams:
     spacing_tol: float = 0.35
     max_substituted: int = 3
     max_adjacent: int = 2
+    one_view: bool = True
+    plane_refine: bool = True
     strict: bool = False
     targeted_search: bool = True
     targeted_radius: float = 0.5

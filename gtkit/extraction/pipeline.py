@@ -64,6 +64,7 @@ class ExtractSummary:
         recovered: frames kept thanks to a recovery, by cause: ``searched`` (a marker found
             by the targeted search), ``split`` (a marker from a split merged blob),
             ``tracked`` (a frame ordered by its solved neighbours' markers),
+            ``one_view`` (a marker seen whole in one view only, placed on its ray),
             ``substituted`` (a marker placed on the arc), ``realigned`` (the two views'
             chains re-aligned, one having been off by a slot); markers by cause in
             ``recovered_markers`` (not for ``realigned``, a whole-frame recovery).
@@ -301,6 +302,7 @@ def _chunk_tables(
             pa.array(cols["n_searched"], pa.int32()),
             pa.array(cols["n_split"], pa.int32()),
             pa.array(cols["n_tracked"], pa.int32()),
+            pa.array(cols["n_one_view"], pa.int32()),
             pa.array(np.asarray(cols["realigned"], dtype=bool), pa.bool_()),
         ],
         schema=frames_schema(),
@@ -360,6 +362,7 @@ class _FrameTally:
         nsearch = ft.column("n_searched").to_numpy()
         nsplit = ft.column("n_split").to_numpy()
         ntrack = ft.column("n_tracked").to_numpy()
+        n_one_view = ft.column("n_one_view").to_numpy()
         realigned = np.asarray(ft.column("realigned").to_numpy(zero_copy_only=False), dtype=bool)
         kept = np.array([st != "rejected" for st in status], dtype=bool)
         # A realigned frame is recovered as a whole (its markers count under their sources).
@@ -368,6 +371,7 @@ class _FrameTally:
             ("searched", nsearch),
             ("split", nsplit),
             ("tracked", ntrack),
+            ("one_view", n_one_view),
             ("substituted", nout),
         ):
             self.recovered[cause] += int(((counts > 0) & kept).sum())

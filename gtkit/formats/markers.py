@@ -85,6 +85,7 @@ def frames_schema() -> Any:
             ("n_searched", pa.int32()),
             ("n_split", pa.int32()),
             ("n_tracked", pa.int32()),
+            ("n_one_view", pa.int32()),
             ("realigned", pa.bool_()),
         ]
     )
@@ -191,6 +192,8 @@ class MarkerTable:
             missing (only with ``incomplete="keep"``).
         present: ``(N, K)`` bool, the marker has a finite position.
         substituted: ``(N, K)`` bool, the extraction substituted the marker.
+        one_view: ``(N, K)`` bool, the marker was placed from one view's ray (``source`` is
+            ``one_view``; all False for a file without the column).
         reproj_err: ``(N, K)`` float64 px (NaN where substituted or not recorded).
         uv_left, uv_right: ``(N, K, 2)`` float64 px, the marker's centroid in each distorted
             image (NaN where substituted or the file lacks the columns).
@@ -206,6 +209,7 @@ class MarkerTable:
     points: np.ndarray
     present: np.ndarray
     substituted: np.ndarray
+    one_view: np.ndarray
     reproj_err: np.ndarray
     uv_left: np.ndarray
     uv_right: np.ndarray
@@ -229,6 +233,7 @@ class MarkerTable:
             points=self.points[m],
             present=self.present[m],
             substituted=self.substituted[m],
+            one_view=self.one_view[m],
             reproj_err=self.reproj_err[m],
             uv_left=self.uv_left[m],
             uv_right=self.uv_right[m],
@@ -302,6 +307,13 @@ def read_markers(
             f"{p}: unknown marker status value(s) {bad_status} (expected ok, substituted)"
         )
     is_sub = pc.equal(status_col, "substituted").to_numpy(zero_copy_only=False)
+    is_one = (
+        pc.equal(pc.fill_null(tab.column("source").cast("string"), ""), "one_view").to_numpy(
+            zero_copy_only=False
+        )
+        if "source" in tab.column_names
+        else np.zeros(tab.num_rows, dtype=bool)
+    )
     rejected_names, n_rejected, reasons = _rejected(frames_path(p))
 
     if tab.num_rows and marker.min() < 1:
@@ -318,9 +330,11 @@ def read_markers(
             )
     pts = np.full((nF, K, 3), np.nan)
     sub = np.zeros((nF, K), dtype=bool)
+    one = np.zeros((nF, K), dtype=bool)
     rep = np.full((nF, K), np.nan)
     pts[row, marker - 1] = xyz
     sub[row, marker - 1] = is_sub
+    one[row, marker - 1] = is_one
     rep[row, marker - 1] = err
     uvs = {}
     for side in ("left", "right"):
@@ -345,6 +359,7 @@ def read_markers(
         points=pts,
         present=present,
         substituted=sub,
+        one_view=one,
         reproj_err=rep,
         uv_left=uvs["left"],
         uv_right=uvs["right"],

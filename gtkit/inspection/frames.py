@@ -29,6 +29,7 @@ class FrameShape:
         points: ``(N, 3)`` mm, left camera frame, marker 1 first.
         markers: ``(N,)`` int, 1-based marker indices.
         substituted: ``(N,)`` bool, True where the marker was substituted.
+        one_view: ``(N,)`` bool, True where it was placed from one view's ray.
         reproj_err: ``(N,)`` px (NaN where substituted or not recorded).
     """
 
@@ -36,6 +37,7 @@ class FrameShape:
     points: np.ndarray
     markers: np.ndarray
     substituted: np.ndarray
+    one_view: np.ndarray
     reproj_err: np.ndarray
 
 
@@ -63,6 +65,7 @@ def shapes_of(table: MarkerTable) -> dict[str, FrameShape]:
             points=table.points[k][have],
             markers=marker_ids[have],
             substituted=table.substituted[k][have],
+            one_view=table.one_view[k][have],
             reproj_err=table.reproj_err[k][have],
         )
     return shapes

@@ -121,6 +121,7 @@ def overlay_frame(
                 "y": s.points[:, 1],
                 "z": s.points[:, 2],
                 "status": np.where(s.substituted, "substituted", "ok").astype(object),
+                "source": np.where(s.one_view, "one_view", "").astype(object),
             }
         elif recorded is not None and recorded.status == "rejected":
             markers = None
@@ -221,6 +222,8 @@ def draw_overlay(
             else []
         )
     reproj_sub: np.ndarray | None = None
+    # seen whole in one view only, placed on its ray: not triangulated either
+    one_view: np.ndarray | None = None
     if markers is not None and len(np.asarray(markers["x"])):
         xyz = np.c_[
             np.asarray(markers["x"], float),
@@ -228,6 +231,8 @@ def draw_overlay(
             np.asarray(markers["z"], float),
         ]
         reproj_sub = np.asarray(markers["status"]).astype(str) == "substituted"
+        if "source" in markers:
+            one_view = np.asarray(markers["source"]).astype(str) == "one_view"
         mk = np.asarray(markers.get("marker", np.arange(1, len(xyz) + 1)), dtype=int)
         for view in views:
             view["reproj"] = calib.project(xyz, view["which"])
@@ -335,7 +340,14 @@ def draw_overlay(
                 ax.set_xlim(roi[0], roi[2])
                 ax.set_ylim(roi[3], roi[1])
                 ax.set_title(
-                    f"{view['which']}: zoom" + _residual_note(view, reproj_sub), fontsize=9
+                    f"{view['which']}: zoom"
+                    + _residual_note(
+                        view,
+                        reproj_sub
+                        if one_view is None or reproj_sub is None
+                        else reproj_sub | one_view,
+                    ),
+                    fontsize=9,
                 )
             else:
                 ax.set_xlim(-0.5, w - 0.5)
@@ -363,6 +375,10 @@ def draw_overlay(
         head += f"; outlier marker(s) {', '.join(str(k) for k in sorted(outliers))}"
     if reproj_sub is not None and reproj_sub.any():
         head += f"; substituted marker(s) {', '.join(str(k) for k in view['reproj_marker'][reproj_sub])}"
+    if one_view is not None and one_view.any():
+        head += (
+            f"; seen in one view only: {', '.join(str(k) for k in view['reproj_marker'][one_view])}"
+        )
     if recorded is not None:
         rec = recorded.status + (f" ({recorded.reason})" if recorded.reason else "")
         head += f"  |  markers.frames.parquet: {rec}"
@@ -439,7 +455,8 @@ def _roi(view: dict[str, Any], size: tuple[int, int], margin: float) -> tuple[fl
 
 
 def _residual_note(view: dict[str, Any], reproj_sub: np.ndarray | None) -> str:
-    """``, reprojection RMS x px`` over markers seen in this view and triangulated (not substituted)."""
+    """``, reprojection RMS x px`` over markers seen in this view and triangulated (not
+    substituted, not placed from one view: ``reproj_sub`` marks those)."""
     if "reproj" not in view or not len(view["chain"]) or reproj_sub is None:
         return ""
     n = min(len(view["chain"]), len(view["reproj"]))
