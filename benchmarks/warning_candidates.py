@@ -55,6 +55,7 @@ def dump(model: str, table: str, out: str) -> None:
         sig.append(u["scores"]["mc"])
         dist.append(u["scores"]["distance"])
     err = np.linalg.norm(np.concatenate(shapes) - d.shapes[:, p.idx, :], axis=-1).max(axis=1)
+    hidden = hidden_scores(est, d.features, role == "fit")
     np.savez_compressed(
         out,
         run=d.run.astype(str),
@@ -66,7 +67,44 @@ def dump(model: str, table: str, out: str) -> None:
         sigma=np.concatenate(sig),
         distance=np.concatenate(dist),
         thr=json.dumps(est.warn_thresholds),
+        **hidden,
     )
+
+
+def hidden_scores(est, features: np.ndarray, fit: np.ndarray, k: int = 10) -> dict:
+    """k-NN distances in the network's hidden layers (dropout off) to the fit rows.
+
+    ``hidden1`` / ``hidden2``: mean distance to the ``k`` nearest fit rows (subsampled to
+    4000) of the layer's post-ReLU activations, z-scored on the fit rows and reduced to the
+    principal components holding 99 % of their variance (k-d trees need few dimensions).
+    """
+    from scipy.spatial import cKDTree
+
+    xn = est._normalise(features).astype(np.float64)
+    acts, h = [], xn
+    for w, b in est._weights_np_all[0][:-1]:
+        h = np.maximum(h @ w.T.astype(np.float64) + b, 0.0)
+        acts.append(h)
+    rng = np.random.default_rng(0)
+    ref = rng.choice(np.flatnonzero(fit), size=min(4000, int(fit.sum())), replace=False)
+    out = {}
+    for i, a in enumerate(acts, start=1):
+        mu, sd = a[ref].mean(0), a[ref].std(0)
+        live = sd > 1e-6
+        z = (a[:, live] - mu[live]) / sd[live]
+        _, sv, vt = np.linalg.svd(z[ref], full_matrices=False)
+        frac = np.cumsum(sv**2) / np.sum(sv**2)
+        n_pc = int(np.searchsorted(frac, 0.99) + 1)
+        zp = z @ vt[:n_pc].T
+        tree = cKDTree(zp[ref])
+        dd, _ = tree.query(zp, k=k + 1)
+        # fit rows in the reference find themselves first: drop that zero
+        self_hit = np.zeros(len(zp), bool)
+        self_hit[ref] = True
+        dd = np.where(self_hit[:, None], dd[:, 1:], dd[:, :k])
+        out[f"hidden{i}"] = dd.mean(1)
+        print(f"hidden{i}: {int(live.sum())} live units, {n_pc} components", flush=True)
+    return out
 
 
 def _held(score, run, t, cal, c, gap_s):
@@ -98,6 +136,15 @@ def candidates(z: dict, margin: float = MARGIN) -> dict[str, tuple[np.ndarray, n
         "distance": (d > td, d),
         "combined": (comb > tc, comb),
     }
+    for name in ("hidden1", "hidden2"):
+        if name in z:
+            h = z[name]
+            th = float(np.quantile(h[cal], QUANTILE)) * margin
+            out[name] = (h > th, h)
+            both = np.maximum(d / td, h / th)
+            out[f"distance_or_{name}"] = (both > 1.0, both)
+            gate = np.minimum(d / td, h / th)
+            out[f"distance_and_{name}"] = (gate > 1.0, gate)
     w, sc, _ = _held(d, run, t, cal, td, gap_s)
     out["distance_held"] = (w, sc)
     w, sc, _ = _held(comb, run, t, cal, tc, gap_s)
