@@ -655,7 +655,8 @@ fn measure_blobs(
             && a.n <= (MAX_SPLIT as f64 + 0.5) * median_area
         {
             let k = split_count(a.n, median_area, major, minor);
-            if let Some(parts) = split_k(a, dir, k, runs, weights, next_run, p.elong_max.min(2.0)) {
+            let px = axis_pixels(a, dir, runs, weights, next_run);
+            if let Some(parts) = split_px(&px, k, p.elong_max.min(2.0), median_area) {
                 blobs.extend(parts);
                 continue;
             }
@@ -677,7 +678,8 @@ fn measure_blobs(
                             && elong >= p.split_elong_min)
                             .then(|| {
                                 let k = split_count(a.n, median_area, major, minor);
-                                split_k(a, dir, k, runs, weights, next_run, p.elong_max)
+                                let px = axis_pixels(a, dir, runs, weights, next_run);
+                                split_px(&px, k, p.elong_max, median_area)
                             })
                             .flatten()
                     })
@@ -921,6 +923,20 @@ fn disc_shape(
     })
 }
 
+/// Where two parts of a split meet, the chroma peak profile must dip below this fraction of
+/// the lower of the parts' peaks, or the width profile narrow below [`SPLIT_NECK`] of the
+/// narrower part's width at its centre (see [`split_once`]).
+const SPLIT_DIP: f64 = 0.9;
+/// See [`SPLIT_DIP`].
+const SPLIT_NECK: f64 = 0.85;
+/// Parts whose centres are at least this many median marker diameters apart are taken as two
+/// markers even with neither a dip nor a neck between them (discs overlapping so far that
+/// their blob has no waist): one marker of the median area cut in two has its halves about
+/// half its length apart, under 0.9 diameters up to the most elongated single marker
+/// (`elong_max` 3). Overlapping discs in gtkit's randomised `merges` case sat 1.4 diameters
+/// apart; wrong cuts of touching runs on the blind renderer's validation set 0.55-1.0.
+const SPLIT_APART: f64 = 1.2;
+
 /// Most markers one merged blob is split into (a strong bend seen foreshortened runs three
 /// or four neighbours together).
 pub const MAX_SPLIT: usize = 8;
@@ -975,30 +991,52 @@ fn axis_pixels(
 
 /// Split a component into `k` markers by weighted k-means of its pixels' projections on the
 /// major axis (Lloyd's algorithm in one dimension, started from k equal slices of the extent:
-/// converges in a few iterations on touching discs in a row). `None` when a part does not
-/// look like one marker (a streak, the edge of a red object).
-fn split_k(
-    a: &Acc,
-    dir: [f64; 2],
+/// converges in a few iterations on touching discs in a row), given its member pixels
+/// `(x, y, weight, t)`, `t` their projection on the major axis ([`axis_pixels`]). `None` when
+/// a part does not look like one marker (a streak, the edge of a red object).
+/// Where two parts of a `k`-split meet with neither a dip nor a neck between them (the blob
+/// holds fewer markers than `k`, see [`split_once`]), `k - 1` parts are tried, down to 2.
+fn split_px(
+    px: &[(f64, f64, f64, f64)],
     k: usize,
-    runs: &[Run],
-    weights: &[u16],
-    next_run: &[u32],
     max_part_elong: f64,
+    median_area: f64,
 ) -> Option<Vec<Blob>> {
-    let px = axis_pixels(a, dir, runs, weights, next_run);
-    split_px(&px, k, max_part_elong)
+    // parts this far apart along the axis are two markers even without a dip or a neck
+    // (heavily overlapping discs), px
+    let apart_px = SPLIT_APART * 2.0 * (median_area.max(0.0) / std::f64::consts::PI).sqrt();
+    let mut k = k;
+    loop {
+        match split_once(px, k, max_part_elong, apart_px) {
+            Ok(blobs) => return Some(blobs),
+            Err(Split::Collapsed) if k > 2 => k -= 1,
+            Err(_) => return None,
+        }
+    }
 }
 
-/// [`split_k`] on member pixels `(x, y, weight, t)`, `t` their projection on the major axis.
-fn split_px(px: &[(f64, f64, f64, f64)], k: usize, max_part_elong: f64) -> Option<Vec<Blob>> {
+/// Why a split was not taken.
+enum Split {
+    /// Two neighbouring parts meet with neither a chroma dip nor a neck between them.
+    Collapsed,
+    /// A part does not look like one marker, or the pixels do not make `k` parts.
+    Unlike,
+}
+
+/// One k-means split of [`split_px`] (no retry).
+fn split_once(
+    px: &[(f64, f64, f64, f64)],
+    k: usize,
+    max_part_elong: f64,
+    apart_px: f64,
+) -> Result<Vec<Blob>, Split> {
     let (tmin, tmax) = px
         .iter()
         .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), q| {
             (lo.min(q.3), hi.max(q.3))
         });
     if tmax.partial_cmp(&tmin) != Some(std::cmp::Ordering::Greater) || k < 2 {
-        return None;
+        return Err(Split::Unlike);
     }
     let mut centres: Vec<f64> = (0..k)
         .map(|i| tmin + (tmax - tmin) * (i as f64 + 0.5) / k as f64)
@@ -1021,7 +1059,7 @@ fn split_px(px: &[(f64, f64, f64, f64)], k: usize, max_part_elong: f64) -> Optio
             w[i] += wt;
         }
         if w.contains(&0.0) {
-            return None;
+            return Err(Split::Unlike);
         }
         let next: Vec<f64> = s.iter().zip(&w).map(|(a, b)| a / b).collect();
         let moved = next
@@ -1064,6 +1102,39 @@ fn split_px(px: &[(f64, f64, f64, f64)], k: usize, max_part_elong: f64) -> Optio
             level[b] = level[b].max(saddle);
         }
     }
+    // Where two neighbouring parts meet there is a dip in the chroma peak profile or a neck in
+    // the width profile: touching discs have one or both (blurred, their chroma dips between
+    // them; flat, they stay at full chroma but narrow), and discs overlapping so far that
+    // neither is left are about a marker apart (`apart_px`). One marker cut in two has none of
+    // these: its middle is its widest and brightest part, its halves half its length apart.
+    // On an elongated, bright marker of a hard blind set the 2-way cut of one marker left its
+    // parts' centroids 1-1.3 px apart, and the chain took both.
+    let mut width = vec![0.0f64; nb];
+    for &(_, _, _, t) in px {
+        width[bin(t)] += 1.0;
+    }
+    let width: Vec<f64> = (0..nb)
+        .map(|i| (width[i.saturating_sub(1)] + 2.0 * width[i] + width[(i + 1).min(nb - 1)]) / 4.0)
+        .collect();
+    let near_max = |v: &[f64], i: usize| {
+        v[i.saturating_sub(1)..=(i + 1).min(nb - 1)]
+            .iter()
+            .copied()
+            .fold(0.0, f64::max)
+    };
+    for w2 in order.windows(2) {
+        let (lo, hi) = (bin(centres[w2[0]]), bin(centres[w2[1]]));
+        if hi <= lo + 1 {
+            return Err(Split::Collapsed);
+        }
+        let low = |v: &[f64]| v[lo + 1..hi].iter().copied().fold(f64::INFINITY, f64::min);
+        let dip = low(&prof) < SPLIT_DIP * near_max(&prof, lo).min(near_max(&prof, hi));
+        let neck = low(&width) < SPLIT_NECK * width[lo].min(width[hi]);
+        let apart = centres[w2[1]] - centres[w2[0]] >= apart_px;
+        if !(dip || neck || apart) {
+            return Err(Split::Collapsed);
+        }
+    }
     let mut core = vec![(0.0f64, 0.0f64, 0.0f64); k];
     for &(x, y, wt, t) in px {
         let i = nearest(&centres, t);
@@ -1082,7 +1153,11 @@ fn split_px(px: &[(f64, f64, f64, f64)], k: usize, max_part_elong: f64) -> Optio
     }
     // Each part must look like one marker, not a piece of a streak.
     let compact = |b: &Blob| b.area >= 3.0 && b.major / b.minor <= max_part_elong;
-    blobs.iter().all(compact).then_some(blobs)
+    if blobs.iter().all(compact) {
+        Ok(blobs)
+    } else {
+        Err(Split::Unlike)
+    }
 }
 
 /// Split a run of touching or overlapping markers of any sizes at the necks of its width
@@ -1168,7 +1243,12 @@ fn split_at_necks(
         for e in qpx.iter_mut() {
             e.3 = (e.0 - qx) * d[0] + (e.1 - qy) * d[1];
         }
-        let sub = split_px(qpx, split_count(q.n, median_area, ma, mi), max_elong)?;
+        let sub = split_px(
+            qpx,
+            split_count(q.n, median_area, ma, mi),
+            max_elong,
+            median_area,
+        )?;
         if !sub.iter().all(|b| sized(b.area)) {
             return None;
         }
@@ -1634,6 +1714,79 @@ pub(crate) mod tests {
             (b.u - 46.6).abs() < 0.6 && (b.v - 41.0).abs() < 0.6,
             "{b:?}"
         );
+    }
+
+    /// Draw an anti-aliased axis-aligned ellipse (semi-axes `a` along u, `b` along v, px) by
+    /// 8x8 supersampling, as [`draw_disc`] draws a disc.
+    fn draw_ellipse(img: &mut RgbImage, cu: f64, cv: f64, a: f64, b: f64, rgb: [u8; 3]) {
+        let w = img.width as i64;
+        for y in (cv - b - 1.0).floor() as i64..=(cv + b + 1.0).ceil() as i64 {
+            for x in (cu - a - 1.0).floor() as i64..=(cu + a + 1.0).ceil() as i64 {
+                let mut cov = 0.0;
+                for sy in 0..8 {
+                    for sx in 0..8 {
+                        let px = x as f64 - 0.5 + (sx as f64 + 0.5) / 8.0;
+                        let py = y as f64 - 0.5 + (sy as f64 + 0.5) / 8.0;
+                        if ((px - cu) / a).powi(2) + ((py - cv) / b).powi(2) <= 1.0 {
+                            cov += 1.0 / 64.0;
+                        }
+                    }
+                }
+                let i = ((y * w + x) * 3) as usize;
+                for (q, &fg) in img.data.to_mut()[i..i + 3].iter_mut().zip(rgb.iter()) {
+                    *q = (*q as f64 + cov * (fg as f64 - *q as f64)).round() as u8;
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn one_large_elongated_marker_is_not_split_in_two() {
+        // A marker nearer the light (or painted larger) and seen obliquely: 1.9x the median
+        // area and 1.5 long as wide, so area and length both ask for a split, but it has no
+        // neck and no dip. Cut in two on a hard blind set, such markers gave two centroids
+        // 1-1.3 px apart and the chain took both.
+        let p = Params::default();
+        let mut img = RgbImage::filled(120, 60, GREY);
+        for k in 0..7 {
+            draw_disc(&mut img, 10.0 + 12.0 * k as f64, 10.0, 2.5, RED);
+        }
+        draw_ellipse(&mut img, 50.3, 40.2, 4.2, 2.8, RED);
+        let seg = segment(&img, &p);
+        let near: Vec<_> = seg
+            .blobs
+            .iter()
+            .filter(|b| (b.u - 50.3).abs() < 6.0 && (b.v - 40.2).abs() < 6.0)
+            .collect();
+        assert_eq!(near.len(), 1, "{:?}", seg.blobs);
+        assert!(!near[0].split, "{:?}", near[0]);
+        assert!(
+            (near[0].u - 50.3).abs() < 0.3 && (near[0].v - 40.2).abs() < 0.3,
+            "{:?}",
+            near[0]
+        );
+    }
+
+    #[test]
+    fn two_large_touching_markers_asked_to_split_in_three_give_two() {
+        // Two touching discs larger than the image's median marker: the area says 3 markers,
+        // the length 2 (too close to overrule the area). Where the 3-way cut's parts meet
+        // inside a disc there is neither a dip nor a neck; the 2-way cut meets at the neck.
+        let p = Params::default();
+        let mut img = RgbImage::filled(120, 60, GREY);
+        for k in 0..7 {
+            draw_disc(&mut img, 10.0 + 12.0 * k as f64, 10.0, 2.5, RED);
+        }
+        const R: f64 = 3.0;
+        draw_disc(&mut img, 40.0, 40.0, R, RED);
+        draw_disc(&mut img, 40.0 + 2.0 * R, 40.0, R, RED);
+        let seg = segment(&img, &p);
+        let mut split: Vec<_> = seg.blobs.iter().filter(|b| b.split).collect();
+        assert_eq!(split.len(), 2, "{:?}", seg.blobs);
+        split.sort_by(|a, b| a.u.total_cmp(&b.u));
+        for (b, u) in split.iter().zip([40.0, 40.0 + 2.0 * R]) {
+            assert!((b.u - u).abs() < 0.6 && (b.v - 40.0).abs() < 0.6, "{b:?}");
+        }
     }
 
     #[test]
