@@ -315,6 +315,16 @@ pub fn order_chain_with(
 /// anchor: every end-like blob (at most one neighbour within 1.6 spacings) is tried as a start.
 /// Returns `(first end, last end, chain)`; the chain is ordered from the first end.
 pub fn find_ends(pts: &[[f64; 2]], p: &Params) -> Option<([f64; 2], [f64; 2], Chain)> {
+    find_ends_with(pts, p, p.max_missing)
+}
+
+/// [`find_ends`] where, when no start gives a chain skipping at most one marker, up to
+/// `max_missing` may be skipped.
+pub fn find_ends_with(
+    pts: &[[f64; 2]],
+    p: &Params,
+    max_missing: usize,
+) -> Option<([f64; 2], [f64; 2], Chain)> {
     let spacing = if p.spacing_px > 0.0 {
         p.spacing_px
     } else {
@@ -338,7 +348,7 @@ pub fn find_ends(pts: &[[f64; 2]], p: &Params) -> Option<([f64; 2], [f64; 2], Ch
     starts.truncate(12);
     // One skipped marker at most; only when no start gives such a chain, as many as a chain
     // may skip (several markers lost in one view, e.g. a merged run the split could not cut).
-    for allowed in [1, p.max_missing.max(1)] {
+    for allowed in [1, max_missing.max(1)] {
         let mut best: Option<([f64; 2], [f64; 2], Chain)> = None;
         for &(_, i) in &starts {
             let Some(ch) = order_chain_with(pts, pts[i], p, allowed) else {
@@ -352,7 +362,7 @@ pub fn find_ends(pts: &[[f64; 2]], p: &Params) -> Option<([f64; 2], [f64; 2], Ch
                 best = Some((pts[i], pts[last], ch));
             }
         }
-        if best.is_some() || allowed == p.max_missing.max(1) {
+        if best.is_some() || allowed == max_missing.max(1) {
             return best;
         }
     }

@@ -12,7 +12,7 @@ use std::path::{Path, PathBuf};
 use rayon::prelude::*;
 
 use crate::align::{realign_slots, AlignCosts};
-use crate::chain::{estimate_spacing, find_ends, order_chain, order_chain_with};
+use crate::chain::{estimate_spacing, find_ends, find_ends_with, order_chain, order_chain_with};
 use crate::colour::ColourModel;
 use crate::curve::{
     arc_point, bend_plane, continuity_flags_with, continuity_tolerance, place_on_ray, predict,
@@ -1381,7 +1381,7 @@ pub fn estimate_anchors(
     threads: usize,
 ) -> Result<Option<AnchorEstimate>> {
     p.validate()?;
-    let per_frame: Vec<Option<FrameEnds>> = pool(threads)?.install(|| {
+    let per_frame: Vec<Option<Ends>> = pool(threads)?.install(|| {
         pairs
             .par_iter()
             .map_init(<[FrameBuffer; 2]>::default, |[lb, rb], (l, r)| {
@@ -1391,8 +1391,33 @@ pub fn estimate_anchors(
             })
             .collect()
     });
-    let frames: Vec<FrameEnds> = per_frame.into_iter().flatten().collect();
-    Ok(anchors_from_ends(&frames, rig, p))
+    Ok(anchors_from_ends(&usable_ends(per_frame), rig, p))
+}
+
+/// The ends the anchors are voted from: the frames whose chains skip at most `max_missing`
+/// markers in both views; only where no sampled frame has such chains, those that skip up
+/// to n / 4 (a recording whose every frame loses dim markers in a view). The loose chains
+/// are a fallback, not extra votes: where some frames are strict, frames that lost an end
+/// marker would put the anchor on marker 2 (on validation draw 1403's dim-marker case they
+/// outvoted the strict ones and rejected every frame).
+fn usable_ends(per_frame: Vec<Option<Ends>>) -> Vec<FrameEnds> {
+    let (strict, loose): (Vec<Ends>, Vec<Ends>) = per_frame
+        .into_iter()
+        .flatten()
+        .partition(|e| matches!(e, Ends::Strict(_)));
+    let pick = if strict.is_empty() { loose } else { strict };
+    pick.into_iter()
+        .map(|e| match e {
+            Ends::Strict(f) | Ends::Loose(f) => f,
+        })
+        .collect()
+}
+
+/// One sampled frame's chain ends, found with at most `max_missing` skipped markers in both
+/// views (`Strict`) or only with up to n / 4 in a view (`Loose`).
+enum Ends {
+    Strict(FrameEnds),
+    Loose(FrameEnds),
 }
 
 /// Same as [`estimate_anchors`] for decoded images.
@@ -1402,11 +1427,11 @@ pub fn estimate_anchors_images(
     p: &Params,
     colour: Option<&ColourModel>,
 ) -> Option<AnchorEstimate> {
-    let frames: Vec<FrameEnds> = pairs
+    let per_frame: Vec<Option<Ends>> = pairs
         .iter()
-        .filter_map(|(l, r)| frame_ends(l, r, p, colour))
+        .map(|(l, r)| frame_ends(l, r, p, colour))
         .collect();
-    anchors_from_ends(&frames, rig, p)
+    anchors_from_ends(&usable_ends(per_frame), rig, p)
 }
 
 struct FrameEnds {
@@ -1447,7 +1472,15 @@ fn frame_ends(
     r: &RgbImage,
     p: &Params,
     colour: Option<&ColourModel>,
-) -> Option<FrameEnds> {
+) -> Option<Ends> {
+    // As a frame is ordered (`process_images_with`): where no chain skips at most
+    // `max_missing` markers, up to n / 4 (dim markers of one view that the targeted search is
+    // there to find).
+    let loose = if p.targeted_search {
+        (p.n_markers / 4).max(p.max_missing)
+    } else {
+        p.max_missing
+    };
     let view = |img: &RgbImage, cam: usize| {
         let (q, g) = match colour {
             Some(c) => {
@@ -1458,17 +1491,27 @@ fn frame_ends(
         };
         let seg = segment_with(img, &q, g);
         let mut blobs: Vec<[f64; 2]> = seg.blobs.iter().map(|b| [b.u, b.v]).collect();
-        let (a, b, mut ch) = find_ends(&blobs, p)?;
+        let (found, strict) = match find_ends(&blobs, p) {
+            Some(e) => (e, true),
+            None if loose > p.max_missing => (find_ends_with(&blobs, p, loose)?, false),
+            None => return None,
+        };
+        let (a, b, mut ch) = found;
         let (a, b) = extend_chain_end(img, &q, g, &seg, &mut blobs, &mut ch, (a, b));
-        Some((blobs, a, b, ch))
+        Some((blobs, a, b, ch, strict))
     };
-    let (bl, a, b, cl) = view(l, 0)?;
-    let (br, c, d, cr) = view(r, 1)?;
-    Some(FrameEnds {
+    let (bl, a, b, cl, sl) = view(l, 0)?;
+    let (br, c, d, cr, sr) = view(r, 1)?;
+    let ends = FrameEnds {
         blobs_l: bl,
         blobs_r: br,
         ends_l: (a, b, cl.slots, cl.spacing),
         ends_r: (c, d, cr.slots),
+    };
+    Some(if sl && sr {
+        Ends::Strict(ends)
+    } else {
+        Ends::Loose(ends)
     })
 }
 
@@ -1700,6 +1743,16 @@ mod tests {
             sat_min: 0.25,
             ..Params::default()
         }
+    }
+
+    /// Both anchors of `est` within 0.5 px of marker 1 of
+    /// [`markers_3d`]`(30, _)` (its base does not move with the curvature).
+    fn assert_anchors_on_marker_one(est: &AnchorEstimate, rig: &StereoRig) {
+        let truth = anchors_of(rig, &markers_3d(30, 0.0));
+        assert!(
+            d2(est.anchors.left, truth.left) < 0.5 && d2(est.anchors.right, truth.right) < 0.5,
+            "{est:?} vs {truth:?}"
+        );
     }
 
     fn anchors_of(rig: &StereoRig, pts: &[Vec3]) -> Anchors {
@@ -2025,11 +2078,7 @@ mod tests {
             .collect();
         let refs: Vec<(&RgbImage, &RgbImage)> = frames.iter().map(|(l, r)| (l, r)).collect();
         let est = estimate_anchors_images(&refs, &rig, &p, None).unwrap();
-        let truth = anchors_of(&rig, &markers_3d(30, 0.0));
-        assert!(
-            d2(est.anchors.left, truth.left) < 0.5 && d2(est.anchors.right, truth.right) < 0.5,
-            "{est:?} vs {truth:?}"
-        );
+        assert_anchors_on_marker_one(&est, &rig);
         assert!(!est.ambiguous);
         assert_eq!(est.support, 4);
     }
@@ -2131,11 +2180,7 @@ mod tests {
             .collect();
         let refs: Vec<(&RgbImage, &RgbImage)> = frames.iter().map(|(l, r)| (l, r)).collect();
         let est = estimate_anchors_images(&refs, &rig, &p, None).unwrap();
-        let truth = anchors_of(&rig, &markers_3d(30, 0.0));
-        assert!(
-            d2(est.anchors.left, truth.left) < 0.5 && d2(est.anchors.right, truth.right) < 0.5,
-            "{est:?} vs {truth:?}"
-        );
+        assert_anchors_on_marker_one(&est, &rig);
         // The frames are then ordered from marker 1, not one marker off.
         let res = process_images(&frames[1].0, &frames[1].1, &rig, &est.anchors, &p, None);
         assert_eq!(res.status, FrameStatus::Ok, "{res:?}");
@@ -2146,6 +2191,58 @@ mod tests {
                 "{m:?} vs {x:?}"
             );
         }
+    }
+
+    #[test]
+    fn anchors_are_found_where_every_frame_loses_dim_markers_in_one_view() {
+        let rig = test_rig();
+        let p = dim_search_params();
+        // Five dim markers in the left view of every sampled frame (more than a strict chain
+        // skips), the base among them in two frames: only loose chains exist.
+        let dims: [&[usize]; 4] = [
+            &[3, 8, 13, 18, 23],
+            &[0, 6, 11, 16, 21],
+            &[4, 9, 14, 19, 24],
+            &[0, 7, 12, 17, 22],
+        ];
+        let frames: Vec<(RgbImage, RgbImage)> = [0.0, 0.015, 0.03, 0.045]
+            .iter()
+            .zip(dims)
+            .map(|(&k, dim)| render_dim_left(&rig, &markers_3d(30, k), dim))
+            .collect();
+        let refs: Vec<(&RgbImage, &RgbImage)> = frames.iter().map(|(l, r)| (l, r)).collect();
+        let est = estimate_anchors_images(&refs, &rig, &p, None).unwrap();
+        assert_anchors_on_marker_one(&est, &rig);
+        // With the targeted search off no chain may skip that many: no anchor at all.
+        let off = Params {
+            targeted_search: false,
+            ..p.clone()
+        };
+        assert!(estimate_anchors_images(&refs, &rig, &off, None).is_none());
+    }
+
+    #[test]
+    fn loose_chains_do_not_outvote_strict_ones_for_the_anchor() {
+        let rig = test_rig();
+        let p = dim_search_params();
+        // One frame with every marker; three whose left base marker and four more are dim
+        // (their loose chains start at marker 2).
+        let mut frames = vec![render(&rig, &markers_3d(30, 0.0), &[])];
+        for k in [0.015, 0.03, 0.045] {
+            frames.push(render_dim_left(
+                &rig,
+                &markers_3d(30, k),
+                &[0, 6, 12, 18, 24],
+            ));
+        }
+        let refs: Vec<(&RgbImage, &RgbImage)> = frames.iter().map(|(l, r)| (l, r)).collect();
+        let est = estimate_anchors_images(&refs, &rig, &p, None).unwrap();
+        let truth = anchors_of(&rig, &markers_3d(30, 0.0));
+        assert!(
+            d2(est.anchors.left, truth.left) < 0.5,
+            "{est:?} vs {truth:?}"
+        );
+        assert_eq!(est.frames_used, 1);
     }
 
     #[test]

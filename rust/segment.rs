@@ -1716,6 +1716,16 @@ pub(crate) mod tests {
         );
     }
 
+    /// A `w` x `h` grey image with a row of seven 2.5 px red discs along its top: ordinary
+    /// markers that set the image's median marker area (21 px).
+    fn median_row(w: usize, h: usize) -> RgbImage<'static> {
+        let mut img = RgbImage::filled(w, h, GREY);
+        for k in 0..7 {
+            draw_disc(&mut img, 10.0 + 12.0 * k as f64, 10.0, 2.5, RED);
+        }
+        img
+    }
+
     /// Draw an anti-aliased axis-aligned ellipse (semi-axes `a` along u, `b` along v, px) by
     /// 8x8 supersampling, as [`draw_disc`] draws a disc.
     fn draw_ellipse(img: &mut RgbImage, cu: f64, cv: f64, a: f64, b: f64, rgb: [u8; 3]) {
@@ -1747,10 +1757,7 @@ pub(crate) mod tests {
         // neck and no dip. Cut in two on a hard blind set, such markers gave two centroids
         // 1-1.3 px apart and the chain took both.
         let p = Params::default();
-        let mut img = RgbImage::filled(120, 60, GREY);
-        for k in 0..7 {
-            draw_disc(&mut img, 10.0 + 12.0 * k as f64, 10.0, 2.5, RED);
-        }
+        let mut img = median_row(120, 60);
         draw_ellipse(&mut img, 50.3, 40.2, 4.2, 2.8, RED);
         let seg = segment(&img, &p);
         let near: Vec<_> = seg
@@ -1773,10 +1780,7 @@ pub(crate) mod tests {
         // the length 2 (too close to overrule the area). Where the 3-way cut's parts meet
         // inside a disc there is neither a dip nor a neck; the 2-way cut meets at the neck.
         let p = Params::default();
-        let mut img = RgbImage::filled(120, 60, GREY);
-        for k in 0..7 {
-            draw_disc(&mut img, 10.0 + 12.0 * k as f64, 10.0, 2.5, RED);
-        }
+        let mut img = median_row(120, 60);
         const R: f64 = 3.0;
         draw_disc(&mut img, 40.0, 40.0, R, RED);
         draw_disc(&mut img, 40.0 + 2.0 * R, 40.0, R, RED);

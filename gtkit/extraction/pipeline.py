@@ -153,7 +153,7 @@ class ExtractSummary:
                 f"base anchor ({self.anchor_source}): left ({lu:.1f}, {lv:.1f}) px, right ({ru:.1f}, {rv:.1f}) px{note}"
             )
         else:
-            lines.append("base anchor: not found (no complete marker chain in the sampled frames)")
+            lines.append("base anchor: not found (no marker chain in the sampled frames)")
         if self.worth_looking:
             lines.append("worth looking at:")
             lines.extend(f"  {frame}: {why}" for frame, why in self.worth_looking)
