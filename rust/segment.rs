@@ -994,8 +994,9 @@ fn axis_pixels(
 /// converges in a few iterations on touching discs in a row), given its member pixels
 /// `(x, y, weight, t)`, `t` their projection on the major axis ([`axis_pixels`]). `None` when
 /// a part does not look like one marker (a streak, the edge of a red object).
-/// Where two parts of a `k`-split meet with neither a dip nor a neck between them (the blob
-/// holds fewer markers than `k`, see [`split_once`]), `k - 1` parts are tried, down to 2.
+///
+/// Where two parts of a `k`-split meet with no sign of a marker boundary between them (the
+/// blob holds fewer markers than `k`, see [`split_once`]), `k - 1` parts are tried, down to 2.
 fn split_px(
     px: &[(f64, f64, f64, f64)],
     k: usize,
@@ -1017,7 +1018,8 @@ fn split_px(
 
 /// Why a split was not taken.
 enum Split {
-    /// Two neighbouring parts meet with neither a chroma dip nor a neck between them.
+    /// Two neighbouring parts meet with neither a chroma dip nor a neck between them, and
+    /// less than `apart_px` apart.
     Collapsed,
     /// A part does not look like one marker, or the pixels do not make `k` parts.
     Unlike,
