@@ -131,8 +131,11 @@ define_params! {
     /// into a segment (whole markers measured at most 1.19 on the simulator's frames).
     /// `partial_area_ratio = 0` disables both tests.
     partial_elong_min: f64 = 1.15,
-    /// A blob at least this multiple of the median area and elongated is split into two markers.
-    split_area_ratio: f64 = 1.55,
+    /// A blob at least this multiple of the median area and elongated is tried as k touching
+    /// markers (kept where each junction shows a marker boundary: `segment::split_px`). 1.3
+    /// since that check: on the blind renderer's limb validation draw it removed the one
+    /// misordered frame that 1.55 left (bright markers there are larger than the median).
+    split_area_ratio: f64 = 1.3,
     /// Minimum elongation (major / minor std) for a split.
     split_elong_min: f64 = 1.35,
     /// More candidate blobs than this in one image rejects the frame (`too_many_blobs`).

@@ -37,7 +37,9 @@ class ExtractParams:
         partial_elong_min: a blob below the median area and this elongated (major / minor) is
             tried the same way (a disc cut near its edge loses little area but elongates).
         split_area_ratio, split_elong_min: a blob this many times the median area and this
-            elongated is split into two touching markers.
+            elongated is tried as k touching markers, kept where each junction between the
+            parts shows a marker boundary (a chroma dip, a width neck, or parts over a marker
+            apart).
         max_blobs: more candidate blobs than this rejects the frame (``too_many_blobs``).
     Chain (ordering base -> tip):
         spacing_px: expected marker spacing in the image, px (0 = estimated per image).
@@ -116,7 +118,7 @@ class ExtractParams:
     area_rel_min: float = 0.25
     area_rel_max: float = 3.2
     elong_max: float = 3.0
-    split_area_ratio: float = 1.55
+    split_area_ratio: float = 1.3
     split_elong_min: float = 1.35
     partial_area_ratio: float = 0.93
     partial_elong_min: float = 1.15
