@@ -546,7 +546,7 @@ pub fn process_images_with(
     // A view whose chain skips more markers than allowed (dim markers the segmentation did
     // not reach) is ordered with up to n / 4 gaps, never more than two in a row, if
     // the targeted search then finds enough of them (checked after the search).
-    let loose_missing = (n / 4).max(p.max_missing);
+    let loose_missing = loose_missing(p);
     let ordered = |blobs: &[[f64; 2]], anchor: [f64; 2], pv: Option<&Vec<Option<[f64; 2]>>>| {
         match order_chain(blobs, anchor, p) {
             Some(c) => Some((c.slots, false)),
@@ -555,7 +555,7 @@ pub fn process_images_with(
                 .and_then(|v| chain_from_prior(blobs, v, p.targeted_radius))
                 .map(|s| (s, true))
                 .or_else(|| {
-                    (p.targeted_search && loose_missing > p.max_missing)
+                    (loose_missing > p.max_missing)
                         .then(|| order_chain_with(blobs, anchor, p, loose_missing))
                         .flatten()
                         .map(|c| (c.slots, false))
@@ -1394,6 +1394,16 @@ pub fn estimate_anchors(
     Ok(anchors_from_ends(&usable_ends(per_frame), rig, p))
 }
 
+/// Most markers a chain may skip where no chain skips at most `max_missing`: n / 4 with the
+/// targeted search (the dim markers of one view it is there to find), else `max_missing`.
+fn loose_missing(p: &Params) -> usize {
+    if p.targeted_search {
+        (p.n_markers / 4).max(p.max_missing)
+    } else {
+        p.max_missing
+    }
+}
+
 /// The ends the anchors are voted from: the frames whose chains skip at most `max_missing`
 /// markers in both views; only where no sampled frame has such chains, those that skip up
 /// to n / 4 (a recording whose every frame loses dim markers in a view). The loose chains
@@ -1473,14 +1483,9 @@ fn frame_ends(
     p: &Params,
     colour: Option<&ColourModel>,
 ) -> Option<Ends> {
-    // As a frame is ordered (`process_images_with`): where no chain skips at most
-    // `max_missing` markers, up to n / 4 (dim markers of one view that the targeted search is
-    // there to find).
-    let loose = if p.targeted_search {
-        (p.n_markers / 4).max(p.max_missing)
-    } else {
-        p.max_missing
-    };
+    // As a frame is ordered: where no chain skips at most `max_missing` markers, up to
+    // [`loose_missing`].
+    let loose = loose_missing(p);
     let view = |img: &RgbImage, cam: usize| {
         let (q, g) = match colour {
             Some(c) => {
