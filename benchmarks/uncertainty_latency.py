@@ -138,15 +138,32 @@ def main() -> None:
         )
     )
 
+    s0, _ = ens.predict(x, mc=False, num_threads=1)
+    ref_shapes = torch.from_numpy(ens.knn_ref_shapes.astype(np.float32))
+    s0_t = torch.from_numpy(s0.astype(np.float32))
+
+    def torch_knn_disagreement() -> None:
+        with torch.inference_mode():
+            idx = torch.cdist(zq, ref).topk(ens.config.knn_k, largest=False).indices[0]
+            (s0_t - ref_shapes[idx].mean(0)).norm(dim=-1).max()
+
+    rows.append(
+        (
+            "k-NN distance + disagreement",
+            rate(lambda: ens.knn_scores(x, s0), args.repeat),
+            rate(torch_knn_disagreement, args.repeat),
+        )
+    )
+
     hold = warning_hold(one)  # the default warning's hold (None for a per-frame method)
     clock = iter(range(10**9))
 
     def live_step() -> None:
-        _, g = one.predict(x, k=100, num_threads=1)
+        s, g = one.predict(x, k=100, num_threads=1)
         if hold is not None:  # what gtkit live does: the distance, held
             hold.update(next(clock) * 0.01, float(np.atleast_1d(one.distance(x[None, :]))[0]))
         else:
-            bool(one.warning(x[None, :], g[None])[0])
+            bool(one.warning(x[None, :], g[None], s[None])[0])
 
     rows.append(("MC K=100 + default warning (live)", rate(live_step, args.repeat), float("nan")))
     print(f"torch {torch.__version__}, 1 thread; one sample per call")

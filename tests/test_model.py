@@ -126,6 +126,8 @@ def test_save_load_round_trip_gives_identical_predictions(est, tmp_path, table):
         np.testing.assert_array_equal(a[1], b[1])
     assert back.omega == est.omega and back.sigma_threshold_mm == est.sigma_threshold_mm
     assert back.history == est.history and back.config == est.config
+    np.testing.assert_array_equal(back.knn_ref_shapes, est.knn_ref_shapes.astype(np.float32))
+    assert back.knn_ref_shapes.shape == (len(back.knn_ref), 30, 2)
     assert back.fbg_processor == {"synthetic": True, "fibres": 2, "gratings": 4}
 
 
@@ -347,13 +349,16 @@ def test_split_conformal_covers_exchangeable_data_within_sampling_error():
 def test_an_input_far_from_the_training_set_gets_the_warning(est, table):
     d = load_table(table)
     x_in = d.features[d.split == "test"]
-    _, g_in = est.predict(x_in, k=30, seed=2)
+    s_in, g_in = est.predict(x_in, k=30, seed=2)
     # about 1 - warn_quantile of in-distribution samples warn; a far input always does
-    assert est.warning(x_in, g_in).mean() < 0.2
+    assert est.config.warn_method == "knn_disagreement"
+    assert est.warning(x_in, g_in, s_in).mean() < 0.2
     far = np.tile(d.features[d.split == "train"].max(axis=0) * 4.0, (5, 1))
-    _, g_far = est.predict(far, k=30, seed=2)
-    assert est.warning(far, g_far).all()
-    assert (est.distance(far) > est.warn_thresholds["distance"]).all()
+    s_far, g_far = est.predict(far, k=30, seed=2)
+    assert est.warning(far, g_far, s_far).all()
+    sc = est.knn_scores(far, s_far)
+    assert (sc["distance"] > est.warn_thresholds["distance"]).all()
+    assert (sc["knn_disagreement"] > est.warn_thresholds["knn_disagreement"]).all()
 
 
 def test_recipe_search_keeps_the_best_validation_recipe_and_records_all(table):

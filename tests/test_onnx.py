@@ -117,11 +117,13 @@ def test_metadata_carries_what_inference_needs(est, onnx_path):
     o = OnnxEstimator(onnx_path)
     assert o.sigma_threshold_mm == pytest.approx(est.sigma_threshold_mm)
     np.testing.assert_allclose(o.interval(np.ones((30, 2))), est.interval(np.ones((30, 2))))
-    # the warning (by default the k-NN distance to the training rows) is the torch path's
+    # the warning (by default the k-NN disagreement with the training rows' shapes, which
+    # the metadata carries with the reference) is the torch path's
     x = _features(est, 200, 5)
-    _, sigma = est.predict(x, k=20, seed=0)
+    shape, sigma = est.predict(x, k=20, seed=0)
+    assert meta["knn_ref_shapes_shape"] == [len(est.knn_ref), 30, 2]
     np.testing.assert_allclose(o.distance(x), est.distance(x), rtol=1e-5)
-    np.testing.assert_array_equal(o.warning(x, sigma), est.warning(x, sigma))
+    np.testing.assert_array_equal(o.warning(x, sigma, shape), est.warning(x, sigma, shape))
 
 
 def test_bad_files_are_one_line_errors(tmp_path, est):

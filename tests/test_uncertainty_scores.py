@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from gtkit.errors import ConfigError
 from gtkit.shape.network import (
     ShapeEstimator,
     TrainConfig,
@@ -194,9 +195,13 @@ def test_onnx_export_keeps_the_point_estimate_and_the_learned_interval(table, tm
     # default (no hold), and held, with the same windows, for a model trained to hold
     from gtkit.shape.uncertainty import warning_hold
 
-    assert o.warn_method == e.config.warn_method == "distance"
+    assert o.warn_method == e.config.warn_method == "knn_disagreement"
     assert warning_hold(o) is None and warning_hold(e) is None
-    np.testing.assert_array_equal(o.warning(x, sig), e.warning(x, sig))
+    np.testing.assert_array_equal(o.warning(x, sig, s), e.warning(x, sig, s))
+    for name, v in e.knn_scores(x, s).items():
+        np.testing.assert_allclose(o.knn_scores(x, s)[name], v, rtol=1e-6, err_msg=name)
+    with pytest.raises(ConfigError, match="needs the estimate's shape"):
+        o.warning(x, sig)
     e.config = e.config.replace(warn_method="distance_held")
     o = OnnxEstimator(export_onnx(e, tmp_path / "held.onnx"))
     h_o, h_e = warning_hold(o), warning_hold(e)
@@ -449,3 +454,72 @@ def test_training_calibrates_the_held_warning_on_its_calibration_bends(table, tm
 
     h = held_novelty(d_test, sub.run, sub.t, open_s, hold_s)
     np.testing.assert_allclose(s_old, np.maximum(h / thr["distance"] - 1.0, 0.0))
+
+
+def test_knn_disagreement_is_the_largest_marker_distance_to_the_neighbours_mean_shape():
+    from gtkit.shape.uncertainty import DistanceScore
+
+    rng = np.random.default_rng(3)
+    ref = rng.normal(size=(50, 4))
+    shapes = rng.normal(size=(50, 3, 2))
+    score = DistanceScore(ref, k=1, ref_shapes=shapes)
+    d, idx = score.neighbours(ref[[7, 11]])
+    assert idx[:, 0].tolist() == [7, 11] and np.allclose(d, 0.0)
+    est = shapes[[7, 11]].copy()
+    est[0, 2] += [0.3, 0.4]  # one marker 0.5 mm off; the other sample exact
+    np.testing.assert_allclose(score.disagreement(est, idx), [0.5, 0.0], atol=1e-12)
+    # with k neighbours the reference is their mean shape
+    two = DistanceScore(ref, k=2, ref_shapes=shapes)
+    _, idx2 = two.neighbours(ref[[7]])
+    mean = shapes[idx2[0]].mean(axis=0)
+    np.testing.assert_allclose(two.disagreement(mean[None], idx2), [0.0], atol=1e-12)
+    assert two.disagreement(mean[None] + [1.0, 0.0], idx2)[0] == pytest.approx(1.0)
+    with pytest.raises(ConfigError, match="carries no shapes"):
+        DistanceScore(ref, k=1).disagreement(est, idx)
+
+
+def test_knn_disagreement_threshold_is_the_error_fraction_or_the_calibration_quantile(table):
+    from gtkit.formats.table import read_table
+    from gtkit.shape.splits import split_roles
+    from gtkit.shape.training import conformal_calibrate
+
+    e = train(table, FAST, progress=False)
+    cfg = e.config
+    data = read_table(table)
+    role, _ = split_roles(data, cfg)
+    cal = role == "calib"
+    f, s = data.features[cal], data.shapes[cal]
+    shape, _ = e.predict(f, k=cfg.k, seed=cfg.seed + 1)
+    knn = e.knn_scores(f, shape)["knn_disagreement"]
+    q = float(np.quantile(knn, cfg.warn_quantile)) * cfg.warn_margin
+    for error_mm, expect in ((1e-6, q), (1e3, 0.8e3)):
+        e.config = cfg.replace(warn_error_mm=error_mm, warn_knn_fraction=0.8)
+        conformal_calibrate(e, f, s)
+        assert e.warn_thresholds["knn_disagreement"] == pytest.approx(expect, rel=1e-9)
+        fa = e.history["calibration"]["false_alarm_calib"]
+        assert fa["knn_disagreement_alone"] == pytest.approx(np.mean(knn > expect))
+        d = e.distance(f)
+        far = e.warn_thresholds["distance_far"]
+        assert far == pytest.approx(np.quantile(d, cfg.warn_quantile) * cfg.warn_far_margin)
+        assert fa["knn_disagreement"] == pytest.approx(np.mean((knn > expect) | (d > far)))
+    # the scores are a function of the inputs and the estimate: the same call twice agrees
+    a = e.uncertainty(f[:40], seed=5)["scores"]["knn_disagreement"]
+    np.testing.assert_array_equal(a, e.uncertainty(f[:40], seed=5)["scores"]["knn_disagreement"])
+
+
+def test_knn_warning_warns_on_a_large_disagreement_or_a_far_input_and_on_nothing_else():
+    from gtkit.shape.uncertainty import knn_warning_score, warning_flags
+
+    thr = {"knn_disagreement": 0.8, "distance_far": 3.0, "distance": 0.3}
+    knn = np.array([0.1, 0.9, 0.1, 0.79])
+    dist = np.array([0.5, 0.5, 3.5, 2.9])  # the 1st and 4th are novel, not far
+    np.testing.assert_allclose(knn_warning_score(knn, dist, thr), [0.5 / 3, 1.125, 3.5 / 3, 0.9875])
+    flags = warning_flags(np.zeros(4), dist, "knn_disagreement", thr, 1.0, knn)
+    assert flags.tolist() == [False, True, True, False]
+    # without a far threshold (or a distance) only the disagreement warns
+    assert warning_flags(np.zeros(4), None, "knn_disagreement", thr, 1.0, knn).tolist() == [
+        False,
+        True,
+        False,
+        False,
+    ]

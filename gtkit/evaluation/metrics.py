@@ -255,6 +255,8 @@ SCORE_LABELS = {
     "ensemble": "deep ensemble spread",
     "sigma": "predictive sigma",
     "distance": "k-NN input distance",
+    "knn_disagreement": "k-NN disagreement (estimate vs the neighbours' shapes, mm)",
+    "knn_warning": "k-NN disagreement or far distance, each over its threshold",
     "combined": "combined (sigma, distance)",
     "disagreement": "DNN vs model-based disagreement (candidate, no threshold)",
     "distance_recent": "k-NN distance, causal max over the recent window",
@@ -264,7 +266,9 @@ SCORE_LABELS = {
 # a candidate score warned with another score's calibrated threshold
 THRESHOLD_OF = {"distance_recent": "distance"}
 # scores that are already relative to their threshold: they warn above this value
-FIXED_THRESHOLD = {"distance_held": 0.0}
+FIXED_THRESHOLD = {"distance_held": 0.0, "knn_warning": 1.0}
+# the score a warning method warns by, where it is not the method's own name
+WARNING_SCORE = {"knn_disagreement": "knn_warning"}
 
 
 def held_distance_score(dnn: Any, distance: np.ndarray, data: TableData) -> np.ndarray:
@@ -399,7 +403,7 @@ def warning_summary(methods: dict[str, Any]) -> dict[str, Any]:
     whose largest marker error exceeds the error threshold, false positives <= 0.05 among the
     in-distribution test samples without one), from :func:`uncertainty_methods`' output."""
     name = methods["default"]
-    row = methods["methods"].get(name, {})
+    row = methods["methods"].get(WARNING_SCORE.get(name, name), {})
     return {
         "method": name,
         "error_threshold_mm": methods["error_threshold_mm"],

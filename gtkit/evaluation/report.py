@@ -255,7 +255,11 @@ def fig_tracking(result: EvalResult, path: Path, cfg: EvalConfig) -> str | None:
     method = "distance" if held else result.dnn.config.warn_method
     sc = result.scores.get(method) if result.scores and method != "sigma" else None
     if sc is not None:
-        names = {"distance": "k-NN input distance", "combined": "warning score (σ, distance)"}
+        names = {
+            "distance": "k-NN input distance",
+            "combined": "warning score (σ, distance)",
+            "knn_disagreement": "k-NN disagreement (mm)",
+        }
         ax.plot(t, sc[rows], color=COLOURS["DNN"], lw=0.8, label=names.get(method, method))
         thr = result.dnn.warn_thresholds[method]
         ax.axhline(thr, color="red", ls="--", lw=1, label="warning threshold (default warning)")
@@ -334,6 +338,8 @@ def fig_error_sigma(result: EvalResult, path: Path, cfg: EvalConfig) -> None:
         label = "warning score (σ and k-NN distance, each over its threshold)"
         if method == "distance":
             label = "k-NN input distance"
+        elif method == "knn_disagreement":
+            label = "k-NN disagreement (mm)"
         rows.append(
             (label, result.scores[method], dnn.warn_thresholds[method], "warning threshold")
         )

@@ -570,7 +570,7 @@ def run_live(
             # a held warning takes the distance itself (its hold has two thresholds)
             dist = np.atleast_1d(estimator.distance(feats)) if hold is not None else None
             flags = (
-                estimator.warning(feats, sigma)
+                estimator.warning(feats, sigma, shape)
                 if hold is None and hasattr(estimator, "warning")
                 else None
             )

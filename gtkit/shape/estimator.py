@@ -21,7 +21,13 @@ from ..io import atomic_path, write_bytes_atomic
 from .mlp import _build_mlp, _linear_weights, _rust_kernel, mc_forward_torch
 from .recipes import TrainConfig
 from .scores import deterministic_mean, interval_scale
-from .uncertainty import DistanceScore, SigmaSummary, combined_score, warning_flags
+from .uncertainty import (
+    DistanceScore,
+    SigmaSummary,
+    combined_score,
+    estimator_warning,
+    knn_warning_score,
+)
 
 MODEL_FORMAT = "gtkit.shape_estimator"
 MODEL_FORMAT_VERSION = 2
@@ -67,6 +73,7 @@ class ShapeEstimator(SigmaSummary):
         members: list[dict[str, Any]] | None = None,
         knn_ref: Any = None,
         warn_thresholds: dict[str, float] | None = None,
+        knn_ref_shapes: Any = None,
     ) -> None:
         import torch
 
@@ -109,6 +116,14 @@ class ShapeEstimator(SigmaSummary):
             None
             if knn_ref is None
             else np.asarray(knn_ref, dtype=np.float64).reshape(-1, len(self.feature_names))
+        )
+        # the reference rows' true shapes at the output markers (the k-NN disagreement)
+        self.knn_ref_shapes = (
+            None
+            if knn_ref_shapes is None or self.knn_ref is None
+            else np.asarray(knn_ref_shapes, dtype=np.float64).reshape(
+                len(self.knn_ref), len(self.markers), 2
+            )
         )
         self._tree: Any = None
         self._local_error: Any = None  # the LocalError of history["interval_local"], built once
@@ -291,9 +306,25 @@ class ShapeEstimator(SigmaSummary):
             raise ConfigError("this model has no k-NN reference (trained by an older gtkit)")
         f, single = feature_rows(features, self.feature_names)
         if self._tree is None:
-            self._tree = DistanceScore(self.knn_ref, self.config.knn_k)
+            self._tree = DistanceScore(self.knn_ref, self.config.knn_k, self.knn_ref_shapes)
         d = self._tree(f, k)
         return float(d[0]) if single else d
+
+    def knn_scores(self, features: Any, shape: np.ndarray) -> dict[str, np.ndarray]:
+        """``{"distance": (N,), "knn_disagreement": (N,) mm}`` from one neighbour query of
+        ``(N, F)`` nm features; ``shape`` ``(N, M, 2)`` mm is the estimate to check (the
+        disagreement is left out for a model without reference shapes; see
+        :meth:`gtkit.shape.uncertainty.DistanceScore.disagreement`)."""
+        if self.knn_ref is None:
+            raise ConfigError("this model has no k-NN reference (trained by an older gtkit)")
+        f, _ = feature_rows(features, self.feature_names)
+        if self._tree is None:
+            self._tree = DistanceScore(self.knn_ref, self.config.knn_k, self.knn_ref_shapes)
+        d, idx = self._tree.neighbours(f)
+        out = {"distance": d}
+        if self.knn_ref_shapes is not None:
+            out["knn_disagreement"] = self._tree.disagreement(shape, idx)
+        return out
 
     def _combined(self, u: dict[str, Any]) -> np.ndarray:
         """Largest of the sample sigma and distance scores, each over its threshold."""
@@ -314,7 +345,9 @@ class ShapeEstimator(SigmaSummary):
         ``scores``, per-sample scores ``(N,)``: ``sigma`` (largest radial marker sigma of the predictive sigma, mm),
         ``mc`` (the same for MC dropout of the first network alone, the paper's method, mm),
         ``ensemble`` (spread of the members' deterministic outputs, mm; ensembles only),
-        ``distance`` (:meth:`distance`) and ``combined`` (largest of sigma and distance over
+        ``distance`` (:meth:`distance`), ``knn_disagreement`` (mm, :meth:`knn_scores`; models
+        with reference shapes), ``knn_warning`` (the ``knn_disagreement`` warning's score, > 1
+        warns: :func:`gtkit.shape.uncertainty.knn_warning_score`) and ``combined`` (largest of sigma and distance over
         their thresholds; > 1 warns when ``warn_method = "combined"``).
         """
         f, _ = feature_rows(features, self.feature_names)
@@ -334,24 +367,24 @@ class ShapeEstimator(SigmaSummary):
         else:
             scores["mc"] = scores["sigma"]
         if self.knn_ref is not None:
-            scores["distance"] = np.atleast_1d(self.distance(f))
+            scores.update(self.knn_scores(f, shape))
         if self.warn_thresholds:
             scores["combined"] = self._combined(scores)
+            if "knn_disagreement" in scores and "knn_disagreement" in self.warn_thresholds:
+                scores["knn_warning"] = knn_warning_score(
+                    scores["knn_disagreement"], scores.get("distance"), self.warn_thresholds
+                )
         return {"shape": shape, "sigma": sigma, "scores": scores}
 
-    def warning(self, features: Any, sigma: np.ndarray) -> np.ndarray:
+    def warning(self, features: Any, sigma: np.ndarray, shape: Any = None) -> np.ndarray:
         """``(N,)`` bool: do not trust these estimates, by ``config.warn_method``.
 
-        ``features``: ``(N, F)`` nm, the inputs of a :meth:`predict` call; ``sigma``: its
-        ``(N, M, 2)`` mm output. Thresholds come from the calibration bends
+        ``features``: ``(N, F)`` nm, the inputs of a :meth:`predict` call; ``sigma``, ``shape``:
+        its ``(N, M, 2)`` mm outputs (``shape`` is needed by the ``knn_disagreement``
+        warning). Thresholds come from the calibration bends
         (:func:`gtkit.shape.training.conformal_calibrate`); a model without them falls back to :attr:`sigma_threshold_mm`.
         """
-        sig = self.sample_sigma(np.asarray(sigma).reshape(-1, self.n_markers, 2))
-        needs_distance = self.warn_thresholds and self.config.warn_method != "sigma"
-        dist = self.distance(features) if needs_distance and self.knn_ref is not None else None
-        return warning_flags(
-            sig, dist, self.config.warn_method, self.warn_thresholds, self.sigma_threshold_mm
-        )
+        return estimator_warning(self, self.config.warn_method, features, sigma, shape)
 
     def warn(self, sigma: np.ndarray) -> np.ndarray:
         """``(N,)`` bool: the sample's sigma is above :attr:`sigma_threshold_mm` (do not trust)."""
@@ -392,6 +425,9 @@ class ShapeEstimator(SigmaSummary):
             ],
             "knn_ref": torch.from_numpy(self.knn_ref.astype(np.float32))
             if self.knn_ref is not None
+            else None,
+            "knn_ref_shapes": torch.from_numpy(self.knn_ref_shapes.astype(np.float32))
+            if self.knn_ref_shapes is not None
             else None,
             "fbg_processor": json.dumps(self.fbg_processor, sort_keys=True)
             if self.fbg_processor is not None
@@ -456,6 +492,9 @@ class ShapeEstimator(SigmaSummary):
             members=d.get("members") or [],
             knn_ref=d["knn_ref"].numpy() if d.get("knn_ref") is not None else None,
             warn_thresholds=d.get("warn_thresholds") or {},
+            knn_ref_shapes=d["knn_ref_shapes"].numpy()
+            if d.get("knn_ref_shapes") is not None
+            else None,
         )
 
     def export_torchscript(self, path: str | os.PathLike[str]) -> Path:

@@ -154,6 +154,11 @@ def _warning_metadata(est: Any) -> dict[str, Any]:
         out["knn_k"] = int(est.config.knn_k)
         out["knn_ref_shape"] = [int(n) for n in ref.shape]
         out["knn_ref_b64"] = base64.b64encode(ref.tobytes()).decode("ascii")
+        shapes = getattr(est, "knn_ref_shapes", None)
+        if shapes is not None:
+            shapes = np.ascontiguousarray(np.asarray(shapes, dtype="<f4"))
+            out["knn_ref_shapes_shape"] = [int(n) for n in shapes.shape]
+            out["knn_ref_shapes_b64"] = base64.b64encode(shapes.tobytes()).decode("ascii")
     return out
 
 
@@ -389,7 +394,14 @@ class OnnxEstimator(SigmaSummary):
             from .uncertainty import DistanceScore
 
             ref = np.frombuffer(base64.b64decode(meta["knn_ref_b64"]), dtype="<f4")
-            self._distance = DistanceScore(ref.reshape(meta["knn_ref_shape"]), meta["knn_k"])
+            ref_shapes = None
+            if "knn_ref_shapes_b64" in meta:
+                ref_shapes = np.frombuffer(
+                    base64.b64decode(meta["knn_ref_shapes_b64"]), dtype="<f4"
+                ).reshape(meta["knn_ref_shapes_shape"])
+            self._distance = DistanceScore(
+                ref.reshape(meta["knn_ref_shape"]), meta["knn_k"], ref_shapes
+            )
         self.knn_ref = None if self._distance is None else self._distance.ref
         self._mask_names = [
             (e, i, f"mask_e{e}_h{i}")
@@ -509,17 +521,24 @@ class OnnxEstimator(SigmaSummary):
             raise ConfigError(f"{self.path}: this ONNX model carries no k-NN reference")
         return self._distance(features)
 
-    def warning(self, features: np.ndarray, sigma: np.ndarray) -> np.ndarray:
-        """``(N,)`` bool: do not trust these estimates, by the model's warning method (as
-        :meth:`gtkit.shape.network.ShapeEstimator.warning`)."""
-        from .uncertainty import warning_flags
+    def knn_scores(self, features: np.ndarray, shape: np.ndarray) -> dict[str, np.ndarray]:
+        """``{"distance", "knn_disagreement"}`` (N,) of ``(N, F)`` nm features and their
+        ``(N, M, 2)`` mm estimate (as :meth:`gtkit.shape.network.ShapeEstimator.knn_scores`)."""
+        if self._distance is None:
+            raise ConfigError(f"{self.path}: this ONNX model carries no k-NN reference")
+        d, idx = self._distance.neighbours(features)
+        out = {"distance": d}
+        if self._distance.ref_shapes is not None:
+            out["knn_disagreement"] = self._distance.disagreement(shape, idx)
+        return out
 
-        sig = self.sample_sigma(np.asarray(sigma).reshape(-1, self.n_markers, 2))
-        needs = self.warn_thresholds and self.warn_method != "sigma" and self._distance is not None
-        dist = self._distance(features) if needs else None
-        return warning_flags(
-            sig, dist, self.warn_method, self.warn_thresholds, self.sigma_threshold_mm
-        )
+    def warning(self, features: np.ndarray, sigma: np.ndarray, shape: Any = None) -> np.ndarray:
+        """``(N,)`` bool: do not trust these estimates, by the model's warning method (as
+        :meth:`gtkit.shape.network.ShapeEstimator.warning`; ``shape`` (N, M, 2) mm is needed
+        by the ``knn_disagreement`` warning)."""
+        from .uncertainty import estimator_warning
+
+        return estimator_warning(self, self.warn_method, features, sigma, shape)
 
     def interval(self, sigma: np.ndarray, features: Any = None) -> np.ndarray:
         """Conformal half-widths ``omega * scale``, same shape as sigma, mm: the scale is the

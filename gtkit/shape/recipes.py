@@ -38,7 +38,7 @@ RECIPES: dict[str, dict[str, Any]] = {
     # on the user's own validation bends
     "plain": {"lr_schedule": "constant", "patience": 10, "lr_patience": 0},
 }
-WARN_METHODS = ("sigma", "distance", "combined", "distance_held")
+WARN_METHODS = ("sigma", "distance", "combined", "distance_held", "knn_disagreement")
 
 
 @dataclass(frozen=True)
@@ -88,13 +88,34 @@ class TrainConfig:
             ``"sigma"`` (the predictive sigma: MC dropout, pooled over the members of an
             ensemble), ``"distance"`` (k-NN distance of the standardised inputs to the fit
             rows), ``"combined"`` (the larger of the two, each divided by its calibration
-            threshold) or ``"distance_held"`` (the distance over its threshold, now or held:
+            threshold), ``"knn_disagreement"`` (mm: the estimate's largest marker distance
+            from the mean true shape of the k-NN reference rows,
+            :meth:`gtkit.shape.uncertainty.DistanceScore.disagreement`) or
+            ``"distance_held"`` (the distance over its threshold, now or held:
             a stream warns while its input is novel and for ``warn_hold_s`` seconds after it
             was over the opening threshold for at least ``warn_open_s``;
             :class:`gtkit.shape.uncertainty.HeldWarning`,
             applied by ``gtkit live`` and ``gtkit evaluate``; a :meth:`ShapeEstimator.warning`
             call alone has no time and gives the per-frame distance flags). Default
-            ``"distance"`` (why: below).
+            ``"knn_disagreement"`` (why: below).
+        warn_error_mm: the marker error (mm) the warning exists to flag (issue 15: a sample
+            whose largest marker error exceeds 1 mm; ``gtkit evaluate``'s
+            ``error_threshold_mm``).
+        warn_knn_fraction: the ``knn_disagreement`` threshold is this fraction of
+            ``warn_error_mm`` (or the calibration bends' ``warn_quantile`` quantile of the
+            score times ``warn_margin``, where that is larger: a table too sparse for its
+            neighbours to agree with in-distribution estimates). 0.8, chosen on the blind
+            physics validation seeds 501 / 503 / 505: 0.7-1.0 all kept recall of errors over
+            1 mm >= 0.86 at <= 5.2 % false positives on the three; 0.8 the lowest with
+            <= 5 % on all (0.990 / 0.933 / 0.963 at 1.9 / 1.7 / 4.7 %).
+        warn_far_margin: the ``knn_disagreement`` warning also warns where the k-NN distance
+            exceeds this multiple of its calibration quantile (``warn_thresholds
+            ["distance_far"]``): inputs so far from the training rows that the network copies
+            their nearest ones and both are wrong (validation rig 101: its errors over 1 mm sat
+            at 60-120x, with a k-NN disagreement of 0.5-0.8 mm; recall 0.57 without it, 1.00
+            with it). 15, the middle of 8-30, which all kept recall and false positives on the
+            validation seeds 501 / 503 / 505 and rig 101 (503's in-distribution test runs, with
+            re-placed pegs, reach 17x; 3x made 5.2 % false positives there).
         warn_quantile: each warning threshold is this quantile of its score on the calibration
             bends, so about ``1 - warn_quantile`` of in-distribution samples warn.
         warn_margin: the per-frame distance threshold is this multiple of its calibration
@@ -211,7 +232,10 @@ class TrainConfig:
     coverage: float = 0.95
     interval_mode: str = "per_marker"
     sigma_quantile: float = 0.99
-    warn_method: str = "distance"
+    warn_method: str = "knn_disagreement"
+    warn_error_mm: float = 1.0
+    warn_knn_fraction: float = 0.8
+    warn_far_margin: float = 15.0
     warn_quantile: float = 0.98
     warn_margin: float = 1.25
     warn_open_s: float = 0.6
@@ -269,6 +293,13 @@ class TrainConfig:
             raise ConfigError("coverage must be in (0, 1) and sigma_quantile in (0, 1]")
         if self.warn_open_s < 0 or self.warn_hold_s < 0:
             raise ConfigError("warn_open_s and warn_hold_s must be >= 0")
+        if not (self.warn_error_mm > 0 and self.warn_knn_fraction > 0):
+            raise ConfigError(
+                "warn_error_mm and warn_knn_fraction must be > 0, got "
+                f"{self.warn_error_mm} and {self.warn_knn_fraction}"
+            )
+        if self.warn_far_margin < 1.0:
+            raise ConfigError(f"warn_far_margin must be >= 1, got {self.warn_far_margin}")
         if self.warn_margin < 1.0:
             raise ConfigError(f"warn_margin must be >= 1, got {self.warn_margin}")
         if not 0.5 <= self.warn_quantile < 1.0:

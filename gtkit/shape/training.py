@@ -17,7 +17,12 @@ from .race import race_rows, rung_sizes, successive_halving
 from .recipes import _RANGE_FLOOR, RECIPES, TrainConfig
 from .scores import choose_point_estimate, fit_interval_spread, fit_local_error, interval_scale
 from .splits import split_roles
-from .uncertainty import conformal_quantile, conformal_scores, held_open_threshold
+from .uncertainty import (
+    conformal_quantile,
+    conformal_scores,
+    held_open_threshold,
+    knn_warning_score,
+)
 
 
 def _tensor(x: np.ndarray) -> Any:
@@ -259,6 +264,7 @@ def train(
         y_offset=y_offset,
         y_scale=y_scale,
         knn_ref=p.x_fit[keep],
+        knn_ref_shapes=p.data.shapes[p.fit][:, p.idx, :][keep],
         fbg_processor=data.fbg_processor(),
         history=_history(p, config, chosen, search, members),
     )
@@ -342,6 +348,18 @@ def conformal_calibrate(
             thr[name] = float(np.quantile(u[name], cfg.warn_quantile))
     if "distance" in thr:
         thr["distance"] *= cfg.warn_margin
+    if "knn_disagreement" in u:
+        # mm: at least warn_knn_fraction of the error the warning exists to flag; higher where
+        # the calibration bends themselves part from their neighbours by more (a sparse
+        # table), so that no more than about 1 - warn_quantile of them warn
+        thr["knn_disagreement"] = max(
+            cfg.warn_knn_fraction * cfg.warn_error_mm,
+            float(np.quantile(u["knn_disagreement"], cfg.warn_quantile)) * cfg.warn_margin,
+        )
+        if "distance" in u:
+            thr["distance_far"] = (
+                float(np.quantile(u["distance"], cfg.warn_quantile)) * cfg.warn_far_margin
+            )
     est.warn_thresholds = thr
     # the combined score (max of the normalised ones) gets its own quantile, so its false-alarm
     # rate on the calibration bends is 1 - warn_quantile like the single scores'
@@ -365,6 +383,16 @@ def conformal_calibrate(
             gap_s=5.0 * period,
         )
     est.warn_thresholds = thr
+    knn_fa: dict[str, float] = {}
+    if "knn_disagreement" in thr:
+        # the warning as it warns (with its far-distance part), and the disagreement alone
+        w = knn_warning_score(u["knn_disagreement"], u.get("distance"), thr)
+        knn_fa = {
+            "knn_disagreement": float(np.mean(w > 1.0)),
+            "knn_disagreement_alone": float(
+                np.mean(u["knn_disagreement"] > thr["knn_disagreement"])
+            ),
+        }
     inside = scores <= est.interval_omega()[None, :]
     info: dict[str, Any] = {
         "n_samples": int(len(features)),
@@ -389,6 +417,7 @@ def conformal_calibrate(
                 if held
                 else {}
             ),
+            **knn_fa,
         },
         "coverage_target": cfg.coverage,
         "coverage_calib": float(np.mean(inside)),

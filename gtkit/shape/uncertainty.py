@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from ..errors import ConfigError
 from .recipes import _RANGE_FLOOR
 from .scores import runs_in_time_order
 
@@ -43,17 +44,27 @@ class DistanceScore:
     """k-NN distance score: mean Euclidean distance of standardised inputs to their ``k``
     nearest reference rows (z-scored with the reference's own mean and std).
 
-    ``ref``: ``(R, F)`` nm, the fit rows kept as reference; ``k``: neighbours. Calling it on
-    ``(N, F)`` nm features returns ``(N,)``, unitless (in reference standard deviations).
-    Torch-free, so the ONNX path (:mod:`gtkit.shape.onnx_model`) scores exactly as the torch one.
+    ``ref``: ``(R, F)`` nm, the fit rows kept as reference; ``k``: neighbours;
+    ``ref_shapes``: ``(R, M, 2)`` mm, the reference rows' true marker positions (optional; they
+    give :meth:`disagreement`). Calling it on ``(N, F)`` nm features returns ``(N,)``, unitless
+    (in reference standard deviations). Torch-free, so the ONNX path
+    (:mod:`gtkit.shape.onnx_model`) scores exactly as the torch one.
     """
 
-    def __init__(self, ref: np.ndarray, k: int) -> None:
+    def __init__(self, ref: np.ndarray, k: int, ref_shapes: np.ndarray | None = None) -> None:
         self.ref = np.asarray(ref, dtype=np.float64)
         self.k = int(k)
+        self.ref_shapes = (
+            None
+            if ref_shapes is None
+            else np.asarray(ref_shapes, dtype=np.float64).reshape(len(self.ref), -1, 2)
+        )
         self._tree: Any = None
 
-    def __call__(self, features: np.ndarray, k: int | None = None) -> np.ndarray:
+    def neighbours(
+        self, features: np.ndarray, k: int | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        """``(distance (N,), indices (N, k) into the reference)`` of ``(N, F)`` nm features."""
         from scipy.spatial import cKDTree
 
         f = np.asarray(features, dtype=np.float64).reshape(-1, self.ref.shape[1])
@@ -62,8 +73,26 @@ class DistanceScore:
             self._norm = (mu, np.where(sd > _RANGE_FLOOR, sd, 1.0))
             self._tree = cKDTree((self.ref - mu) / self._norm[1])
         kk = int(min(k or self.k, len(self.ref)))
-        d, _ = self._tree.query((f - self._norm[0]) / self._norm[1], k=kk)
-        return np.asarray(d, dtype=np.float64).reshape(len(f), kk).mean(axis=1)
+        d, idx = self._tree.query((f - self._norm[0]) / self._norm[1], k=kk)
+        d = np.asarray(d, dtype=np.float64).reshape(len(f), kk)
+        return d.mean(axis=1), np.asarray(idx, dtype=np.int64).reshape(len(f), kk)
+
+    def __call__(self, features: np.ndarray, k: int | None = None) -> np.ndarray:
+        return self.neighbours(features, k)[0]
+
+    def disagreement(self, shape: np.ndarray, idx: np.ndarray) -> np.ndarray:
+        """k-NN disagreement ``(N,)`` mm: the largest marker distance between an estimate
+        ``shape (N, M, 2)`` mm and the mean true shape of its reference neighbours ``idx (N, k)``
+        (from :meth:`neighbours`), i.e. how far the estimate departs from a k-NN regression on
+        the training rows. Where the two agree the estimate is an interpolation of shapes
+        seen in training; where they part by about the error the user cares about, its
+        correctness rests on the network's extrapolation alone. Input novelty that does not
+        move the shape (a re-placed obstacle the network handles) does not raise it."""
+        if self.ref_shapes is None:
+            raise ConfigError("this k-NN reference carries no shapes (trained by an older gtkit)")
+        s = np.asarray(shape, dtype=np.float64).reshape(len(idx), -1, 2)
+        knn = self.ref_shapes[np.asarray(idx)].mean(axis=1)
+        return np.linalg.norm(s - knn, axis=-1).max(axis=1)
 
 
 def combined_score(scores: dict[str, Any], thresholds: dict[str, float]) -> np.ndarray:
@@ -78,27 +107,71 @@ def combined_score(scores: dict[str, Any], thresholds: dict[str, float]) -> np.n
     return np.max(parts, axis=0)
 
 
+def knn_warning_score(
+    knn_disagreement: np.ndarray, distance: np.ndarray | None, thresholds: dict[str, float]
+) -> np.ndarray:
+    """The ``knn_disagreement`` warning's score ``(N,)``, > 1 warns: the larger of the k-NN
+    disagreement ``(N,)`` mm over its threshold and the k-NN distance ``(N,)`` over its far
+    threshold (``thresholds["distance_far"]``, where calibrated). The far part catches an
+    input so far outside the training rows that its nearest ones are no guide either: the
+    network then copies them, and both are wrong together (validation rig 101: errors over
+    1 mm at 60-120x the calibration bends' distance, k-NN disagreement 0.5-0.8 mm)."""
+    k = np.atleast_1d(np.asarray(knn_disagreement, dtype=np.float64))
+    score = k / max(float(thresholds["knn_disagreement"]), 1e-12)
+    if distance is not None and "distance_far" in thresholds:
+        d = np.atleast_1d(np.asarray(distance, dtype=np.float64))
+        score = np.maximum(score, d / max(float(thresholds["distance_far"]), 1e-12))
+    return score
+
+
 def warning_flags(
     sample_sigma: np.ndarray,
     distance: np.ndarray | None,
     method: str,
     thresholds: dict[str, float],
     sigma_threshold_mm: float,
+    knn_disagreement: np.ndarray | None = None,
 ) -> np.ndarray:
-    """``(N,)`` bool warnings from the per-sample sigma ``(N,)`` mm and distance ``(N,)`` (or
-    None) by ``method`` (``sigma``, ``distance``, ``combined``); without calibrated
-    ``thresholds`` the sigma is compared with ``sigma_threshold_mm``."""
+    """``(N,)`` bool warnings from the per-sample sigma ``(N,)`` mm, the distance ``(N,)`` and
+    the k-NN disagreement ``(N,)`` mm (either may be None) by ``method`` (``sigma``,
+    ``distance``, ``combined``, ``knn_disagreement``); without calibrated ``thresholds`` the
+    sigma is compared with ``sigma_threshold_mm``. A ``knn_disagreement`` model whose
+    thresholds lack the score (no reference shapes) warns by the distance."""
     if not thresholds:
         return sample_sigma > sigma_threshold_mm
     if method == "sigma":
         return sample_sigma > thresholds["sigma"]
+    if method == "knn_disagreement" and knn_disagreement is not None:
+        if "knn_disagreement" in thresholds:
+            return knn_warning_score(knn_disagreement, distance, thresholds) > 1.0
     u: dict[str, Any] = {"sigma": sample_sigma}
     if distance is not None:
         u["distance"] = np.atleast_1d(distance)
-    if method in ("distance", "distance_held") and "distance" in u:
+    if method in ("distance", "distance_held", "knn_disagreement") and "distance" in u:
         # distance_held: the per-frame part; NoveltyHold opens and holds it over time
         return u["distance"] > thresholds["distance"]
     return combined_score(u, thresholds) > thresholds.get("combined", 1.0)
+
+
+def estimator_warning(
+    est: Any, method: str, features: Any, sigma: np.ndarray, shape: Any = None
+) -> np.ndarray:
+    """``(N,)`` bool warnings of an estimator (torch or ONNX: ``sample_sigma``,
+    ``warn_thresholds``, ``sigma_threshold_mm``, ``knn_ref``, ``distance``, ``knn_scores``)
+    by ``method``, for ``(N, F)`` nm features and their ``(N, M, 2)`` mm sigma and shape."""
+    sig = est.sample_sigma(np.asarray(sigma).reshape(-1, est.n_markers, 2))
+    dist = knn = None
+    if est.warn_thresholds and method != "sigma" and est.knn_ref is not None:
+        if method == "knn_disagreement" and "knn_disagreement" in est.warn_thresholds:
+            if shape is None:
+                raise ConfigError(
+                    "the knn_disagreement warning needs the estimate's shape (N, M, 2) mm"
+                )
+            sc = est.knn_scores(features, np.asarray(shape).reshape(-1, est.n_markers, 2))
+            dist, knn = sc["distance"], sc.get("knn_disagreement")
+        else:
+            dist = est.distance(features)
+    return warning_flags(sig, dist, method, est.warn_thresholds, est.sigma_threshold_mm, knn)
 
 
 def conformal_quantile(scores: np.ndarray, coverage: float) -> float:
