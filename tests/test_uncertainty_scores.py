@@ -493,7 +493,7 @@ def test_knn_disagreement_threshold_is_the_error_fraction_or_the_calibration_qua
     knn = e.knn_scores(f, shape)["knn_disagreement"]
     q = float(np.quantile(knn, cfg.warn_quantile)) * cfg.warn_margin
     for error_mm, expect in ((1e-6, q), (1e3, 0.8e3)):
-        e.config = cfg.replace(warn_error_mm=error_mm, warn_knn_fraction=0.8)
+        e.config = cfg.replace(error_threshold_mm=error_mm, warn_knn_fraction=0.8)
         conformal_calibrate(e, f, s)
         assert e.warn_thresholds["knn_disagreement"] == pytest.approx(expect, rel=1e-9)
         fa = e.history["calibration"]["false_alarm_calib"]

@@ -98,11 +98,11 @@ class TrainConfig:
             applied by ``gtkit live`` and ``gtkit evaluate``; a :meth:`ShapeEstimator.warning`
             call alone has no time and gives the per-frame distance flags). Default
             ``"knn_disagreement"`` (why: below).
-        warn_error_mm: the marker error (mm) the warning exists to flag (issue 15: a sample
-            whose largest marker error exceeds 1 mm; ``gtkit evaluate``'s
-            ``error_threshold_mm``).
+        error_threshold_mm: the marker error (mm) the warning exists to flag (issue 15: a sample
+            whose largest marker error exceeds 1 mm), the same term as ``gtkit evaluate``'s
+            ``error_threshold_mm``, which grades the warning against it.
         warn_knn_fraction: the ``knn_disagreement`` threshold is this fraction of
-            ``warn_error_mm`` (or the calibration bends' ``warn_quantile`` quantile of the
+            ``error_threshold_mm`` (or the calibration bends' ``warn_quantile`` quantile of the
             score times ``warn_margin``, where that is larger: a table too sparse for its
             neighbours to agree with in-distribution estimates). 0.8, chosen on the blind
             physics validation seeds 501 / 503 / 505: 0.7-1.0 all kept recall of errors over
@@ -233,7 +233,7 @@ class TrainConfig:
     interval_mode: str = "per_marker"
     sigma_quantile: float = 0.99
     warn_method: str = "knn_disagreement"
-    warn_error_mm: float = 1.0
+    error_threshold_mm: float = 1.0
     warn_knn_fraction: float = 0.8
     warn_far_margin: float = 15.0
     warn_quantile: float = 0.98
@@ -293,10 +293,10 @@ class TrainConfig:
             raise ConfigError("coverage must be in (0, 1) and sigma_quantile in (0, 1]")
         if self.warn_open_s < 0 or self.warn_hold_s < 0:
             raise ConfigError("warn_open_s and warn_hold_s must be >= 0")
-        if not (self.warn_error_mm > 0 and self.warn_knn_fraction > 0):
+        if not (self.error_threshold_mm > 0 and self.warn_knn_fraction > 0):
             raise ConfigError(
-                "warn_error_mm and warn_knn_fraction must be > 0, got "
-                f"{self.warn_error_mm} and {self.warn_knn_fraction}"
+                "error_threshold_mm and warn_knn_fraction must be > 0, got "
+                f"{self.error_threshold_mm} and {self.warn_knn_fraction}"
             )
         if self.warn_far_margin < 1.0:
             raise ConfigError(f"warn_far_margin must be >= 1, got {self.warn_far_margin}")

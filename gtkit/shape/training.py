@@ -353,7 +353,7 @@ def conformal_calibrate(
         # the calibration bends themselves part from their neighbours by more (a sparse
         # table), so that no more than about 1 - warn_quantile of them warn
         thr["knn_disagreement"] = max(
-            cfg.warn_knn_fraction * cfg.warn_error_mm,
+            cfg.warn_knn_fraction * cfg.error_threshold_mm,
             float(np.quantile(u["knn_disagreement"], cfg.warn_quantile)) * cfg.warn_margin,
         )
         if "distance" in u:
