@@ -211,6 +211,13 @@ def test_uncertainty_methods_side_by_side_match_their_definitions(result):
     frame_on = result.scores["distance"] > result.dnn.warn_thresholds["distance"]
     assert (held_on >= frame_on).all()
     assert result.metrics["warning"]["method"] == result.dnn.config.warn_method
+    # the default warning's headline numbers are its knn_warning row, which flags exactly the
+    # samples the estimator's own warning (gtkit live's) flags
+    assert um["default_score"] == "knn_warning"
+    flags = result.dnn.warning(data.features, dnn.sigma, dnn.shape)
+    np.testing.assert_array_equal(flags, result.scores["knn_warning"] > 1.0)
+    w = result.metrics["warning"]
+    assert w["false_positive_rate_test"] == um["methods"]["knn_warning"]["fpr_test"]
     # the k-NN distance sees the held-out placements far from the training inputs
     assert um["methods"]["distance"]["auroc_ood_vs_test"] > 0.7
     cov = result.metrics["coverage"]

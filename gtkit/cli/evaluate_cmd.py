@@ -61,9 +61,10 @@ def run(args: argparse.Namespace) -> int:
                 file=sys.stderr,
             )
     um = res.metrics["uncertainty_methods"]
+    default_row = um.get("default_score", um["default"])
     for name, r in um["methods"].items():
         print(
-            f"{name}{' (default warning)' if name == um['default'] else ''}: AUROC OOD vs test "
+            f"{name}{' (default warning)' if name == default_row else ''}: AUROC OOD vs test "
             f"{r['auroc_ood_vs_test']:.3f}, recall of errors > {um['error_threshold_mm']:g} mm "
             f"{r['recall_large_all']:.3f} (n = {r['n_large_all']}), false positives in "
             f"distribution {r['fpr_test']:.3f}",

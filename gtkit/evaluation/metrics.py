@@ -348,6 +348,8 @@ def uncertainty_methods(
     large = err > cfg.error_threshold_mm
     out: dict[str, Any] = {
         "default": dnn.config.warn_method,
+        # the row the default warning warns by (its own name but for knn_disagreement)
+        "default_score": WARNING_SCORE.get(dnn.config.warn_method, dnn.config.warn_method),
         "error_threshold_mm": cfg.error_threshold_mm,
         "labels": dict(SCORE_LABELS),
         "methods": {},

@@ -603,10 +603,11 @@ def _methods_md(metrics: dict[str, Any]) -> list[str]:
         "recall, all (n) | recall, OOD | recall, test | FPR test | warnings OOD |",
         "|---|---|---|---|---|---|---|---|---|---|",
     ]
+    default_row = um.get("default_score", um["default"])
     for name, r in um["methods"].items():
         label = um["labels"].get(name, name)
         lines.append(
-            f"| {label}{' (default)' if name == um['default'] else ''} | "
+            f"| {label}{' (default warning)' if name == default_row else ''} | "
             f"{_fmt(r['auroc_ood_vs_test'])} | {_fmt(r['auroc_ood_in_contact_vs_test'])} | "
             f"{_fmt(r['spearman_test'])} | "
             f"{_fmt(r['spearman_ood'])} | {_fmt(r['recall_large_all'])} ({r['n_large_all']}) | "
