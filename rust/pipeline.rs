@@ -340,6 +340,7 @@ fn fill_by_search(
             p.targeted_radius * spacing,
             &others,
             seg.median_area,
+            k > 0 && k + 1 < n,
         ) {
             slots[k] = blobs.len() as i64;
             blobs.push([f.u, f.v]);
@@ -1550,7 +1551,16 @@ fn extend_chain_end(
     let others: Vec<[f64; 2]> = pos.iter().flatten().copied().collect();
     let find = |pred: Option<[f64; 2]>| {
         pred.and_then(|pr| {
-            search_marker(img, &relaxed_q, gains, pr, radius, &others, seg.median_area)
+            search_marker(
+                img,
+                &relaxed_q,
+                gains,
+                pr,
+                radius,
+                &others,
+                seg.median_area,
+                false,
+            )
         })
     };
     // The far end: the first empty slot after the last observed one.

@@ -97,6 +97,10 @@ pub fn onto_epipolar(
     }
 }
 
+/// Smallest area of a marker measured under the relaxed floor, as a fraction of the image's
+/// marker area.
+const DIM_MIN_AREA: f64 = 0.6;
+
 /// The relaxed thresholds of the targeted search: the chroma floor at 60 % (never into the
 /// edge level), a hue window half again as wide, saturation and value floors at 60 %.
 pub fn relaxed(p: &Params) -> Params {
@@ -112,7 +116,11 @@ pub fn relaxed(p: &Params) -> Params {
 /// Search the window of radius `radius` px around `pred` for one marker. `others`: the image
 /// positions of the chain's other markers (a pixel nearer to one of them than to `pred` is
 /// theirs); `median_area`: the image's marker area, px. Thresholds from `p` (already relaxed:
-/// [`relaxed`]), white balance `gains`.
+/// [`relaxed`]), white balance `gains`. `dim_floor`: where the window's peak is under twice
+/// the relaxed floor, measure the marker at half its peak (a marker dimmer than the frame's
+/// thresholds); off for the chain's end slots, whose one-sided continuity check cannot catch
+/// a dim find's centroid pulled along the tube.
+#[allow(clippy::too_many_arguments)]
 pub fn search_marker(
     img: &RgbImage,
     p: &Params,
@@ -121,11 +129,19 @@ pub fn search_marker(
     radius: f64,
     others: &[[f64; 2]],
     median_area: f64,
+    dim_floor: bool,
 ) -> Option<Found> {
     if !(pred[0].is_finite() && pred[1].is_finite()) || radius <= 0.0 {
         return None;
     }
-    let cl = Classifier::with_gains(p, gains);
+    // Pixels are classified down to the edge level and the window's own peak sets the floor
+    // (half its maximum) where it is under the relaxed one: a marker dimmer than the frame's
+    // thresholds (painted, shaded, behind a colour cast) is measured at half its maximum. The
+    // bright neighbours' bleeding cannot seed it: pixels nearer another chain marker are theirs.
+    let floor_abs = (p.edge_chroma + 1.0).min(p.chroma_min);
+    let mut low = p.clone();
+    low.chroma_min = floor_abs;
+    let cl = Classifier::with_gains(&low, gains);
     let (w, h) = (img.width as i64, img.height as i64);
     // Components are accepted by their centroid's distance from the prediction, but measured
     // whole: the window reaches a marker diameter beyond `radius`, so a marker the prediction
@@ -162,6 +178,31 @@ pub fn search_marker(
             rim[yy * bw + xx] = cl.edge_weight(r, g, b);
         }
     }
+    // The floor: the relaxed one, or half the peak within `radius` of the prediction where
+    // that is lower (never into the edge level); the seed level scales with it.
+    let mut c_pk = 0u16;
+    for yy in 0..bh {
+        for xx in 0..bw {
+            let (fx, fy) = ((x0 + xx as i64) as f64, (y0 + yy as i64) as f64);
+            if (fx - pred[0]).hypot(fy - pred[1]) <= radius {
+                c_pk = c_pk.max(wt[yy * bw + xx]);
+            }
+        }
+    }
+    // A marker measured under the relaxed floor must look whole: at least DIM_MIN_AREA of the
+    // image's marker area (a sliver of a marker behind a probe, measured at half its peak, sat
+    // 1.7 px off along the chain on the blind renderer's validation2 hard set).
+    let (floor, seed) = if dim_floor {
+        let f = p.chroma_min.min(floor_abs.max(0.5 * c_pk as f64));
+        (f, p.seed_chroma.min(1.5 * f).max(f))
+    } else {
+        (p.chroma_min, p.seed_chroma)
+    };
+    for v in wt.iter_mut() {
+        if (*v as f64) < floor {
+            *v = 0;
+        }
+    }
     // Connected components (8-neighbour flood fill) of the member pixels in the window.
     let mut label = vec![0u32; bw * bh];
     let mut best: Option<(f64, Found)> = None;
@@ -196,9 +237,14 @@ pub fn search_marker(
             }
         }
         let area = members.len() as f64;
-        if area < (0.25 * median_area).max(3.0)
+        let min_area = if floor < p.chroma_min {
+            DIM_MIN_AREA * median_area
+        } else {
+            0.25 * median_area
+        };
+        if area < min_area.max(3.0)
             || area > 2.5 * median_area.max(4.0)
-            || (peak as f64) < p.seed_chroma
+            || (peak as f64) < seed
         {
             continue;
         }
@@ -300,6 +346,7 @@ mod tests {
             10.0,
             &[[30.0, 30.0], [70.0, 30.0]],
             seg.median_area,
+            true,
         )
         .expect("found");
         assert!(
@@ -307,7 +354,9 @@ mod tests {
             "{f:?}"
         );
         // Nothing there: nothing found (grey window, or only a neighbour's pixels).
-        assert!(search_marker(&img, &relaxed(&q), None, [95.0, 30.0], 8.0, &[], 40.0).is_none());
+        assert!(
+            search_marker(&img, &relaxed(&q), None, [95.0, 30.0], 8.0, &[], 40.0, true).is_none()
+        );
         assert!(search_marker(
             &img,
             &relaxed(&q),
@@ -315,9 +364,37 @@ mod tests {
             [62.0, 30.0],
             6.0,
             &[[70.0, 30.0], [50.3, 30.4]],
-            seg.median_area
+            seg.median_area,
+            true
         )
         .is_none());
+    }
+
+    #[test]
+    fn a_marker_under_the_relaxed_floor_is_measured_at_half_its_peak_where_allowed() {
+        // Learned thresholds (chroma >= 40, seed 41) relax to a floor of 24; this marker peaks
+        // at chroma 20, between two bright neighbours whose pixels are theirs.
+        let q = Params {
+            chroma_min: 40.0,
+            seed_chroma: 41.0,
+            sat_min: 0.15,
+            ..Params::default()
+        };
+        let mut img = RgbImage::filled(120, 60, GREY);
+        draw_disc(&mut img, 30.0, 30.0, 3.4, [200, 30, 35]);
+        draw_disc(&mut img, 50.3, 30.4, 3.4, [128, 108, 108]);
+        draw_disc(&mut img, 70.0, 30.0, 3.4, [200, 30, 35]);
+        let r = relaxed(&q);
+        let nb = [[30.0, 30.0], [70.0, 30.0]];
+        let area = std::f64::consts::PI * 3.4 * 3.4;
+        let f = search_marker(&img, &r, None, [49.0, 31.0], 10.0, &nb, area, true).expect("found");
+        assert!(
+            (f.u - 50.3).abs() < 0.15 && (f.v - 30.4).abs() < 0.15,
+            "{f:?}"
+        );
+        // An end slot keeps the relaxed floor: not found; nor is anything in a plain window.
+        assert!(search_marker(&img, &r, None, [49.0, 31.0], 10.0, &nb, area, false).is_none());
+        assert!(search_marker(&img, &r, None, [95.0, 30.0], 8.0, &[], area, true).is_none());
     }
 
     #[test]
@@ -332,8 +409,8 @@ mod tests {
         };
         let mut img = RgbImage::filled(80, 60, GREY);
         draw_disc(&mut img, 40.3, 30.2, 3.4, [150, 100, 98]);
-        let f =
-            search_marker(&img, &relaxed(&p), None, [36.8, 30.2], 5.0, &[], 36.0).expect("found");
+        let f = search_marker(&img, &relaxed(&p), None, [36.8, 30.2], 5.0, &[], 36.0, true)
+            .expect("found");
         assert!(
             (f.u - 40.3).abs() < 0.1 && (f.v - 30.2).abs() < 0.1,
             "{f:?}"
