@@ -302,12 +302,8 @@ class ShapeEstimator(SigmaSummary):
         reference standard deviations). Large far from the training data, whatever the
         network does there, which MC dropout alone cannot promise.
         """
-        if self.knn_ref is None:
-            raise ConfigError("this model has no k-NN reference (trained by an older gtkit)")
         f, single = feature_rows(features, self.feature_names)
-        if self._tree is None:
-            self._tree = DistanceScore(self.knn_ref, self.config.knn_k, self.knn_ref_shapes)
-        d = self._tree(f, k)
+        d = self._distance_score()(f, k)
         return float(d[0]) if single else d
 
     def knn_scores(self, features: Any, shape: np.ndarray) -> dict[str, np.ndarray]:
@@ -315,16 +311,16 @@ class ShapeEstimator(SigmaSummary):
         ``(N, F)`` nm features; ``shape`` ``(N, M, 2)`` mm is the estimate to check (the
         disagreement is left out for a model without reference shapes; see
         :meth:`gtkit.shape.uncertainty.DistanceScore.disagreement`)."""
+        f, _ = feature_rows(features, self.feature_names)
+        return self._distance_score().scores(f, shape)
+
+    def _distance_score(self) -> DistanceScore:
+        """The k-NN reference's :class:`DistanceScore`, built once."""
         if self.knn_ref is None:
             raise ConfigError("this model has no k-NN reference (trained by an older gtkit)")
-        f, _ = feature_rows(features, self.feature_names)
         if self._tree is None:
             self._tree = DistanceScore(self.knn_ref, self.config.knn_k, self.knn_ref_shapes)
-        d, idx = self._tree.neighbours(f)
-        out = {"distance": d}
-        if self.knn_ref_shapes is not None:
-            out["knn_disagreement"] = self._tree.disagreement(shape, idx)
-        return out
+        return self._tree
 
     def _combined(self, u: dict[str, Any]) -> np.ndarray:
         """Largest of the sample sigma and distance scores, each over its threshold."""

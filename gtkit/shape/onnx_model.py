@@ -526,11 +526,7 @@ class OnnxEstimator(SigmaSummary):
         ``(N, M, 2)`` mm estimate (as :meth:`gtkit.shape.network.ShapeEstimator.knn_scores`)."""
         if self._distance is None:
             raise ConfigError(f"{self.path}: this ONNX model carries no k-NN reference")
-        d, idx = self._distance.neighbours(features)
-        out = {"distance": d}
-        if self._distance.ref_shapes is not None:
-            out["knn_disagreement"] = self._distance.disagreement(shape, idx)
-        return out
+        return self._distance.scores(features, shape)
 
     def warning(self, features: np.ndarray, sigma: np.ndarray, shape: Any = None) -> np.ndarray:
         """``(N,)`` bool: do not trust these estimates, by the model's warning method (as

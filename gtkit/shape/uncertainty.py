@@ -80,6 +80,16 @@ class DistanceScore:
     def __call__(self, features: np.ndarray, k: int | None = None) -> np.ndarray:
         return self.neighbours(features, k)[0]
 
+    def scores(self, features: np.ndarray, shape: np.ndarray) -> dict[str, np.ndarray]:
+        """``{"distance": (N,), "knn_disagreement": (N,) mm}`` from one neighbour query of
+        ``(N, F)`` nm features and their ``(N, M, 2)`` mm estimate (the disagreement only
+        where the reference carries shapes)."""
+        d, idx = self.neighbours(features)
+        out = {"distance": d}
+        if self.ref_shapes is not None:
+            out["knn_disagreement"] = self.disagreement(shape, idx)
+        return out
+
     def disagreement(self, shape: np.ndarray, idx: np.ndarray) -> np.ndarray:
         """k-NN disagreement ``(N,)`` mm: the largest marker distance between an estimate
         ``shape (N, M, 2)`` mm and the mean true shape of its reference neighbours ``idx (N, k)``
