@@ -242,10 +242,7 @@ pub fn search_marker(
         } else {
             0.25 * median_area
         };
-        if area < min_area.max(3.0)
-            || area > 2.5 * median_area.max(4.0)
-            || (peak as f64) < seed
-        {
+        if area < min_area.max(3.0) || area > 2.5 * median_area.max(4.0) || (peak as f64) < seed {
             continue;
         }
         // Chroma-weighted centroid over the component and its one-pixel rim (the faint edge
