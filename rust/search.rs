@@ -164,6 +164,8 @@ pub fn search_marker(
         .collect();
     let mut wt = vec![0u16; bw * bh];
     let mut rim = vec![0f64; bw * bh];
+    // The window's peak within `radius` of the prediction (it sets a dim marker's floor).
+    let mut c_pk = 0u16;
     for yy in 0..bh {
         for xx in 0..bw {
             let (x, y) = (x0 + xx as i64, y0 + yy as i64);
@@ -176,19 +178,13 @@ pub fn search_marker(
             let (r, g, b) = cl.px(&img.data, ((y * w + x) * 3) as usize);
             wt[yy * bw + xx] = cl.weight(r, g, b);
             rim[yy * bw + xx] = cl.edge_weight(r, g, b);
-        }
-    }
-    // The floor: the relaxed one, or half the peak within `radius` of the prediction where
-    // that is lower (never into the edge level); the seed level scales with it.
-    let mut c_pk = 0u16;
-    for yy in 0..bh {
-        for xx in 0..bw {
-            let (fx, fy) = ((x0 + xx as i64) as f64, (y0 + yy as i64) as f64);
-            if (fx - pred[0]).hypot(fy - pred[1]) <= radius {
+            if dp <= radius {
                 c_pk = c_pk.max(wt[yy * bw + xx]);
             }
         }
     }
+    // The floor: the relaxed one, or half that peak where that is lower (never into the edge
+    // level); the seed level scales with it.
     // A marker measured under the relaxed floor must look whole: at least DIM_MIN_AREA of the
     // image's marker area (a sliver of a marker behind a probe, measured at half its peak, sat
     // 1.7 px off along the chain on the blind renderer's validation2 hard set).

@@ -405,7 +405,7 @@ def warning_summary(methods: dict[str, Any]) -> dict[str, Any]:
     whose largest marker error exceeds the error threshold, false positives <= 0.05 among the
     in-distribution test samples without one), from :func:`uncertainty_methods`' output."""
     name = methods["default"]
-    row = methods["methods"].get(WARNING_SCORE.get(name, name), {})
+    row = methods["methods"].get(methods.get("default_score", name), {})
     return {
         "method": name,
         "error_threshold_mm": methods["error_threshold_mm"],
