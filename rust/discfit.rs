@@ -48,6 +48,14 @@ pub struct DiscFit {
 /// ratio measured 0.1-0.6 on the simulator's frames.
 pub const OCCLUSION_COST_RATIO: f64 = 0.7;
 
+/// The cut disc must explain a blob's pixels this much better than a whole oblique marker (an
+/// ellipse of the markers' radius). Closer to 1 than [`OCCLUSION_COST_RATIO`]: both models
+/// have five parameters and the same major axis, and a marker at the tube's limb is explained
+/// equally by both (cost ratios 0.91-1.36 on the blind renderer's validation draw 63), an
+/// instrument's straight edge across one clearly better by the cut disc (0.3-0.82 in the
+/// simulator's `hidden` frames).
+pub const OBLIQUE_COST_RATIO: f64 = 0.9;
+
 #[inline]
 fn sig(z: f64) -> f64 {
     1.0 / (1.0 + (-z).exp())
@@ -192,6 +200,101 @@ pub fn fit_disc_shape(
     ))
 }
 
+/// A whole ellipse marker (semi-axes `a`, `b` px, major axis at angle `th`, blur `s`) of unit
+/// peak at sample `p`: its value, the sigmoid of the distance inside its boundary measured
+/// along the ray from the centre (a disc of radius r when a = b = r), and that value's
+/// gradient in `(cx, cy, a, b, th)`.
+fn ellipse_factor(
+    cx: f64,
+    cy: f64,
+    a: f64,
+    b: f64,
+    th: f64,
+    s: f64,
+    p: &Sample,
+) -> (f64, [f64; 5]) {
+    let (dx, dy) = (p.x - cx, p.y - cy);
+    let d = (dx * dx + dy * dy).sqrt();
+    let (ux, uy) = if d > 1e-9 {
+        (dx / d, dy / d)
+    } else {
+        (1.0, 0.0)
+    };
+    let (ct, st) = (th.cos(), th.sin());
+    let (c1, c2) = (ux * ct + uy * st, -ux * st + uy * ct);
+    let q = (c1 / a).powi(2) + (c2 / b).powi(2);
+    let e = 1.0 / q.sqrt();
+    let e3 = e * e * e;
+    let v = sig((e - d) / s);
+    let k = v * (1.0 - v) / s; // d value / d (e - d)
+                               // the centre moves the ray's direction (through c1, c2) and the distance d
+    let (de_dcx, de_dcy) = if d > 1e-9 {
+        let (dux_x, duy_x) = ((ux * ux - 1.0) / d, ux * uy / d);
+        let (dux_y, duy_y) = (ux * uy / d, (uy * uy - 1.0) / d);
+        let dq = |dux: f64, duy: f64| {
+            let (d1, d2) = (dux * ct + duy * st, -dux * st + duy * ct);
+            2.0 * c1 * d1 / (a * a) + 2.0 * c2 * d2 / (b * b)
+        };
+        (-0.5 * e3 * dq(dux_x, duy_x), -0.5 * e3 * dq(dux_y, duy_y))
+    } else {
+        (0.0, 0.0)
+    };
+    (
+        v,
+        [
+            k * (de_dcx + ux),
+            k * (de_dcy + uy),
+            k * e3 * c1 * c1 / (a * a * a),
+            k * e3 * c2 * c2 / (b * b * b),
+            -k * e3 * c1 * c2 * (1.0 / (a * a) - 1.0 / (b * b)),
+        ],
+    )
+}
+
+/// Fit a whole marker seen obliquely: an ellipse whose major semi-axis is the markers' radius
+/// `radius` (tilting a disc away from the camera shortens only its minor axis), of the image's
+/// blur: its cost, the alternative a partly hidden disc must beat. Five parameters: centre,
+/// peak, minor semi-axis, angle. A free major axis would also fit the visible part of a disc
+/// that an instrument does hide (the D shape a straight edge leaves).
+fn fit_oblique_cost(samples: &[Sample], blur: f64, start: [f64; 2], radius: f64) -> Option<f64> {
+    let peak0 = peak_of(samples);
+    if samples.len() < 8 || peak0 <= 0.0 || radius <= 0.0 {
+        return None;
+    }
+    let minor = |q: &[f64; 5]| q[3].clamp(0.3, radius);
+    let resid = |q: &[f64; 5]| {
+        let q = *q;
+        move |p: &Sample| {
+            let (v, _) = ellipse_factor(q[0], q[1], radius, minor(&q), q[4], blur, p);
+            q[2] * v - p.g
+        }
+    };
+    let eval = |q: &[f64; 5]| {
+        let q = *q;
+        move |p: &Sample| {
+            let (v, g) = ellipse_factor(q[0], q[1], radius, minor(&q), q[4], blur, p);
+            let a = q[2];
+            (a * v - p.g, [a * g[0], a * g[1], v, a * g[3], a * g[4]])
+        }
+    };
+    // The major axis from the bright pixels' second moments (a circle start has no angle).
+    let bright: Vec<&Sample> = samples.iter().filter(|p| p.g > 0.5 * peak0).collect();
+    let w: f64 = bright.iter().map(|p| p.g).sum();
+    let mx = bright.iter().map(|p| p.g * p.x).sum::<f64>() / w;
+    let my = bright.iter().map(|p| p.g * p.y).sum::<f64>() / w;
+    let (mut sxx, mut syy, mut sxy) = (0.0, 0.0, 0.0);
+    for p in &bright {
+        let (dx, dy) = (p.x - mx, p.y - my);
+        sxx += p.g * dx * dx;
+        syy += p.g * dy * dy;
+        sxy += p.g * dx * dy;
+    }
+    let th0 = 0.5 * (2.0 * sxy).atan2(sxx - syy);
+    let q0 = [start[0], start[1], peak0, 0.7 * radius, th0];
+    let (q, cost) = levenberg_marquardt(q0, samples, resid, eval, 40)?;
+    (q[2] > 0.0).then_some(cost)
+}
+
 /// Fit a disc of known shape, unoccluded.
 pub fn fit_disc(samples: &[Sample], shape: DiscShape, start: [f64; 2]) -> Option<DiscFit> {
     let peak0 = peak_of(samples);
@@ -320,7 +423,20 @@ pub fn occlusion_aware_centre(
     let r = shape.radius;
     let cuts = h > -0.5 * r && h < r;
     let near = (occ.u - start[0]).hypot(occ.v - start[1]) <= r;
-    (occ.cost < OCCLUSION_COST_RATIO * plain.cost && cuts && near).then_some([occ.u, occ.v])
+    let beats = |cost: f64| occ.cost < OCCLUSION_COST_RATIO * cost;
+    if !(cuts && near && beats(plain.cost)) {
+        return None;
+    }
+    // A whole marker that only looks smaller than the image's median must not be taken for a
+    // cut one: a disc of its own size and blur (at the tube's limb, under a dim rim) or an
+    // ellipse (a painted disc seen obliquely) explains it as well. Fitted only here, where the
+    // occluded fit would otherwise be taken (rare), because the ellipse fit is the costly one.
+    let own = fit_disc_shape(samples, start, r).map_or(f64::INFINITY, |(_, f)| f.cost);
+    if !beats(own) {
+        return None;
+    }
+    let oblique = fit_oblique_cost(samples, shape.blur, start, r).unwrap_or(f64::INFINITY);
+    (occ.cost < OBLIQUE_COST_RATIO * oblique).then_some([occ.u, occ.v])
 }
 
 #[cfg(test)]
@@ -378,15 +494,17 @@ mod tests {
     #[test]
     fn a_disc_hidden_by_a_third_gets_its_true_centre_back() {
         let c = [40.6, 22.2];
-        for k in 0..6 {
+        // a third hidden (h 0.8 px), half (0), a sliver (1.5): none is taken for a whole
+        // smaller or oblique marker
+        for (k, h) in (0..6).flat_map(|k| [(k, 0.8), (k, 0.0), (k, 1.5)]) {
             let th = 0.4 + k as f64;
-            let s = render(c, SHAPE, Some((th, 0.8)));
+            let s = render(c, SHAPE, Some((th, h)));
             let start = centroid(&s);
-            // The centroid sits on the visible side, far off.
-            assert!((start[0] - c[0]).hypot(start[1] - c[1]) > 0.4, "{start:?}");
+            // The centroid sits on the visible side, off the true centre.
+            assert!((start[0] - c[0]).hypot(start[1] - c[1]) > 0.2, "{start:?}");
             let got = occlusion_aware_centre(&s, SHAPE, start).unwrap();
             let e = (got[0] - c[0]).hypot(got[1] - c[1]);
-            assert!(e < 0.05, "edge {th}: centre off by {e} px");
+            assert!(e < 0.05, "edge {th}, h {h}: centre off by {e} px");
         }
     }
 
@@ -394,6 +512,85 @@ mod tests {
     fn a_visible_disc_is_left_to_its_centroid() {
         let s = render([12.4, 9.9], SHAPE, None);
         assert_eq!(occlusion_aware_centre(&s, SHAPE, centroid(&s)), None);
+    }
+
+    #[test]
+    fn a_whole_marker_smaller_than_the_median_is_left_to_its_centroid() {
+        // Markers at the tube's limb or under a dim rim look smaller than the image's median
+        // marker (SHAPE): a whole disc of their own size explains them, no edge hides a part.
+        for (k, radius) in [2.0, 2.3, 2.6].into_iter().enumerate() {
+            let small = DiscShape { radius, blur: 0.6 };
+            let s = render([20.3 + 0.1 * k as f64, 14.6], small, None);
+            assert_eq!(
+                occlusion_aware_centre(&s, SHAPE, centroid(&s)),
+                None,
+                "a whole disc of radius {radius} px was taken for a hidden one"
+            );
+        }
+    }
+
+    /// Samples of an ellipse marker (a disc seen obliquely) with the same ripple as `render`.
+    fn render_ellipse(c: [f64; 2], a: f64, b: f64, th: f64) -> Vec<Sample> {
+        let mut out = Vec::new();
+        for y in -7..=7 {
+            for x in -7..=7 {
+                let (xf, yf) = (c[0].round() + x as f64, c[1].round() + y as f64);
+                let (dx, dy) = (xf - c[0], yf - c[1]);
+                let (p, q) = (
+                    dx * th.cos() + dy * th.sin(),
+                    -dx * th.sin() + dy * th.cos(),
+                );
+                // the exact signed distance is not needed: the radial one of the model
+                let d = p.hypot(q);
+                let edge = if d > 1e-9 {
+                    d / ((p / a).powi(2) + (q / b).powi(2)).sqrt()
+                } else {
+                    a
+                };
+                let m = 150.0 * sig((edge - d) / SHAPE.blur);
+                let ripple = 2.0 * ((x * 7 + y * 13) as f64).sin();
+                out.push(Sample {
+                    x: xf,
+                    y: yf,
+                    g: (m + ripple).max(0.0),
+                });
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn an_oblique_whole_marker_is_left_to_its_centroid() {
+        // A painted disc near the tube's limb is seen as an ellipse: not a disc cut by an edge.
+        for (k, (a, b)) in [(3.1, 1.9), (3.1, 2.4), (3.1, 1.4)].into_iter().enumerate() {
+            let s = render_ellipse([20.3, 14.6 + 0.2 * k as f64], a, b, 0.3 + k as f64);
+            assert_eq!(
+                occlusion_aware_centre(&s, SHAPE, centroid(&s)),
+                None,
+                "an ellipse of semi-axes {a} x {b} px was taken for a hidden disc"
+            );
+        }
+    }
+
+    #[test]
+    fn the_ellipse_gradient_matches_central_differences() {
+        let q = [10.2, 7.7, 3.1, 1.8, 0.7];
+        for (x, y) in [(12.0, 8.0), (9.0, 5.0), (10.0, 10.0), (14.0, 7.0)] {
+            let p = Sample { x, y, g: 0.0 };
+            let (_, g) = ellipse_factor(q[0], q[1], q[2], q[3], q[4], 0.6, &p);
+            for i in 0..5 {
+                let (mut hi, mut lo) = (q, q);
+                hi[i] += 1e-6;
+                lo[i] -= 1e-6;
+                let f = |q: [f64; 5]| ellipse_factor(q[0], q[1], q[2], q[3], q[4], 0.6, &p).0;
+                let num = (f(hi) - f(lo)) / 2e-6;
+                assert!(
+                    (g[i] - num).abs() < 1e-6,
+                    "({x}, {y}) d/dq{i}: {} vs {num}",
+                    g[i]
+                );
+            }
+        }
     }
 
     #[test]
