@@ -12,14 +12,14 @@ turns towards the cameras), blur 0.7, noise 4, JPEG 4:2:2 at quality 82-88 saved
 glints, a thin probe hiding one marker in one view (10 % of frames) and a red cable >= 15 mm
 from the tube (30 %).
 
-Seeds: ``--seed validation``, ``validation2`` and ``validation3`` draw sets to look at and tune on;
+Seeds: ``--seed validation``, ``validation2`` ... ``validation7`` draw sets to look at and tune on;
 ``--seed test`` draws the sets that are only reported (README). The truth is the disc centres in the left camera frame.
 
 The plain pipeline is the one issue 14 names: HSV threshold S >= 120, V >= 70, a 3x3 open,
 4-connected components, nearest-neighbour ordering from the base, undistortPoints +
 triangulatePoints.
 
-Usage: python benchmarks/extract_blind.py --seed validation|validation2|validation3|test [--frames 200] [--cache DIR]
+Usage: python benchmarks/extract_blind.py --seed validation|validation2|...|validation7|test [--frames 200] [--cache DIR]
        [--sets clean,hard]
 """
 
@@ -45,6 +45,11 @@ SEEDS = {
     "validation": {"clean": 31, "hard": 21},
     "validation2": {"clean": 41, "hard": 23},
     "validation3": {"clean": 51, "hard": 25},
+    # fresh draws added in session 13 (validation: looked at while the oblique-marker test was chosen)
+    "validation4": {"clean": 71, "hard": 61},
+    "validation5": {"clean": 73, "hard": 63},
+    "validation6": {"clean": 75, "hard": 65},
+    "validation7": {"clean": 77, "hard": 67},
     "test": {"clean": 11, "hard": 12},
 }
 
