@@ -443,26 +443,33 @@ pub fn occlusion_aware_centre(
 mod tests {
     use super::*;
 
-    /// Samples of the model over a patch, with a deterministic +-2 chroma ripple as noise.
-    fn render(c: [f64; 2], shape: DiscShape, edge: Option<(f64, f64)>) -> Vec<Sample> {
+    /// Samples of `model(dx, dy)` (chroma, offsets from the centre `c` in px) over a 15x15
+    /// patch, with a deterministic +-2 chroma ripple as noise.
+    fn render_model(c: [f64; 2], model: impl Fn(f64, f64) -> f64) -> Vec<Sample> {
         let mut out = Vec::new();
         for y in -7..=7 {
             for x in -7..=7 {
                 let (xf, yf) = (c[0].round() + x as f64, c[1].round() + y as f64);
-                let (dx, dy) = (xf - c[0], yf - c[1]);
-                let mut m = 150.0 * sig((shape.radius - dx.hypot(dy)) / shape.blur);
-                if let Some((th, h)) = edge {
-                    m *= sig((h - (dx * th.cos() + dy * th.sin())) / shape.blur);
-                }
                 let ripple = 2.0 * ((x * 7 + y * 13) as f64).sin();
                 out.push(Sample {
                     x: xf,
                     y: yf,
-                    g: (m + ripple).max(0.0),
+                    g: (model(xf - c[0], yf - c[1]) + ripple).max(0.0),
                 });
             }
         }
         out
+    }
+
+    /// A disc of `shape`, optionally cut by the edge `(angle, offset h px)`.
+    fn render(c: [f64; 2], shape: DiscShape, edge: Option<(f64, f64)>) -> Vec<Sample> {
+        render_model(c, |dx, dy| {
+            let mut m = 150.0 * sig((shape.radius - dx.hypot(dy)) / shape.blur);
+            if let Some((th, h)) = edge {
+                m *= sig((h - (dx * th.cos() + dy * th.sin())) / shape.blur);
+            }
+            m
+        })
     }
 
     const SHAPE: DiscShape = DiscShape {
@@ -529,34 +536,22 @@ mod tests {
         }
     }
 
-    /// Samples of an ellipse marker (a disc seen obliquely) with the same ripple as `render`.
+    /// An ellipse marker (a disc seen obliquely): semi-axes `a`, `b` px, major axis at `th`.
     fn render_ellipse(c: [f64; 2], a: f64, b: f64, th: f64) -> Vec<Sample> {
-        let mut out = Vec::new();
-        for y in -7..=7 {
-            for x in -7..=7 {
-                let (xf, yf) = (c[0].round() + x as f64, c[1].round() + y as f64);
-                let (dx, dy) = (xf - c[0], yf - c[1]);
-                let (p, q) = (
-                    dx * th.cos() + dy * th.sin(),
-                    -dx * th.sin() + dy * th.cos(),
-                );
-                // the exact signed distance is not needed: the radial one of the model
-                let d = p.hypot(q);
-                let edge = if d > 1e-9 {
-                    d / ((p / a).powi(2) + (q / b).powi(2)).sqrt()
-                } else {
-                    a
-                };
-                let m = 150.0 * sig((edge - d) / SHAPE.blur);
-                let ripple = 2.0 * ((x * 7 + y * 13) as f64).sin();
-                out.push(Sample {
-                    x: xf,
-                    y: yf,
-                    g: (m + ripple).max(0.0),
-                });
-            }
-        }
-        out
+        render_model(c, |dx, dy| {
+            let (p, q) = (
+                dx * th.cos() + dy * th.sin(),
+                -dx * th.sin() + dy * th.cos(),
+            );
+            // the radial distance to the boundary, as the model measures it
+            let d = p.hypot(q);
+            let edge = if d > 1e-9 {
+                d / ((p / a).powi(2) + (q / b).powi(2)).sqrt()
+            } else {
+                a
+            };
+            150.0 * sig((edge - d) / SHAPE.blur)
+        })
     }
 
     #[test]
