@@ -226,8 +226,9 @@ fn ellipse_factor(
     let e = 1.0 / q.sqrt();
     let e3 = e * e * e;
     let v = sig((e - d) / s);
-    let k = v * (1.0 - v) / s; // d value / d (e - d)
-                               // the centre moves the ray's direction (through c1, c2) and the distance d
+    // d value / d (e - d)
+    let k = v * (1.0 - v) / s;
+    // the centre moves the ray's direction (through c1, c2) and the distance d
     let (de_dcx, de_dcy) = if d > 1e-9 {
         let (dux_x, duy_x) = ((ux * ux - 1.0) / d, ux * uy / d);
         let (dux_y, duy_y) = (ux * uy / d, (uy * uy - 1.0) / d);
