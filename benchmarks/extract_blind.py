@@ -52,6 +52,8 @@ SEEDS = {
     "validation7": {"clean": 77, "hard": 67},
     "test": {"clean": 11, "hard": 12},
 }
+# OpenCV hue (0-180) each marker colour's draws are shifted by (red: the sets above as drawn)
+HUES = {"red": 0.0, "green": 60.0, "blue": 115.0}
 
 
 class Camera:
@@ -219,9 +221,13 @@ def write_stereo(path: Path, left: Camera, right: Camera) -> None:
     fs.release()
 
 
-def render_set(out: Path, kind: str, seed: int, frames: int) -> np.ndarray:
+def render_set(
+    out: Path, kind: str, seed: int, frames: int, colour: str = "red"
+) -> np.ndarray:
     """Render one sweep into out/frames/{left,right} (+ timestamps.csv, out/stereo.yaml);
-    returns the truth ``(frames, 30, 3)`` mm, disc centres in the left camera frame."""
+    returns the truth ``(frames, 30, 3)`` mm, disc centres in the left camera frame.
+    ``colour`` shifts the markers' and the cable's hues to another family (:data:`HUES`)."""
+    hue0 = HUES[colour]
     rng = np.random.default_rng(seed)
     hard = kind == "hard"
     for side in ("left", "right"):
@@ -246,17 +252,17 @@ def render_set(out: Path, kind: str, seed: int, frames: int) -> np.ndarray:
     base = np.array([-18.0, rng.uniform(-3, 3), 3.0])
     if hard:
         hsv = zip(
-            rng.uniform(-10, 8, N_MARKERS) % 180,
+            (hue0 + rng.uniform(-10, 8, N_MARKERS)) % 180,
             rng.uniform(0.55, 1.0, N_MARKERS),
             rng.uniform(0.55, 0.95, N_MARKERS),
             strict=True,
         )
     else:
-        hsv = [(177.0, 0.85, 0.85)] * N_MARKERS
+        hsv = [((hue0 + 177.0) % 180, 0.85, 0.85)] * N_MARKERS
     light_x = rng.uniform(-30, 30)
     look = dict(
         marker_bgr=np.array([hsv_bgr(*c) for c in hsv]),
-        cable_bgr=tuple(float(v) for v in hsv_bgr(rng.uniform(0, 5), 0.8, 0.7)),
+        cable_bgr=tuple(float(v) for v in hsv_bgr(hue0 + rng.uniform(0, 5), 0.8, 0.7)),
         gain=[
             np.ones(3) * (rng.uniform(0.85, 1.15) if hard else 1.0),
             (rng.uniform(0.8, 1.2, 3) if hard else np.ones(3))
@@ -329,8 +335,9 @@ def render_set(out: Path, kind: str, seed: int, frames: int) -> np.ndarray:
     return truth
 
 
-def plain_pipeline(set_dir: Path, frames: int) -> np.ndarray:
-    """The plain OpenCV pipeline: ``(frames, 30, 3)`` mm, NaN where a view has != 30 blobs."""
+def plain_pipeline(set_dir: Path, frames: int, hue0: float = 0.0) -> np.ndarray:
+    """The plain OpenCV pipeline: ``(frames, 30, 3)`` mm, NaN where a view has != 30 blobs;
+    its hue window is +-10 (OpenCV units) around ``hue0``."""
     fs = cv2.FileStorage(str(set_dir / "stereo.yaml"), cv2.FILE_STORAGE_READ)
     K1, D1, K2, D2, R = (fs.getNode(k).mat() for k in ("K1", "D1", "K2", "D2", "R"))
     T = fs.getNode("T").mat().reshape(3, 1)
@@ -344,7 +351,8 @@ def plain_pipeline(set_dir: Path, frames: int) -> np.ndarray:
                 cv2.imread(str(set_dir / "frames" / side / f"{fi:06d}.png")), cv2.COLOR_BGR2HSV
             )
             h, s, v = hsv[..., 0], hsv[..., 1], hsv[..., 2]
-            mask = (((h <= 10) | (h >= 170)) & (s >= 120) & (v >= 70)).astype(np.uint8)
+            dh = np.abs((h.astype(np.int16) - int(hue0) + 90) % 180 - 90)
+            mask = ((dh <= 10) & (s >= 120) & (v >= 70)).astype(np.uint8)
             mask = cv2.morphologyEx(mask, cv2.MORPH_OPEN, kernel)
             _, _, stats, cent = cv2.connectedComponentsWithStats(mask, connectivity=4)
             c = cent[1:][stats[1:, cv2.CC_STAT_AREA] >= 4]
@@ -414,6 +422,12 @@ def main() -> None:
     ap.add_argument("--seed", choices=tuple(SEEDS), default="validation")
     ap.add_argument("--frames", type=int, default=200)
     ap.add_argument("--sets", default="clean,hard")
+    ap.add_argument(
+        "--colour",
+        choices=tuple(HUES),
+        default="red",
+        help="marker (and cable) hue family; gtkit runs with marker_colour=auto unless --params says",
+    )
     ap.add_argument("--cache", default=None, help="keep rendered sets here (reused when present)")
     ap.add_argument("--params", default="", help="k=v,... ExtractParams overrides (a diagnostic)")
     a = ap.parse_args()
@@ -426,12 +440,13 @@ def main() -> None:
     print(f"seed {a.seed} ({SEEDS[a.seed]}), {a.frames} frames per set, sets in {cache}")
     for kind in a.sets.split(","):
         seed = SEEDS[a.seed][kind]
-        set_dir = cache / f"{a.seed}_{kind}_{seed}_{a.frames}"
+        tag = "" if a.colour == "red" else f"_{a.colour}"
+        set_dir = cache / f"{a.seed}_{kind}_{seed}_{a.frames}{tag}"
         if (set_dir / "truth.npy").is_file():
             truth = np.load(set_dir / "truth.npy")
         else:
-            truth = render_set(set_dir, kind, seed, a.frames)
-        plain = grade(plain_pipeline(set_dir, a.frames), truth)
+            truth = render_set(set_dir, kind, seed, a.frames, a.colour)
+        plain = grade(plain_pipeline(set_dir, a.frames, HUES[a.colour]), truth)
         points, subst, reasons = gtkit_pipeline(set_dir, a.frames, cache, overrides)
         ours = grade(points, truth, subst)
         for name, r in (("plain OpenCV", plain), ("gtkit", ours)):
