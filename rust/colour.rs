@@ -68,6 +68,9 @@ pub struct CameraColour {
     pub chroma_min: f64,
     pub seed_chroma: f64,
     pub edge_chroma: f64,
+    /// Median area (px) of the blobs the fit chained: the marker size where an image cannot
+    /// measure its own (`Params::marker_area_fallback_px`); 0 = not learned.
+    pub marker_area_px: f64,
     pub stats: ColourStats,
 }
 
@@ -84,6 +87,7 @@ impl CameraColour {
             chroma_min: p.chroma_min,
             seed_chroma: p.seed_chroma,
             edge_chroma: p.edge_chroma,
+            marker_area_px: 0.0,
             stats: ColourStats::default(),
         }
     }
@@ -98,6 +102,10 @@ impl CameraColour {
         q.chroma_min = self.chroma_min;
         q.seed_chroma = self.seed_chroma.max(self.chroma_min);
         q.edge_chroma = self.edge_chroma;
+        // a size the user gave wins over the learned one
+        if q.marker_area_fallback_px <= 0.0 {
+            q.marker_area_fallback_px = self.marker_area_px;
+        }
         q
     }
 }
@@ -243,6 +251,8 @@ struct Collected {
     /// saddle a chroma floor must stay above for neighbours not to merge: blur and JPEG
     /// chroma subsampling bleed colour into the gap).
     saddles: Vec<f64>,
+    /// Areas (px) of the chained blobs.
+    areas: Vec<f64>,
     /// Background chroma histogram inside the hue window `window`, away from every blob.
     bg: [u64; 256],
 }
@@ -257,6 +267,7 @@ impl Default for Collected {
             core_sat: Vec::new(),
             core_val: Vec::new(),
             saddles: Vec::new(),
+            areas: Vec::new(),
             bg: [0; 256],
         }
     }
@@ -312,6 +323,7 @@ fn collect(images: &[&RgbImage], p: &Params, gains: [f64; 3], hue: f64, window: 
         }
         for &s in chain.slots.iter().filter(|&&s| s >= 0) {
             let b = seg.blobs[s as usize];
+            out.areas.push(b.area);
             let rad = (b.area / std::f64::consts::PI).sqrt() + 1.0;
             let mut pix: Vec<(f64, f64, f64)> = Vec::new(); // (hue, chroma, max)
             let (x0, x1) = (
@@ -432,6 +444,7 @@ fn fit(c: &mut Collected, p: &Params, gains: [f64; 3], bg_median: f64) -> Option
         chroma_min,
         seed_chroma: seed,
         edge_chroma: edge,
+        marker_area_px: median(&mut c.areas).unwrap_or(0.0),
         stats: ColourStats {
             frames_used: c.frames,
             markers_used: c.peaks.len(),
@@ -627,9 +640,19 @@ mod tests {
             "{m:?}"
         );
         assert!(hue_dist(m.hue_centre, 0.0) < 8.0, "{m:?}");
+        // the markers' area (3.4 px discs: 36 px) is learned too, and handed to segmentation
+        let disc = std::f64::consts::PI * 3.4 * 3.4;
+        assert!((m.marker_area_px - disc).abs() < 0.2 * disc, "{m:?}");
         let q = m.apply(&p);
+        assert_eq!(q.marker_area_fallback_px, m.marker_area_px);
         let seg = segment_with(&imgs[0], &q, Some(m.gains));
         assert_eq!(seg.blobs.len(), 20, "{m:?}");
+        // an area the user set is kept
+        let own = Params {
+            marker_area_fallback_px: 50.0,
+            ..p.clone()
+        };
+        assert_eq!(m.apply(&own).marker_area_fallback_px, 50.0);
     }
 
     #[test]

@@ -138,6 +138,10 @@ define_params! {
     split_area_ratio: f64 = 1.3,
     /// Minimum elongation (major / minor std) for a split.
     split_elong_min: f64 = 1.35,
+    /// Marker area, px, used where an image has too few compact blobs to measure its own
+    /// (most of its markers merged into runs); 0 = the learned colour model's median area of
+    /// the markers it chained (none without a model: the image's blobs then set it anyway).
+    marker_area_fallback_px: f64 = 0.0,
     /// More candidate blobs than this in one image rejects the frame (`too_many_blobs`).
     max_blobs: usize = 2000,
     /// Expected marker spacing in the image, px (0 = estimated per image from nearest neighbours).
@@ -247,6 +251,12 @@ impl Params {
         }
         if self.area_min_px < 1.0 || self.area_max_px <= self.area_min_px {
             return bad("area_max_px", "must exceed area_min_px >= 1");
+        }
+        if !(self.marker_area_fallback_px >= 0.0 && self.marker_area_fallback_px.is_finite()) {
+            return bad(
+                "marker_area_fallback_px",
+                "must be >= 0 (0 = the learned colour model's)",
+            );
         }
         if self.spacing_px < 0.0 {
             return bad("spacing_px", "must be >= 0 (0 = automatic)");

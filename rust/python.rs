@@ -136,6 +136,7 @@ fn camera_to_dict<'py>(py: Python<'py>, c: &CameraColour) -> PyResult<Bound<'py,
     for (k, v) in CAMERA_FIELDS.iter().zip(vals) {
         d.set_item(*k, v)?;
     }
+    d.set_item("marker_area_px", c.marker_area_px)?;
     let st = PyDict::new(py);
     let s = &c.stats;
     st.set_item("frames_used", s.frames_used)?;
@@ -175,6 +176,13 @@ fn camera_from(d: &Bound<'_, PyAny>, side: &str) -> PyResult<CameraColour> {
         chroma_min: get("chroma_min")?,
         seed_chroma: get("seed_chroma")?,
         edge_chroma: get("edge_chroma")?,
+        // absent from models written before it was learned: no fallback size
+        marker_area_px: match d.get_item("marker_area_px") {
+            Ok(v) => v.extract::<f64>().map_err(|_| {
+                PyValueError::new_err(format!("colour model {side}: bad \"marker_area_px\""))
+            })?,
+            Err(_) => 0.0,
+        },
         stats: ColourStats::default(),
     };
     c.apply(&Params::default()).validate()?;

@@ -43,8 +43,11 @@ pub struct Segmentation {
     pub n_components: usize,
     /// More candidates than `max_blobs`: the frame is unusable (blobs is empty).
     pub too_many: bool,
-    /// Median area of the compact blobs (the marker size in this image), px (0 if none).
+    /// Median area of the compact blobs (the marker size in this image), px (0 if none);
+    /// the learned marker area where that segmentation was kept (see [`segment_with`]).
     pub median_area: f64,
+    /// Fewer than `MIN_COMPACT` compact blobs: the image could hardly measure its markers' size.
+    pub few_compact: bool,
 }
 
 /// Precomputed membership test (kept in integers where possible: this runs per pixel).
@@ -424,7 +427,22 @@ pub fn segment_with(img: &RgbImage, p: &Params, gains: Option<[f64; 3]>) -> Segm
     let cl = Classifier::with_gains(p, gains);
     let mut table = scan_runs(img, &cl);
     let comps = collect_components(&mut table);
-    measure_blobs(img, &cl, p, &table, &comps)
+    let seg = measure_blobs(img, &cl, p, &table, &comps, None);
+    // Too few compact blobs to measure the markers' size (most merged into runs, each
+    // elongated): the median of the runs' own areas can make every run one "marker", none
+    // split and all dropped. The marker area learned from this camera's chained frames is
+    // tried too, and the segmentation nearer the expected marker count kept (ties: the
+    // image's own scale; on the blind renderer's limb draws the learned area alone shifted
+    // a chain where the runs' scale had split them right).
+    let fallback = p.marker_area_fallback_px;
+    if seg.few_compact && fallback > 0.0 && !seg.too_many {
+        let alt = measure_blobs(img, &cl, p, &table, &comps, Some(fallback));
+        let miss = |s: &Segmentation| s.blobs.len().abs_diff(p.n_markers);
+        if miss(&alt) < miss(&seg) {
+            return alt;
+        }
+    }
+    seg
 }
 
 /// Member pixels of one image as runs per row, their weights, and the union-find forest that
@@ -581,6 +599,7 @@ fn measure_blobs(
     p: &Params,
     table: &RunTable,
     comps: &Components,
+    area: Option<f64>,
 ) -> Segmentation {
     let (runs, weights, next_run) = (&table.runs, &table.weights, &comps.next_run);
     let n_components = comps.accs.len();
@@ -595,6 +614,7 @@ fn measure_blobs(
             n_components,
             too_many: true,
             median_area: 0.0,
+            few_compact: false,
         };
     }
     // The median area of compact candidates is the marker size in this image (most blobs are
@@ -607,10 +627,14 @@ fn measure_blobs(
         })
         .map(|a| a.n)
         .collect();
+    let few_compact = compact.len() < MIN_COMPACT;
     if compact.is_empty() {
         compact = candidates.iter().map(|a| a.n).collect();
     }
-    let median_area = median(&mut compact).unwrap_or(0.0);
+    let median_area = match area {
+        Some(a) => a,
+        None => median(&mut compact).unwrap_or(0.0),
+    };
     // How much whole markers' areas and elongations vary in this image (robust sigmas): the
     // partly-hidden tests below flag only blobs that stand out of that spread, so a looser
     // learned colour model (wider, more shading-dependent rims) does not send whole markers
@@ -757,8 +781,13 @@ fn measure_blobs(
         n_components,
         too_many: false,
         median_area,
+        few_compact,
     }
 }
+
+/// Fewer compact candidate blobs than this and the learned marker area
+/// (`Params::marker_area_fallback_px`) is tried as the image's marker scale too.
+const MIN_COMPACT: usize = 3;
 
 /// A blob's luma-minus-chroma difference beyond this many sigmas of the image's spread of
 /// both estimators keeps the chroma centroid (a 2-D 3.5-sigma gate).
@@ -1688,6 +1717,46 @@ pub(crate) mod tests {
         let (a, e) = partial_cuts(&spread, 40.0, &elong, &p);
         assert!(a < 24.0, "{a}");
         assert!(e > p.partial_elong_min, "{e}");
+    }
+
+    #[test]
+    fn runs_of_touching_markers_with_no_single_one_are_split_at_the_learned_marker_area() {
+        // Every marker is in a run of eight that barely touch (blur bleeds chroma into the
+        // gaps): no compact blob is left to measure the markers' size, and the runs' own
+        // median area makes each run one marker. With the area a colour model learned on
+        // cleaner frames they are cut into their markers.
+        let mut img = RgbImage::filled(220, 90, GREY);
+        let mut centres = Vec::new();
+        for row in 0..3 {
+            for k in 0..8 {
+                let (u, v) = (
+                    15.0 + 6.1 * k as f64 + 40.0 * row as f64,
+                    15.0 + 28.0 * row as f64,
+                );
+                draw_disc(&mut img, u, v, 3.0, RED);
+                centres.push((u, v));
+            }
+        }
+        let own = segment(&img, &Params::default());
+        assert!(own.few_compact, "{own:?}");
+        assert!(own.blobs.len() < 12, "{:?}", own.blobs);
+        let p = Params {
+            marker_area_fallback_px: std::f64::consts::PI * 9.0,
+            ..Params::default()
+        };
+        let seg = segment(&img, &p);
+        assert_eq!(seg.blobs.len(), 24, "{:?}", seg.blobs);
+        for &(u, v) in &centres {
+            let d = seg
+                .blobs
+                .iter()
+                .map(|b| (b.u - u).hypot(b.v - v))
+                .fold(f64::INFINITY, f64::min);
+            assert!(d < 0.5, "marker at ({u}, {v}): nearest blob {d:.2} px away");
+        }
+        // Where the image has markers of its own to measure, the learned area is not used.
+        let single = median_row(120, 60);
+        assert!(!segment(&single, &p).few_compact);
     }
 
     #[test]

@@ -7,6 +7,7 @@ curvature CDM in the bench plane, markers painted on the tube top (bench z = +3 
 from __future__ import annotations
 
 import dataclasses
+import json
 import shutil
 from pathlib import Path
 
@@ -655,6 +656,10 @@ def test_summary_names_a_view_whose_dimmest_markers_cannot_seed_a_blob(tmp_path)
         "held above the chroma bleeding between bright neighbours (33)" in text
     )
     assert "note (right)" not in text
+    # the learned marker area is named where the model has one (older models: none)
+    assert "marker area" not in text
+    s.colour_model["right"]["marker_area_px"] = 31.4
+    assert "background p99.9 6, marker area 31 px" in s.format()
     # A camera left on the fixed thresholds (no marker chain to learn from) gets no note.
     s.colour_model["left"]["stats"].update(markers_used=0, peak_chroma_p02=0.0)
     assert "note (" not in s.format()
@@ -702,6 +707,11 @@ def test_green_markers_extract_with_only_marker_colour_changed(tmp_path, rig):
         assert np.median(err) < 0.05
         meta = pq.read_schema(tmp_path / f"{colour}.parquet").metadata
         assert b"gtkit.colour_model" in meta and b"stats" in meta[b"gtkit.colour_model"]
+        # the markers' learned area (px) travels with the model: the simulator's markers are
+        # discs of about 5-10 px across in these views
+        assert 20 < s.colour_model["left"]["marker_area_px"] < 80, s.colour_model["left"]
+        stored = json.loads(meta[b"gtkit.colour_model"])
+        assert stored["left"]["marker_area_px"] == s.colour_model["left"]["marker_area_px"]
 
 
 def test_marker_colour_names_and_hex_map_to_hues():

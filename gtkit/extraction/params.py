@@ -40,6 +40,9 @@ class ExtractParams:
             elongated is tried as k touching markers, kept where each junction between the
             parts shows a marker boundary (a chroma dip, a width neck, or parts over a marker
             apart).
+        marker_area_fallback_px: the marker area, px, an image uses when it has fewer than
+            three compact blobs to measure its own median from (its markers merged into runs);
+            0 = the learned colour model's median area of the markers it chained.
         max_blobs: more candidate blobs than this rejects the frame (``too_many_blobs``).
     Chain (ordering base -> tip):
         spacing_px: expected marker spacing in the image, px (0 = estimated per image).
@@ -122,6 +125,7 @@ class ExtractParams:
     split_elong_min: float = 1.35
     partial_area_ratio: float = 0.93
     partial_elong_min: float = 1.15
+    marker_area_fallback_px: float = 0.0
     max_blobs: int = 2000
     spacing_px: float = 0.0
     search_radius: float = 0.45

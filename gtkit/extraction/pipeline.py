@@ -119,6 +119,11 @@ class ExtractSummary:
                     f"sat >= {c['sat_min']:.2f}, gains rgb ({g}); from {st['markers_used']} "
                     f"markers in {st['frames_used']} frames, marker peak chroma p2 "
                     f"{st['peak_chroma_p02']:.0f}, background p99.9 {st['background_chroma_p999']:.0f}"
+                    + (
+                        f", marker area {c['marker_area_px']:.0f} px"
+                        if c.get("marker_area_px", 0.0) > 0
+                        else ""
+                    )
                 )
                 if st["markers_used"] > 0 and st["peak_chroma_p02"] < c["seed_chroma"]:
                     # The dimmest markers cannot seed a blob: a view that loses them loses its
