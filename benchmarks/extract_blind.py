@@ -221,9 +221,7 @@ def write_stereo(path: Path, left: Camera, right: Camera) -> None:
     fs.release()
 
 
-def render_set(
-    out: Path, kind: str, seed: int, frames: int, colour: str = "red"
-) -> np.ndarray:
+def render_set(out: Path, kind: str, seed: int, frames: int, colour: str = "red") -> np.ndarray:
     """Render one sweep into out/frames/{left,right} (+ timestamps.csv, out/stereo.yaml);
     returns the truth ``(frames, 30, 3)`` mm, disc centres in the left camera frame.
     ``colour`` shifts the markers' and the cable's hues to another family (:data:`HUES`)."""
