@@ -725,7 +725,23 @@ fn measure_blobs(
             && (a.n < p.partial_area_ratio * median_area
                 || (a.n < median_area && elong > p.partial_elong_min));
         let partial = b.partial && (a.n < area_cut || (a.n < median_area && elong > elong_cut));
-        if partial && disc_radius > 0.0 {
+        // A specular glint over part of the marker: its pixels fail the colour test, so the
+        // centroid (and a disc fitted to them as chroma 0) is pushed away from the glint by up
+        // to 2-3 px. The marker's disc is fitted with those pixels left out instead.
+        if disc_radius > 0.0 {
+            if let Some(glint) = Glint::of(img, cl, a, runs, next_run, [b.u, b.v], disc_radius) {
+                let mut samples = disc_samples(img, cl, a, runs, next_run, DISC_PATCH_GROW);
+                samples.retain(|q| !glint.covers(img, cl, q.x as usize, q.y as usize));
+                if let Some((_, fit)) = fit_disc_shape(&samples, [b.u, b.v], disc_radius) {
+                    if (fit.u - b.u).hypot(fit.v - b.v) < disc_radius {
+                        b.u = fit.u;
+                        b.v = fit.v;
+                        b.refit = true;
+                    }
+                }
+            }
+        }
+        if partial && disc_radius > 0.0 && !b.refit {
             let sh = *shape
                 .get_or_insert_with(|| disc_shape(img, cl, &whole, runs, next_run, disc_radius));
             if let Some(sh) = sh {
@@ -927,6 +943,79 @@ fn disc_samples(
         }
     }
     out
+}
+
+/// Luma (0..255, Rec. 601) of a pixel under the classifier's gains.
+#[inline]
+fn luma_at(img: &RgbImage, cl: &Classifier, x: usize, y: usize) -> f64 {
+    let (r, g, b) = cl.px(&img.data, (y * img.width + x) * 3);
+    0.299 * r as f64 + 0.587 * g as f64 + 0.114 * b as f64
+}
+
+/// A glint pixel is brighter (luma) than the blob's own pixels by at least this many DN.
+const GLINT_LUMA_DN: f64 = 40.0;
+/// Glint pixels inside a marker's disc needed to call it glinted.
+const GLINT_MIN_PX: usize = 2;
+
+/// A specular glint over a marker: pixels that fail the colour test, carry little chroma and
+/// are brighter than the marker's own pixels (a dark instrument's edge is not one).
+struct Glint {
+    /// Luma above which an uncoloured pixel is the glint's.
+    level: f64,
+}
+
+impl Glint {
+    /// The glint of blob `a` (centre `c`, the markers' disc radius `r` px), if at least
+    /// `GLINT_MIN_PX` such pixels lie inside its disc.
+    fn of(
+        img: &RgbImage,
+        cl: &Classifier,
+        a: &Acc,
+        runs: &[Run],
+        next_run: &[u32],
+        c: [f64; 2],
+        r: f64,
+    ) -> Option<Glint> {
+        let (mut sum, mut n) = (0.0, 0usize);
+        for (y, x0, x1) in component_spans(a, runs, next_run) {
+            for x in x0..=x1 {
+                sum += luma_at(img, cl, x, y);
+                n += 1;
+            }
+        }
+        if n == 0 {
+            return None;
+        }
+        let g = Glint {
+            level: sum / n as f64 + GLINT_LUMA_DN,
+        };
+        let ri = r - 0.5;
+        let (x0, x1) = (
+            (c[0] - ri).floor().max(0.0) as usize,
+            (c[0] + ri).ceil() as usize,
+        );
+        let (y0, y1) = (
+            (c[1] - ri).floor().max(0.0) as usize,
+            (c[1] + ri).ceil() as usize,
+        );
+        let mut count = 0;
+        for y in y0..=y1.min(img.height - 1) {
+            for x in x0..=x1.min(img.width - 1) {
+                let inside = (x as f64 - c[0]).hypot(y as f64 - c[1]) <= ri;
+                if inside && g.covers(img, cl, x, y) {
+                    count += 1;
+                }
+            }
+        }
+        (count >= GLINT_MIN_PX).then_some(g)
+    }
+
+    /// Pixel `(x, y)` is not a marker pixel, has less than the floor's chroma and is bright.
+    fn covers(&self, img: &RgbImage, cl: &Classifier, x: usize, y: usize) -> bool {
+        let (r, g, b) = cl.px(&img.data, (y * img.width + x) * 3);
+        let c = r.max(g).max(b) as f64 - r.min(g).min(b) as f64;
+        cl.weight(r, g, b) == 0 && c < cl.chroma_min as f64 && luma_at(img, cl, x, y) >= self.level
+    }
 }
 
 /// Median radius and blur of up to seven whole markers' fitted discs.
@@ -1819,6 +1908,65 @@ pub(crate) mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn a_marker_under_a_specular_glint_keeps_its_centre() {
+        // A white glint over the left part of one marker: its pixels fail the colour test and
+        // the chroma centroid of the rest sits 0.5-1 px right of the disc's centre. The disc
+        // fitted without the glint's pixels is centred within 0.15 px.
+        let p = Params::default();
+        let mut img = median_row(120, 60);
+        let (cu, cv) = (60.3, 40.2);
+        draw_disc(&mut img, 10.0, 50.0, 2.5, RED);
+        draw_disc(&mut img, cu, cv, 2.5, RED);
+        draw_ellipse(&mut img, cu - 1.0, cv, 1.8, 1.5, [250, 250, 250]);
+        let cl = Classifier::new(&p);
+        let (mut sw, mut su) = (0.0, 0.0);
+        for y in 34..47 {
+            for x in 54..67 {
+                let (r, g, b) = cl.px(&img.data, (y * img.width + x) * 3);
+                let w = cl.gated_chroma(r, g, b);
+                sw += w;
+                su += w * x as f64;
+            }
+        }
+        assert!(su / sw - cu > 0.5, "the plain centroid {}", su / sw);
+        let seg = segment(&img, &p);
+        let b = nearest_blob(&seg, cu, cv);
+        assert!(b.refit, "{b:?}");
+        assert!((b.u - cu).hypot(b.v - cv) < 0.15, "{b:?}");
+        // the ordinary markers are not refitted (no glint)
+        assert!(seg.blobs.iter().filter(|b| b.v < 20.0).all(|b| !b.refit));
+    }
+
+    #[test]
+    fn a_dark_instruments_edge_is_not_taken_for_a_glint() {
+        // The same bite, dark (a probe): no glint, so the occlusion path decides, not this one.
+        let mut img = median_row(120, 60);
+        draw_disc(&mut img, 60.3, 40.2, 2.5, RED);
+        draw_ellipse(&mut img, 59.1, 40.2, 1.4, 1.2, [40, 40, 45]);
+        let p = Params::default();
+        let cl = Classifier::new(&p);
+        let seg = segment(&img, &p);
+        assert!(seg.blobs.len() >= 8);
+        let mut table = scan_runs(&img, &cl);
+        let comps = collect_components(&mut table);
+        let a = comps
+            .accs
+            .iter()
+            .find(|a| (a.sy / a.n - 40.2).abs() < 2.0 && a.n >= 5.0)
+            .expect("the bitten marker's component");
+        let g = Glint::of(
+            &img,
+            &cl,
+            a,
+            &table.runs,
+            &comps.next_run,
+            [60.3, 40.2],
+            2.5,
+        );
+        assert!(g.is_none());
     }
 
     #[test]
