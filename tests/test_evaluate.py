@@ -220,6 +220,10 @@ def test_uncertainty_methods_side_by_side_match_their_definitions(result):
     assert w["false_positive_rate_test"] == um["methods"]["knn_warning"]["fpr_test"]
     # the k-NN distance sees the held-out placements far from the training inputs
     assert um["methods"]["distance"]["auroc_ood_vs_test"] > 0.7
+    # the named OOD score is the held distance (fixed in advance), its AUROC its row's
+    od = um["ood_detection"]
+    assert od["score"] == "distance_held"
+    assert od["auroc_ood_vs_test"] == um["methods"]["distance_held"]["auroc_ood_vs_test"]
     cov = result.metrics["coverage"]
     assert set(cov["per_experiment"]) == set(data.experiment.tolist())
     assert len(cov["per_marker"]["test"]) == 30
@@ -231,6 +235,9 @@ def test_report_sentences_come_from_the_numbers(result):
     lo, hi = int(np.argmin(om)), int(np.argmax(om))
     assert f"from {om[lo]:.2f} (marker {lo + 1}) to {om[hi]:.2f} (marker {hi + 1})" in index
     assert "Uncertainty methods side by side" in index
+    od = result.metrics["uncertainty_methods"]["ood_detection"]
+    assert f"OOD detection: gtkit's score for it is `{od['score']}`" in index
+    assert f"AUROC OOD vs test {od['auroc_ood_vs_test']:.3f} here" in index
     assert "DNN-DSE" in index
 
 

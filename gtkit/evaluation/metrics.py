@@ -269,6 +269,13 @@ THRESHOLD_OF = {"distance_recent": "distance"}
 FIXED_THRESHOLD = {"distance_held": 0.0, "knn_warning": 1.0}
 # the score a warning method warns by, where it is not the method's own name
 WARNING_SCORE = {"knn_disagreement": "knn_warning"}
+# The score gtkit names for OOD detection (ranking samples by how far outside the training
+# runs they are), fixed in advance: the best AUROC OOD vs test on every validation set
+# (family rigs 101-103: 0.861 / 0.849 / 0.903, blind physics 501 / 503 / 505: 0.876 / 0.601 /
+# 0.840; the per-frame distance 0.52-0.74, MC sigma at chance). Not the warning: it holds a
+# new run's harmless novelty too (README, "More validation draws"). Where a score is missing
+# (no run order, no k-NN reference), the next one.
+OOD_SCORES = ("distance_held", "distance_recent", "distance", "sigma")
 
 
 def held_distance_score(dnn: Any, distance: np.ndarray, data: TableData) -> np.ndarray:
@@ -385,6 +392,12 @@ def uncertainty_methods(
         ok = ind & ~large
         row["fpr_test"] = float(np.mean(warn[ok])) if ok.any() else float("nan")
         out["methods"][name] = row
+    name = next((n for n in OOD_SCORES if n in out["methods"]), None)
+    if name is not None:
+        out["ood_detection"] = {
+            "score": name,
+            "auroc_ood_vs_test": out["methods"][name]["auroc_ood_vs_test"],
+        }
     if contact and ood.any():
         fc = float(np.mean(in_contact[ood]))
         out["ood_in_contact_fraction"] = fc

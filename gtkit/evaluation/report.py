@@ -615,6 +615,15 @@ def _methods_md(metrics: dict[str, Any]) -> list[str]:
             f"{_fmt(r['fpr_test'])} | {_fmt(r['warning_rate_ood'])} |"
         )
     lines.append("")
+    od = um.get("ood_detection")
+    if od:
+        lines += [
+            f"OOD detection: gtkit's score for it is `{od['score']}` "
+            f"({um['labels'].get(od['score'], od['score'])}; fixed in advance, the best-ranking "
+            f"score on the validation rigs), AUROC OOD vs test "
+            f"{_fmt(od['auroc_ood_vs_test'])} here (goal >= 0.85).",
+            "",
+        ]
     w = metrics.get("warning")
     if w:
         lines += [
