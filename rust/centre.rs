@@ -48,10 +48,16 @@ pub struct LumaCentre {
     pub var: f64,
 }
 
-/// BT.601 luma of a pixel (JPEG's Y), DN.
+/// BT.601 luma of an RGB triple (JPEG's Y), DN.
+#[inline]
+pub(crate) fn luma_rgb(r: u8, g: u8, b: u8) -> f64 {
+    0.299 * r as f64 + 0.587 * g as f64 + 0.114 * b as f64
+}
+
+/// BT.601 luma of the pixel at byte offset `i` of packed RGB data, DN.
 #[inline]
 fn luma(d: &[u8], i: usize) -> f64 {
-    0.299 * d[i] as f64 + 0.587 * d[i + 1] as f64 + 0.114 * d[i + 2] as f64
+    luma_rgb(d[i], d[i + 1], d[i + 2])
 }
 
 /// Luma centre of one blob given by its runs `(y, x0, x1)` (sorted by y), with `is_other(x, y)`

@@ -728,8 +728,10 @@ fn measure_blobs(
         // A specular glint over part of the marker: its pixels fail the colour test, so the
         // centroid (and a disc fitted to them as chroma 0) is pushed away from the glint by up
         // to 2-3 px. The marker's disc is fitted with those pixels left out instead.
+        // the blob's runs, walked once for the glint check and the luma centre
+        let spans = component_spans(a, runs, next_run);
         if disc_radius > 0.0 {
-            if let Some(glint) = Glint::of(img, cl, a, runs, next_run, [b.u, b.v], disc_radius) {
+            if let Some(glint) = Glint::of(img, cl, &spans, [b.u, b.v], disc_radius) {
                 let mut samples = disc_samples(img, cl, a, runs, next_run, DISC_PATCH_GROW);
                 samples.retain(|q| !glint.covers(img, cl, q.x as usize, q.y as usize));
                 if let Some((_, fit)) = fit_disc_shape(&samples, [b.u, b.v], disc_radius) {
@@ -754,7 +756,6 @@ fn measure_blobs(
             }
         }
         if !b.refit {
-            let spans = component_spans(a, runs, next_run);
             let other = |x: usize, y: usize| {
                 let (rr, gg, bb) = cl.px(&img.data, (y * img.width + x) * 3);
                 cl.weight(rr, gg, bb) > 0
@@ -949,7 +950,7 @@ fn disc_samples(
 #[inline]
 fn luma_at(img: &RgbImage, cl: &Classifier, x: usize, y: usize) -> f64 {
     let (r, g, b) = cl.px(&img.data, (y * img.width + x) * 3);
-    0.299 * r as f64 + 0.587 * g as f64 + 0.114 * b as f64
+    crate::centre::luma_rgb(r, g, b)
 }
 
 /// A glint pixel is brighter (luma) than the blob's own pixels by at least this many DN.
@@ -965,19 +966,17 @@ struct Glint {
 }
 
 impl Glint {
-    /// The glint of blob `a` (centre `c`, the markers' disc radius `r` px), if at least
-    /// `GLINT_MIN_PX` such pixels lie inside its disc.
+    /// The glint of the blob of runs `spans` `(y, x0, x1)` (centre `c`, the markers' disc
+    /// radius `r` px), if at least `GLINT_MIN_PX` such pixels lie inside its disc.
     fn of(
         img: &RgbImage,
         cl: &Classifier,
-        a: &Acc,
-        runs: &[Run],
-        next_run: &[u32],
+        spans: &[(usize, usize, usize)],
         c: [f64; 2],
         r: f64,
     ) -> Option<Glint> {
         let (mut sum, mut n) = (0.0, 0usize);
-        for (y, x0, x1) in component_spans(a, runs, next_run) {
+        for &(y, x0, x1) in spans {
             for x in x0..=x1 {
                 sum += luma_at(img, cl, x, y);
                 n += 1;
@@ -1957,15 +1956,8 @@ pub(crate) mod tests {
             .iter()
             .find(|a| (a.sy / a.n - 40.2).abs() < 2.0 && a.n >= 5.0)
             .expect("the bitten marker's component");
-        let g = Glint::of(
-            &img,
-            &cl,
-            a,
-            &table.runs,
-            &comps.next_run,
-            [60.3, 40.2],
-            2.5,
-        );
+        let spans = component_spans(a, &table.runs, &comps.next_run);
+        let g = Glint::of(&img, &cl, &spans, [60.3, 40.2], 2.5);
         assert!(g.is_none());
     }
 
